@@ -1,0 +1,29 @@
+"""The `sofdata` command: one Typer app assembled from one module per command group."""
+
+from __future__ import annotations
+
+import typer
+
+from sofdata.cli import ingest as ingest_cli
+from sofdata.cli.common import setup_logging
+from sofdata.cli.inspect_cmd import inspect
+
+app = typer.Typer(
+    name="sofdata",
+    help="Optical-flow and skill-token datasets from action-free robot videos.\n\n"
+    "Stages: ingest -> flow -> train-tokenizer -> tokenize -> train-policy / "
+    "train-flow2action -> evaluate. Every stage is incremental: rerunning does only missing work.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
+app.add_typer(ingest_cli.app, name="ingest")
+app.command("inspect")(inspect)
+
+
+@app.callback()
+def _root() -> None:
+    setup_logging()
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,110 @@
+"""`sofdata ingest <format> ...`: read recordings into a store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from sofdata.cli.common import (
+    DryRunOpt,
+    OverwriteOpt,
+    SchedulerOpt,
+    StoreOpt,
+    WorkersOpt,
+    console,
+    handle_errors,
+    print_errors,
+    progress,
+)
+from sofdata.sources.ingest import IngestOptions, IngestReport, UnitResult, ingest, parse_hw
+
+app = typer.Typer(
+    help="Read recordings (HDF5, videos, bags, MCAP, BridgeData, MetaWorld) into a store. "
+    "Reruns only add what is new; bad files are reported and skipped.",
+    no_args_is_help=True,
+)
+
+PathsArg = Annotated[list[Path], typer.Argument(help="Files or folders (searched recursively).")]
+ResizeOpt = Annotated[str | None, typer.Option("--resize", help="Resize frames to HxW, e.g. 128x128.")]
+
+
+def run_ingest(
+    source: str, paths: list[Path], store: Path, source_options: dict[str, Any], *,
+    resize: str | None, overwrite: bool, dry_run: bool,
+    workers: int | None = None, scheduler: str | None = None,
+) -> IngestReport:
+    options = IngestOptions(resize_hw=parse_hw(resize), overwrite=overwrite)
+    with progress() as bar:
+        units_task = bar.add_task("files", total=None)
+        frames_task = bar.add_task("frames", total=None)
+
+        def on_units(units: list) -> None:
+            bar.update(units_task, total=len(units))
+
+        def on_unit(res: UnitResult) -> None:
+            bar.advance(units_task)
+            print_errors(res.errors)
+
+        report = ingest(
+            source, paths, store, source_options=source_options, options=options, dry_run=dry_run,
+            on_units=on_units, on_unit=on_unit, on_frames=lambda n: bar.advance(frames_task, n),
+            workers=workers, scheduler=scheduler,
+        )
+    if dry_run:
+        for res in report.units:
+            state = "done (skip)" if res.unit_skipped else "to ingest"
+            console.print(f"{state:12s} {res.unit.path}")
+        print_errors(report.errors)
+    else:
+        n_skip_units = sum(r.unit_skipped for r in report.units)
+        console.print(
+            f"{store}: {len(report.written)} episode(s) written ({report.frames} frames), "
+            f"{len(report.skipped)} already present"
+            + (f" ({n_skip_units} file(s) unchanged)" if n_skip_units else "")
+            + (f", [red]{len(report.errors)} error(s)[/]" if report.errors else "")
+        )
+    if report.errors:
+        raise typer.Exit(1)
+    return report
+
+
+@app.command("libero")
+@handle_errors
+def libero_cmd(
+    paths: PathsArg,
+    store: StoreOpt,
+    camera: Annotated[str | None, typer.Option(help="obs/<camera> image key (default agentview_rgb).")] = None,
+    fps: Annotated[float | None, typer.Option(help="Frame rate of the demos (default 20).")] = None,
+    resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """LIBERO / robomimic HDF5 files: one episode per data/demo_<i>, actions and low-dim obs kept.
+
+    Language comes from problem_info or the file name; images stored upside down
+    (macros_image_convention = opengl) are flipped upright and the flip is recorded.
+    """
+    run_ingest("libero", paths, store, {"camera": camera, "fps": fps}, resize=resize,
+               overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
+
+
+@app.command("video")
+@handle_errors
+def video_cmd(
+    paths: PathsArg,
+    store: StoreOpt,
+    language: Annotated[str, typer.Option(help="Instruction stored with every video.")] = "",
+    fps: Annotated[float | None, typer.Option(help="Resample to this frame rate.")] = None,
+    resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """Plain videos (mp4, avi, webm, mkv, mov) or folders of them: one episode per file."""
+    run_ingest("video", paths, store, {"language": language, "fps": fps}, resize=resize,
+               overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
