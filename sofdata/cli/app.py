@@ -6,6 +6,7 @@ import typer
 
 from sofdata.cli import ingest as ingest_cli
 from sofdata.cli.common import setup_logging
+from sofdata.cli.flow_cmd import flow, viz_app
 from sofdata.cli.inspect_cmd import inspect
 
 app = typer.Typer(
@@ -18,6 +19,8 @@ app = typer.Typer(
 )
 app.add_typer(ingest_cli.app, name="ingest")
 app.command("inspect")(inspect)
+app.command("flow")(flow)
+app.add_typer(viz_app, name="viz")
 
 
 @app.callback()

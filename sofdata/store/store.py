@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -183,8 +185,6 @@ class Store:
         return clean_stale_staging(self.root)
 
     def delete_episode(self, episode_id: str) -> None:
-        import shutil
-
         path = layout.episode_dir(self.root, episode_id)
         if path.is_dir():
             shutil.rmtree(path)
@@ -302,7 +302,11 @@ def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
         raise StoreError(f"{root} exists and is not a sofdata store; choose an empty or new path")
     from sofdata.store.lineage import code_version
 
-    group = zarr.open_group(str(root), mode="w")
+    # Built beside its final place and renamed, so a crash never leaves a store without metadata.
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = root.with_name(f".{root.name}.creating.{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    group = zarr.open_group(str(tmp), mode="w")
     meta = {
         "format": "sofdata-store",
         "schema_version": layout.SCHEMA_VERSION,
@@ -312,6 +316,15 @@ def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
     group.attrs[layout.META_KEY] = meta
     group.create_group(layout.EPISODES)
     group.create_group(layout.PRODUCTS)
+    if root.exists():
+        root.rmdir()  # the empty directory checked above
+    try:
+        os.rename(tmp, root)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if (root / "zarr.json").exists():  # created concurrently by another process
+            return open_store(root)
+        raise
     return Store(root, meta)
 
 

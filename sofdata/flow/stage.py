@@ -1,0 +1,251 @@
+"""The flow stage: forward flow of every episode, written back to the store as a named version.
+
+Frames are read, decoded and resized in a background thread while the
+estimator runs, and the float16 results are compressed and written in
+another, so the estimator is never waiting on the store. Memory is bounded by
+a few batches, whatever the episode or store size.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from sofdata.errors import ConfigError, ProductError
+from sofdata.flow.base import Estimator, load_estimator
+from sofdata.store import Episode, Store, open_store
+from sofdata.store.lineage import code_version, config_hash
+
+log = logging.getLogger(__name__)
+
+FLOAT16_MAX = 65504.0
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """What defines a flow version: estimator, its options, resize and stride."""
+
+    estimator: str = "dis"
+    options: dict[str, Any] = field(default_factory=dict)
+    size_hw: tuple[int, int] | None = None
+    stride: int = 1
+    batch: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise ConfigError(f"--stride must be >= 1, got {self.stride}")
+        if self.batch is not None and self.batch < 1:
+            raise ConfigError(f"--batch must be >= 1, got {self.batch}")
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that change the numbers (batch size and device do not)."""
+        opts = {k: v for k, v in self.options.items() if k not in ("device", "threads", "weights")}
+        return {"estimator": self.estimator, "options": opts, "size_hw": self.size_hw, "stride": self.stride}
+
+    def default_name(self, record: dict[str, Any]) -> str:
+        parts = [self.estimator]
+        params = record.get("params", {})
+        if "preset" in params:
+            parts.append(params["preset"])
+        if record.get("weights_sha256"):
+            parts.append(record["weights_sha256"][:8])
+        if params.get("precision", "fp32") != "fp32":
+            parts.append(params["precision"])
+        if self.size_hw:
+            parts.append(f"{self.size_hw[0]}x{self.size_hw[1]}")
+        if self.stride != 1:
+            parts.append(f"s{self.stride}")
+        return "-".join(parts)
+
+
+@dataclass
+class FlowReport:
+    version: str
+    computed: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    pairs: int = 0
+    seconds: float = 0.0
+
+
+def frame_pairs(num_frames: int, stride: int) -> np.ndarray:
+    """(T',2) int32 frame index pairs (t, t+stride) for t = 0, stride, 2*stride, ..."""
+    starts = np.arange(0, num_frames - stride, stride, dtype=np.int32)
+    return np.stack([starts, starts + stride], 1) if len(starts) else np.zeros((0, 2), np.int32)
+
+
+def _resize(frames: np.ndarray, size_hw: tuple[int, int] | None) -> np.ndarray:
+    if size_hw is None or frames.shape[1:3] == tuple(size_hw):
+        return frames
+    h, w = size_hw
+    return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])
+
+
+def _prefetch(iterator: Iterator[Any], depth: int = 2) -> Iterator[Any]:
+    """Run ``iterator`` in a background thread, keeping up to ``depth`` items ready."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+
+    def work() -> None:
+        try:
+            for item in iterator:
+                q.put(item)
+        except BaseException as err:  # re-raised in the consumer
+            q.put(err)
+        q.put(done)
+
+    threading.Thread(target=work, daemon=True).start()
+    while True:
+        item = q.get()
+        if item is done:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield item
+
+
+def _episode_batches(ep: Episode, config: FlowConfig, batch: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Yield (frames_a, frames_b) batches; frames are read once, in chunks."""
+    pairs = frame_pairs(ep.num_frames, config.stride)
+    for s in range(0, len(pairs), batch):
+        chunk = pairs[s : s + batch]
+        lo, hi = int(chunk[:, 0].min()), int(chunk[:, 1].max()) + 1
+        frames = _resize(ep.frames(lo, hi), config.size_hw)
+        yield frames[chunk[:, 0] - lo], frames[chunk[:, 1] - lo]
+
+
+def lineage_for(ep: Episode, version: str, config: FlowConfig, record: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "kind": "flow",
+        "version": version,
+        "config_hash": config_hash(config.identity()),
+        "estimator": record,
+        "episode_committed_at": ep.meta["committed_at"],
+        "source_fingerprint": ep.meta.get("source_fingerprint"),
+        "code_version": code_version(),
+    }
+
+
+def is_done(ep: Episode, version: str, config: FlowConfig) -> bool:
+    """Complete AND made from the current frames with the same configuration."""
+    lineage = ep.product_lineage("flow", version)
+    return (
+        lineage is not None
+        and lineage.get("config_hash") == config_hash(config.identity())
+        and lineage.get("episode_committed_at") == ep.meta["committed_at"]
+    )
+
+
+def compute_episode_flow(
+    store: Store, ep: Episode, version: str, config: FlowConfig, estimator: Estimator,
+    on_pairs: Callable[[int], None] | None = None,
+) -> int:
+    """Compute and commit the flow of one episode; returns the number of flow fields."""
+    batch = config.batch or estimator.default_batch
+    pairs = frame_pairs(ep.num_frames, config.stride)
+    if len(pairs) == 0:
+        raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}")
+    with store.product_writer(ep.id, "flow", version) as writer:
+        results: queue.Queue = queue.Queue(maxsize=2)
+        errors: list[BaseException] = []
+
+        def write() -> None:
+            while (item := results.get()) is not None:
+                try:
+                    writer.append("flow", np.clip(item, -FLOAT16_MAX, FLOAT16_MAX).astype(np.float16))
+                except BaseException as err:
+                    errors.append(err)
+
+        thread = threading.Thread(target=write, daemon=True)
+        thread.start()
+        try:
+            for frames_a, frames_b in _prefetch(_episode_batches(ep, config, batch)):
+                if errors:
+                    break
+                results.put(estimator(frames_a, frames_b))
+                if on_pairs:
+                    on_pairs(len(frames_a))
+        finally:
+            results.put(None)
+            thread.join()
+        if errors:
+            raise errors[0]
+        writer.write("index", pairs)
+        writer.commit(lineage_for(ep, version, config, estimator.record()), overwrite=True)
+    return len(pairs)
+
+
+def prepare_version(store: Store, config: FlowConfig, record: dict[str, Any], name: str | None,
+                    overwrite: bool) -> str:
+    """Register (or check) the store-level record of the version; returns its name."""
+    version = name or config.default_name(record)
+    chash = config_hash(config.identity())
+    try:
+        existing = store.product_version("flow", version)
+    except ProductError:
+        existing = None
+    if existing is not None and existing.record.get("config_hash") != chash and not overwrite:
+        raise ProductError(
+            f"flow version {version!r} already exists with other parameters "
+            f"({existing.record.get('config')}); choose another --name or pass --overwrite"
+        )
+    if existing is None or existing.record.get("config_hash") != chash or overwrite:
+        store.register_product(
+            "flow", version,
+            {"config": asdict(config) | {"options": config.identity()["options"]}, "config_hash": chash,
+             "estimator": record, "created_at": time.time(), "code_version": code_version()},
+        )
+    return version
+
+
+def run_flow(
+    store_path: Any, config: FlowConfig, *, name: str | None = None, episodes: list[str] | None = None,
+    overwrite: bool = False, dry_run: bool = False,
+    on_plan: Callable[[str, list[Episode], list[Episode]], None] | None = None,
+    on_episode: Callable[[str, str | None], None] | None = None,
+    on_pairs: Callable[[int], None] | None = None,
+    estimator: Estimator | None = None, workers: int | None = None, scheduler: str | None = None,
+) -> FlowReport:
+    """Compute the flow version defined by ``config`` for the episodes that lack it."""
+    store = open_store(store_path)
+    est = estimator or load_estimator(config.estimator, **config.options)
+    record = est.record()
+    eps = store.episodes(episodes)
+    version = name or config.default_name(record)
+    todo = [ep for ep in eps if overwrite or not is_done(ep, version, config)]
+    report = FlowReport(version, skipped=[ep.id for ep in eps if ep not in todo])
+    if on_plan:
+        on_plan(version, todo, eps)
+    if dry_run:
+        report.computed = [ep.id for ep in todo]
+        return report
+    version = prepare_version(store, config, record, name, overwrite)
+    store.clean_staging()
+    start = time.perf_counter()
+    if workers or scheduler:
+        from sofdata.parallel.dask_runner import run_flow_parallel
+
+        run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
+                          on_episode=on_episode)
+    else:
+        for ep in todo:
+            try:
+                report.pairs += compute_episode_flow(store, ep, version, config, est, on_pairs)
+                report.computed.append(ep.id)
+                if on_episode:
+                    on_episode(ep.id, None)
+            except (ProductError, ConfigError, ValueError, OSError) as err:
+                msg = f"episode {ep.id}: {err}"
+                report.errors.append(msg)
+                if on_episode:
+                    on_episode(ep.id, msg)
+    report.seconds = time.perf_counter() - start
+    return report
