@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import typer
 
+from sofdata.cli import bench_cmd
 from sofdata.cli import ingest as ingest_cli
 from sofdata.cli.common import setup_logging
+from sofdata.cli.evaluate_cmd import evaluate
 from sofdata.cli.flow_cmd import flow, viz_app
 from sofdata.cli.inspect_cmd import inspect
 
@@ -21,6 +23,8 @@ app.add_typer(ingest_cli.app, name="ingest")
 app.command("inspect")(inspect)
 app.command("flow")(flow)
 app.add_typer(viz_app, name="viz")
+app.command("evaluate")(evaluate)
+app.add_typer(bench_cmd.app, name="bench")
 
 
 @app.callback()

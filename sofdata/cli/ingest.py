@@ -108,3 +108,30 @@ def video_cmd(
     """Plain videos (mp4, avi, webm, mkv, mov) or folders of them: one episode per file."""
     run_ingest("video", paths, store, {"language": language, "fps": fps}, resize=resize,
                overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
+
+
+@app.command("metaworld")
+@handle_errors
+def metaworld_cmd(
+    store: StoreOpt,
+    tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9 MT9 tasks).")] = "",
+    episodes: Annotated[int, typer.Option(help="Successful episodes per task.")] = 10,
+    camera: Annotated[str, typer.Option(help="corner, corner2-4, topview, behindGripper, gripperPOV.")] = "corner",
+    size: Annotated[int, typer.Option(help="Square frame size in pixels.")] = 128,
+    seed: Annotated[int, typer.Option(help="Seed of the MT1 goals and the resets.")] = 0,
+    labeled: Annotated[int, typer.Option(help="Episodes per task kept action-labeled (the paper's D_act).")] = 0,
+    keep_failures: Annotated[bool, typer.Option("--keep-failures", help="Also keep unsuccessful episodes.")] = False,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """Scripted-expert demonstrations rendered offscreen in MetaWorld (the built-in sample data).
+
+    Successful episodes only (simulated state-only first, then rendered). Actions of
+    the unlabeled episodes are kept apart, for evaluation only.
+    """
+    opts = {"tasks": [t for t in tasks.split(",") if t] or None, "episodes": episodes, "camera": camera,
+            "size": size, "seed": seed, "labeled": labeled, "keep_failures": keep_failures}
+    run_ingest("metaworld", [], store, opts, resize=None, overwrite=overwrite, dry_run=dry_run,
+               workers=workers, scheduler=scheduler)

@@ -22,6 +22,7 @@ import numpy as np
 from sofdata.errors import ConfigError, ProductError
 from sofdata.flow.base import Estimator, load_estimator
 from sofdata.store import Episode, Store, open_store
+from sofdata.store.layout import FLOW_CHUNK_T
 from sofdata.store.lineage import code_version, config_hash
 
 log = logging.getLogger(__name__)
@@ -153,16 +154,32 @@ def compute_episode_flow(
     pairs = frame_pairs(ep.num_frames, config.stride)
     if len(pairs) == 0:
         raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}")
+    h, w = config.size_hw or (ep.height, ep.width)
     with store.product_writer(ep.id, "flow", version) as writer:
+        writer.create("flow", (len(pairs), h, w, 2), "float16")
         results: queue.Queue = queue.Queue(maxsize=2)
         errors: list[BaseException] = []
 
         def write() -> None:
-            while (item := results.get()) is not None:
-                try:
-                    writer.append("flow", np.clip(item, -FLOAT16_MAX, FLOAT16_MAX).astype(np.float16))
-                except BaseException as err:
-                    errors.append(err)
+            # Rows are written in whole chunks so no chunk is ever read back and rewritten.
+            pending: list[np.ndarray] = []
+            row = 0
+            while True:
+                item = results.get()
+                if item is not None:
+                    pending.append(np.clip(item, -FLOAT16_MAX, FLOAT16_MAX).astype(np.float16))
+                n = sum(len(p) for p in pending)
+                if pending and (item is None or n >= FLOW_CHUNK_T):
+                    block = np.concatenate(pending)
+                    keep = len(block) if item is None else len(block) - len(block) % FLOW_CHUNK_T
+                    try:
+                        writer.write_rows("flow", row, block[:keep])
+                    except BaseException as err:
+                        errors.append(err)
+                    row += keep
+                    pending = [block[keep:]] if keep < len(block) else []
+                if item is None:
+                    return
 
         thread = threading.Thread(target=write, daemon=True)
         thread.start()

@@ -40,6 +40,9 @@ class EpisodeRecord:
     actions_heldout: bool = False
     states: dict[str, np.ndarray] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    # Per-episode fingerprint where a unit's episodes can change independently
+    # (a simulator job); None means the unit's fingerprint.
+    fingerprint: str | None = None
     # Called after all chunks were consumed, to attach actions known only then
     # (e.g. a bag's action topic aligned to the frame timestamps).
     finish: Callable[["EpisodeRecord", Any], None] | None = None

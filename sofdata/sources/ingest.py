@@ -108,7 +108,7 @@ def _write_record(
     meta: dict[str, Any] = {
         "source": unit.path,
         "source_kind": unit.source,
-        "source_fingerprint": fingerprint,
+        "source_fingerprint": record.fingerprint or fingerprint,
         "source_key": record.key,
         "language": record.language,
         "fps": record.fps,
@@ -163,7 +163,7 @@ def ingest_unit(
             eid = episode_id(unit, item)
             if not options.overwrite and store.has_episode(eid):
                 existing = store.episode(eid).meta.get("source_fingerprint")
-                if existing == result.fingerprint:
+                if existing == (item.fingerprint or result.fingerprint):
                     result.skipped.append(eid)
                     continue
                 log.info("%s changed since it was ingested: re-ingesting %s", unit.path, eid)

@@ -78,6 +78,9 @@ FLOW_CHUNK_T = 8
 # on uint8 images and costs decode time.
 IMAGE_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle=BloscShuffle.noshuffle)
 NUMERIC_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle=BloscShuffle.shuffle)
+# Flow is the bulk of a store and is written at estimator speed: zstd level 1
+# writes ~30% faster than level 3 for 1% more bytes (measured on DIS flow).
+FLOW_CODEC = BloscCodec(cname="zstd", clevel=1, shuffle=BloscShuffle.shuffle)
 
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
 _UNSAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")

@@ -295,7 +295,16 @@ class ProductWriter(_StagedGroup):
         self.episode_id, self.kind, self.version = episode_id, kind, version
 
     def append(self, name: str, rows: np.ndarray, chunk_t: int = layout.FLOW_CHUNK_T) -> None:
+        """Append rows of unknown total count (resizes the array as it grows)."""
         self._buffer(name, chunk_t, layout.NUMERIC_CODEC).append(rows)
+
+    def create(self, name: str, shape: tuple[int, ...], dtype: str, chunk_t: int = layout.FLOW_CHUNK_T) -> None:
+        """Preallocate an array whose row count is known: rows are then written in place, no resizing."""
+        self.group.create_array(name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]),
+                                compressors=[layout.FLOW_CODEC])
+
+    def write_rows(self, name: str, start: int, rows: np.ndarray) -> None:
+        self.group[name][start : start + len(rows)] = rows
 
     def write(self, name: str, data: np.ndarray) -> None:
         self._write_whole(name, data, 4096)

@@ -1,0 +1,63 @@
+"""`sofdata bench ...`: measured throughput figures (printed, never asserted)."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+import typer
+
+from sofdata.cli.common import handle_errors, out
+from sofdata.sources.ingest import parse_hw
+
+app = typer.Typer(help="Measure throughput: flow estimators and stage, MetaWorld source, scale-out.",
+                  no_args_is_help=True)
+
+
+@app.command("flow")
+@handle_errors
+def bench_flow_cmd(
+    estimator: Annotated[str, typer.Option(help="dis | farneback | neuflow.")] = "dis",
+    size: Annotated[str, typer.Option(help="Frame size HxW.")] = "128x128",
+    batch: Annotated[int, typer.Option(help="Pairs per estimator call.")] = 8,
+    preset: Annotated[str | None, typer.Option(help="dis preset.")] = None,
+    weights: Annotated[str | None, typer.Option(help="neuflow weights file.")] = None,
+    device: Annotated[str, typer.Option(help="neuflow device.")] = "auto",
+    precision: Annotated[str, typer.Option(help="neuflow precision fp32 | fp16 | bf16.")] = "fp32",
+    seconds: Annotated[float, typer.Option(help="Target duration of each measurement.")] = 5.0,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """(a) bare estimator pairs/s on in-memory frames, (b) full stage store-to-store pairs/s, their ratio."""
+    from sofdata.bench.flow_bench import bench_flow
+
+    opts = {"preset": preset} if estimator == "dis" and preset else {}
+    if estimator == "neuflow":
+        opts = {"weights": weights, "device": device, "precision": precision}
+    hw = parse_hw(size)
+    r = bench_flow(estimator, hw, batch, seconds=seconds, options={k: v for k, v in opts.items() if v})
+    doc = {"estimator": estimator, "options": r.options, "size": size, "batch": batch,
+           "bare_pairs_per_s": round(r.bare_pairs_per_s, 2), "stage_pairs_per_s": round(r.stage_pairs_per_s, 2),
+           "stage_over_bare": round(r.ratio, 3), "stage_pairs": r.pairs, "peak_rss_mb": round(r.peak_rss_mb, 1)}
+    if as_json:
+        out.print_json(json.dumps(doc))
+    else:
+        out.print(f"flow bench {estimator} {r.options} {size} batch {batch}: bare {r.bare_pairs_per_s:.1f} pairs/s, "
+                  f"stage {r.stage_pairs_per_s:.1f} pairs/s ({r.pairs} pairs), ratio {r.ratio:.2f}, "
+                  f"peak RSS {r.peak_rss_mb:.0f} MB")
+
+
+@app.command("metaworld")
+@handle_errors
+def bench_metaworld_cmd(
+    tasks: Annotated[str, typer.Option(help="Comma-separated tasks.")] = "door-open,drawer-open",
+    episodes: Annotated[int, typer.Option(help="Episodes per task.")] = 5,
+    size: Annotated[int, typer.Option(help="Frame size.")] = 128,
+) -> None:
+    """Episodes/s and frames/s of the MetaWorld source (simulate, render, store), one process."""
+    from sofdata.bench.metaworld_bench import bench_metaworld
+
+    r = bench_metaworld([t for t in tasks.split(",") if t], episodes, size)
+    out.print(f"metaworld bench {len(r.tasks)} task(s) x {episodes} at {size}px: {r.episodes} episodes, "
+              f"{r.frames} frames in {r.seconds:.1f} s = {r.episodes_per_s:.2f} episodes/s, "
+              f"{r.frames_per_s:.0f} frames/s; 9 tasks x 60 episodes would take "
+              f"~{540 / r.episodes_per_s / 60:.1f} min")

@@ -1,0 +1,91 @@
+"""`sofdata evaluate`: closed-loop success rates in the paper's table format."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from sofdata.cli.common import DeviceOpt, console, handle_errors, out
+from sofdata.errors import ConfigError
+
+POLICIES = ("scripted", "random", "sof", "bc")
+
+
+def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,
+                 bc_run: Path | None, device: str, execute_steps: int | None, decoding: str):
+    from sofdata.sim.bench import RandomPolicy, ScriptedPolicy
+
+    if kind == "scripted":
+        return ScriptedPolicy()
+    if kind == "random":
+        return RandomPolicy()
+    if kind == "sof":
+        if not (tokenizer and policy_run and flow2action):
+            raise ConfigError("--policy sof needs --tokenizer RUN, --policy-run RUN and --flow2action RUN")
+        from sofdata.policy.closed_loop import SOFPolicy
+
+        return SOFPolicy.from_runs(tokenizer, policy_run, flow2action, device=device,
+                                   execute_steps=execute_steps, decoding=decoding)
+    if kind == "bc":
+        if not bc_run:
+            raise ConfigError("--policy bc needs --bc-run RUN")
+        from sofdata.policy.closed_loop import BCPolicy
+
+        return BCPolicy.from_run(bc_run, device=device, execute_steps=execute_steps)
+    raise ConfigError(f"--policy {kind!r}: expected one of {', '.join(POLICIES)}")
+
+
+def print_table(results) -> None:
+    from sofdata.sim.bench import results_table
+
+    header, rows = results_table(results)
+    table = Table(title="Success rate (± standard error)")
+    for col in header:
+        table.add_column(col)
+    for row in rows:
+        table.add_row(*row)
+    out.print(table)
+    for r in results:
+        if r.control_hz:
+            out.print(f"{r.method}: control frequency {r.control_hz:.1f} Hz (median, image to action)")
+
+
+@handle_errors
+def evaluate(
+    env: Annotated[str, typer.Option(help="Benchmark environment (metaworld).")] = "metaworld",
+    policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc; repeat to compare rows.")] = ["scripted"],  # noqa: B006
+    tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9).")] = "",
+    episodes: Annotated[int, typer.Option(help="Seeded rollouts per task.")] = 25,
+    tokenizer: Annotated[Path | None, typer.Option(help="sof: train-tokenizer run dir.")] = None,
+    policy_run: Annotated[Path | None, typer.Option(help="sof: train-policy run dir.")] = None,
+    flow2action: Annotated[Path | None, typer.Option(help="sof: train-flow2action run dir.")] = None,
+    bc_run: Annotated[Path | None, typer.Option(help="bc: train-bc run dir.")] = None,
+    execute_steps: Annotated[int | None, typer.Option(help="Actions executed per plan before replanning.")] = None,
+    decoding: Annotated[str, typer.Option(help="sof: greedy | topk | beam.")] = "topk",
+    camera: Annotated[str, typer.Option(help="Camera (must match training data).")] = "corner",
+    size: Annotated[int, typer.Option(help="Image size (must match training data).")] = 128,
+    max_steps: Annotated[int, typer.Option(help="Step limit per rollout.")] = 500,
+    videos: Annotated[int, typer.Option(help="Rollout videos saved per task.")] = 1,
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for results.json, results.md, videos.")] = Path("eval"),
+    device: DeviceOpt = "auto",
+) -> None:
+    """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table."""
+    from sofdata.sim.bench import evaluate_policy, write_results
+    from sofdata.sim.metaworld_env import PAPER_TASKS
+
+    if env != "metaworld":
+        raise ConfigError(f"--env {env!r}: only metaworld is available")
+    task_list = [t for t in tasks.split(",") if t] or list(PAPER_TASKS)
+    results = []
+    for kind in policy:
+        pol = build_policy(kind, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action,
+                           bc_run=bc_run, device=device, execute_steps=execute_steps, decoding=decoding)
+        console.print(f"evaluating [bold]{kind}[/] on {len(task_list)} task(s) x {episodes} episodes")
+        results.append(evaluate_policy(pol, task_list, episodes=episodes, method=kind, camera=camera, size=size,
+                                       max_steps=max_steps, video_dir=out_dir / "videos", videos_per_task=videos))
+    print_table(results)
+    js, md = write_results(results, out_dir)
+    console.print(f"wrote {js} and {md}")

@@ -1,0 +1,96 @@
+"""MetaWorld as a source and as the evaluation bench (2 tasks, 64x64, few episodes)."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+import sofdata
+
+pytest.importorskip("metaworld")
+
+
+@pytest.fixture(scope="module")
+def mw_store(tmp_path_factory):
+    from sofdata.sources.ingest import ingest
+
+    store = tmp_path_factory.mktemp("mw") / "mw.zarr"
+    report = ingest("metaworld", [], store, source_options={
+        "tasks": ["handle-press", "door-open"], "episodes": 3, "size": 64, "labeled": 1})
+    assert report.ok, report.errors
+    return store
+
+
+def test_episodes_upright_labeled_and_successful(mw_store):
+    st = sofdata.open_store(mw_store)
+    eps = st.episodes()
+    assert len(eps) == 6
+    for ep in eps:
+        frames = ep.frames()
+        assert frames.shape[1:] == (64, 64, 3)
+        assert frames.std() > 10, "frames must not be blank"
+        assert ep.meta["extra"]["success"] is True
+        assert ep.meta["transform"] == "rot180"
+        assert ep.language in ("press the handle down", "open the door")
+        # Upright corner view: the plain grey backdrop fills the top-left corner, the red robot
+        # pedestal the bottom-right one; a missing (or vertical-only) flip moves them.
+        sat = cv2.cvtColor(frames[0], cv2.COLOR_RGB2HSV)[..., 1].astype(float)
+        q = sat.shape[0] // 4
+        assert sat[:q, :q].mean() < 15 and sat[-q:, -q:].mean() > sat[:q, :q].mean() + 10
+        n_actions = ep.num_frames - 1
+        if ep.meta["extra"]["labeled"]:
+            assert ep.actions().shape == (n_actions, 4) and ep.heldout_actions() is None
+        else:
+            assert ep.actions() is None and ep.heldout_actions().shape == (n_actions, 4)
+        assert ep.states()["obs"].shape == (ep.num_frames, 39)
+    assert sum(ep.has_actions for ep in eps) == 2  # --labeled 1 per task
+
+
+def test_regeneration_is_deterministic_and_incremental(mw_store, tmp_path, cli):
+    st = sofdata.open_store(mw_store)
+    ref = {e.id: e for e in st.episodes() if e.task == "handle-press"}
+    other = tmp_path / "again.zarr"
+    cli("ingest", "metaworld", "--store", other, "--tasks", "handle-press", "--episodes", "3", "--size", "64",
+        "--labeled", "1")
+    for ep in sofdata.open_store(other).episodes():
+        np.testing.assert_array_equal(ep.frames(), ref[ep.id].frames())
+    r = cli("ingest", "metaworld", "--store", other, "--tasks", "handle-press", "--episodes", "3", "--size", "64",
+            "--labeled", "1")
+    assert "0 episode(s) written" in r.output
+    r = cli("ingest", "metaworld", "--store", other, "--tasks", "handle-press", "--episodes", "4", "--size", "64",
+            "--labeled", "1")
+    assert "1 episode(s) written" in r.output and "3 already present" in r.output
+
+
+def test_unknown_task_is_a_clear_error(tmp_path, cli):
+    r = cli("ingest", "metaworld", "--store", tmp_path / "x.zarr", "--tasks", "make-coffee", ok=False)
+    assert r.exit_code == 1 and "unknown MetaWorld task 'make-coffee'" in r.output
+
+
+def test_evaluate_scripted_and_random_through_cli(tmp_path, cli):
+    r = cli("evaluate", "--policy", "scripted", "--policy", "random", "--tasks", "handle-press", "--episodes", "2",
+            "--size", "64", "--max-steps", "120", "--out", tmp_path, "--videos", "1")
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert doc[0]["method"] == "scripted" and doc[0]["tasks"]["handle-press"]["success_rate"] == 1.0
+    assert doc[1]["method"] == "random" and doc[1]["tasks"]["handle-press"]["success_rate"] == 0.0
+    md = (tmp_path / "results.md").read_text()
+    assert md.startswith("| method | handle-press | overall |") and "scripted" in md
+    assert len(doc[0]["videos"]) == 1 and (tmp_path / "videos").is_dir()
+    assert "overall" in r.output
+
+
+def test_eval_seeds_disjoint_from_training():
+    from sofdata.sim.metaworld_env import MetaWorldTask
+
+    with MetaWorldTask("handle-press", size=32, split="train") as train, \
+            MetaWorldTask("handle-press", size=32, split="test") as test:
+        train_goals = {tuple(np.round(_vec(g), 6)) for g in train.goals}
+        test_goals = {tuple(np.round(_vec(g), 6)) for g in test.goals}
+    assert train_goals.isdisjoint(test_goals)
+
+
+def _vec(task):
+    import pickle
+
+    return pickle.loads(task.data)["rand_vec"]
