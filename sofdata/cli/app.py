@@ -10,6 +10,7 @@ from sofdata.cli.common import setup_logging
 from sofdata.cli.evaluate_cmd import evaluate
 from sofdata.cli.flow_cmd import flow, viz_app
 from sofdata.cli.inspect_cmd import inspect
+from sofdata.cli.skills_cmd import skills_app, tokenize_cmd, train_tokenizer_cmd
 
 app = typer.Typer(
     name="sofdata",
@@ -22,6 +23,9 @@ app = typer.Typer(
 app.add_typer(ingest_cli.app, name="ingest")
 app.command("inspect")(inspect)
 app.command("flow")(flow)
+app.command("train-tokenizer")(train_tokenizer_cmd)
+app.command("tokenize")(tokenize_cmd)
+app.add_typer(skills_app, name="skills")
 app.add_typer(viz_app, name="viz")
 app.command("evaluate")(evaluate)
 app.add_typer(bench_cmd.app, name="bench")

@@ -8,8 +8,17 @@ from typing import Annotated
 import typer
 
 from sofdata.cli.common import (
-    DeviceOpt, DryRunOpt, OverwriteOpt, SchedulerOpt, StoreArg, StoreOpt, WorkersOpt, console,
-    handle_errors, print_errors, progress,
+    DeviceOpt,
+    DryRunOpt,
+    OverwriteOpt,
+    SchedulerOpt,
+    StoreArg,
+    StoreOpt,
+    WorkersOpt,
+    console,
+    handle_errors,
+    print_errors,
+    progress,
 )
 from sofdata.sources.ingest import parse_hw
 

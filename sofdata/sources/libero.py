@@ -19,7 +19,14 @@ import h5py
 import numpy as np
 
 from sofdata.errors import SourceError
-from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, expand_paths, file_unit, register
+from sofdata.sources.base import (
+    EpisodeFailure,
+    EpisodeRecord,
+    Unit,
+    expand_paths,
+    file_unit,
+    register,
+)
 from sofdata.store.lineage import file_fingerprint
 
 DEFAULT_CAMERA = "agentview_rgb"

@@ -61,7 +61,12 @@ class MetaWorldSource:
         return config_hash({**self._episode_config(task), "labeled": labeled})
 
     def read(self, unit: Unit) -> Iterator[EpisodeRecord]:
-        from sofdata.sim.metaworld_env import TRAIN_SEED_BASE, MetaWorldTask, camera_transform, instruction
+        from sofdata.sim.metaworld_env import (
+            TRAIN_SEED_BASE,
+            MetaWorldTask,
+            camera_transform,
+            instruction,
+        )
 
         task = self._task_of(unit)
         env = MetaWorldTask(task, seed=self.seed, camera=self.camera, size=self.size)

@@ -1,0 +1,1 @@
+"""Scale-out: Dask for per-episode stages, torch DDP for training."""

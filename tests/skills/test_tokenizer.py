@@ -1,0 +1,103 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from synthetic import pattern_store
+
+import sofdata
+from sofdata.skills.model import SkillTokenizer, preset
+from sofdata.skills.report import code_embeddings, kmeans, purity
+from sofdata.skills.segments import load_segments, split_episodes
+from sofdata.skills.tokenize import decode_plan
+from sofdata.skills.train import load_tokenizer, train_tokenizer
+
+TINY = {"horizon": 16, "batch": 32}
+
+
+@pytest.fixture(scope="module")
+def syn(tmp_path_factory):
+    root = tmp_path_factory.mktemp("syn")
+    pattern_store(root / "s.zarr")
+    return root
+
+
+@pytest.mark.parametrize("horizon, downsample", [(32, 4), (16, 4), (16, 2), (8, 8)])
+def test_shapes_and_fsq_roundtrip(horizon, downsample):
+    cfg = preset("tiny", horizon=horizon, downsample=downsample)
+    model = SkillTokenizer(cfg).eval()
+    flow = torch.randn(3, horizon, 2, cfg.resolution, cfg.resolution)
+    image = torch.rand(3, 3, cfg.image_size, cfg.image_size) * 255
+    recon, idx = model(flow, image)
+    assert recon.shape == flow.shape
+    assert idx.shape == (3, horizon // downsample) and idx.min() >= 0 and idx.max() < cfg.vocab_size == 1000
+    codes, idx2 = model.encode(flow)
+    torch.testing.assert_close(model.codes_from_indices(idx2), codes)
+    torch.testing.assert_close(model.decode_indices(idx2, image), recon)
+    # the decoder uses the first frame: another image changes the reconstruction
+    assert not torch.equal(model.decode(codes, torch.zeros_like(image)), recon)
+
+
+def test_segments_pad_and_mark_episode_end(syn):
+    data = load_segments(sofdata.open_store(syn / "s.zarr"), "synthetic", 16, 32)
+    last = np.flatnonzero(data.samples[:, 0] == 0)[-1]  # final start of the first episode
+    flow, valid, images = data.batch(np.array([last]), 16)
+    assert valid[0, 0] and not valid[0, 1:].any()
+    np.testing.assert_array_equal(flow[0, 1], flow[0, 0])  # padded by repeating the last field
+    assert images.shape == (1, 3, 32, 32)
+
+
+def test_split_is_seeded_and_keeps_both_sides(syn):
+    eps = sofdata.open_store(syn / "s.zarr").episodes()
+    train, val = split_episodes(eps, 0.1, seed=3)
+    assert split_episodes(eps, 0.1, seed=3) == (train, val)
+    assert set(train).isdisjoint(val) and len(train) + len(val) == len(eps)
+    assert {e.split("-")[0] for e in val} == {"right", "left", "down", "up"}  # one per task
+    assert split_episodes(eps[:2], 0.1, 0)[1] or split_episodes(eps[:2], 0.1, 0)[0]
+
+
+def test_training_decreases_loss_and_separates_patterns(syn, cli):
+    run = syn / "tok"
+    cli("train-tokenizer", "--store", syn / "s.zarr", "--out", run, "--preset", "tiny", "--horizon", "16",
+        "--steps", "200", "--seed", "0")
+    rows = list(__import__("csv").DictReader(open(run / "metrics.csv")))
+    assert float(rows[-1]["train_l1_px"]) < 0.75 * float(rows[0]["train_l1_px"])
+    report = json.loads((run / "report.json").read_text())
+    assert report["val_l1_px"] < report["val_zero_l1_px"]
+    assert (run / "curves.png").stat().st_size > 5000
+    cli("tokenize", "--store", syn / "s.zarr", "--tokenizer", run)
+    st = sofdata.open_store(syn / "s.zarr")
+    codes, truth = [], []
+    for ep in st.episodes():
+        c, starts = ep.skills()
+        assert c.dtype == np.int16 and c.shape == (len(starts), 4) and c.min() >= 0 and c.max() < 1000
+        assert len(starts) == ep.num_frames - 1
+        codes.append(c)
+        truth += [ep.task] * len(c)
+    model, _ = load_tokenizer(run)
+    emb = code_embeddings(model, np.concatenate(codes))
+    assert purity(kmeans(emb, 4), np.array(truth)) >= 0.7
+    r = cli("tokenize", "--store", syn / "s.zarr", "--tokenizer", run)
+    assert "0 episode(s) encoded" in r.output
+    lineage = st.episodes()[0].product_lineage("skills", st.resolve_product("skills", None))
+    assert lineage["flow"] == "synthetic" and len(lineage["tokenizer_sha256"]) == 64
+    out = syn / "report"
+    cli("skills", "report", "--store", syn / "s.zarr", "--out", out, "--groups", "4")
+    assert (out / "gallery.png").stat().st_size > 1000 and (out / "codebook_usage.png").exists()
+    ep = st.episodes()[0]
+    plan = decode_plan(model, ep.skills()[0][:2], ep.frames(0, 2))
+    assert plan.shape == (2, 16, 16, 16, 2) and np.isfinite(plan).all()
+
+
+def test_resume_equals_uninterrupted(syn):
+    cfg = preset("tiny", **TINY)
+    full = train_tokenizer(syn / "s.zarr", syn / "full", cfg, steps=30, seed=1)
+    train_tokenizer(syn / "s.zarr", syn / "part", cfg, steps=30, seed=1, stop_after=15)
+    resumed = train_tokenizer(syn / "s.zarr", syn / "part", cfg, steps=30, seed=1, resume=True)
+    assert resumed.report["resumed_from"] == 15 and full.step == resumed.step == 30
+    a = torch.load(syn / "full" / "checkpoint.pt", weights_only=True)["model"]
+    b = torch.load(syn / "part" / "checkpoint.pt", weights_only=True)["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    with pytest.raises(sofdata.SofdataError, match="--resume"):
+        train_tokenizer(syn / "s.zarr", syn / "full", cfg, steps=30)
