@@ -125,7 +125,8 @@ class MetaWorldTask:
         obs = self.reset(goal_index, reset_seed)
         actions, states, success = [], [obs], False
         for _ in range(max_steps):
-            action = self.expert_action(obs)
+            # The env clips to [-1, 1] anyway; record what is actually applied.
+            action = np.clip(self.expert_action(obs), -1.0, 1.0)
             obs, success = self.step(action)
             actions.append(action)
             states.append(obs)
