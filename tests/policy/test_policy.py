@@ -1,0 +1,119 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import sofdata
+from sofdata.policy.flow2action import Flow2Action, f2a_preset
+from sofdata.policy.skill_gpt import SkillGPT, policy_preset
+from sofdata.policy.train import train_flow2action
+
+
+@pytest.fixture
+def gpt():
+    torch.manual_seed(0)
+    return SkillGPT(policy_preset("tiny", num_tokens=6, vocab_size=50), ["a", "b"]).eval()
+
+
+def test_no_look_ahead(gpt):
+    img = torch.rand(4, 3, 32, 32) * 255
+    tid = torch.tensor([0, 1, 0, 1])
+    tok = torch.randint(0, 50, (4, 6))
+    base = gpt(img, tid, tok)
+    assert base.shape == (4, 6, 50)
+    for i in range(6):
+        changed = tok.clone()
+        changed[:, i:] = (changed[:, i:] + 7) % 50  # change token i and every later one
+        out = gpt(img, tid, changed)
+        torch.testing.assert_close(out[:, : i + 1], base[:, : i + 1])  # logits up to i only see tokens < i
+        if i < 5:
+            assert not torch.allclose(out[:, i + 1], base[:, i + 1])
+
+
+def test_context_is_used(gpt):
+    img = torch.rand(2, 3, 32, 32) * 255
+    tok = torch.randint(0, 50, (2, 6))
+    a = gpt(img, torch.tensor([0, 0]), tok)
+    b = gpt(img, torch.tensor([1, 1]), tok)
+    assert not torch.allclose(a, b)
+
+
+@pytest.mark.parametrize("mode", ["greedy", "topk", "beam"])
+def test_decoding_returns_valid_codes(gpt, mode):
+    img = torch.rand(3, 3, 32, 32) * 255
+    out = gpt.generate(img, torch.tensor([0, 1, 0]), mode=mode)
+    assert out.shape == (3, 6) and out.dtype == torch.long and out.min() >= 0 and out.max() < 50
+
+
+def test_beam_search_finds_at_least_greedy_likelihood(gpt):
+    img = torch.rand(2, 3, 32, 32) * 255
+    tid = torch.tensor([0, 1])
+
+    def loglik(tokens):
+        logp = torch.log_softmax(gpt(img, tid, tokens), -1)
+        return logp.gather(2, tokens[:, :, None]).squeeze(2).sum(1)
+
+    greedy = gpt.generate(img, tid, mode="greedy")
+    beam = gpt.generate(img, tid, mode="beam", beams=5)
+    assert (loglik(beam) >= loglik(greedy) - 1e-4).all()
+
+
+def _linear_store(root, episodes=8, t=30, r=8):
+    """Labeled episodes whose action is a fixed linear function of the mean flow of that step."""
+    rng = np.random.default_rng(0)
+    store = sofdata.create_store(root)
+    store.register_product("flow", "syn", {"estimator": {"name": "synthetic"}, "config_hash": "x"})
+    w = np.array([[0.5, 0.0, 0.2, 0.0], [0.0, -0.5, 0.0, 0.3]], np.float32)  # (2,4)
+    for e in range(episodes):
+        vel = np.cumsum(rng.normal(0, 0.3, (t - 1, 2)), 0).clip(-1.5, 1.5).astype(np.float32)
+        flow = np.broadcast_to(vel[:, None, None, :], (t - 1, r, r, 2)).copy()
+        actions = np.tanh(vel @ w)
+        with store.episode_writer(f"ep{e}", {"task": "syn", "language": "syn"}) as wr:
+            wr.append_frames(rng.integers(0, 255, (t, r, r, 3), dtype=np.uint8), np.arange(t) / 10)
+            wr.set_actions(actions)
+            wr.commit()
+        with store.product_writer(f"ep{e}", "flow", "syn") as pw:
+            pw.append("flow", flow.astype(np.float16))
+            pw.write("index", np.stack([np.arange(t - 1), np.arange(1, t)], 1).astype(np.int32))
+            pw.commit({"kind": "flow"})
+    return store
+
+
+def test_flow2action_learns_known_linear_map(tmp_path):
+    _linear_store(tmp_path / "s.zarr")
+    cfg = f2a_preset("tiny", horizon=4, resolution=8, use_frame=False)
+    run = train_flow2action(tmp_path / "s.zarr", tmp_path / "f2a", cfg, steps=300, seed=0)
+    r = run.report
+    assert r["val_mse"] < 0.15 * r["val_zero_mse"], r
+
+
+def test_flow2action_shapes():
+    m = Flow2Action(f2a_preset("tiny", horizon=8, resolution=16))
+    out = m(torch.randn(2, 8, 16, 16, 2), torch.rand(2, 3, 16, 16) * 255)
+    assert out.shape == (2, 8, 4) and out.abs().max() <= 1
+
+
+def test_tiny_end_to_end_cli_with_two_rollouts(tmp_path, cli):
+    pytest.importorskip("metaworld")
+    store, runs = tmp_path / "mw.zarr", tmp_path / "runs"
+    cli("ingest", "metaworld", "--store", store, "--tasks", "handle-press", "--episodes", "4", "--labeled", "2",
+        "--size", "64")
+    cli("flow", "--store", store, "--estimator", "dis", "--preset", "fast")
+    cli("train-tokenizer", "--store", store, "--out", runs / "tok", "--preset", "tiny", "--steps", "30")
+    cli("tokenize", "--store", store, "--tokenizer", runs / "tok")
+    r = cli("train-policy", "--store", store, "--out", runs / "pol", "--preset", "tiny", "--steps", "30")
+    assert "token accuracy" in r.output
+    cli("train-flow2action", "--store", store, "--out", runs / "f2a", "--tokenizer", runs / "tok",
+        "--preset", "tiny", "--steps", "30")
+    cli("train-bc", "--store", store, "--out", runs / "bc", "--preset", "tiny", "--steps", "30")
+    out = tmp_path / "eval"
+    r = cli("evaluate", "--policy", "sof", "--policy", "bc", "--tokenizer", runs / "tok", "--policy-run", runs / "pol",
+            "--flow2action", runs / "f2a", "--bc-run", runs / "bc", "--tasks", "handle-press", "--episodes", "2",
+            "--size", "64", "--max-steps", "40", "--out", out, "--videos", "1")
+    doc = json.loads((out / "results.json").read_text())
+    assert [d["method"] for d in doc] == ["sof", "bc"]
+    assert doc[0]["tasks"]["handle-press"]["episodes"] == 2 and doc[0]["control_hz"] > 0
+    assert "control frequency" in r.output
+    for name in ("pol", "f2a", "bc"):
+        assert (runs / name / "metrics.csv").exists() and (runs / name / "curves.png").exists()
