@@ -1,8 +1,23 @@
 #!/usr/bin/env bash
-# Create .venv with sofdata and every extra. torch is pinned to the CPU build here
-# (2.13.0: a plain `torch` resolves to a CUDA build with GBs of nvidia packages).
+# Set up everything sofdata needs on a fresh Debian/Ubuntu machine, idempotently:
+#  - EGL/Mesa and OSMesa libraries for offscreen MuJoCo rendering (needs root or sudo),
+#  - .venv with sofdata and every extra. torch is pinned to the CPU build
+#    (a plain `torch` resolves to a CUDA build with GBs of nvidia packages);
+#    set SOFDATA_TORCH_VERSION to choose another.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+if command -v apt-get >/dev/null 2>&1 && [ -z "${SOFDATA_SKIP_APT:-}" ]; then
+  SUDO=""
+  [ "$(id -u)" = 0 ] || SUDO="sudo -n"
+  pkgs="libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
+  if ! dpkg -s $pkgs >/dev/null 2>&1; then
+    export DEBIAN_FRONTEND=noninteractive
+    $SUDO apt-get update -qq && $SUDO apt-get install -y -qq $pkgs >/dev/null \
+      || echo "WARNING: could not install $pkgs; MetaWorld rendering needs them" >&2
+  fi
+fi
+
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 . .venv/bin/activate

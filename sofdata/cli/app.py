@@ -10,6 +10,7 @@ from sofdata.cli.common import setup_logging
 from sofdata.cli.evaluate_cmd import evaluate
 from sofdata.cli.flow_cmd import flow, viz_app
 from sofdata.cli.inspect_cmd import inspect
+from sofdata.cli.pipeline_cmd import demo_cmd, run_cmd, status_cmd
 from sofdata.cli.policy_cmd import train_bc_cmd, train_flow2action_cmd, train_policy_cmd
 from sofdata.cli.skills_cmd import skills_app, tokenize_cmd, train_tokenizer_cmd
 
@@ -33,6 +34,9 @@ app.command("train-bc")(train_bc_cmd)
 app.add_typer(viz_app, name="viz")
 app.command("evaluate")(evaluate)
 app.add_typer(bench_cmd.app, name="bench")
+app.command("run")(run_cmd)
+app.command("status")(status_cmd)
+app.command("demo")(demo_cmd)
 
 
 @app.callback()

@@ -91,7 +91,7 @@ def skills_report(store_path: Any, out_dir: Path, *, skills: str | None = None, 
             frame = ep.frames(t, t + 1)
             plan = decode_plan(model, codes[None], frame)[0]  # (H,R,R,2)
             big = cv2.resize(frame[0], (128, 128), interpolation=cv2.INTER_NEAREST)
-            row_tiles.append(flow_plan(big, plan, scale=128 / plan.shape[1] * 2))
+            row_tiles.append(flow_plan(big, plan))  # arrows: the segment's total displacement
         while len(row_tiles) < per_group:
             row_tiles.append(np.full((128, 128, 3), 255, np.uint8))
         tiles.append(np.concatenate(row_tiles, 1))

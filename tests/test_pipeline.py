@@ -1,0 +1,119 @@
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from sofdata.errors import ConfigError
+from sofdata.pipeline.spec import BUILTIN_DIR, apply_override, load_pipeline, validate
+
+
+@pytest.mark.parametrize("path", sorted(BUILTIN_DIR.glob("*.yaml")), ids=lambda p: p.stem)
+def test_shipped_pipelines_validate(path):
+    spec = load_pipeline(path)
+    assert spec["name"] == path.stem
+    assert {"metaworld-mt9", "libero-goal", "bridge", "rosbag", "demo"} <= {p.stem for p in BUILTIN_DIR.glob("*.yaml")}
+
+
+def test_invalid_pipeline_names_key_and_allowed_values(tmp_path):
+    doc = yaml.safe_load((BUILTIN_DIR / "demo.yaml").read_text())
+    doc["stages"]["flow"]["estimator"] = "raft"
+    with pytest.raises(ConfigError, match=r"stages\.flow\.estimator.*allowed: dis, farneback, neuflow, auto"):
+        validate(doc, "x.yaml")
+    doc["stages"]["flow"] = {"estimatr": "dis"}
+    with pytest.raises(ConfigError, match=r"stages\.flow.*allowed keys: .*estimator"):
+        validate(doc, "x.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: [unclosed")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_pipeline(bad)
+
+
+def test_overrides():
+    doc = {"stages": {"flow": {"estimator": "neuflow"}}, "sources": [{"kind": "libero", "paths": ["a"]}]}
+    apply_override(doc, "flow.estimator=dis")
+    apply_override(doc, "sources.0.paths=[/x, /y]")
+    apply_override(doc, "train-policy.steps=5")
+    assert doc["stages"]["flow"]["estimator"] == "dis"
+    assert doc["sources"][0]["paths"] == ["/x", "/y"]
+    assert doc["stages"]["train-policy"]["steps"] == 5
+    with pytest.raises(ConfigError, match="key.path=value"):
+        apply_override(doc, "nonsense")
+
+
+def _tiny_pipeline(tmp_path: Path) -> Path:
+    from fixtures import write_libero
+
+    data = tmp_path / "data"
+    data.mkdir()
+    write_libero(data / "open_the_drawer_demo.hdf5", {i: 12 for i in range(4)}, h=32, w=32)
+    spec = {
+        "name": "tiny", "store": str(tmp_path / "s.zarr"), "runs": str(tmp_path / "runs"),
+        "sources": [{"kind": "libero", "paths": [str(data)]}],
+        "stages": {"flow": {"estimator": "dis", "preset": "fast"},
+                   "train-tokenizer": {"preset": "tiny", "steps": 4, "horizon": 8},
+                   "tokenize": {"stride": 2}},
+    }
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def test_run_twice_then_change_one_option(tmp_path, cli):
+    pipe = _tiny_pipeline(tmp_path)
+    r = cli("status", pipe, "--json")
+    assert {row["stage"]: row["state"] for row in json.loads(r.output)} == {
+        "ingest": "missing", "flow": "missing", "train-tokenizer": "missing", "tokenize": "missing"}
+    r = cli("run", pipe)
+    assert r.output.count("running") == 4
+    r = cli("run", pipe)
+    assert r.output.count("up to date, skipped") == 4 and "running" not in r.output
+    states = {row["stage"]: row["state"] for row in json.loads(cli("status", pipe, "--json").output)}
+    assert set(states.values()) == {"done"}
+    r = cli("run", pipe, "--set", "train-tokenizer.steps=6")
+    assert "[ingest] up to date" in r.output and "[flow] up to date" in r.output
+    assert "[train-tokenizer] running" in r.output and "[tokenize] running" in r.output
+    states = {row["stage"]: row["state"] for row in json.loads(cli("status", pipe, "--json").output)}
+    assert states["train-tokenizer"] == "stale"  # the file still says 4 steps
+    r = cli("status", tmp_path / "s.zarr", "--json")
+    rows = {row["stage"]: row for row in json.loads(r.output)}
+    assert rows["ingest"]["summary"]["episodes"] == 4 and rows["flow:dis-fast"]["state"] == "done"
+
+
+def test_new_source_file_adds_only_its_episodes(tmp_path, cli):
+    from fixtures import write_libero
+
+    pipe = _tiny_pipeline(tmp_path)
+    cli("run", pipe, "--until", "flow")
+    write_libero(tmp_path / "data" / "close_it_demo.hdf5", {0: 12}, h=32, w=32)
+    r = cli("run", pipe, "--until", "flow")
+    assert "[ingest] running" in r.output and "[flow] running" in r.output
+    state = json.loads((tmp_path / "runs" / "pipeline-state.json").read_text())
+    assert state["ingest"]["summary"] == {"written": 1, "already_present": 4}
+    assert state["flow"]["summary"]["computed"] == 1 and state["flow"]["summary"]["skipped"] == 4
+
+
+def test_failing_stage_is_named_and_resumed(tmp_path, cli):
+    pipe = _tiny_pipeline(tmp_path)
+    r = cli("run", pipe, "--set", "train-tokenizer.horizon=7", ok=False)
+    assert r.exit_code == 1 and "stage 'train-tokenizer' failed" in r.output
+    r = cli("run", pipe)
+    assert "[flow] up to date" in r.output and "[train-tokenizer] running" in r.output
+
+
+def test_demo_small_end_to_end_with_report(tmp_path, cli):
+    pytest.importorskip("metaworld")
+    sets = ["sources.0.options.tasks=[handle-press]", "sources.0.options.episodes=3", "sources.0.options.labeled=2",
+            "train-tokenizer.steps=10", "train-policy.steps=10", "train-flow2action.steps=10", "train-bc.steps=10",
+            "evaluate.episodes=1", "evaluate.max_steps=30", "evaluate.videos=0"]
+    args = ["demo", "--out", tmp_path / "demo"]
+    for s in sets:
+        args += ["--set", s]
+    r = cli(*args)
+    assert "demo finished in" in r.output
+    report = (tmp_path / "demo" / "REPORT.md").read_text()
+    assert "| sof |" in report and "| bc |" in report and "handle-press" in report
+    for pic in ("flow.png", "curves-tokenizer.png", "curves-policy.png", "skills/gallery.png"):
+        assert (tmp_path / "demo" / "report" / pic).stat().st_size > 1000
+    r = cli(*args)
+    assert r.output.count("up to date, skipped") == 8
