@@ -31,6 +31,11 @@ class World:
         return self.size > 1
 
 
+def is_main_process() -> bool:
+    """True outside torchrun and on rank 0 (usable before the process group exists)."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
 def setup(device: torch.device) -> World:
     if "RANK" not in os.environ or int(os.environ.get("WORLD_SIZE", "1")) < 2:
         return World()

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from sofdata.errors import ConfigError, ProductError
+from sofdata.parallel.ddp import is_main_process
 from sofdata.policy.bc import BCConfig, BCPolicyNet
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig
 from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
@@ -108,13 +109,14 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
     lineage = {"store": str(store.root), "skills": version, "flow": record["flow"], "tokenizer": record["tokenizer"],
                "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
+    is_main_process() and (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
     res = train_loop(kind="policy", model=model, loss=loss, evaluate=evaluate, num_samples=len(train.samples),
                      loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=dev, resume=resume,
                      extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log, stop_after=stop_after,
                      plot_groups=[("NLL", ["train_nll", "val_nll"]), ("token accuracy", ["train_token_acc", "val_token_acc"])])
     report = {"steps": res.step, "seconds": res.seconds, "train_samples": len(train.samples), **res.final}
-    write_report(out_dir, report)
+    if is_main_process():
+        write_report(out_dir, report)
     return RunResult(out_dir, report)
 
 
@@ -222,14 +224,15 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     lineage = {"store": str(store.root), "flow": version, "tokenizer": str(tokenizer) if tokenizer else None,
                "train_episodes": train_ids, "val_episodes": val_ids}
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
+    is_main_process() and (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
     res = train_loop(kind="flow2action", model=model, loss=loss, evaluate=evaluate, num_samples=len(train.samples),
                      loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=dev, resume=resume,
                      extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log,
                      plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])])
     report = {"steps": res.step, "seconds": res.seconds, "train_samples": len(train.samples),
               "labeled_episodes": len(eps), **res.final}
-    write_report(out_dir, report)
+    if is_main_process():
+        write_report(out_dir, report)
     return RunResult(out_dir, report)
 
 
@@ -283,13 +286,14 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
     lineage = {"store": str(store.root), "tasks": tasks, "languages": languages,
                "train_episodes": train_ids, "val_episodes": val_ids}
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
+    is_main_process() and (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
     res = train_loop(kind="bc", model=model, loss=loss, evaluate=evaluate, num_samples=len(train.samples),
                      loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=dev, resume=resume,
                      extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log,
                      plot_groups=[("action MSE", ["train_mse", "val_mse"])])
     report = {"steps": res.step, "seconds": res.seconds, "train_samples": len(train.samples), **res.final}
-    write_report(out_dir, report)
+    if is_main_process():
+        write_report(out_dir, report)
     return RunResult(out_dir, report)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from sofdata.errors import ConfigError
+from sofdata.parallel.ddp import is_main_process
 from sofdata.runs import resolve_device, write_report
 from sofdata.skills.model import SkillTokenizer, TokenizerConfig
 from sofdata.skills.segments import SegmentData, load_segments, split_episodes
@@ -25,6 +26,7 @@ class TokenizerRun:
     run_dir: Path
     step: int
     report: dict[str, Any]
+    model: SkillTokenizer | None = None
 
 
 def val_rows(data: SegmentData, seed: int, limit: int = VAL_SEGMENTS) -> np.ndarray:
@@ -110,7 +112,8 @@ def train_tokenizer(
     lineage = {"store": str(store.root), "flow": flow_version,
                "flow_record": store.product_version("flow", flow_version).record,
                "train_episodes": train_ids, "val_episodes": val_ids}
-    (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
+    if is_main_process():
+        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
     loop = LoopConfig(steps=steps, batch=cfg.batch, lr=cfg.lr, weight_decay=cfg.weight_decay,
                       grad_clip=cfg.grad_clip, seed=seed, precision=precision,
                       eval_every=eval_every or max(1, min(250, steps // 4)), ckpt_every=max(50, steps // 10))
@@ -126,8 +129,9 @@ def train_tokenizer(
     report = {"steps": result.step, "seconds": result.seconds, "train_segments": len(train),
               "val_segments": int(len(vrows)), "vocab_size": cfg.vocab_size, **result.final,
               "flow": flow_version, "resumed_from": result.resumed_from}
-    write_report(out_dir, report)
-    return TokenizerRun(out_dir, result.step, report)
+    if is_main_process():
+        write_report(out_dir, report)
+    return TokenizerRun(out_dir, result.step, report, model)
 
 
 def load_tokenizer(run_dir: Path, device: str = "cpu") -> tuple[SkillTokenizer, dict[str, Any]]:

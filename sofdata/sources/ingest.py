@@ -177,18 +177,23 @@ def ingest_unit(
                 result.errors.append(f"{unit.path} [{item.key}]: {_reason(err)}")
     except (SofdataError, OSError, ValueError, KeyError, EOFError) as err:
         result.errors.append(f"{unit.path}: {_reason(err)}")
-    if not result.errors:
-        store.write_source_record(
-            unit.key,
-            {
-                "source": unit.source,
-                "path": unit.path,
-                "fingerprint": result.fingerprint,
-                "episodes": sorted(result.written + result.skipped),
-                "options": config_hash({"resize": options.resize_hw}),
-            },
-        )
     return result
+
+
+def record_unit(store: Store, result: UnitResult, options: IngestOptions) -> None:
+    """Coordinator side: remember a fully ingested unit so the next run skips it unopened."""
+    if result.errors or result.unit_skipped:
+        return
+    store.write_source_record(
+        result.unit.key,
+        {
+            "source": result.unit.source,
+            "path": result.unit.path,
+            "fingerprint": result.fingerprint,
+            "episodes": sorted(result.written + result.skipped),
+            "options": config_hash({"resize": options.resize_hw}),
+        },
+    )
 
 
 def _reason(err: BaseException) -> str:
@@ -240,6 +245,7 @@ def ingest(
         )
     for unit in units:
         res = ingest_unit(store, source, unit, options, on_frames)
+        record_unit(store, res, options)
         report.units.append(res)
         if on_unit:
             on_unit(res)

@@ -1,0 +1,109 @@
+"""Scale-out: a real Dask scheduler with two workers (one killed mid-run), and torchrun DDP."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fixtures import write_libero
+
+import sofdata
+
+BIN = Path(sys.executable).parent
+
+
+def _spawn(args, **kw):
+    return subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, **kw)
+
+
+def _kill(proc):
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+
+
+@pytest.fixture
+def dask_cluster(tmp_path):
+    sched_file = tmp_path / "scheduler.json"
+    sched = _spawn([BIN / "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                    "--scheduler-file", sched_file])
+    workers = [_spawn([BIN / "dask", "worker", "--scheduler-file", sched_file, "--nthreads", "1", "--nworkers", "1",
+                       "--no-dashboard", "--host", "127.0.0.1"]) for _ in range(2)]
+    deadline = time.time() + 60
+    while not sched_file.exists() and time.time() < deadline:
+        time.sleep(0.1)
+    import json
+
+    address = json.loads(sched_file.read_text())["address"]
+    from distributed import Client
+
+    with Client(address, timeout="30s") as c:
+        c.wait_for_workers(2, timeout=60)
+    yield address, workers
+    for p in [*workers, sched]:
+        _kill(p)
+
+
+def test_ingest_and_flow_on_a_cluster_survive_a_dead_worker(tmp_path, dask_cluster):
+    address, workers = dask_cluster
+    data = tmp_path / "data"
+    data.mkdir()
+    for k in range(3):
+        write_libero(data / f"t{k}_demo.hdf5", {i: 50 for i in range(4)}, h=96, w=96)
+    local, remote = tmp_path / "local.zarr", tmp_path / "remote.zarr"
+    cmd = [str(BIN / "sofdata")]
+    subprocess.run([*cmd, "ingest", "libero", data, "--store", local], check=True, capture_output=True)
+    subprocess.run([*cmd, "flow", "--store", local, "--estimator", "farneback"], check=True, capture_output=True)
+
+    subprocess.run([*cmd, "ingest", "libero", data, "--store", remote, "--scheduler", address], check=True,
+                   capture_output=True)
+    flow = subprocess.Popen([*cmd, "flow", "--store", remote, "--estimator", "farneback", "--scheduler", address],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    st = sofdata.open_store(remote)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(e.product_names("flow") for e in st.episodes()):
+        time.sleep(0.02)
+    _kill(workers[0])  # dies mid-run, with an episode in flight
+    output, _ = flow.communicate(timeout=300)
+    assert flow.returncode == 0, output
+    a, b = sofdata.open_store(local), sofdata.open_store(remote)
+    assert a.episode_ids() == b.episode_ids() and len(a.episode_ids()) == 12
+    for ea, eb in zip(a.episodes(), b.episodes()):
+        np.testing.assert_array_equal(ea.frames(), eb.frames())
+        np.testing.assert_array_equal(ea.flow(), eb.flow())  # bit for bit
+    assert not list((remote / ".staging").iterdir())
+
+
+def test_store_must_be_visible_to_workers(tmp_path, dask_cluster):
+    from sofdata.errors import ConfigError
+    from sofdata.parallel.dask_runner import check_store_visible
+    from distributed import Client
+
+    address, _ = dask_cluster
+    with Client(address) as client, pytest.raises(ConfigError, match="cannot see the store"):
+        check_store_visible(client, tmp_path / "nowhere.zarr")
+
+
+def test_torchrun_two_ranks_identical_weights_one_checkpoint(tmp_path):
+    sys.path.insert(0, str(Path(__file__).parents[1] / "skills"))
+    from synthetic import pattern_store
+
+    pattern_store(tmp_path / "s.zarr", episodes_per_pattern=2, t=24)
+    out = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([BIN / "torchrun", "--standalone", "--nproc_per_node", "2",
+                        Path(__file__).parent / "ddp_script.py", tmp_path / "s.zarr", out],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "world 2" in r.stdout
+    assert (out / "rank0.sha").read_text() == (out / "rank1.sha").read_text()
+    assert [p.name for p in out.glob("*.pt")] == ["checkpoint.pt"]
+    assert len((out / "metrics.csv").read_text().splitlines()) >= 2
+    shutil.rmtree(out)
