@@ -61,3 +61,21 @@ def bench_metaworld_cmd(
               f"{r.frames} frames in {r.seconds:.1f} s = {r.episodes_per_s:.2f} episodes/s, "
               f"{r.frames_per_s:.0f} frames/s; 9 tasks x 60 episodes would take "
               f"~{540 / r.episodes_per_s / 60:.1f} min")
+
+
+@app.command("scale")
+@handle_errors
+def bench_scale_cmd(
+    workers: Annotated[int, typer.Option(help="Dask worker processes.")] = 2,
+    episodes: Annotated[int, typer.Option(help="Episodes in the benchmark store.")] = 24,
+    size: Annotated[int, typer.Option(help="Frame size.")] = 128,
+    preset: Annotated[str, typer.Option(help="dis preset.")] = "medium",
+) -> None:
+    """The dis flow stage on one store, in-process and on a local Dask cluster; the ratio."""
+    from sofdata.bench.scale_bench import bench_scale
+
+    r = bench_scale(workers, episodes, size=size, preset=preset)
+    out.print(f"scale bench dis-{preset} {size}px, {r.episodes} episodes / {r.pairs} pairs: in-process "
+              f"{r.in_process_s:.1f} s ({r.pairs / r.in_process_s:.0f} pairs/s), {r.workers} workers "
+              f"{r.cluster_s:.1f} s incl. cluster start ({r.pairs / r.cluster_s:.0f} pairs/s; "
+              f"{r.cluster_compute_s:.1f} s of stage time), speed-up {r.speedup:.2f}x")

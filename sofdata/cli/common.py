@@ -96,3 +96,8 @@ def progress() -> Progress:
 def print_errors(errors: list[str]) -> None:
     for line in errors:
         console.print(f"[bold red]ERROR:[/] {escape(line)}", highlight=False, soft_wrap=True)
+
+
+def print_warnings(lines: list[str]) -> None:
+    for line in lines:
+        console.print(f"[bold yellow]WARNING:[/] {escape(line)}", highlight=False, soft_wrap=True)

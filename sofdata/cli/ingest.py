@@ -16,6 +16,7 @@ from sofdata.cli.common import (
     console,
     handle_errors,
     print_errors,
+    print_warnings,
     progress,
 )
 from sofdata.sources.ingest import IngestOptions, IngestReport, UnitResult, ingest, parse_hw
@@ -46,6 +47,7 @@ def run_ingest(
         def on_unit(res: UnitResult) -> None:
             bar.advance(units_task)
             print_errors(res.errors)
+            print_warnings(res.warnings)
 
         report = ingest(
             source, paths, store, source_options=source_options, options=options, dry_run=dry_run,
@@ -135,3 +137,50 @@ def metaworld_cmd(
             "size": size, "seed": seed, "labeled": labeled, "keep_failures": keep_failures}
     run_ingest("metaworld", [], store, opts, resize=None, overwrite=overwrite, dry_run=dry_run,
                workers=workers, scheduler=scheduler)
+
+
+ImageTopicOpt = Annotated[str | None, typer.Option(help="Image topic; without it the image topics are listed "
+                                                        "(and the only one is used).")]
+ActionTopicOpt = Annotated[str | None, typer.Option(help="Twist / JointState / Float32MultiArray topic, "
+                                                         "aligned to frames by nearest timestamp.")]
+LanguageOpt = Annotated[str, typer.Option(help="Instruction stored with every episode.")]
+FpsOpt = Annotated[float | None, typer.Option(help="Resample frames to this rate (first frame at or after each tick).")]
+GapOpt = Annotated[float | None, typer.Option("--split-gap-s", help="Start a new episode where frames are more than S seconds apart.")]
+
+
+def _recording_cmd(kind: str, paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
+                   overwrite, dry_run, workers, scheduler) -> None:
+    opts = {"image_topic": image_topic, "action_topic": action_topic, "language": language, "fps": fps,
+            "split_gap_s": split_gap_s}
+    run_ingest(kind, paths, store, opts, resize=resize, overwrite=overwrite, dry_run=dry_run,
+               workers=workers, scheduler=scheduler)
+
+
+@app.command("rosbag")
+@handle_errors
+def rosbag_cmd(
+    paths: PathsArg, store: StoreOpt, image_topic: ImageTopicOpt = None, action_topic: ActionTopicOpt = None,
+    language: LanguageOpt = "", fps: FpsOpt = None, split_gap_s: GapOpt = None, resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """ROS 1 .bag files, ROS 2 bag folders (sqlite3 or mcap storage) and bare .mcap files (rosbags).
+
+    Frames are stored as RGB whatever the encoding; timestamps come from the header stamp
+    (else the log time; which one is recorded). Corrupt frames are skipped, recorded and reported.
+    """
+    _recording_cmd("rosbag", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
+                   overwrite, dry_run, workers, scheduler)
+
+
+@app.command("mcap")
+@handle_errors
+def mcap_cmd(
+    paths: PathsArg, store: StoreOpt, image_topic: ImageTopicOpt = None, action_topic: ActionTopicOpt = None,
+    language: LanguageOpt = "", fps: FpsOpt = None, split_gap_s: GapOpt = None, resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """MCAP files (mcap library): ROS 2 CDR channels and Foxglove CompressedImage / RawImage (JSON, protobuf)."""
+    _recording_cmd("mcap", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
+                   overwrite, dry_run, workers, scheduler)

@@ -43,9 +43,11 @@ class EpisodeRecord:
     # Per-episode fingerprint where a unit's episodes can change independently
     # (a simulator job); None means the unit's fingerprint.
     fingerprint: str | None = None
-    # Called after all chunks were consumed, to attach actions known only then
-    # (e.g. a bag's action topic aligned to the frame timestamps).
-    finish: Callable[["EpisodeRecord", Any], None] | None = None
+    # Problems a reader handled by its policy (e.g. a corrupt frame skipped): printed as warnings.
+    warnings: list[str] = field(default_factory=list)
+    # Called with the (T,) frame timestamps after all chunks were consumed, to attach
+    # what is known only then (e.g. a bag's action topic aligned to the frames).
+    finish: Callable[["EpisodeRecord", np.ndarray], None] | None = None
 
     @classmethod
     def from_arrays(cls, key: str, frames: np.ndarray, timestamps: np.ndarray, **kw: Any) -> "EpisodeRecord":

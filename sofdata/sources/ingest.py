@@ -42,6 +42,7 @@ class UnitResult:
     written: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
     frames: int = 0
     unit_skipped: bool = False
 
@@ -61,6 +62,10 @@ class IngestReport:
     @property
     def errors(self) -> list[str]:
         return [e for u in self.units for e in u.errors]
+
+    @property
+    def warnings(self) -> list[str]:
+        return [w for u in self.units for w in u.warnings]
 
     @property
     def frames(self) -> int:
@@ -125,7 +130,8 @@ def _write_record(
             if on_frames:
                 on_frames(len(frames))
         if record.finish is not None:
-            record.finish(record, writer)
+            record.finish(record, writer.timestamps)
+            writer.meta["extra"] = record.extra
         if record.actions is not None:
             writer.set_actions(record.actions, heldout=record.actions_heldout)
         for key, values in record.states.items():
@@ -173,6 +179,7 @@ def ingest_unit(
             try:
                 result.frames += _write_record(store, unit, result.fingerprint, item, item_options, on_frames)
                 result.written.append(eid)
+                result.warnings += [f"{unit.path} [{eid}]: {w}" for w in item.warnings]
             except (SofdataError, OSError, ValueError) as err:
                 result.errors.append(f"{unit.path} [{item.key}]: {_reason(err)}")
     except (SofdataError, OSError, ValueError, KeyError, EOFError) as err:

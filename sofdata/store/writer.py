@@ -203,6 +203,10 @@ class EpisodeWriter(_StagedGroup):
     def num_frames(self) -> int:
         return self._frames.rows
 
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.concatenate(self._timestamps) if self._timestamps else np.zeros(0)
+
     def append_frames(self, frames: np.ndarray, timestamps: np.ndarray) -> None:
         """Add (t,H,W,3) uint8 RGB frames and their (t,) timestamps in seconds."""
         frames = np.asarray(frames)
@@ -251,7 +255,7 @@ class EpisodeWriter(_StagedGroup):
         if t == 0:
             self.abort()
             raise StoreError(f"episode {self.episode_id}: no frames")
-        timestamps = np.concatenate(self._timestamps)
+        timestamps = self.timestamps
         for name in (layout.ACTIONS, layout.HELDOUT_ACTIONS):
             if name in self.group and self.group[name].shape[0] not in (t, t - 1):
                 n = self.group[name].shape[0]

@@ -82,9 +82,10 @@ def test_ingest_and_flow_on_a_cluster_survive_a_dead_worker(tmp_path, dask_clust
 
 
 def test_store_must_be_visible_to_workers(tmp_path, dask_cluster):
+    from distributed import Client
+
     from sofdata.errors import ConfigError
     from sofdata.parallel.dask_runner import check_store_visible
-    from distributed import Client
 
     address, _ = dask_cluster
     with Client(address) as client, pytest.raises(ConfigError, match="cannot see the store"):
