@@ -184,3 +184,24 @@ def mcap_cmd(
     """MCAP files (mcap library): ROS 2 CDR channels and Foxglove CompressedImage / RawImage (JSON, protobuf)."""
     _recording_cmd("mcap", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
                    overwrite, dry_run, workers, scheduler)
+
+
+@app.command("bridge")
+@handle_errors
+def bridge_cmd(
+    paths: Annotated[list[Path], typer.Argument(help="BridgeData V2 raw roots / trajectory folders, or out.npy files.")],
+    store: StoreOpt,
+    camera: Annotated[str, typer.Option(help="Camera folder / key: images0..images3.")] = "images0",
+    fps: Annotated[float | None, typer.Option(help="Frame rate when obs_dict has no time stamps (default 5).")] = None,
+    resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """BridgeData V2: raw traj<j> folders (JPEGs + pickles) and the preprocessed out.npy layout.
+
+    Pickles are read with a restricted unpickler (numpy arrays and builtin containers only).
+    """
+    run_ingest("bridge", paths, store, {"camera": camera, "fps": fps}, resize=resize, overwrite=overwrite,
+               dry_run=dry_run, workers=workers, scheduler=scheduler)
