@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from sofdata.cli import bench_cmd
+from sofdata.cli import bench_cmd, export_cmd
 from sofdata.cli import ingest as ingest_cli
 from sofdata.cli.common import setup_logging
 from sofdata.cli.evaluate_cmd import evaluate
@@ -34,6 +34,7 @@ app.command("train-bc")(train_bc_cmd)
 app.add_typer(viz_app, name="viz")
 app.command("evaluate")(evaluate)
 app.add_typer(bench_cmd.app, name="bench")
+app.add_typer(export_cmd.app, name="export")
 app.command("run")(run_cmd)
 app.command("status")(status_cmd)
 app.command("demo")(demo_cmd)

@@ -205,3 +205,17 @@ def bridge_cmd(
     """
     run_ingest("bridge", paths, store, {"camera": camera, "fps": fps}, resize=resize, overwrite=overwrite,
                dry_run=dry_run, workers=workers, scheduler=scheduler)
+
+
+@app.command("lerobot")
+@handle_errors
+def lerobot_cmd(
+    paths: Annotated[list[Path], typer.Argument(help="Local LeRobot dataset folders (v2.1 or v3.0 layout).")],
+    store: StoreOpt,
+    camera: Annotated[str | None, typer.Option(help="Video feature, e.g. observation.images.top.")] = None,
+    resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+) -> None:
+    """LeRobot datasets: parquet rows + mp4 frames decoded by timestamp; tasks become language."""
+    run_ingest("lerobot", paths, store, {"camera": camera}, resize=resize, overwrite=overwrite, dry_run=dry_run)
