@@ -150,7 +150,7 @@ def compute_episode_flow(
     on_pairs: Callable[[int], None] | None = None,
 ) -> int:
     """Compute and commit the flow of one episode; returns the number of flow fields."""
-    batch = config.batch or estimator.default_batch
+    batch = config.batch or getattr(estimator, "auto_batch", None) or estimator.default_batch
     pairs = frame_pairs(ep.num_frames, config.stride)
     if len(pairs) == 0:
         raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}")
@@ -235,6 +235,11 @@ def run_flow(
     store = open_store(store_path)
     est = estimator or load_estimator(config.estimator, **config.options)
     record = est.record()
+    if config.batch is None and hasattr(est, "probe_batch"):
+        first = next(iter(store.episodes(episodes)), None)
+        if first is not None:  # GPU estimators: the largest batch that fits, found once per run
+            h, w = config.size_hw or (first.height, first.width)
+            est.auto_batch = est.probe_batch(h, w)
     eps = store.episodes(episodes)
     version = name or config.default_name(record)
     todo = [ep for ep in eps if overwrite or not is_done(ep, version, config)]

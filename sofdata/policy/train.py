@@ -109,7 +109,8 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
     lineage = {"store": str(store.root), "skills": version, "flow": record["flow"], "tokenizer": record["tokenizer"],
                "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
     out_dir.mkdir(parents=True, exist_ok=True)
-    is_main_process() and (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
+    if is_main_process():
+        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
     res = train_loop(kind="policy", model=model, loss=loss, evaluate=evaluate, num_samples=len(train.samples),
                      loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=dev, resume=resume,
                      extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log, stop_after=stop_after,
@@ -224,7 +225,8 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     lineage = {"store": str(store.root), "flow": version, "tokenizer": str(tokenizer) if tokenizer else None,
                "train_episodes": train_ids, "val_episodes": val_ids}
     out_dir.mkdir(parents=True, exist_ok=True)
-    is_main_process() and (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
+    if is_main_process():
+        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
     res = train_loop(kind="flow2action", model=model, loss=loss, evaluate=evaluate, num_samples=len(train.samples),
                      loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=dev, resume=resume,
                      extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log,
@@ -286,7 +288,8 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
     lineage = {"store": str(store.root), "tasks": tasks, "languages": languages,
                "train_episodes": train_ids, "val_episodes": val_ids}
     out_dir.mkdir(parents=True, exist_ok=True)
-    is_main_process() and (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
+    if is_main_process():
+        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
     res = train_loop(kind="bc", model=model, loss=loss, evaluate=evaluate, num_samples=len(train.samples),
                      loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=dev, resume=resume,
                      extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log,

@@ -92,3 +92,8 @@ def test_missing_or_bad_weights_explain_what_to_do(tmp_path):
     torch.save({"model": {"x": torch.zeros(1)}}, tmp_path / "other.pth")
     with pytest.raises(ConfigError, match="not a NeuFlow v2 checkpoint"):
         load_estimator("neuflow", weights=tmp_path / "other.pth", device="cpu")
+
+
+def test_batch_probe_on_cpu_is_the_default():
+    est = load_estimator("neuflow", weights=REF / "neuflow_v2_random_fp16.pth", device="cpu")
+    assert est.probe_batch(64, 64) == est.default_batch

@@ -62,6 +62,26 @@ class NeuFlowEstimator:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.weights_sha256 = sha256_file(self.weights)
 
+    def probe_batch(self, height: int, width: int, limit: int = 128, headroom: float = 0.8) -> int:
+        """Largest batch (powers of two up to ``limit``) whose forward fits in GPU memory, times ``headroom``.
+
+        On the CPU there is nothing to probe: the default batch is returned.
+        """
+        if self.device.type != "cuda":
+            return self.default_batch
+        frames = np.zeros((1, height, width, 3), np.uint8)
+        best, batch = 1, 1
+        while batch <= limit:
+            try:
+                self(np.repeat(frames, batch, 0), np.repeat(frames, batch, 0))
+                best = batch
+                batch *= 2
+            except torch.cuda.OutOfMemoryError:
+                break
+            finally:
+                torch.cuda.empty_cache()
+        return max(1, int(best * headroom)) if best < limit else best
+
     def record(self) -> dict[str, Any]:
         return {
             "name": self.name, "version": "neuflow_v2-sofdata-1",
