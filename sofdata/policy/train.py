@@ -45,6 +45,24 @@ def _pad_take(x: np.ndarray, start: int, n: int) -> tuple[np.ndarray, np.ndarray
     return x[np.minimum(idx, len(x) - 1)], idx < len(x)
 
 
+def _run_stage(kind: str, out_dir: Path, cfg: Any, model, loss, evaluate, num_samples: int, lineage: dict,
+               *, steps: int, seed: int, precision: str, device: torch.device, resume: bool, on_log: LogFn | None,
+               plot_groups: list, report_extra: dict | None = None, stop_after: int | None = None) -> RunResult:
+    """What every action-side trainer shares: config.json, the loop, report.json (rank 0 writes)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if is_main_process():
+        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
+    res = train_loop(kind=kind, model=model, loss=loss, evaluate=evaluate, num_samples=num_samples,
+                     loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=device, resume=resume,
+                     extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log, stop_after=stop_after,
+                     plot_groups=plot_groups)
+    report = {"steps": res.step, "seconds": res.seconds, "train_samples": num_samples, **(report_extra or {}),
+              **res.final}
+    if is_main_process():
+        write_report(out_dir, report)
+    return RunResult(out_dir, report)
+
+
 # --- skill policy ---------------------------------------------------------------------------
 
 @dataclass
@@ -108,17 +126,10 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
 
     lineage = {"store": str(store.root), "skills": version, "flow": record["flow"], "tokenizer": record["tokenizer"],
                "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if is_main_process():
-        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
-    res = train_loop(kind="policy", model=model, loss=loss, evaluate=evaluate, num_samples=len(train.samples),
-                     loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=dev, resume=resume,
-                     extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log, stop_after=stop_after,
-                     plot_groups=[("NLL", ["train_nll", "val_nll"]), ("token accuracy", ["train_token_acc", "val_token_acc"])])
-    report = {"steps": res.step, "seconds": res.seconds, "train_samples": len(train.samples), **res.final}
-    if is_main_process():
-        write_report(out_dir, report)
-    return RunResult(out_dir, report)
+    return _run_stage("policy", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
+                      seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,
+                      plot_groups=[("NLL", ["train_nll", "val_nll"]),
+                                   ("token accuracy", ["train_token_acc", "val_token_acc"])])
 
 
 def load_policy(run_dir: Path, device: str = "cpu") -> tuple[SkillGPT, dict[str, Any]]:
@@ -224,18 +235,10 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
 
     lineage = {"store": str(store.root), "flow": version, "tokenizer": str(tokenizer) if tokenizer else None,
                "train_episodes": train_ids, "val_episodes": val_ids}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if is_main_process():
-        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
-    res = train_loop(kind="flow2action", model=model, loss=loss, evaluate=evaluate, num_samples=len(train.samples),
-                     loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=dev, resume=resume,
-                     extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log,
-                     plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])])
-    report = {"steps": res.step, "seconds": res.seconds, "train_samples": len(train.samples),
-              "labeled_episodes": len(eps), **res.final}
-    if is_main_process():
-        write_report(out_dir, report)
-    return RunResult(out_dir, report)
+    return _run_stage("flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
+                      seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
+                      plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])],
+                      report_extra={"labeled_episodes": len(eps)})
 
 
 def load_flow2action(run_dir: Path, device: str = "cpu") -> tuple[Flow2Action, dict[str, Any]]:
@@ -287,17 +290,9 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
 
     lineage = {"store": str(store.root), "tasks": tasks, "languages": languages,
                "train_episodes": train_ids, "val_episodes": val_ids}
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if is_main_process():
-        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
-    res = train_loop(kind="bc", model=model, loss=loss, evaluate=evaluate, num_samples=len(train.samples),
-                     loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=dev, resume=resume,
-                     extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log,
-                     plot_groups=[("action MSE", ["train_mse", "val_mse"])])
-    report = {"steps": res.step, "seconds": res.seconds, "train_samples": len(train.samples), **res.final}
-    if is_main_process():
-        write_report(out_dir, report)
-    return RunResult(out_dir, report)
+    return _run_stage("bc", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
+                      seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
+                      plot_groups=[("action MSE", ["train_mse", "val_mse"])])
 
 
 def load_bc(run_dir: Path, device: str = "cpu") -> tuple[BCPolicyNet, dict[str, Any]]:
