@@ -117,3 +117,19 @@ def test_demo_small_end_to_end_with_report(tmp_path, cli):
         assert (tmp_path / "demo" / "report" / pic).stat().st_size > 1000
     r = cli(*args)
     assert r.output.count("up to date, skipped") == 8
+
+
+def test_written_metadata_matches_schemas(tmp_path, cli):
+    import jsonschema
+
+    import sofdata
+    from sofdata.schemas import load_schema
+
+    pipe = _tiny_pipeline(tmp_path)
+    cli("run", pipe)
+    st = sofdata.open_store(tmp_path / "s.zarr")
+    ep = st.episodes()[0]
+    jsonschema.validate(ep.product_lineage("flow", "dis-fast"), load_schema("flow-lineage"))
+    jsonschema.validate(ep.product_lineage("skills", st.resolve_product("skills", None)), load_schema("skills-lineage"))
+    for rec in (tmp_path / "s.zarr" / "sources").glob("*.json"):
+        jsonschema.validate(json.loads(rec.read_text()), load_schema("source-record"))
