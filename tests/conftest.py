@@ -1,11 +1,15 @@
-import os
 import sys
 from pathlib import Path
 
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-os.environ.setdefault("MUJOCO_GL", "egl")
+
+# MuJoCo reads MUJOCO_GL once, at import: choose the backend (egl, else osmesa) before any
+# test module imports metaworld.
+from sofdata.sim.metaworld_env import gl_backend  # noqa: E402
+
+gl_backend()
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 

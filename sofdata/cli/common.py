@@ -71,13 +71,15 @@ def handle_errors(fn: F) -> F:
 def setup_logging() -> None:
     level = logging.DEBUG if debug_enabled() else logging.WARNING
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    # Cluster facts (the Dask dashboard address) are worth a plain line.
-    parallel = logging.getLogger("sofdata.parallel")
-    parallel.setLevel(logging.INFO)
-    handler = logging.StreamHandler()
-    handler.setFormatter(logging.Formatter("%(message)s"))
-    parallel.addHandler(handler)
-    parallel.propagate = False
+    # Facts worth a plain line: the Dask dashboard address, the MuJoCo renderer in use.
+    for name in ("sofdata.parallel", "sofdata.sim"):
+        logger = logging.getLogger(name)
+        logger.setLevel(logging.INFO)
+        if not logger.handlers:
+            handler = logging.StreamHandler()
+            handler.setFormatter(logging.Formatter("%(message)s"))
+            logger.addHandler(handler)
+        logger.propagate = False
 
 
 def progress() -> Progress:

@@ -40,18 +40,29 @@ INSTRUCTIONS = {
 }
 
 
+_EGL_PROBE = (
+    "import os; os.environ['MUJOCO_GL'] = 'egl'\n"
+    "from mujoco.egl import GLContext\n"
+    "c = GLContext(8, 8); c.make_current(); c.free()\n"
+)
+
+
 def gl_backend() -> str:
-    """Pick MUJOCO_GL before mujoco is imported: the user's choice, else egl, else osmesa."""
+    """Pick MUJOCO_GL before mujoco is imported: the user's choice, else egl if it works, else osmesa.
+
+    EGL is probed in a child process: mujoco reads MUJOCO_GL once, at import, so a failed EGL
+    start cannot be undone inside this process. The choice is exported for worker processes.
+    """
     if "MUJOCO_GL" in os.environ:
         return os.environ["MUJOCO_GL"]
-    os.environ["MUJOCO_GL"] = "egl"
-    try:
-        import mujoco  # noqa: F401
-        from mujoco.egl import GLContext
+    import subprocess
+    import sys
 
-        GLContext(8, 8).free()
-    except Exception:  # any EGL failure means: try the software fallback
-        os.environ["MUJOCO_GL"] = "osmesa"
+    try:
+        ok = subprocess.run([sys.executable, "-c", _EGL_PROBE], capture_output=True, timeout=60).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        ok = False
+    os.environ["MUJOCO_GL"] = "egl" if ok else "osmesa"
     log.info("MuJoCo offscreen rendering: %s", os.environ["MUJOCO_GL"])
     return os.environ["MUJOCO_GL"]
 

@@ -9,6 +9,7 @@ are stored apart as ``heldout_actions``, for evaluation only.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -98,7 +99,7 @@ class MetaWorldSource:
                     actions_heldout=not labeled,
                     states={"obs": sim.states},
                     fingerprint=self.episode_fingerprint(task, labeled),
-                    extra={"env": "metaworld", "seed": self.seed, "goal_index": sim.goal_index,
+                    extra={"env": "metaworld", "renderer": os.environ.get("MUJOCO_GL", ""), "seed": self.seed, "goal_index": sim.goal_index,
                            "reset_seed": sim.reset_seed, "success": sim.success, "labeled": labeled},
                 )
             if kept < self.episodes:
