@@ -77,6 +77,10 @@ class DISEstimator(_ThreadedCV):
         dis = getattr(self._local, "dis", None)
         if dis is None:
             dis = self._local.dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[self.preset])
+            # A fresh DIS object's first result differs from every later one (measured up to
+            # 0.5 px): one throw-away call makes every instance, in any thread or worker, agree.
+            blank = np.zeros((16, 16), np.uint8)
+            dis.calc(blank, blank, None)
         return dis.calc(a, b, None)
 
     def record(self) -> dict[str, Any]:

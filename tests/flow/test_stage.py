@@ -129,3 +129,11 @@ def test_kill_flow_midway_then_resume(tmp_path):
     done = subprocess.run(cmd, check=True, capture_output=True, text=True)
     assert f"{12 - len(partial)} episode(s) computed" in done.stderr + done.stdout
     assert all(e.flow().shape[0] == 59 for e in sofdata.open_store(store).episodes())
+
+
+def test_dis_is_deterministic_across_fresh_instances():
+    a, b = _affine_pair(64, 64)
+    first = load_estimator("dis", preset="fast", threads=1)(a, b)
+    est = load_estimator("dis", preset="fast", threads=1)
+    est(b, a)
+    np.testing.assert_array_equal(est(a, b), first)  # same result whatever the instance has seen
