@@ -103,3 +103,24 @@ def print_errors(errors: list[str]) -> None:
 def print_warnings(lines: list[str]) -> None:
     for line in lines:
         console.print(f"[bold yellow]WARNING:[/] {escape(line)}", highlight=False, soft_wrap=True)
+
+
+def choose_product(store_path: Path, kind: str, name: str | None) -> str | None:
+    """The version to use for ``--flow``/``--skills``: the given one, the only one, or, with several
+    and a terminal to ask on, the user's choice (without a terminal the library's error lists them)."""
+    import sys
+
+    from sofdata.store import open_store
+
+    if name is not None or not (sys.stdin.isatty() and console.is_terminal):
+        return name
+    try:
+        versions = [v.name for v in open_store(store_path).product_versions(kind)]
+    except SofdataError:
+        return None
+    if len(versions) < 2:
+        return None
+    for i, v in enumerate(versions, 1):
+        console.print(f"  {i}. {v}")
+    pick = typer.prompt(f"{len(versions)} {kind} versions in {store_path}; which one (number or name)?")
+    return versions[int(pick) - 1] if pick.isdigit() and 1 <= int(pick) <= len(versions) else pick

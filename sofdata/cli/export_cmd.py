@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sofdata.cli.common import StoreOpt, console, handle_errors
+from sofdata.cli.common import StoreOpt, choose_product, console, handle_errors
 
 app = typer.Typer(help="Share datasets (Hugging Face datasets).", no_args_is_help=True)
 
@@ -25,5 +25,5 @@ def export_hf_cmd(
     """One row per skill segment (codes, language, task; optionally frame, flow, actions), with a dataset card."""
     from sofdata.export.hf import export_hf
 
-    counts = export_hf(store, out, skills=skills, flow=flow, with_frames=with_frames, flow_size=flow_size)
+    counts = export_hf(store, out, skills=choose_product(store, "skills", skills), flow=flow, with_frames=with_frames, flow_size=flow_size)
     console.print(f"exported {', '.join(f'{k}: {v} rows' for k, v in counts.items())} -> {out}")

@@ -15,6 +15,7 @@ from sofdata.cli.common import (
     StoreArg,
     StoreOpt,
     WorkersOpt,
+    choose_product,
     console,
     handle_errors,
     print_errors,
@@ -123,6 +124,7 @@ def viz_flow(
     from sofdata.flow.viz import write_episode_viz
     from sofdata.store import open_store
 
+    flow_name = choose_product(store, "flow", flow_name)
     ep = open_store(store).episode(episode)
     path = write_episode_viz(ep.frames(), ep.flow(flow_name), ep.flow_index(flow_name), out, fps=ep.fps or 10)
     console.print(f"wrote {path}")

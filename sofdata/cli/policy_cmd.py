@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sofdata.cli.common import DeviceOpt, StoreOpt, console, handle_errors
+from sofdata.cli.common import DeviceOpt, StoreOpt, choose_product, console, handle_errors
 from sofdata.cli.skills_cmd import PrecisionOpt, PresetOpt, ResumeOpt, StepsOpt, log_printer
 
 OutOpt = Annotated[Path, typer.Option(help="Run directory (checkpoint, metrics.csv, curves.png, report.json).")]
@@ -27,6 +27,7 @@ def train_policy_cmd(
     from sofdata.policy.train import train_policy
 
     cfg = policy_preset(preset, task_embedding=task_embedding)
+    skills = choose_product(store, "skills", skills)
     run = train_policy(store, out, cfg, skills=skills, steps=steps, seed=seed, device=device, resume=resume,
                        precision=precision, on_log=log_printer(["train_nll", "val_nll", "train_token_acc", "val_token_acc"]))
     r = run.report

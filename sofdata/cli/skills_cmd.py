@@ -12,6 +12,7 @@ from sofdata.cli.common import (
     DryRunOpt,
     OverwriteOpt,
     StoreOpt,
+    choose_product,
     console,
     handle_errors,
     print_errors,
@@ -57,6 +58,7 @@ def train_tokenizer_cmd(
 
     overrides = {k: v for k, v in {"resolution": resolution, "horizon": horizon}.items() if v}
     cfg = make_preset(preset, **overrides)
+    flow = choose_product(store, "flow", flow)
     run = train_tokenizer(store, out, cfg, flow=flow, steps=steps, epochs=epochs, seed=seed, device=device,
                           resume=resume, precision=precision,
                           on_log=log_printer(["train_l1_px", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px",
@@ -115,6 +117,6 @@ def report_cmd(
     """Codebook usage histogram, K-means over code embeddings, and a gallery of decoded flow plans."""
     from sofdata.skills.report import skills_report
 
-    summary = skills_report(store, out, skills=skills, groups=groups)
+    summary = skills_report(store, out, skills=choose_product(store, "skills", skills), groups=groups)
     console.print(f"{summary['skills']}: {summary['codes_used']}/{summary['vocab']} codes used over "
                   f"{summary['segments']} segments, {summary['groups']} groups -> {out}")
