@@ -74,12 +74,17 @@ class DISEstimator(_ThreadedCV):
         self.preset = preset
 
     def _pair(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        dis = getattr(self._local, "dis", None)
+        # OpenCV's DIS picks its pyramid depth from the FIRST image it sees and keeps it, and
+        # that first result differs from later ones: one instance per thread and frame size,
+        # warmed on a blank image of that size, gives every caller the same numbers (measured:
+        # a 16x16 warm-up left 128x128 flow 1 px off and 13x slower).
+        cache = getattr(self._local, "dis", None)
+        if cache is None:
+            cache = self._local.dis = {}
+        dis = cache.get(a.shape)
         if dis is None:
-            dis = self._local.dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[self.preset])
-            # A fresh DIS object's first result differs from every later one (measured up to
-            # 0.5 px): one throw-away call makes every instance, in any thread or worker, agree.
-            blank = np.zeros((16, 16), np.uint8)
+            dis = cache[a.shape] = cv2.DISOpticalFlow_create(_DIS_PRESETS[self.preset])
+            blank = np.zeros_like(a)
             dis.calc(blank, blank, None)
         return dis.calc(a, b, None)
 

@@ -137,3 +137,12 @@ def test_dis_is_deterministic_across_fresh_instances():
     est = load_estimator("dis", preset="fast", threads=1)
     est(b, a)
     np.testing.assert_array_equal(est(a, b), first)  # same result whatever the instance has seen
+
+
+def test_dis_result_does_not_depend_on_earlier_frame_sizes():
+    a, b = _affine_pair(128, 128)
+    small_a, small_b = _affine_pair(32, 32)
+    fresh = load_estimator("dis", preset="ultrafast", threads=1)(a, b)
+    est = load_estimator("dis", preset="ultrafast", threads=1)
+    est(small_a, small_b)  # a first call at another size must not change later results
+    np.testing.assert_array_equal(est(a, b), fresh)
