@@ -19,9 +19,10 @@ class ScaleBenchResult:
     episodes: int
     pairs: int
     in_process_s: float
-    cluster_s: float
-    cluster_compute_s: float
+    cluster_s: float  # the stage on a running cluster
+    cluster_start_s: float  # starting the LocalCluster (paid once per command)
     workers: int
+    one_core_s: float  # in-process with a single estimator thread
 
     @property
     def speedup(self) -> float:
@@ -38,10 +39,22 @@ def bench_scale(workers: int = 2, episodes: int = 24, frames: int = 64, size: in
                 wr.commit()
         cfg = FlowConfig("dis", {"preset": preset})
         t0 = time.perf_counter()
+        run_flow(store.root, FlowConfig("dis", {"preset": preset, "threads": 1}), name="one-core")
+        t_one = time.perf_counter() - t0
+        t0 = time.perf_counter()
         local = run_flow(store.root, cfg, name="in-process")
         t_local = time.perf_counter() - t0
+        import logging
+
+        from distributed import LocalCluster
+
         t0 = time.perf_counter()
-        remote = run_flow(store.root, cfg, name="cluster", workers=workers)
-        t_cluster = time.perf_counter() - t0
-    assert local.pairs == remote.pairs or remote.pairs == 0
-    return ScaleBenchResult(episodes, local.pairs, t_local, t_cluster, remote.seconds, workers)
+        with LocalCluster(n_workers=workers, processes=True, threads_per_worker=1, dashboard_address=None,
+                          silence_logs=logging.WARNING) as cluster:
+            t_start = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            remote = run_flow(store.root, cfg, name="cluster", scheduler=cluster.scheduler_address)
+            t_cluster = time.perf_counter() - t0
+    if remote.pairs != local.pairs:
+        raise RuntimeError(f"cluster run computed {remote.pairs} pairs, in-process {local.pairs}")
+    return ScaleBenchResult(episodes, local.pairs, t_local, t_cluster, t_start, workers, t_one)

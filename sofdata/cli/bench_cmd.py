@@ -75,7 +75,9 @@ def bench_scale_cmd(
     from sofdata.bench.scale_bench import bench_scale
 
     r = bench_scale(workers, episodes, size=size, preset=preset)
-    out.print(f"scale bench dis-{preset} {size}px, {r.episodes} episodes / {r.pairs} pairs: in-process "
-              f"{r.in_process_s:.1f} s ({r.pairs / r.in_process_s:.0f} pairs/s), {r.workers} workers "
-              f"{r.cluster_s:.1f} s incl. cluster start ({r.pairs / r.cluster_s:.0f} pairs/s; "
-              f"{r.cluster_compute_s:.1f} s of stage time), speed-up {r.speedup:.2f}x")
+    out.print(f"scale bench dis-{preset} {size}px, {r.episodes} episodes / {r.pairs} pairs: in-process one thread "
+              f"{r.one_core_s:.1f} s ({r.pairs / r.one_core_s:.0f} pairs/s); in-process "
+              f"{r.in_process_s:.1f} s ({r.pairs / r.in_process_s:.0f} pairs/s); {r.workers} workers "
+              f"{r.cluster_s:.1f} s ({r.pairs / r.cluster_s:.0f} pairs/s) + {r.cluster_start_s:.1f} s cluster start; "
+              f"cluster vs in-process {r.speedup:.2f}x ({r.in_process_s / (r.cluster_s + r.cluster_start_s):.2f}x with "
+              f"the start), vs one thread {r.one_core_s / r.cluster_s:.2f}x")

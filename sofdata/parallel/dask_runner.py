@@ -113,6 +113,10 @@ def _flow_task(store_root: str, episode_id: str, version: str, config) -> int:
     from sofdata.store.lineage import config_hash
 
     key = config_hash({"e": config.estimator, "o": config.options})
+    if not _ESTIMATORS:  # first task in this worker: one core per worker, no nested thread pools
+        import cv2
+
+        cv2.setNumThreads(1)
     if key not in _ESTIMATORS:
         options = dict(config.options)
         if config.estimator in ("dis", "farneback"):
