@@ -39,9 +39,19 @@ def draw_arrows(image: np.ndarray, flow: np.ndarray, step: int | None = None, sc
     return out
 
 
-def flow_plan(frame: np.ndarray, flows: np.ndarray, scale: float = 1.0) -> np.ndarray:
-    """First frame with the summed displacement of a flow segment (S,h,w,2) drawn as arrows."""
-    return draw_arrows(frame, flows.sum(0), scale=scale)
+def flow_plan(frame: np.ndarray, flows: np.ndarray, scale: float | None = None) -> np.ndarray:
+    """First frame with the summed displacement of a flow segment (S,h,w,2) drawn as arrows.
+
+    ``scale=None`` stretches arrows so the largest (99th percentile) spans most of the arrow
+    grid spacing: robot flow plans are often a pixel or two, invisible at true length.
+    """
+    total = flows.sum(0)
+    if scale is None:
+        h, w = total.shape[:2]
+        step = max(2, min(h, w) // 12) * frame.shape[0] / h  # grid spacing in display pixels
+        mag = np.percentile(np.linalg.norm(total, axis=-1), 99) * frame.shape[0] / h
+        scale = 0.9 * step / mag if mag > 1e-6 else 1.0
+    return draw_arrows(frame, total, scale=scale, color=(255, 230, 0))
 
 
 def panel(frame: np.ndarray, flow: np.ndarray, size: int = 256) -> np.ndarray:
