@@ -32,6 +32,16 @@ def moving_texture(t: int, h: int, w: int, seed: int = 0) -> np.ndarray:
     return frames
 
 
+def texture_store(path: Path, episodes: int, frames: int, h: int, w: int):
+    """A store of ``episodes`` synthetic moving-texture episodes (the benchmarks' input)."""
+    store = create_store(path)
+    for i in range(episodes):
+        with store.episode_writer(f"ep{i:04d}", {"source": "bench"}) as wr:
+            wr.append_frames(moving_texture(frames, h, w, seed=i), np.arange(frames) / 10)
+            wr.commit()
+    return store
+
+
 @dataclass
 class FlowBenchResult:
     estimator: str
@@ -65,11 +75,7 @@ def bench_flow(estimator: str, size_hw: tuple[int, int], batch: int, *, seconds:
     target_pairs = max(batch, int(bare * seconds))
     n_eps = max(1, int(np.ceil(target_pairs / (episode_frames - 1))))
     with tempfile.TemporaryDirectory(prefix="sofdata-bench-") as tmp:
-        store = create_store(Path(tmp) / "bench.zarr")
-        for i in range(n_eps):
-            with store.episode_writer(f"ep{i:04d}", {"source": "bench"}) as wr:
-                wr.append_frames(moving_texture(episode_frames, h, w, seed=i), np.arange(episode_frames) / 10)
-                wr.commit()
+        store = texture_store(Path(tmp) / "bench.zarr", n_eps, episode_frames, h, w)
         report = run_flow(store.root, FlowConfig(estimator=estimator, options=options, batch=batch), estimator=est)
         stage = report.pairs / report.seconds
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -7,11 +7,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from sofdata.bench.flow_bench import moving_texture
+from sofdata.bench.flow_bench import texture_store
 from sofdata.flow.stage import FlowConfig, run_flow
-from sofdata.store import create_store
 
 
 @dataclass
@@ -32,11 +29,7 @@ class ScaleBenchResult:
 def bench_scale(workers: int = 2, episodes: int = 24, frames: int = 64, size: int = 128,
                 preset: str = "medium") -> ScaleBenchResult:
     with tempfile.TemporaryDirectory(prefix="sofdata-bench-") as tmp:
-        store = create_store(Path(tmp) / "scale.zarr")
-        for i in range(episodes):
-            with store.episode_writer(f"ep{i:04d}", {"source": "bench"}) as wr:
-                wr.append_frames(moving_texture(frames, size, size, seed=i), np.arange(frames) / 10)
-                wr.commit()
+        store = texture_store(Path(tmp) / "scale.zarr", episodes, frames, size, size)
         cfg = FlowConfig("dis", {"preset": preset})
         t0 = time.perf_counter()
         run_flow(store.root, FlowConfig("dis", {"preset": preset, "threads": 1}), name="one-core")

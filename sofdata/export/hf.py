@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from sofdata.errors import ConfigError
+from sofdata.frames import take_padded
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
 
@@ -58,8 +59,7 @@ def _rows(store_root: str, ids: list[str], skills: str, index_flow: str, flow: s
             if with_frames:
                 row["first_frame"] = frames[frame_t]
             if flows is not None:
-                seg = flows[np.minimum(np.arange(s, s + horizon), len(flows) - 1)]
-                row["flow"] = seg
+                row["flow"] = take_padded(flows, int(s), horizon)[0]
             yield row
 
 

@@ -16,11 +16,11 @@ from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 
 from sofdata.errors import ConfigError, ProductError
 from sofdata.flow.base import Estimator, load_estimator
+from sofdata.frames import resize_frames
 from sofdata.store import Episode, Store, open_store
 from sofdata.store.layout import FLOW_CHUNK_T
 from sofdata.store.lineage import code_version, config_hash
@@ -83,13 +83,6 @@ def frame_pairs(num_frames: int, stride: int) -> np.ndarray:
     return np.stack([starts, starts + stride], 1) if len(starts) else np.zeros((0, 2), np.int32)
 
 
-def _resize(frames: np.ndarray, size_hw: tuple[int, int] | None) -> np.ndarray:
-    if size_hw is None or frames.shape[1:3] == tuple(size_hw):
-        return frames
-    h, w = size_hw
-    return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])
-
-
 def _prefetch(iterator: Iterator[Any], depth: int = 2) -> Iterator[Any]:
     """Run ``iterator`` in a background thread, keeping up to ``depth`` items ready."""
     q: queue.Queue = queue.Queue(maxsize=depth)
@@ -119,7 +112,7 @@ def _episode_batches(ep: Episode, config: FlowConfig, batch: int) -> Iterator[tu
     for s in range(0, len(pairs), batch):
         chunk = pairs[s : s + batch]
         lo, hi = int(chunk[:, 0].min()), int(chunk[:, 1].max()) + 1
-        frames = _resize(ep.frames(lo, hi), config.size_hw)
+        frames = resize_frames(ep.frames(lo, hi), config.size_hw)
         yield frames[chunk[:, 0] - lo], frames[chunk[:, 1] - lo]
 
 

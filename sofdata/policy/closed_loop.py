@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sofdata.frames import resize_frames
 from sofdata.policy.train import load_bc, load_flow2action, load_policy
 from sofdata.sim.bench import Observation
-from sofdata.skills.segments import resize_frames
 from sofdata.skills.tokenize import decode_plan
 from sofdata.skills.train import load_tokenizer
 

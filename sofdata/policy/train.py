@@ -11,12 +11,13 @@ import numpy as np
 import torch
 
 from sofdata.errors import ConfigError, ProductError
+from sofdata.frames import resize_frames, take_padded
 from sofdata.parallel.ddp import is_main_process
 from sofdata.policy.bc import BCConfig, BCPolicyNet
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig
 from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
 from sofdata.runs import load_checkpoint, resolve_device, write_report
-from sofdata.skills.segments import resize_flow, resize_frames, split_episodes
+from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.trainer import LoopConfig, train_loop
 
@@ -37,12 +38,6 @@ def _check_fresh(out_dir: Path, resume: bool) -> None:
 def _loop(cfg: Any, steps: int, seed: int, precision: str) -> LoopConfig:
     return LoopConfig(steps=steps, batch=cfg.batch, lr=cfg.lr, weight_decay=cfg.weight_decay, seed=seed,
                       precision=precision, eval_every=max(1, min(250, steps // 4)), ckpt_every=max(50, steps // 10))
-
-
-def _pad_take(x: np.ndarray, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """x[start:start+n] padded by repeating the last row, and the validity mask."""
-    idx = start + np.arange(n)
-    return x[np.minimum(idx, len(x) - 1)], idx < len(x)
 
 
 def _run_stage(kind: str, out_dir: Path, cfg: Any, model, loss, evaluate, num_samples: int, lineage: dict,
@@ -181,8 +176,8 @@ def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_si
 def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.device):
     flows, frames, acts, masks = [], [], [], []
     for e, s in data.samples[rows]:
-        f, _ = _pad_take(data.flows[e], s, horizon)
-        a, m = _pad_take(data.actions[e], int(data.starts[e][s, 0]), horizon)
+        f, _ = take_padded(data.flows[e], s, horizon)
+        a, m = take_padded(data.actions[e], int(data.starts[e][s, 0]), horizon)
         flows.append(f)
         frames.append(data.frames[e][data.starts[e][s, 0]])
         acts.append(a)
@@ -251,7 +246,7 @@ def load_flow2action(run_dir: Path, device: str = "cpu") -> tuple[Flow2Action, d
 def bc_batch(data: ActionData, rows: np.ndarray, chunk: int, device: torch.device):
     imgs, tids, acts, masks = [], [], [], []
     for e, t in data.samples[rows]:
-        a, m = _pad_take(data.actions[e], int(t), chunk)
+        a, m = take_padded(data.actions[e], int(t), chunk)
         imgs.append(data.frames[e][t])
         tids.append(data.task_ids[e])
         acts.append(a)

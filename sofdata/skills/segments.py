@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from sofdata.errors import ProductError
+from sofdata.frames import resize_frames, take_padded
 from sofdata.store import Episode, Store
 
 
@@ -56,12 +57,6 @@ def resize_flow(flow: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
-def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
-    if frames.shape[1:3] == (size, size):
-        return frames
-    return np.stack([cv2.resize(f, (size, size), interpolation=cv2.INTER_AREA) for f in frames])
-
-
 @dataclass
 class SegmentData:
     """Per-episode flow (T',R,R,2) px and start frames (T',S,S,3), plus the flat sample index."""
@@ -89,12 +84,10 @@ class SegmentData:
     def batch(self, rows: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """-> flow (B,H,2,R,R) float32 px, valid (B,H) bool, first frames (B,3,S,S) uint8."""
         flows, valid, images = [], [], []
-        steps = np.arange(horizon)
         for ep, start in self.samples[rows]:
-            f = self.flows[ep]
-            idx = start + steps
-            valid.append(idx < len(f))
-            flows.append(f[np.minimum(idx, len(f) - 1)])
+            segment, ok = take_padded(self.flows[ep], start, horizon)
+            flows.append(segment)
+            valid.append(ok)
             images.append(self.images[ep][start])
         flow = np.stack(flows).transpose(0, 1, 4, 2, 3)
         return np.ascontiguousarray(flow), np.stack(valid), np.stack(images).transpose(0, 3, 1, 2)

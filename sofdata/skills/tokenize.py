@@ -16,9 +16,10 @@ import numpy as np
 import torch
 
 from sofdata.errors import ConfigError, ProductError
+from sofdata.frames import resize_frames
 from sofdata.runs import checkpoint_hash
 from sofdata.skills.model import SkillTokenizer
-from sofdata.skills.segments import resize_flow, resize_frames
+from sofdata.skills.segments import resize_flow
 from sofdata.skills.train import load_tokenizer
 from sofdata.store import Episode, Store, open_store
 from sofdata.store.lineage import code_version, config_hash

@@ -14,10 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
-
 from sofdata.errors import SofdataError, SourceError
+from sofdata.frames import resize_frames
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Source, Unit, get_source
 from sofdata.store import Store, open_store
 from sofdata.store.lineage import config_hash
@@ -91,13 +89,6 @@ def parse_hw(text: str | None) -> tuple[int, int] | None:
     return parts[0], parts[1]
 
 
-def _resize(frames: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    h, w = hw
-    if frames.shape[1:3] == (h, w):
-        return frames
-    return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])
-
-
 def episode_id(unit: Unit, record: EpisodeRecord) -> str:
     return f"{unit.name}.{record.key}" if record.key else unit.name
 
@@ -124,8 +115,7 @@ def _write_record(
     }
     with store.episode_writer(eid, meta) as writer:
         for frames, timestamps in record.chunks:
-            if options.resize_hw is not None:
-                frames = _resize(frames, options.resize_hw)
+            frames = resize_frames(frames, options.resize_hw)
             writer.append_frames(frames, timestamps)
             if on_frames:
                 on_frames(len(frames))

@@ -12,19 +12,8 @@ import torch.nn.functional as F
 from sofdata.errors import ConfigError
 from sofdata.flow.base import check_pair, register
 from sofdata.flow.neuflow.checkpoint import default_weights_path, load_model
+from sofdata.runs import resolve_device
 from sofdata.store.lineage import sha256_file
-
-
-def resolve_device(device: str = "auto") -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except RuntimeError as err:
-        raise ConfigError(f"--device {device!r}: {err}") from err
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {device}: CUDA is not available here; use --device cpu")
-    return dev
 
 
 def pad_to_multiple(x: torch.Tensor, multiple: int = 16, minimum: int = 32) -> tuple[torch.Tensor, tuple[int, int, int, int]]:
