@@ -1,11 +1,32 @@
-"""`sofdata bench scale`: the flow stage in-process vs on a local Dask cluster, same store, one run."""
+"""`sofdata bench scale`: the flow stage in-process vs on a local Dask cluster, same store, one run.
+
+Three ways of running the same dis flow stage are timed, interleaved
+``repeats`` times (a shared or throttled machine drifts; interleaving keeps the
+comparison fair) and the medians compared:
+
+- ``one_core``: in-process, one DIS thread and OpenCV's pool off (the per-core baseline;
+  reading and writing still overlap on their own threads, as in every mode);
+- ``in_process``: in-process with the default thread count (what a plain ``sofdata flow`` does);
+- ``cluster``: ``--workers N`` style, one estimator thread per Dask worker process,
+  on a cluster started once (its start-up is timed apart).
+
+Beside them, the machine's own ceiling: bare DIS (frames in memory, nothing
+else) in all worker processes at once over one process alone. Shared or
+hyper-threaded cores give less than N; the stage cannot scale past it.
+"""
 
 from __future__ import annotations
 
+import logging
+import os
+import statistics
 import tempfile
 import time
-from dataclasses import dataclass
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
+
+import cv2
 
 from sofdata.bench.flow_bench import texture_store
 from sofdata.flow.stage import FlowConfig, run_flow
@@ -15,39 +36,146 @@ from sofdata.flow.stage import FlowConfig, run_flow
 class ScaleBenchResult:
     episodes: int
     pairs: int
-    in_process_s: float
-    cluster_s: float  # the stage on a running cluster
-    cluster_start_s: float  # starting the LocalCluster (paid once per command)
     workers: int
-    one_core_s: float  # in-process with a single estimator thread
+    cores: int
+    cluster_start_s: float  # starting the LocalCluster (paid once per command)
+    times: dict[str, list[float]] = field(default_factory=dict)  # mode -> seconds of each repeat
+    bare_one: list[float] = field(default_factory=list)  # bare DIS pairs/s, one worker alone
+    bare_all: list[float] = field(default_factory=list)  # bare DIS pairs/s summed over all workers at once
+    steal: float | None = None  # share of CPU time the hypervisor took during the run (Linux), 0..1
+
+    def median(self, mode: str) -> float:
+        return statistics.median(self.times[mode])
+
+    def pairs_per_s(self, mode: str) -> float:
+        return self.pairs / self.median(mode)
 
     @property
     def speedup(self) -> float:
-        return self.in_process_s / self.cluster_s
+        """Cluster over the default in-process run."""
+        return self.median("in_process") / self.median("cluster")
+
+    @property
+    def speedup_per_core(self) -> float:
+        """Cluster over the one-thread in-process run: the scaling of N workers over one core."""
+        return self.median("one_core") / self.median("cluster")
+
+    @property
+    def ceiling(self) -> float:
+        """What the machine allows: bare DIS pairs/s of N processes at once over one process alone."""
+        return statistics.median(self.bare_all) / statistics.median(self.bare_one)
+
+    def as_dict(self) -> dict:
+        return {
+            "episodes": self.episodes, "pairs": self.pairs, "workers": self.workers, "cores": self.cores,
+            "cluster_start_s": round(self.cluster_start_s, 2),
+            "seconds": {m: [round(t, 3) for t in ts] for m, ts in self.times.items()},
+            "pairs_per_s": {m: round(self.pairs_per_s(m), 1) for m in self.times},
+            "cluster_over_in_process": round(self.speedup, 3),
+            "cluster_over_one_core": round(self.speedup_per_core, 3),
+            "machine_ceiling": round(self.ceiling, 3),
+            "cpu_steal": None if self.steal is None else round(self.steal, 4),
+            "bare_pairs_per_s": {"one_process": [round(x, 1) for x in self.bare_one],
+                                 "all_processes": [round(x, 1) for x in self.bare_all]},
+        }
 
 
-def bench_scale(workers: int = 2, episodes: int = 24, frames: int = 64, size: int = 128,
-                preset: str = "medium") -> ScaleBenchResult:
+def _cpu_ticks() -> tuple[int, int] | None:
+    """(steal, total) jiffies of all CPUs from /proc/stat; None off Linux."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return (fields[7] if len(fields) > 7 else 0), sum(fields[:8])
+
+
+def _bare_dis_rate(preset: str, size: int, pairs: int = 160) -> float:
+    """Pairs/s of one OpenCV DIS thread on in-memory frames: no store, no Python in the loop."""
+    import cv2
+
+    from sofdata.bench.flow_bench import moving_texture
+
+    cv2.setNumThreads(1)
+    grey = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in moving_texture(33, size, size)]
+    dis = cv2.DISOpticalFlow_create({"ultrafast": 0, "fast": 1, "medium": 2}[preset])
+    dis.calc(grey[0], grey[0], None)
+    t0 = time.perf_counter()
+    for i in range(pairs):
+        dis.calc(grey[i % 32], grey[i % 32 + 1], None)
+    return pairs / (time.perf_counter() - t0)
+
+
+@contextmanager
+def _opencv_threads(n: int | None):
+    """One core means OpenCV's own thread pool too (DIS parallelises inside each call)."""
+    if n is None:
+        yield
+        return
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+def bench_scale(workers: int = 2, episodes: int = 48, frames: int = 64, size: int = 128,
+                preset: str = "medium", repeats: int = 3) -> ScaleBenchResult:
+    from distributed import Client, LocalCluster
+
+    from sofdata.parallel.dask_runner import local_worker_config, quiet_dask_logs
+
+    quiet_dask_logs()
+    logging.getLogger("sofdata.parallel").setLevel(logging.WARNING)  # no dashboard line per cluster run
+
+    configs = {
+        "one_core": FlowConfig("dis", {"preset": preset, "threads": 1}),
+        "in_process": FlowConfig("dis", {"preset": preset}),
+        "cluster": FlowConfig("dis", {"preset": preset}),  # one thread per worker, set by the worker
+    }
     with tempfile.TemporaryDirectory(prefix="sofdata-bench-") as tmp:
         store = texture_store(Path(tmp) / "scale.zarr", episodes, frames, size, size)
-        cfg = FlowConfig("dis", {"preset": preset})
+        ticks = _cpu_ticks()
         t0 = time.perf_counter()
-        run_flow(store.root, FlowConfig("dis", {"preset": preset, "threads": 1}), name="one-core")
-        t_one = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        local = run_flow(store.root, cfg, name="in-process")
-        t_local = time.perf_counter() - t0
-        import logging
+        with local_worker_config():
+            cluster = LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
+                                   dashboard_address=None, silence_logs=logging.WARNING)
+        with cluster, Client(cluster) as client:
+            start = time.perf_counter() - t0
+            result = ScaleBenchResult(episodes, 0, workers, len(os.sched_getaffinity(0)), start,
+                                      {m: [] for m in configs})
+            first = next(iter(client.scheduler_info()["workers"]))
+            for r in range(repeats):
+                result.bare_one.append(sum(client.run(_bare_dis_rate, preset, size, workers=[first]).values()))
+                result.bare_all.append(sum(client.run(_bare_dis_rate, preset, size).values()))
+                for mode, cfg in configs.items():
+                    scheduler = cluster.scheduler_address if mode == "cluster" else None
+                    with _opencv_threads(1 if mode == "one_core" else None):
+                        t0 = time.perf_counter()
+                        rep = run_flow(store.root, cfg, name=f"{mode}-{r}", scheduler=scheduler)
+                        result.times[mode].append(time.perf_counter() - t0)
+                    if rep.errors:
+                        raise RuntimeError(f"{mode} run failed: {rep.errors[0]}")
+                    if result.pairs and rep.pairs != result.pairs:
+                        raise RuntimeError(f"{mode} run computed {rep.pairs} pairs, others {result.pairs}")
+                    result.pairs = rep.pairs
+            _check_same_flow(store.root, repeats)
+    after = _cpu_ticks()
+    if ticks and after and after[1] > ticks[1]:
+        result.steal = (after[0] - ticks[0]) / (after[1] - ticks[1])
+    return result
 
-        from distributed import LocalCluster
 
-        t0 = time.perf_counter()
-        with LocalCluster(n_workers=workers, processes=True, threads_per_worker=1, dashboard_address=None,
-                          silence_logs=logging.WARNING) as cluster:
-            t_start = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            remote = run_flow(store.root, cfg, name="cluster", scheduler=cluster.scheduler_address)
-            t_cluster = time.perf_counter() - t0
-    if remote.pairs != local.pairs:
-        raise RuntimeError(f"cluster run computed {remote.pairs} pairs, in-process {local.pairs}")
-    return ScaleBenchResult(episodes, local.pairs, t_local, t_cluster, t_start, workers, t_one)
+def _check_same_flow(root: Path, repeats: int) -> None:
+    """Every mode must have written the same numbers (DIS is deterministic): a benchmark of wrong output is void."""
+    import numpy as np
+
+    from sofdata.store import open_store
+
+    store = open_store(root)
+    for ep in store.episodes():
+        ref = ep.flow("one_core-0")
+        for mode in ("in_process", "cluster"):
+            for r in range(repeats):
+                if not np.array_equal(ep.flow(f"{mode}-{r}").view(np.uint16), ref.view(np.uint16)):
+                    raise RuntimeError(f"episode {ep.id}: {mode} run {r} differs from the one-thread run")

@@ -67,17 +67,37 @@ def bench_metaworld_cmd(
 @handle_errors
 def bench_scale_cmd(
     workers: Annotated[int, typer.Option(help="Dask worker processes.")] = 2,
-    episodes: Annotated[int, typer.Option(help="Episodes in the benchmark store.")] = 24,
+    episodes: Annotated[int, typer.Option(help="Episodes in the benchmark store (64 frames each).")] = 48,
     size: Annotated[int, typer.Option(help="Frame size.")] = 128,
     preset: Annotated[str, typer.Option(help="dis preset.")] = "medium",
+    repeats: Annotated[int, typer.Option(help="Interleaved repeats of each mode; medians are compared.")] = 3,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
-    """The dis flow stage on one store, in-process and on a local Dask cluster; the ratio."""
+    """The dis flow stage on one store: in-process with one thread, in-process (default threads) and on a
+    local Dask cluster of --workers processes; medians of interleaved repeats and their ratios."""
+    from rich.table import Table
+
     from sofdata.bench.scale_bench import bench_scale
 
-    r = bench_scale(workers, episodes, size=size, preset=preset)
-    out.print(f"scale bench dis-{preset} {size}px, {r.episodes} episodes / {r.pairs} pairs: in-process one thread "
-              f"{r.one_core_s:.1f} s ({r.pairs / r.one_core_s:.0f} pairs/s); in-process "
-              f"{r.in_process_s:.1f} s ({r.pairs / r.in_process_s:.0f} pairs/s); {r.workers} workers "
-              f"{r.cluster_s:.1f} s ({r.pairs / r.cluster_s:.0f} pairs/s) + {r.cluster_start_s:.1f} s cluster start; "
-              f"cluster vs in-process {r.speedup:.2f}x ({r.in_process_s / (r.cluster_s + r.cluster_start_s):.2f}x with "
-              f"the start), vs one thread {r.one_core_s / r.cluster_s:.2f}x")
+    r = bench_scale(workers, episodes, size=size, preset=preset, repeats=repeats)
+    if as_json:
+        out.print_json(json.dumps(r.as_dict()))
+        return
+    table = Table(title=f"flow stage dis-{preset} {size}px, {r.episodes} episodes / {r.pairs} pairs, "
+                        f"{r.cores} cores, median of {repeats}")
+    for col in ("mode", "seconds", "pairs/s", "runs (s)"):
+        table.add_column(col, justify="right" if col != "mode" else "left")
+    labels = {"one_core": "in-process, 1 thread", "in_process": "in-process (default threads)",
+              "cluster": f"{r.workers} Dask workers"}
+    for mode, label in labels.items():
+        table.add_row(label, f"{r.median(mode):.2f}", f"{r.pairs_per_s(mode):.0f}",
+                      " ".join(f"{t:.2f}" for t in r.times[mode]))
+    out.print(table)
+    out.print(f"cluster start {r.cluster_start_s:.1f} s (once per command, not in the times above)")
+    out.print(f"{r.workers} workers vs in-process 1 thread: {r.speedup_per_core:.2f}x; "
+              f"vs in-process default: {r.speedup:.2f}x")
+    out.print(f"machine ceiling: bare DIS in {r.workers} processes at once vs one alone: {r.ceiling:.2f}x "
+              f"({' '.join(f'{a:.0f}/{b:.0f}' for a, b in zip(r.bare_all, r.bare_one))} pairs/s); the stage reaches "
+              f"{r.speedup_per_core / r.ceiling:.0%} of it")
+    if r.steal is not None:
+        out.print(f"CPU time taken by the hypervisor (steal) during the run: {r.steal:.1%}")

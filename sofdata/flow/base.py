@@ -8,6 +8,7 @@ stored with every flow it produced.
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -36,18 +37,20 @@ def register(name: str) -> Callable[[Callable[..., Estimator]], Callable[..., Es
     return deco
 
 
-def available_estimators() -> list[str]:
-    import sofdata.flow.neuflow  # noqa: F401
-    import sofdata.flow.opencv  # noqa: F401
+# Where each estimator lives; only the requested one is imported (a DIS worker never loads torch).
+_MODULES = {"dis": "sofdata.flow.opencv", "farneback": "sofdata.flow.opencv", "neuflow": "sofdata.flow.neuflow"}
 
-    return sorted(_REGISTRY)
+
+def available_estimators() -> list[str]:
+    return sorted(set(_MODULES) | set(_REGISTRY))
 
 
 def load_estimator(name: str, **options: Any) -> Estimator:
     """Build an estimator by name: ``dis``, ``farneback`` or ``neuflow`` (options are per estimator)."""
-    names = available_estimators()
+    if name not in _REGISTRY and name in _MODULES:
+        importlib.import_module(_MODULES[name])
     if name not in _REGISTRY:
-        raise ConfigError(f"unknown flow estimator {name!r}; available: {', '.join(names)}")
+        raise ConfigError(f"unknown flow estimator {name!r}; available: {', '.join(available_estimators())}")
     options = {k: v for k, v in options.items() if v is not None}
     try:
         return _REGISTRY[name](**options)

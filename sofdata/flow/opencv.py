@@ -43,11 +43,17 @@ class _ThreadedCV:
         check_pair(frames_a, frames_b)
         grey_a = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames_a]
         grey_b = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames_b]
+        out = np.empty((len(grey_a), *grey_a[0].shape, 2), np.float32)
+
+        def pair(i: int) -> None:
+            out[i] = self._pair(grey_a[i], grey_b[i])
+
         if self._pool is None or len(grey_a) == 1:
-            flows = [self._pair(a, b) for a, b in zip(grey_a, grey_b)]
+            for i in range(len(grey_a)):
+                pair(i)
         else:
-            flows = list(self._pool.map(self._pair, grey_a, grey_b))
-        return np.stack(flows).astype(np.float32, copy=False)
+            list(self._pool.map(pair, range(len(grey_a))))
+        return out
 
     def __getstate__(self) -> dict[str, Any]:  # picklable for Dask workers
         state = dict(self.__dict__)

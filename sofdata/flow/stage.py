@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from sofdata.errors import ConfigError, ProductError
@@ -75,6 +76,20 @@ class FlowReport:
     errors: list[str] = field(default_factory=list)
     pairs: int = 0
     seconds: float = 0.0
+
+
+def to_float16(flow: np.ndarray) -> np.ndarray:
+    """(B,H,W,2) flow clipped to the float16 range and converted, bit-identical to numpy's astype.
+
+    OpenCV's vectorised conversion (an arithmetic op with a CV_16F output) rounds to
+    nearest even like numpy but took 2.0 ms instead of 7.3 ms per 4 MB here.
+    """
+    flow = np.ascontiguousarray(flow, dtype=np.float32)
+    if not flow.flags.writeable:
+        flow = flow.copy()
+    np.clip(flow, -FLOAT16_MAX, FLOAT16_MAX, out=flow)
+    half = cv2.multiply(flow.reshape(-1, flow.shape[-2] * flow.shape[-1]), 1.0, dtype=cv2.CV_16F)
+    return np.asarray(half).reshape(flow.shape)
 
 
 def frame_pairs(num_frames: int, stride: int) -> np.ndarray:
@@ -160,7 +175,7 @@ def compute_episode_flow(
             while True:
                 item = results.get()
                 if item is not None:
-                    pending.append(np.clip(item, -FLOAT16_MAX, FLOAT16_MAX).astype(np.float16))
+                    pending.append(to_float16(item))
                 n = sum(len(p) for p in pending)
                 if pending and (item is None or n >= FLOW_CHUNK_T):
                     block = np.concatenate(pending)

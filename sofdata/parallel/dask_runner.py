@@ -29,8 +29,7 @@ _ESTIMATORS: dict[str, Any] = {}  # per worker process: estimators are built onc
 def dask_client(workers: int | None, scheduler: str | None, resources: dict[str, float] | None = None):
     from distributed import Client, LocalCluster
 
-    if not os.environ.get("SOFDATA_DEBUG"):
-        logging.getLogger("distributed").setLevel(logging.WARNING)
+    quiet_dask_logs()
     if scheduler:
         client = Client(scheduler, timeout="20s")
         cluster = None
@@ -43,8 +42,9 @@ def dask_client(workers: int | None, scheduler: str | None, resources: dict[str,
             dashboard: str | None = ":0"
         except ImportError:
             dashboard = None
-        cluster = LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
-                               dashboard_address=dashboard, resources=resources, silence_logs=logging.WARNING)
+        with local_worker_config():
+            cluster = LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
+                                   dashboard_address=dashboard, resources=resources, silence_logs=logging.WARNING)
         client = Client(cluster)
     try:
         log.info(dashboard_line(client))
@@ -53,6 +53,30 @@ def dask_client(workers: int | None, scheduler: str | None, resources: dict[str,
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def quiet_dask_logs() -> None:
+    """Dask's INFO lines (scheduler/nanny start-up) are noise in a CLI run; SOFDATA_DEBUG=1 keeps them."""
+    if not os.environ.get("SOFDATA_DEBUG"):
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+
+
+def local_worker_config():
+    """Dask settings for the workers of a LocalCluster this command starts and stops.
+
+    Dask gives every worker ``MALLOC_TRIM_THRESHOLD_=65536``, which also turns off glibc's
+    adaptive mmap threshold, so each large numpy temporary is a fresh mmap and page faults;
+    that is right for week-long workers, not for a run-long one (measured: a DIS flow
+    episode took ~10% longer in such a worker than in-process). The statistical profiler
+    (a sample every 10 ms) is off too. Clusters given with ``--scheduler`` keep their own settings.
+    """
+    import dask
+    import distributed  # noqa: F401  (registers the distributed config)
+
+    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+    environ.pop("MALLOC_TRIM_THRESHOLD_", None)
+    return dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
+                            "distributed.worker.profile.enabled": False})
 
 
 def dashboard_line(client) -> str:

@@ -304,8 +304,10 @@ class ProductWriter(_StagedGroup):
 
     def create(self, name: str, shape: tuple[int, ...], dtype: str, chunk_t: int = layout.FLOW_CHUNK_T) -> None:
         """Preallocate an array whose row count is known: rows are then written in place, no resizing."""
+        # Every chunk is stored, even all-zero ones: zarr's "is this chunk empty?" test compares
+        # each chunk byte by byte before writing (2% of a DIS flow run) and flow is rarely all zero.
         self.group.create_array(name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]),
-                                compressors=[layout.FLOW_CODEC])
+                                compressors=[layout.FLOW_CODEC], config={"write_empty_chunks": True})
 
     def write_rows(self, name: str, start: int, rows: np.ndarray) -> None:
         self.group[name][start : start + len(rows)] = rows

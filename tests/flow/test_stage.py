@@ -146,3 +146,22 @@ def test_dis_result_does_not_depend_on_earlier_frame_sizes():
     est = load_estimator("dis", preset="ultrafast", threads=1)
     est(small_a, small_b)  # a first call at another size must not change later results
     np.testing.assert_array_equal(est(a, b), fresh)
+
+
+def test_float16_conversion_matches_numpy_bit_for_bit():
+    from sofdata.flow.stage import FLOAT16_MAX, to_float16
+
+    rng = np.random.default_rng(3)
+    flow = (rng.standard_normal((5, 24, 40, 2)) * rng.choice([1e-6, 1e-3, 1, 300, 1e5], (5, 24, 40, 2)))
+    flow = flow.astype(np.float32)
+    flow[0, 0, 0] = [1 + 2**-11, 1 + 3 * 2**-11]  # exact half-way cases: round to nearest even
+    flow[0, 0, 1] = [np.inf, -np.inf]
+    flow[0, 0, 2] = [-0.0, 6e-8]  # signed zero, subnormal
+    expected = np.clip(flow, -FLOAT16_MAX, FLOAT16_MAX).astype(np.float16)
+    for src in (flow.copy(), np.asfortranarray(flow), flow.copy().transpose(0, 2, 1, 3).transpose(0, 2, 1, 3)):
+        got = to_float16(src)
+        assert got.dtype == np.float16 and got.shape == flow.shape
+        np.testing.assert_array_equal(got.view(np.uint16), expected.view(np.uint16))
+    ro = flow.copy()
+    ro.flags.writeable = False
+    np.testing.assert_array_equal(to_float16(ro).view(np.uint16), expected.view(np.uint16))

@@ -108,3 +108,29 @@ def test_torchrun_two_ranks_identical_weights_one_checkpoint(tmp_path):
     assert [p.name for p in out.glob("*.pt")] == ["checkpoint.pt"]
     assert len((out / "metrics.csv").read_text().splitlines()) >= 2
     shutil.rmtree(out)
+
+
+def test_bench_scale_times_all_modes_on_identical_output(cli):
+    """The benchmark runs (its figures are printed, not asserted) and refuses to time wrong output:
+    it checks every mode wrote bit-identical flow."""
+    import json
+
+    doc = json.loads(cli("bench", "scale", "--episodes", "2", "--repeats", "1", "--size", "48", "--json").output)
+    assert doc["pairs"] == 2 * 63 and doc["workers"] == 2
+    assert set(doc["seconds"]) == {"one_core", "in_process", "cluster"}
+    assert all(len(ts) == 1 and ts[0] > 0 for ts in doc["seconds"].values())
+    assert doc["machine_ceiling"] > 0 and doc["bare_pairs_per_s"]["one_process"][0] > 0
+
+
+def test_bench_scale_rejects_differing_output(tmp_path):
+    from sofdata.bench.flow_bench import texture_store
+    from sofdata.bench.scale_bench import _check_same_flow
+    from sofdata.flow.stage import FlowConfig, run_flow
+
+    store = texture_store(tmp_path / "s.zarr", 1, 6, 32, 32)
+    for name, preset in (("one_core-0", "medium"), ("in_process-0", "medium"), ("cluster-0", "medium")):
+        run_flow(store.root, FlowConfig("dis", {"preset": preset}), name=name)
+    _check_same_flow(store.root, 1)
+    run_flow(store.root, FlowConfig("dis", {"preset": "ultrafast"}), name="cluster-0", overwrite=True)
+    with pytest.raises(RuntimeError, match="cluster run 0 differs"):
+        _check_same_flow(store.root, 1)
