@@ -78,9 +78,11 @@ FLOW_CHUNK_T = 8
 # on uint8 images and costs decode time.
 IMAGE_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle=BloscShuffle.noshuffle)
 NUMERIC_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle=BloscShuffle.shuffle)
-# Flow is the bulk of a store and is written at estimator speed: zstd level 1
-# writes ~30% faster than level 3 for 1% more bytes (measured on DIS flow).
-FLOW_CODEC = BloscCodec(cname="zstd", clevel=1, shuffle=BloscShuffle.shuffle)
+# Flow is the bulk of a store, written at estimator speed and read by every
+# training step. On float16 DIS flow (8-step chunks) lz4 + bitshuffle beat
+# zstd-1 + byteshuffle on all three counts: MetaWorld 64 px: encode 3.2x and
+# decode 2.1x faster, 2% smaller; moving texture 128 px: 2.5x / 2.0x, 9% smaller.
+FLOW_CODEC = BloscCodec(cname="lz4", clevel=1, shuffle=BloscShuffle.bitshuffle)
 
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
 _UNSAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
