@@ -297,6 +297,7 @@ class ProductWriter(_StagedGroup):
             raise StoreError(f"invalid {kind} version name {version!r}")
         super().__init__(store, f"{episode_id}.{kind}.{version}")
         self.episode_id, self.kind, self.version = episode_id, kind, version
+        self._created: dict[str, zarr.Array] = {}
 
     def append(self, name: str, rows: np.ndarray, chunk_t: int = layout.FLOW_CHUNK_T) -> None:
         """Append rows of unknown total count (resizes the array as it grows)."""
@@ -306,11 +307,14 @@ class ProductWriter(_StagedGroup):
         """Preallocate an array whose row count is known: rows are then written in place, no resizing."""
         # Every chunk is stored, even all-zero ones: zarr's "is this chunk empty?" test compares
         # each chunk byte by byte before writing (2% of a DIS flow run) and flow is rarely all zero.
-        self.group.create_array(name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]),
-                                compressors=[layout.FLOW_CODEC], config={"write_empty_chunks": True})
+        # That setting lives only on this array object (it is not in the metadata), so it is kept.
+        self._created[name] = self.group.create_array(
+            name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]), compressors=[layout.FLOW_CODEC],
+            config={"write_empty_chunks": True})
 
     def write_rows(self, name: str, start: int, rows: np.ndarray) -> None:
-        self.group[name][start : start + len(rows)] = rows
+        array = self._created.get(name) or self.group[name]
+        array[start : start + len(rows)] = rows
 
     def write(self, name: str, data: np.ndarray) -> None:
         self._write_whole(name, data, 4096)
