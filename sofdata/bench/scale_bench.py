@@ -10,9 +10,11 @@ comparison fair) and the medians compared:
 - ``cluster``: ``--workers N`` style, one estimator thread per Dask worker process,
   on a cluster started once (its start-up is timed apart).
 
-Beside them, the machine's own ceiling: bare DIS (frames in memory, nothing
-else) in all worker processes at once over one process alone. Shared or
-hyper-threaded cores give less than N; the stage cannot scale past it.
+Beside them, the machine's own ceilings, each as N processes at once over one
+alone: bare DIS (one frame pair in cache: compute) and the stage's store work
+without the estimator (decode a frame chunk, convert and compress a flow batch:
+memory traffic). Shared or hyper-threaded cores and a shared memory bus give
+less than N; the stage, a mix of both, cannot scale past them.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ class ScaleBenchResult:
     times: dict[str, list[float]] = field(default_factory=dict)  # mode -> seconds of each repeat
     bare_one: list[float] = field(default_factory=list)  # bare DIS pairs/s, one worker alone
     bare_all: list[float] = field(default_factory=list)  # bare DIS pairs/s summed over all workers at once
+    io_one: list[float] = field(default_factory=list)  # store-work batches/s, one worker alone
+    io_all: list[float] = field(default_factory=list)  # the same summed over all workers at once
     steal: float | None = None  # share of CPU time the hypervisor took during the run (Linux), 0..1
 
     def median(self, mode: str) -> float:
@@ -65,6 +69,11 @@ class ScaleBenchResult:
         """What the machine allows: bare DIS pairs/s of N processes at once over one process alone."""
         return statistics.median(self.bare_all) / statistics.median(self.bare_one)
 
+    @property
+    def io_ceiling(self) -> float:
+        """The same for the store work (decode, convert, compress) without the estimator."""
+        return statistics.median(self.io_all) / statistics.median(self.io_one)
+
     def as_dict(self) -> dict:
         return {
             "episodes": self.episodes, "pairs": self.pairs, "workers": self.workers, "cores": self.cores,
@@ -74,6 +83,7 @@ class ScaleBenchResult:
             "cluster_over_in_process": round(self.speedup, 3),
             "cluster_over_one_core": round(self.speedup_per_core, 3),
             "machine_ceiling": round(self.ceiling, 3),
+            "memory_ceiling": round(self.io_ceiling, 3),
             "cpu_steal": None if self.steal is None else round(self.steal, 4),
             "bare_pairs_per_s": {"one_process": [round(x, 1) for x in self.bare_one],
                                  "all_processes": [round(x, 1) for x in self.bare_all]},
@@ -103,6 +113,32 @@ def _bare_dis_rate(preset: str, size: int, pairs: int = 160) -> float:
     for i in range(pairs):
         dis.calc(grey[i % 32], grey[i % 32 + 1], None)
     return pairs / (time.perf_counter() - t0)
+
+
+def _bare_io_rate(size: int, batches: int = 40) -> float:
+    """Batches/s of the stage's work around the estimator: decode a 16-frame chunk with the
+    frame codec, clip/convert a 32-pair flow batch to float16 and compress it with the flow codec."""
+    import numcodecs
+    import numpy as np
+
+    from sofdata.flow.stage import to_float16
+    from sofdata.store import layout
+
+    def numcodecs_of(codec) -> numcodecs.Blosc:  # the store's codec, called directly
+        cfg = codec.to_dict()["configuration"]
+        return numcodecs.Blosc(cname=cfg["cname"], clevel=cfg["clevel"],
+                               shuffle={"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}[cfg["shuffle"]])
+
+    numcodecs.blosc.use_threads = False  # one thread, as in a worker
+    rng = np.random.default_rng(0)
+    frames_codec, flow_codec = numcodecs_of(layout.IMAGE_CODEC), numcodecs_of(layout.FLOW_CODEC)
+    encoded = frames_codec.encode(rng.integers(0, 60, (16, size, size, 3), dtype=np.uint8))
+    flow = (rng.normal(size=(32, size, size, 2)) * 0.5).astype(np.float32)
+    t0 = time.perf_counter()
+    for _ in range(batches):
+        frames_codec.decode(encoded)
+        flow_codec.encode(to_float16(flow.copy()))
+    return batches / (time.perf_counter() - t0)
 
 
 @contextmanager
@@ -148,6 +184,8 @@ def bench_scale(workers: int = 2, episodes: int = 48, frames: int = 64, size: in
             for r in range(repeats):
                 result.bare_one.append(sum(client.run(_bare_dis_rate, preset, size, workers=[first]).values()))
                 result.bare_all.append(sum(client.run(_bare_dis_rate, preset, size).values()))
+                result.io_one.append(sum(client.run(_bare_io_rate, size, workers=[first]).values()))
+                result.io_all.append(sum(client.run(_bare_io_rate, size).values()))
                 for mode, cfg in configs.items():
                     scheduler = cluster.scheduler_address if mode == "cluster" else None
                     with _opencv_threads(1 if mode == "one_core" else None):

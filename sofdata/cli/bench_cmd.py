@@ -96,8 +96,8 @@ def bench_scale_cmd(
     out.print(f"cluster start {r.cluster_start_s:.1f} s (once per command, not in the times above)")
     out.print(f"{r.workers} workers vs in-process 1 thread: {r.speedup_per_core:.2f}x; "
               f"vs in-process default: {r.speedup:.2f}x")
-    out.print(f"machine ceiling: bare DIS in {r.workers} processes at once vs one alone: {r.ceiling:.2f}x "
-              f"({' '.join(f'{a:.0f}/{b:.0f}' for a, b in zip(r.bare_all, r.bare_one))} pairs/s); the stage reaches "
-              f"{r.speedup_per_core / r.ceiling:.0%} of it")
+    out.print(f"machine ceilings, {r.workers} processes at once vs one alone: compute (bare DIS) {r.ceiling:.2f}x "
+              f"({' '.join(f'{a:.0f}/{b:.0f}' for a, b in zip(r.bare_all, r.bare_one))} pairs/s), memory (store work "
+              f"without the estimator) {r.io_ceiling:.2f}x")
     if r.steal is not None:
         out.print(f"CPU time taken by the hypervisor (steal) during the run: {r.steal:.1%}")

@@ -119,7 +119,7 @@ def test_bench_scale_times_all_modes_on_identical_output(cli):
     assert doc["pairs"] == 2 * 63 and doc["workers"] == 2
     assert set(doc["seconds"]) == {"one_core", "in_process", "cluster"}
     assert all(len(ts) == 1 and ts[0] > 0 for ts in doc["seconds"].values())
-    assert doc["machine_ceiling"] > 0 and doc["bare_pairs_per_s"]["one_process"][0] > 0
+    assert doc["machine_ceiling"] > 0 and doc["memory_ceiling"] > 0 and doc["bare_pairs_per_s"]["one_process"][0] > 0
 
 
 def test_bench_scale_rejects_differing_output(tmp_path):
