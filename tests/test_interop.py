@@ -157,6 +157,20 @@ def test_lerobot_ingest(tmp_path, cli, layout):
     assert [e.language for e in eps] == want_tasks
 
 
+def test_lerobot_ingest_on_local_workers_equals_in_process(tmp_path, cli):
+    roots = [tmp_path / "v3", tmp_path / "v21"]
+    lerobot_v3(roots[0]), lerobot_v21(roots[1])
+    cam = ("--camera", "observation.images.top")
+    cli("ingest", "lerobot", *roots, "--store", tmp_path / "one.zarr", *cam)
+    cli("ingest", "lerobot", *roots, "--store", tmp_path / "many.zarr", *cam, "--workers", "2")
+    one, many = sofdata.open_store(tmp_path / "one.zarr"), sofdata.open_store(tmp_path / "many.zarr")
+    assert many.episode_ids() == one.episode_ids() and len(one) == 4
+    for a, b in zip(one.episodes(), many.episodes()):
+        np.testing.assert_array_equal(a.frames(), b.frames())
+        np.testing.assert_array_equal(a.actions(), b.actions())
+        assert a.language == b.language
+
+
 def test_lerobot_bad_inputs(tmp_path, cli):
     root = tmp_path / "ds"
     lerobot_v21(root)

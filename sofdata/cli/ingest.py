@@ -216,6 +216,11 @@ def lerobot_cmd(
     resize: ResizeOpt = None,
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
 ) -> None:
-    """LeRobot datasets: parquet rows + mp4 frames decoded by timestamp; tasks become language."""
-    run_ingest("lerobot", paths, store, {"camera": camera}, resize=resize, overwrite=overwrite, dry_run=dry_run)
+    """LeRobot datasets: parquet rows + mp4 frames decoded by timestamp; tasks become language.
+
+    The unit of work is one dataset folder: --workers spreads several datasets over processes."""
+    run_ingest("lerobot", paths, store, {"camera": camera}, resize=resize, overwrite=overwrite, dry_run=dry_run,
+               workers=workers, scheduler=scheduler)
