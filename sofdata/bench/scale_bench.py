@@ -101,13 +101,12 @@ def _cpu_ticks() -> tuple[int, int] | None:
 
 def _bare_dis_rate(preset: str, size: int, pairs: int = 160) -> float:
     """Pairs/s of one OpenCV DIS thread on in-memory frames: no store, no Python in the loop."""
-    import cv2
-
     from sofdata.bench.flow_bench import moving_texture
+    from sofdata.flow.opencv import _DIS_PRESETS
 
     cv2.setNumThreads(1)
     grey = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in moving_texture(33, size, size)]
-    dis = cv2.DISOpticalFlow_create({"ultrafast": 0, "fast": 1, "medium": 2}[preset])
+    dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[preset])
     dis.calc(grey[0], grey[0], None)
     t0 = time.perf_counter()
     for i in range(pairs):
@@ -157,11 +156,8 @@ def _opencv_threads(n: int | None):
 
 def bench_scale(workers: int = 2, episodes: int = 48, frames: int = 64, size: int = 128,
                 preset: str = "medium", repeats: int = 3) -> ScaleBenchResult:
-    from distributed import Client, LocalCluster
+    from sofdata.parallel.dask_runner import dask_client
 
-    from sofdata.parallel.dask_runner import local_worker_config, quiet_dask_logs
-
-    quiet_dask_logs()
     logging.getLogger("sofdata.parallel").setLevel(logging.WARNING)  # no dashboard line per cluster run
 
     configs = {
@@ -173,10 +169,7 @@ def bench_scale(workers: int = 2, episodes: int = 48, frames: int = 64, size: in
         store = texture_store(Path(tmp) / "scale.zarr", episodes, frames, size, size)
         ticks = _cpu_ticks()
         t0 = time.perf_counter()
-        with local_worker_config():
-            cluster = LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
-                                   dashboard_address=None, silence_logs=logging.WARNING)
-        with cluster, Client(cluster) as client:
+        with dask_client(workers, None) as client:  # the cluster `--workers N` starts
             start = time.perf_counter() - t0
             result = ScaleBenchResult(episodes, 0, workers, len(os.sched_getaffinity(0)), start,
                                       {m: [] for m in configs})
@@ -187,7 +180,7 @@ def bench_scale(workers: int = 2, episodes: int = 48, frames: int = 64, size: in
                 result.io_one.append(sum(client.run(_bare_io_rate, size, workers=[first]).values()))
                 result.io_all.append(sum(client.run(_bare_io_rate, size).values()))
                 for mode, cfg in configs.items():
-                    scheduler = cluster.scheduler_address if mode == "cluster" else None
+                    scheduler = client.scheduler.address if mode == "cluster" else None
                     with _opencv_threads(1 if mode == "one_core" else None):
                         t0 = time.perf_counter()
                         rep = run_flow(store.root, cfg, name=f"{mode}-{r}", scheduler=scheduler)
@@ -197,23 +190,24 @@ def bench_scale(workers: int = 2, episodes: int = 48, frames: int = 64, size: in
                     if result.pairs and rep.pairs != result.pairs:
                         raise RuntimeError(f"{mode} run computed {rep.pairs} pairs, others {result.pairs}")
                     result.pairs = rep.pairs
-            _check_same_flow(store.root, repeats)
+            _check_same_flow(store.root, list(configs), repeats)
     after = _cpu_ticks()
     if ticks and after and after[1] > ticks[1]:
         result.steal = (after[0] - ticks[0]) / (after[1] - ticks[1])
     return result
 
 
-def _check_same_flow(root: Path, repeats: int) -> None:
-    """Every mode must have written the same numbers (DIS is deterministic): a benchmark of wrong output is void."""
+def _check_same_flow(root: Path, modes: list[str], repeats: int) -> None:
+    """Every run must have written the same numbers as the first (DIS is deterministic): a benchmark of
+    wrong output is void."""
     import numpy as np
 
     from sofdata.store import open_store
 
     store = open_store(root)
     for ep in store.episodes():
-        ref = ep.flow("one_core-0")
-        for mode in ("in_process", "cluster"):
+        ref = ep.flow(f"{modes[0]}-0")
+        for mode in modes:
             for r in range(repeats):
                 if not np.array_equal(ep.flow(f"{mode}-{r}").view(np.uint16), ref.view(np.uint16)):
-                    raise RuntimeError(f"episode {ep.id}: {mode} run {r} differs from the one-thread run")
+                    raise RuntimeError(f"episode {ep.id}: {mode} run {r} differs from the {modes[0]} run")

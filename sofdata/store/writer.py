@@ -313,7 +313,7 @@ class ProductWriter(_StagedGroup):
             config={"write_empty_chunks": True})
 
     def write_rows(self, name: str, start: int, rows: np.ndarray) -> None:
-        array = self._created.get(name) or self.group[name]
+        array = self._created[name] if name in self._created else self.group[name]
         array[start : start + len(rows)] = rows
 
     def write(self, name: str, data: np.ndarray) -> None:

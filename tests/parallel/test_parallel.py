@@ -130,7 +130,8 @@ def test_bench_scale_rejects_differing_output(tmp_path):
     store = texture_store(tmp_path / "s.zarr", 1, 6, 32, 32)
     for name, preset in (("one_core-0", "medium"), ("in_process-0", "medium"), ("cluster-0", "medium")):
         run_flow(store.root, FlowConfig("dis", {"preset": preset}), name=name)
-    _check_same_flow(store.root, 1)
+    modes = ["one_core", "in_process", "cluster"]
+    _check_same_flow(store.root, modes, 1)
     run_flow(store.root, FlowConfig("dis", {"preset": "ultrafast"}), name="cluster-0", overwrite=True)
     with pytest.raises(RuntimeError, match="cluster run 0 differs"):
-        _check_same_flow(store.root, 1)
+        _check_same_flow(store.root, modes, 1)
