@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
 from torch import nn
 
-from sofdata.errors import ConfigError
 from sofdata.policy.text import TaskEmbedding
 from sofdata.policy.vision import ResNet, image_to_input
+from sofdata.presets import from_preset
 
 
 @dataclass(frozen=True)
@@ -34,9 +34,7 @@ BC_PRESETS = {"paper": {}, "tiny": {"image_size": 32, "vision_width": 16, "dim":
 
 
 def bc_preset(name: str, **overrides: Any) -> BCConfig:
-    if name not in BC_PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; expected one of {', '.join(BC_PRESETS)}")
-    return replace(BCConfig(**BC_PRESETS[name]), **overrides)
+    return from_preset(BCConfig, BC_PRESETS, name, **overrides)
 
 
 class BCPolicyNet(nn.Module):

@@ -8,14 +8,14 @@ action-labeled episodes; at run time it reads flow decoded from predicted tokens
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
 from torch import nn
 
-from sofdata.errors import ConfigError
 from sofdata.policy.vision import ResNet
+from sofdata.presets import from_preset
 
 
 @dataclass(frozen=True)
@@ -39,9 +39,7 @@ F2A_PRESETS = {"paper": {}, "tiny": {"width": 16, "stages": 3, "batch": 64, "lr"
 
 
 def f2a_preset(name: str, **overrides: Any) -> Flow2ActionConfig:
-    if name not in F2A_PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; expected one of {', '.join(F2A_PRESETS)}")
-    return replace(Flow2ActionConfig(**F2A_PRESETS[name]), **overrides)
+    return from_preset(Flow2ActionConfig, F2A_PRESETS, name, **overrides)
 
 
 class Flow2Action(nn.Module):

@@ -7,7 +7,7 @@ embedding], then [SOS, c_1 .. c_{n-1}], causally masked, trained with NLL.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
@@ -17,6 +17,7 @@ from torch import nn
 from sofdata.errors import ConfigError
 from sofdata.policy.text import TaskEmbedding
 from sofdata.policy.vision import ResNet, image_to_input
+from sofdata.presets import from_preset
 from sofdata.skills.model import causal_mask
 
 
@@ -48,9 +49,7 @@ POLICY_PRESETS = {
 
 
 def policy_preset(name: str, **overrides: Any) -> PolicyConfig:
-    if name not in POLICY_PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; expected one of {', '.join(POLICY_PRESETS)}")
-    return replace(PolicyConfig(**POLICY_PRESETS[name]), **overrides)
+    return from_preset(PolicyConfig, POLICY_PRESETS, name, **overrides)
 
 
 def token_nll(logits: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -13,7 +13,7 @@ causal transformer encoder, ``vector_quantize_pytorch.FSQ``.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
@@ -22,6 +22,7 @@ from torch import nn
 from vector_quantize_pytorch import FSQ
 
 from sofdata.errors import ConfigError
+from sofdata.presets import from_preset
 
 
 @dataclass(frozen=True)
@@ -89,9 +90,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def preset(name: str, **overrides: Any) -> TokenizerConfig:
-    if name not in PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
-    return replace(TokenizerConfig(**PRESETS[name]), **overrides)
+    return from_preset(TokenizerConfig, PRESETS, name, **overrides)
 
 
 def sinusoidal(length: int, dim: int, device: torch.device) -> torch.Tensor:

@@ -129,3 +129,17 @@ def test_text_task_embedding_offline():
     gpt = SkillGPT(policy_preset("tiny", num_tokens=4, vocab_size=20, task_embedding="text"), ["a", "b"],
                    ["pick it", "push it"])
     assert gpt(torch.rand(2, 3, 32, 32) * 255, torch.tensor([0, 1]), torch.randint(0, 20, (2, 4))).shape == (2, 4, 20)
+
+
+@pytest.mark.parametrize("module, fn", [("sofdata.skills.model", "preset"), ("sofdata.policy.skill_gpt", "policy_preset"),
+                                        ("sofdata.policy.flow2action", "f2a_preset"), ("sofdata.policy.bc", "bc_preset")])
+def test_presets_apply_overrides_and_name_the_choices(module, fn):
+    import importlib
+
+    from sofdata.errors import ConfigError
+
+    make = getattr(importlib.import_module(module), fn)
+    tiny = make("tiny", batch=7)
+    assert tiny.batch == 7 and tiny.lr == make("tiny").lr and tiny != make("paper")
+    with pytest.raises(ConfigError, match=r"unknown preset 'huge'; expected one of paper, .*tiny"):
+        make("huge")
