@@ -173,6 +173,17 @@ def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_si
     return ActionData(flows, frames, actions, index, tids, np.concatenate(samples))
 
 
+def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
+                  seed: int) -> tuple[ActionData, ActionData, list[str], list[str]]:
+    """Seeded 80/20 episode split of the labeled episodes, loaded: (train, val, train ids, val ids).
+    With a single episode, validation uses the training episode."""
+    train_ids, val_ids = split_episodes(eps, 0.2, seed)
+    by_id = {e.id: e for e in eps}
+    train = load_actions([by_id[i] for i in train_ids], flow, resolution, image_size, tasks)
+    val = load_actions([by_id[i] for i in (val_ids or train_ids)], flow, resolution, image_size, tasks)
+    return train, val, train_ids, val_ids
+
+
 def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.device):
     flows, frames, acts, masks = [], [], [], []
     for e, s in data.samples[rows]:
@@ -204,10 +215,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         flow = flow or tok["data"]["flow"]
     version = store.resolve_product("flow", flow)
     eps = labeled_episodes(store, version)
-    train_ids, val_ids = split_episodes(eps, 0.2, seed)
-    by_id = {e.id: e for e in eps}
-    train = load_actions([by_id[i] for i in train_ids], version, cfg.resolution, cfg.resolution, [])
-    val = load_actions([by_id[i] for i in (val_ids or train_ids)], version, cfg.resolution, cfg.resolution, [])
+    train, val, train_ids, val_ids = split_actions(eps, version, cfg.resolution, cfg.resolution, [], seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
     if tokenizer is None and cfg.flow_scale == 1.0:
         cfg = replace(cfg, flow_scale=float(max(np.concatenate([f.reshape(-1) for f in train.flows]).std(), 1e-3)))
@@ -264,10 +272,7 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
     eps = labeled_episodes(store, None)
     tasks = sorted({e.task or e.language for e in eps})
     languages = [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
-    train_ids, val_ids = split_episodes(eps, 0.2, seed)
-    by_id = {e.id: e for e in eps}
-    train = load_actions([by_id[i] for i in train_ids], None, 0, cfg.image_size, tasks)
-    val = load_actions([by_id[i] for i in (val_ids or train_ids)], None, 0, cfg.image_size, tasks)
+    train, val, train_ids, val_ids = split_actions(eps, None, 0, cfg.image_size, tasks, seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
     dev = resolve_device(device)
     torch.manual_seed(seed)
