@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sofdata.cli.common import handle_errors, out
+from sofdata.cli.common import JsonOpt, handle_errors, out
 from sofdata.sources.ingest import parse_hw
 
 app = typer.Typer(help="Measure throughput: flow estimators and stage, MetaWorld source, scale-out.",
@@ -25,7 +25,7 @@ def bench_flow_cmd(
     device: Annotated[str, typer.Option(help="neuflow device.")] = "auto",
     precision: Annotated[str, typer.Option(help="neuflow precision fp32 | fp16 | bf16.")] = "fp32",
     seconds: Annotated[float, typer.Option(help="Target duration of each measurement.")] = 5.0,
-    as_json: Annotated[bool, typer.Option("--json")] = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """(a) bare estimator pairs/s on in-memory frames, (b) full stage store-to-store pairs/s, their ratio."""
     from sofdata.bench.flow_bench import bench_flow
@@ -71,7 +71,7 @@ def bench_scale_cmd(
     size: Annotated[int, typer.Option(help="Frame size.")] = 128,
     preset: Annotated[str, typer.Option(help="dis preset.")] = "medium",
     repeats: Annotated[int, typer.Option(help="Interleaved repeats of each mode; medians are compared.")] = 3,
-    as_json: Annotated[bool, typer.Option("--json")] = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """The dis flow stage on one store: in-process with one thread, in-process (default threads) and on a
     local Dask cluster of --workers processes; medians of interleaved repeats and their ratios."""

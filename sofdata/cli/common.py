@@ -30,6 +30,8 @@ StoreOpt = Annotated[Path, typer.Option("--store", "-s", help="Store directory (
 StoreArg = Annotated[Path, typer.Argument(help="Store directory (NAME.zarr).")]
 OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Redo work that is already done.")]
 DryRunOpt = Annotated[bool, typer.Option("--dry-run", help="List what would be done; change nothing.")]
+SkillsVersionOpt = Annotated[
+    str | None, typer.Option("--skills", help="Skill version (optional when the store holds one).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")]
 WorkersOpt = Annotated[
     int | None, typer.Option("--workers", help="Run on a local Dask cluster with N worker processes.")

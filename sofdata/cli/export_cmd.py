@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sofdata.cli.common import StoreOpt, choose_product, console, handle_errors
+from sofdata.cli.common import SkillsVersionOpt, StoreOpt, choose_product, console, handle_errors
 
 app = typer.Typer(help="Share datasets (Hugging Face datasets).", no_args_is_help=True)
 
@@ -17,7 +17,7 @@ app = typer.Typer(help="Share datasets (Hugging Face datasets).", no_args_is_hel
 def export_hf_cmd(
     store: StoreOpt,
     out: Annotated[Path, typer.Option(help="Output folder (datasets.load_from_disk reads it).")],
-    skills: Annotated[str | None, typer.Option(help="Skill version (optional when the store holds one).")] = None,
+    skills: SkillsVersionOpt = None,
     flow: Annotated[str | None, typer.Option(help="Also export this flow version's segments.")] = None,
     flow_size: Annotated[int, typer.Option(help="Resolution RxR of exported flow segments.")] = 32,
     with_frames: Annotated[bool, typer.Option("--with-frames", help="Include each segment's first frame.")] = False,

@@ -7,7 +7,14 @@ from typing import Annotated
 
 import typer
 
-from sofdata.cli.common import DeviceOpt, StoreOpt, choose_product, console, handle_errors
+from sofdata.cli.common import (
+    DeviceOpt,
+    SkillsVersionOpt,
+    StoreOpt,
+    choose_product,
+    console,
+    handle_errors,
+)
 from sofdata.cli.skills_cmd import PrecisionOpt, PresetOpt, ResumeOpt, StepsOpt, log_printer
 
 OutOpt = Annotated[Path, typer.Option(help="Run directory (checkpoint, metrics.csv, curves.png, report.json).")]
@@ -17,7 +24,7 @@ SeedOpt = Annotated[int, typer.Option(help="Seed of init, split and batches.")]
 @handle_errors
 def train_policy_cmd(
     store: StoreOpt, out: OutOpt,
-    skills: Annotated[str | None, typer.Option(help="Skill version (optional when the store holds one).")] = None,
+    skills: SkillsVersionOpt = None,
     preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
     task_embedding: Annotated[str, typer.Option(help="learned | text (offline sentence embedding, extra 'text').")] = "learned",
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,

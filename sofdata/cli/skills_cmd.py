@@ -11,6 +11,7 @@ from sofdata.cli.common import (
     DeviceOpt,
     DryRunOpt,
     OverwriteOpt,
+    SkillsVersionOpt,
     StoreOpt,
     choose_product,
     console,
@@ -111,7 +112,7 @@ skills_app = typer.Typer(help="Look at learned skills.", no_args_is_help=True)
 def report_cmd(
     store: StoreOpt,
     out: Annotated[Path, typer.Option(help="Folder for codebook_usage.png, gallery.png, skills_report.json.")],
-    skills: Annotated[str | None, typer.Option(help="Skill version (optional when the store holds one).")] = None,
+    skills: SkillsVersionOpt = None,
     groups: Annotated[int, typer.Option(help="K-means groups.")] = 16,
 ) -> None:
     """Codebook usage histogram, K-means over code embeddings, and a gallery of decoded flow plans."""
