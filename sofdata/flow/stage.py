@@ -22,6 +22,7 @@ import numpy as np
 from sofdata.errors import ConfigError, ProductError
 from sofdata.flow.base import Estimator, load_estimator
 from sofdata.frames import resize_frames
+from sofdata.stages import StageReport, run_episodes
 from sofdata.store import Episode, Store, open_store
 from sofdata.store.layout import FLOW_CHUNK_T
 from sofdata.store.lineage import code_version, config_hash
@@ -69,13 +70,8 @@ class FlowConfig:
 
 
 @dataclass
-class FlowReport:
-    version: str
-    computed: list[str] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-    errors: list[str] = field(default_factory=list)
+class FlowReport(StageReport):
     pairs: int = 0
-    seconds: float = 0.0
 
 
 def to_float16(flow: np.ndarray) -> np.ndarray:
@@ -266,16 +262,7 @@ def run_flow(
         run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
                           on_episode=on_episode)
     else:
-        for ep in todo:
-            try:
-                report.pairs += compute_episode_flow(store, ep, version, config, est, on_pairs)
-                report.computed.append(ep.id)
-                if on_episode:
-                    on_episode(ep.id, None)
-            except (ProductError, ConfigError, ValueError, OSError) as err:
-                msg = f"episode {ep.id}: {err}"
-                report.errors.append(msg)
-                if on_episode:
-                    on_episode(ep.id, msg)
+        report.pairs += run_episodes(todo, lambda ep: compute_episode_flow(store, ep, version, config, est, on_pairs),
+                                     report, (ProductError, ConfigError, ValueError, OSError), on_episode)
     report.seconds = time.perf_counter() - start
     return report

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,18 +21,14 @@ from sofdata.runs import checkpoint_hash
 from sofdata.skills.model import SkillTokenizer
 from sofdata.skills.segments import resize_flow
 from sofdata.skills.train import load_tokenizer
+from sofdata.stages import StageReport, run_episodes
 from sofdata.store import Episode, Store, open_store
 from sofdata.store.lineage import code_version, config_hash
 
 
 @dataclass
-class TokenizeReport:
-    version: str
-    computed: list[str] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-    errors: list[str] = field(default_factory=list)
+class TokenizeReport(StageReport):
     segments: int = 0
-    seconds: float = 0.0
 
 
 def segment_batch(flow: np.ndarray, images: np.ndarray, starts: np.ndarray, horizon: int
@@ -112,22 +108,17 @@ def run_tokenize(
     })
     store.clean_staging()
     t0 = time.perf_counter()
-    for ep in todo:
-        try:
-            codes, starts = encode_episode(model, ep, flow_version, stride, dev)
-            with store.product_writer(ep.id, "skills", version) as w:
-                w.write("codes", codes)
-                w.write("starts", starts)
-                w.commit({"kind": "skills", "version": version, "config_hash": chash, **identity,
-                          "flow_committed_at": ep.product_lineage("flow", flow_version)["committed_at"],
-                          "code_version": code_version()}, overwrite=True)
-            report.computed.append(ep.id)
-            report.segments += len(codes)
-            if on_episode:
-                on_episode(ep.id, None)
-        except (ProductError, OSError, ValueError) as err:
-            report.errors.append(f"episode {ep.id}: {err}")
-            if on_episode:
-                on_episode(ep.id, report.errors[-1])
+
+    def encode(ep: Episode) -> int:
+        codes, starts = encode_episode(model, ep, flow_version, stride, dev)
+        with store.product_writer(ep.id, "skills", version) as w:
+            w.write("codes", codes)
+            w.write("starts", starts)
+            w.commit({"kind": "skills", "version": version, "config_hash": chash, **identity,
+                      "flow_committed_at": ep.product_lineage("flow", flow_version)["committed_at"],
+                      "code_version": code_version()}, overwrite=True)
+        return len(codes)
+
+    report.segments += run_episodes(todo, encode, report, (ProductError, OSError, ValueError), on_episode)
     report.seconds = time.perf_counter() - t0
     return report
