@@ -149,6 +149,14 @@ def is_done(ep: Episode, version: str, config: FlowConfig) -> bool:
     )
 
 
+def fit_batch(estimator: Estimator, config: FlowConfig, ep: Episode) -> None:
+    """GPU estimators without a --batch: the largest batch that fits on this process's device, probed once
+    per estimator on ``ep``'s frame size. Where the episodes are computed (in-process or on a worker)."""
+    if config.batch is None and hasattr(estimator, "probe_batch") and getattr(estimator, "auto_batch", None) is None:
+        h, w = config.size_hw or (ep.height, ep.width)
+        estimator.auto_batch = estimator.probe_batch(h, w)
+
+
 def compute_episode_flow(
     store: Store, ep: Episode, version: str, config: FlowConfig, estimator: Estimator,
     on_pairs: Callable[[int], None] | None = None,
@@ -239,11 +247,6 @@ def run_flow(
     store = open_store(store_path)
     est = estimator or load_estimator(config.estimator, **config.options)
     record = est.record()
-    if config.batch is None and hasattr(est, "probe_batch"):
-        first = next(iter(store.episodes(episodes)), None)
-        if first is not None:  # GPU estimators: the largest batch that fits, found once per run
-            h, w = config.size_hw or (first.height, first.width)
-            est.auto_batch = est.probe_batch(h, w)
     eps = store.episodes(episodes)
     version = name or config.default_name(record)
     todo = [ep for ep in eps if overwrite or not is_done(ep, version, config)]
@@ -262,6 +265,8 @@ def run_flow(
         run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
                           on_episode=on_episode)
     else:
+        if todo:
+            fit_batch(est, config, todo[0])
         report.pairs += run_episodes(todo, lambda ep: compute_episode_flow(store, ep, version, config, est, on_pairs),
                                      report, (ProductError, ConfigError, ValueError, OSError), on_episode)
     report.seconds = time.perf_counter() - start

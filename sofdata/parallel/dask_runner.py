@@ -132,7 +132,7 @@ def run_ingest_parallel(store, source_name: str, source_options: dict[str, Any],
 
 def _flow_task(store_root: str, episode_id: str, version: str, config) -> int:
     from sofdata.flow.base import load_estimator
-    from sofdata.flow.stage import compute_episode_flow
+    from sofdata.flow.stage import compute_episode_flow, fit_batch
     from sofdata.store import open_store
     from sofdata.store.lineage import config_hash
 
@@ -147,7 +147,9 @@ def _flow_task(store_root: str, episode_id: str, version: str, config) -> int:
             options["threads"] = 1  # one core per worker process
         _ESTIMATORS[key] = load_estimator(config.estimator, **options)
     store = open_store(store_root)
-    return compute_episode_flow(store, store.episode(episode_id), version, config, _ESTIMATORS[key])
+    ep = store.episode(episode_id)
+    fit_batch(_ESTIMATORS[key], config, ep)  # on this worker's own GPU
+    return compute_episode_flow(store, ep, version, config, _ESTIMATORS[key])
 
 
 def run_flow_parallel(store, episodes, version: str, config, report, *, workers: int | None,

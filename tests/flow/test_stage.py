@@ -165,3 +165,34 @@ def test_float16_conversion_matches_numpy_bit_for_bit():
     ro = flow.copy()
     ro.flags.writeable = False
     np.testing.assert_array_equal(to_float16(ro).view(np.uint16), expected.view(np.uint16))
+
+
+def test_gpu_batch_probe_runs_where_episodes_are_computed(tmp_path):
+    """The batch probe runs once, only when episodes are computed here (not for a dry run), and sets the batch."""
+    from sofdata.bench.flow_bench import texture_store
+    from sofdata.flow.stage import FlowConfig, run_flow
+
+    class Probed:
+        name, default_batch = "dis", 32
+
+        def __init__(self):
+            self.inner, self.probes, self.batches = load_estimator("dis", threads=1), [], []
+
+        def __call__(self, a, b):
+            self.batches.append(len(a))
+            return self.inner(a, b)
+
+        def record(self):
+            return self.inner.record()
+
+        def probe_batch(self, h, w):
+            self.probes.append((h, w))
+            return 3
+
+    store = texture_store(tmp_path / "s.zarr", 2, 8, 24, 40)
+    est = Probed()
+    run_flow(store.root, FlowConfig("dis"), estimator=est, dry_run=True)
+    assert est.probes == []
+    report = run_flow(store.root, FlowConfig("dis"), estimator=est)
+    assert report.pairs == 14 and est.probes == [(24, 40)]
+    assert est.batches == [3, 3, 1] * 2
