@@ -9,7 +9,7 @@ import typer
 
 from sofdata.cli.common import SkillsVersionOpt, StoreOpt, choose_product, console, handle_errors
 
-app = typer.Typer(help="Share datasets (Hugging Face datasets).", no_args_is_help=True)
+app = typer.Typer(help="Share datasets (Hugging Face datasets, LeRobot v3.0).", no_args_is_help=True)
 
 
 @app.command("hf")
@@ -27,3 +27,35 @@ def export_hf_cmd(
 
     counts = export_hf(store, out, skills=choose_product(store, "skills", skills), flow=flow, with_frames=with_frames, flow_size=flow_size)
     console.print(f"exported {', '.join(f'{k}: {v} rows' for k, v in counts.items())} -> {out}")
+
+
+@app.command("lerobot")
+@handle_errors
+def export_lerobot_cmd(
+    store: StoreOpt,
+    out: Annotated[Path, typer.Option(help="Dataset folder (LeRobot v3.0); rerunning appends new episodes.")],
+    flow: Annotated[str | None, typer.Option(help="Add this flow version (colour video + raw field).")] = None,
+    skills: SkillsVersionOpt = None,
+    fps: Annotated[float | None, typer.Option(help="Dataset rate; episodes off its grid are resampled.")] = None,
+    episodes: Annotated[list[str] | None, typer.Option("--episodes", help="Only these episode ids (repeat or comma-separate).")] = None,
+    flow_size: Annotated[int, typer.Option(help="Resolution RxR of the raw flow feature.")] = 32,
+    codec: Annotated[str, typer.Option(help="Video codec: h264 or av1 (SVT-AV1).")] = "h264",
+    file_size_mb: Annotated[float, typer.Option(help="Start new data/video files past this size.")] = 100.0,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete an earlier export at --out first.")] = False,
+) -> None:
+    """A LeRobot v3.0 dataset: frames as mp4, actions, states, tasks; optionally flow and skill tokens."""
+    from sofdata.cli.common import print_errors, print_warnings
+    from sofdata.export.lerobot import LeRobotExportConfig, export_lerobot
+
+    ids = [i for e in episodes for i in e.split(",") if i] if episodes else None
+    config = LeRobotExportConfig(fps=fps, flow=flow, skills=skills, flow_size=flow_size, codec=codec,  # type: ignore[arg-type]
+                                 file_size_mb=file_size_mb)
+    r = export_lerobot(store, out, config, episodes=ids, overwrite=overwrite)
+    print_errors(r.errors)
+    if r.stale:
+        print_warnings([(f"{len(r.stale)} episode(s) changed in the store since their export (kept as exported; "
+                        f"--overwrite re-exports all): {', '.join(r.stale[:5])}")])
+    console.print(f"exported {len(r.exported)} episode(s), {r.frames} frames at {r.fps:g} fps "
+                  f"({len(r.resampled)} resampled), skipped {len(r.skipped)} already exported -> {out}")
+    if r.errors:
+        raise typer.Exit(1)

@@ -114,6 +114,8 @@ class LeRobotSource:
                 fps: float, cam: str, extra: dict) -> EpisodeRecord:
         ts = np.asarray(table["timestamp"], dtype=np.float64)[rows]
         actions = np.asarray([table["action"][i] for i in rows], np.float32) if "action" in table else None
+        if actions is not None and np.isnan(actions).all():  # sofdata's export of an action-free episode
+            actions = None
         states = {}
         if "observation.state" in table:
             states["observation.state"] = np.asarray([table["observation.state"][i] for i in rows], np.float32)

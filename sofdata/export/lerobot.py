@@ -1,0 +1,313 @@
+"""`sofdata export lerobot`: any store as a LeRobot v3.0 dataset, episode by episode, appending on rerun.
+
+Per episode: the frames as video (``observation.images.<camera>``), ``action``
+and states where present (NaN rows where an episode has none, and
+``sofdata/has_actions`` false in its episodes row), the language as its task,
+and on request a flow version (an HSV colour-wheel video
+``observation.flow.color``, the raw field ``observation.flow.field`` at
+``flow_size`` x ``flow_size`` working pixels, ``observation.flow.valid``) and a
+skill version (``skill.codes``: per frame the token ids of the segment starting
+there, -1 elsewhere). The layout is drawn in ``lerobot_meta``; the per-episode
+work (resampling to a constant rate, two chunked passes) is in ``lerobot_episode``.
+
+So ``sofdata ingest mcap rec.mcap --store s.zarr && sofdata export lerobot
+--store s.zarr --out ds/`` turns a ROS 2 recording into a LeRobot v3 dataset.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import time
+import uuid
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from sofdata.errors import ConfigError, SofdataError, StoreError
+from sofdata.export import lerobot_meta as M
+from sofdata.export.lerobot_episode import (
+    READ_ERRORS,
+    RESAMPLE_METHOD,
+    _Payload,
+    _Spec,
+    encode,
+    episode_fingerprint,
+    frame_table,
+    gather,
+)
+from sofdata.export.lerobot_video import VideoWriter, even_size
+from sofdata.store import Episode, Store, open_store
+from sofdata.store.lineage import code_version, config_hash
+
+log = logging.getLogger(__name__)
+
+
+
+@dataclass(frozen=True)
+class LeRobotExportConfig:
+    fps: float | None = None  # None: the dataset's (on rerun), else the most common episode rate, rounded
+    flow: str | None = None
+    skills: str | None = None
+    flow_size: int = 32
+    codec: Literal["h264", "av1"] = "h264"
+    crf: int = 18
+    gop: int = 2
+    file_size_mb: float = 100.0
+
+    def __post_init__(self) -> None:
+        if self.fps is not None and not self.fps > 0:
+            raise ConfigError(f"--fps must be > 0, got {self.fps}")
+        if self.flow_size < 2:
+            raise ConfigError(f"--flow-size must be >= 2, got {self.flow_size}")
+        if self.codec not in ("h264", "av1"):
+            raise ConfigError(f"--codec must be h264 or av1, got {self.codec!r}")
+        if not 0 <= self.crf <= 63 or self.gop < 1 or not self.file_size_mb > 0:
+            raise ConfigError(f"crf must be in 0..63 (got {self.crf}), gop >= 1 (got {self.gop}) "
+                              f"and the file size > 0 (got {self.file_size_mb})")
+
+
+@dataclass
+class LeRobotExportReport:
+    out: Path
+    fps: float
+    exported: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    stale: list[str] = field(default_factory=list)  # changed in the store since they were exported
+    errors: list[str] = field(default_factory=list)
+    resampled: list[str] = field(default_factory=list)
+    frames: int = 0
+    seconds: float = 0.0
+
+
+def _one_line(err: BaseException) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if isinstance(err, SofdataError) else f"{type(err).__name__}: {text}"
+
+
+def _common_fps(eps: list[Episode]) -> float:
+    rates = Counter(max(1, round(float(e.fps))) for e in eps if e.fps)
+    if not rates:
+        raise ConfigError("no episode records its fps: pass --fps")
+    return float(max(rates.items(), key=lambda kv: (kv[1], kv[0]))[0])
+
+
+def new_spec(store: Store, eps: list[Episode], config: LeRobotExportConfig) -> _Spec:
+    """The dataset's shared shape, from the episodes of its first export."""
+    if not eps:
+        raise ConfigError(f"{store.root} holds no episode to export")
+    cams = {e.meta.get("camera", "") for e in eps}
+    h, w = even_size(eps[0].height, eps[0].width)
+    action_dim = next((int(e.meta.get("action_dim") or e.actions().shape[1]) for e in eps if e.has_actions), None)
+    states: dict[str, int] = {}
+    for e in eps:
+        missing = [k for k in e.meta.get("state_keys", []) if M.state_feature(k) not in states]
+        if missing:
+            for k, v in e.states().items():
+                states.setdefault(M.state_feature(k), int(v.shape[1]))
+    num_tokens = 0
+    flow = store.resolve_product("flow", config.flow) if config.flow else None
+    skills = store.resolve_product("skills", config.skills) if config.skills else None
+    if skills:
+        num_tokens = int(store.product_version("skills", skills).record["num_tokens"])
+    return _Spec(fps=config.fps or _common_fps(eps), camera=M.camera_feature(cams.pop() if len(cams) == 1 else ""),
+                 height=h, width=w, action_dim=action_dim, states=dict(sorted(states.items())), flow=flow,
+                 flow_size=config.flow_size, skills=skills, num_tokens=num_tokens, codec=config.codec,
+                 crf=config.crf, gop=config.gop)
+
+
+def existing_spec(out: Path, record: dict[str, Any], config: LeRobotExportConfig) -> _Spec:
+    """The spec a previous run fixed; options that would change it are an error, not a silent mix."""
+    spec = _Spec(**record["spec"])
+    asked = {"fps": config.fps, "flow": config.flow, "skills": config.skills, "codec": config.codec}
+    if spec.flow:
+        asked["flow_size"] = config.flow_size
+    diff = [f"{k} {getattr(spec, k)!r} (asked {v!r})" for k, v in asked.items()
+            if v != getattr(spec, k) and not (k == "fps" and v is None)]
+    if diff:
+        raise ConfigError(f"{out} was exported with {', '.join(diff)}; rerun with the same options to append, "
+                          "or choose a new --out (or --overwrite)")
+    return spec
+
+
+class _Batch:
+    """The files one part of a run writes (one data file, one mp4 per video key, one episodes file)."""
+
+    def __init__(self, out: Path, number: int, spec: _Spec) -> None:
+        self.out, self.spec = out, spec
+        self.where = M.chunk_file(number)
+        self.dir = out / M.STAGING / f"batch-{number}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self.data_rel = M.DATA_PATH.format(**self.where)
+        self.video_rel = {k: M.VIDEO_PATH.format(video_key=k, **self.where) for k in spec.video_keys()}
+        self.videos = {k: VideoWriter(self.dir / rel, spec.fps, (spec.height, spec.width), spec.codec, spec.crf,
+                                      spec.gop) for k, rel in self.video_rel.items()}
+        self.writer = None
+        self.rows: list[dict[str, Any]] = []
+        self.frames = 0
+
+    def add(self, p: _Payload, episode_index: int, index0: int, task_index: int) -> None:
+        import pyarrow.parquet as pq
+
+        encode(p, self.spec, self.videos)
+        table = frame_table(p, self.spec, episode_index, index0, task_index)
+        if self.writer is None:
+            path = self.dir / self.data_rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = pq.ParquetWriter(path, table.schema)
+        self.writer.write_table(table)  # one row group per episode
+        m, fps = len(p.src), self.spec.fps
+        row: dict[str, Any] = {
+            "episode_index": episode_index, "tasks": [p.task], "length": m, "dataset_from_index": index0,
+            "dataset_to_index": index0 + m, "data/chunk_index": self.where["chunk_index"],
+            "data/file_index": self.where["file_index"], "meta/episodes/chunk_index": self.where["chunk_index"],
+            "meta/episodes/file_index": self.where["file_index"]}
+        for k in self.videos:
+            row.update({f"videos/{k}/chunk_index": self.where["chunk_index"],
+                        f"videos/{k}/file_index": self.where["file_index"],
+                        f"videos/{k}/from_timestamp": self.frames / fps,
+                        f"videos/{k}/to_timestamp": (self.frames + m) / fps})
+        row.update(M.stats_columns(p.stats))
+        row.update({f"sofdata/{k}": v for k, v in p.provenance.items()})
+        self.rows.append(row)
+        self.frames += m
+
+    def size_bytes(self) -> int:
+        return sum(f.stat().st_size for f in self.dir.rglob("*") if f.is_file())
+
+    def commit(self, tasks: dict[str, int]) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        for v in self.videos.values():
+            v.close()
+        self.writer.close()  # type: ignore[union-attr]
+        for rel in [self.data_rel, *self.video_rel.values()]:
+            dst = self.out / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(self.dir / rel, dst)
+        M.write_tasks(self.out, tasks)
+        keys = list(dict.fromkeys(k for r in self.rows for k in r))
+        rel = M.EPISODES_PATH.format(**self.where)
+        staged = self.dir / rel
+        staged.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.Table.from_pylist([{k: r.get(k) for k in keys} for r in self.rows]), staged)
+        (self.out / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.replace(staged, self.out / rel)  # the commit point: these episodes are now exported
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def abort(self) -> None:
+        for v in self.videos.values():
+            v.abort()
+        if self.writer is not None:
+            self.writer.close()
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+
+def _write_dataset_meta(out: Path, spec: _Spec, config: LeRobotExportConfig) -> dict[str, Any]:
+    """info.json and stats.json recomputed from every episodes file (info.json last)."""
+    rows = M.read_episode_rows(out)
+    frames = sum(int(r["length"]) for r in rows)
+    M.write_json_atomic(out / M.STATS, M.aggregate_stats(rows))
+    info = {"codebase_version": M.CODEBASE_VERSION, "robot_type": None, "total_episodes": len(rows),
+            "total_frames": frames, "total_tasks": len(M.read_tasks(out)), "chunks_size": M.CHUNKS_SIZE,
+            "data_files_size_in_mb": config.file_size_mb, "video_files_size_in_mb": config.file_size_mb,
+            "fps": int(spec.fps) if float(spec.fps).is_integer() else spec.fps,
+            "splits": {"train": f"0:{len(rows)}"}, "data_path": M.DATA_PATH, "video_path": M.VIDEO_PATH,
+            "features": spec.features()}
+    M.write_json_atomic(out / M.INFO, info)
+    return info
+
+
+def _lineage(store: Store, spec: _Spec) -> dict[str, Any]:
+    products = {}
+    for kind, name in (("flow", spec.flow), ("skills", spec.skills)):
+        if name:
+            products[kind] = {"name": name, **store.product_version(kind, name).record}
+    return {"format": "sofdata-lerobot-export", "spec": asdict(spec), "config_hash": config_hash(spec.identity()),
+            "store": {"path": str(store.root), "created_at": store.meta.get("created_at"),
+                      "schema_version": store.meta.get("schema_version")},
+            "products": products, "resample_method": RESAMPLE_METHOD, "runs": []}
+
+
+def _prepare_out(out: Path, overwrite: bool) -> dict[str, Any] | None:
+    record = M.read_json(out / M.SOFDATA)
+    if out.exists() and any(out.iterdir()) and record is None:
+        raise ConfigError(f"{out} exists and is not a sofdata LeRobot export; choose an empty or new --out")
+    if overwrite and record is not None:
+        shutil.rmtree(out)
+        record = None
+    shutil.rmtree(out / M.STAGING, ignore_errors=True)  # a crashed run's batch (one writer per export)
+    return record
+
+
+def export_lerobot(store_path: Any, out_dir: Any, config: LeRobotExportConfig = LeRobotExportConfig(), *,
+                   episodes: list[str] | None = None, overwrite: bool = False,
+                   on_episode: Callable[[str, str | None], None] | None = None) -> LeRobotExportReport:
+    """Append the store's not yet exported episodes to the LeRobot v3.0 dataset at ``out_dir``."""
+    t0 = time.perf_counter()
+    store = open_store(store_path)
+    out = Path(out_dir).expanduser().resolve()
+    record = _prepare_out(out, overwrite)
+    eps = store.episodes(episodes)
+    spec = existing_spec(out, record, config) if record else new_spec(store, eps, config)
+    record = record or _lineage(store, spec)
+    rows = M.read_episode_rows(out)
+    done = {r["sofdata/episode_id"]: r.get("sofdata/fingerprint") for r in rows}
+    report = LeRobotExportReport(out, spec.fps)
+    todo = []
+    for ep in eps:
+        if ep.id not in done:
+            todo.append(ep)
+            continue
+        report.skipped.append(ep.id)
+        if done[ep.id] != episode_fingerprint(ep, spec):
+            report.stale.append(ep.id)
+    out.mkdir(parents=True, exist_ok=True)
+    M.write_json_atomic(out / M.SOFDATA, record)
+    tasks = M.read_tasks(out)
+    n_eps, n_frames = len(rows), sum(int(r["length"]) for r in rows)
+    batch: _Batch | None = None
+    try:
+        for ep in todo:
+            try:
+                p = gather(ep, store, spec)
+            except READ_ERRORS as err:
+                msg = f"episode {ep.id}: {_one_line(err)}"
+                log.debug("%s", msg)
+                report.errors.append(msg)
+                if on_episode:
+                    on_episode(ep.id, msg)
+                continue
+            if batch is None:
+                batch = _Batch(out, M.next_file_number(out), spec)
+            try:
+                batch.add(p, n_eps, n_frames, tasks.setdefault(p.task, len(tasks)))
+            except READ_ERRORS as err:
+                raise StoreError(f"episode {ep.id}: failed while encoding ({_one_line(err)}); the episodes "
+                                 "since the last committed file are discarded, rerun to resume") from err
+            n_eps, n_frames = n_eps + 1, n_frames + len(p.src)
+            report.exported.append(ep.id)
+            report.frames += len(p.src)
+            if p.method != "none":
+                report.resampled.append(ep.id)
+            if on_episode:
+                on_episode(ep.id, None)
+            if batch.size_bytes() >= config.file_size_mb * 2**20:
+                batch.commit(tasks)
+                batch = None
+                _write_dataset_meta(out, spec, config)
+        if batch is not None:
+            batch.commit(tasks)
+            batch = None
+    finally:
+        if batch is not None:
+            batch.abort()
+    _write_dataset_meta(out, spec, config)
+    report.seconds = time.perf_counter() - t0
+    record["runs"].append({"at": time.time(), "code_version": code_version(), "exported": len(report.exported),
+                           "resampled": len(report.resampled), "errors": report.errors})
+    M.write_json_atomic(out / M.SOFDATA, record)
+    return report

@@ -1,0 +1,141 @@
+"""`sofdata export lerobot` -> `sofdata ingest lerobot` round trips, appending reruns, corrupt products."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+import sofdata
+from sofdata.export.lerobot_episode import resample_plan
+from sofdata.export.lerobot_meta import read_episode_rows, validate_layout
+
+sys.path.insert(0, str(Path(__file__).parent))
+from lerobot_store import EPISODES, FLOW, SKILLS, add_episode, add_products, build_store, flow_field
+
+CAM = "observation.images.cam0"
+
+
+def _files(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()
+            and "meta/" not in str(p.relative_to(root))}
+
+
+def _export(cli, tmp_path, *extra, ok=True):
+    return cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--fps", "10",
+               "--flow", FLOW, "--skills", SKILLS, *extra, ok=ok)
+
+
+def test_resample_plan():
+    src, method, err = resample_plan(np.arange(10) / 10, 10)
+    assert method == "none" and src.tolist() == list(range(10)) and err < 1e-9
+    src, method, err = resample_plan(np.arange(20) / 20, 10)
+    assert method == "nearest" and src.tolist() == list(range(0, 20, 2)) and err < 1e-9
+    jitter = np.array([0, 0.1, 0.22, 0.29, 0.4, 0.5])  # 0.02 s off: under a quarter frame, copied 1:1
+    assert resample_plan(jitter, 10)[1] == "none"
+    gap = np.array([0, 0.1, 0.2, 0.5, 0.6])  # two dropped frames: the grid repeats the nearest ones
+    src, method, err = resample_plan(gap, 10)
+    assert method == "nearest" and src.tolist() == [0, 1, 2, 2, 3, 3, 4] and err == pytest.approx(0.1)
+
+
+def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
+    store = build_store(tmp_path / "s.zarr")
+    r = _export(cli, tmp_path)
+    assert "exported 4 episode(s), 39 frames at 10 fps (1 resampled)" in r.output
+    ds = tmp_path / "ds"
+    assert validate_layout(ds) == []
+    info = json.loads((ds / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 4 and info["total_frames"] == 12 + 9 + 10 + 8 and info["fps"] == 10
+    assert info["features"]["skill.codes"]["shape"] == [2]
+    assert info["features"]["observation.flow.field"]["shape"] == [32, 32, 2]
+
+    cli("ingest", "lerobot", ds, "--store", tmp_path / "back.zarr", "--camera", CAM)
+    back = sofdata.open_store(tmp_path / "back.zarr").episodes()
+    assert len(back) == 4
+    for b, eid in zip(back, sorted(EPISODES)):
+        src_ep = store.episode(eid)
+        keep = np.arange(0, src_ep.num_frames, 2) if src_ep.fps == 20 else np.arange(src_ep.num_frames)
+        assert b.num_frames == len(keep)
+        assert np.abs(b.frames().astype(int) - src_ep.frames()[keep]).mean() < 4  # h264 tolerance
+        np.testing.assert_allclose(b.timestamps(), np.arange(len(keep)) / 10, atol=1e-5)
+        assert b.language == src_ep.language
+        np.testing.assert_array_equal(b.states()["observation.state"], src_ep.states()["observation.state"][keep])
+        if src_ep.has_actions:
+            np.testing.assert_array_equal(b.actions(), src_ep.actions()[keep])
+        else:
+            assert b.actions() is None
+
+    rows = {r["sofdata/episode_id"]: r for r in read_episode_rows(ds)}
+    assert rows["b-0"]["sofdata/resample"] == "nearest" and rows["b-0"]["sofdata/source_fps"] == 20
+    assert rows["a-0"]["sofdata/resample"] == "none" and rows["c-0"]["sofdata/has_actions"] is False
+    data = pq.read_table(ds / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    idx = np.asarray(data["episode_index"])
+    # skill tokens: segments start at every 2nd frame with codes (start, start+1); -1 elsewhere
+    codes_a0 = np.asarray(data["skill.codes"])[idx == rows["a-0"]["episode_index"]]
+    assert codes_a0[0].tolist() == [0, 1] and codes_a0[1].tolist() == [-1, -1] and codes_a0[4].tolist() == [4, 5]
+    # flow field at 32x32: the stored 8x8 field upsampled, displacements scaled by 4
+    field = np.asarray(data["observation.flow.field"], np.float32)[idx == rows["a-1"]["episode_index"]]
+    valid = np.asarray(data["observation.flow.valid"])[idx == rows["a-1"]["episode_index"]]
+    assert valid[:-1].all() and not valid[-1]
+    want = flow_field(8, seed=1)[3]
+    assert field[3][..., 0].mean() == pytest.approx(4 * want[..., 0].mean(), rel=0.02)
+    stats = json.loads((ds / "meta" / "stats.json").read_text())
+    assert stats["action"]["count"] == [12 + 9 + 10]  # the action-free episode does not count
+    assert np.asarray(stats[CAM]["mean"]).shape == (3, 1, 1)
+    lineage = json.loads((ds / "meta" / "sofdata.json").read_text())
+    assert lineage["products"]["skills"]["flow"] == FLOW and lineage["resample_method"].startswith("nearest")
+
+
+def test_rerun_appends_only_new_episodes(tmp_path, cli):
+    store = build_store(tmp_path / "s.zarr", {k: EPISODES[k] for k in ("a-0", "c-0")})
+    _export(cli, tmp_path)
+    before = _files(tmp_path / "ds")
+    r = _export(cli, tmp_path)
+    assert "exported 0 episode(s)" in r.output and "skipped 2" in r.output
+    assert _files(tmp_path / "ds") == before  # nothing rewritten
+    add_episode(store, "d-0", "gamma", 10, 6, True, "stack", seed=7)
+    add_products(store, "d-0", 7)
+    r = _export(cli, tmp_path)
+    assert "exported 1 episode(s)" in r.output and "skipped 2" in r.output
+    after = _files(tmp_path / "ds")
+    assert {k: after[k] for k in before} == before and "data/chunk-000/file-001.parquet" in after
+    assert validate_layout(tmp_path / "ds") == []
+    rows = read_episode_rows(tmp_path / "ds")
+    assert [r["episode_index"] for r in rows] == [0, 1, 2] and rows[2]["dataset_from_index"] == 12 + 8
+    cli("ingest", "lerobot", tmp_path / "ds", "--store", tmp_path / "back.zarr", "--camera", CAM)
+    back = sofdata.open_store(tmp_path / "back.zarr").episodes()
+    assert [b.num_frames for b in back] == [12, 8, 6] and back[2].language == "stack"
+    np.testing.assert_array_equal(back[2].actions(), store.episode("d-0").actions())
+    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--fps", "5", ok=False)
+    assert r.exit_code == 1 and "was exported with fps 10.0 (asked 5.0)" in r.output
+
+
+def test_corrupt_product_fails_its_episode_only(tmp_path, cli):
+    build_store(tmp_path / "s.zarr")
+    chunks = sorted((tmp_path / "s.zarr" / "episodes" / "a-1" / "flow" / FLOW / "flow" / "c").rglob("*"))
+    chunk = next(c for c in chunks if c.is_file())
+    chunk.write_bytes(b"not a blosc chunk" * 8)
+    r = _export(cli, tmp_path, ok=False)
+    assert r.exit_code == 1
+    errors = [line for line in r.output.splitlines() if line.startswith("ERROR")]
+    assert len(errors) == 1 and "episode a-1:" in errors[0]
+    assert "exported 3 episode(s)" in r.output
+    rows = read_episode_rows(tmp_path / "ds")
+    assert [r["sofdata/episode_id"] for r in rows] == ["a-0", "b-0", "c-0"]
+    assert validate_layout(tmp_path / "ds") == []
+
+
+def test_export_without_products_and_default_fps(tmp_path, cli):
+    build_store(tmp_path / "s.zarr", {k: EPISODES[k] for k in ("a-0", "b-0", "c-0")})
+    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--codec", "av1")
+    assert "at 10 fps" in r.output  # two of three episodes run at 10 fps
+    info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
+    assert sorted(k for k, v in info["features"].items() if v["dtype"] == "video") == [CAM]
+    assert "skill.codes" not in info["features"] and info["features"][CAM]["info"]["video.codec"] == "av1"
+    cli("ingest", "lerobot", tmp_path / "ds", "--store", tmp_path / "back.zarr")
+    back = sofdata.open_store(tmp_path / "back.zarr").episodes()
+    assert [b.num_frames for b in back] == [12, 10, 8]
+    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "s.zarr", ok=False)
+    assert "is not a sofdata LeRobot export" in r.output
