@@ -10,11 +10,12 @@ cd "$(dirname "$0")/.."
 if command -v apt-get >/dev/null 2>&1 && [ -z "${SOFDATA_SKIP_APT:-}" ]; then
   SUDO=""
   [ "$(id -u)" = 0 ] || SUDO="sudo -n"
-  pkgs="libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1"
+  # chromium + chromium-driver: the headless browser the `sofdata view` page test drives (tests/view).
+  pkgs="libosmesa6 libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 chromium chromium-driver"
   if ! dpkg -s $pkgs >/dev/null 2>&1; then
     export DEBIAN_FRONTEND=noninteractive
     $SUDO apt-get update -qq && $SUDO apt-get install -y -qq $pkgs >/dev/null \
-      || echo "WARNING: could not install $pkgs; MetaWorld rendering needs them" >&2
+      || echo "WARNING: could not install $pkgs; MetaWorld rendering and the viewer's browser test need them" >&2
   fi
 fi
 

@@ -13,6 +13,7 @@ from sofdata.cli.inspect_cmd import inspect
 from sofdata.cli.pipeline_cmd import demo_cmd, run_cmd, status_cmd
 from sofdata.cli.policy_cmd import train_bc_cmd, train_flow2action_cmd, train_policy_cmd
 from sofdata.cli.skills_cmd import skills_app, tokenize_cmd, train_tokenizer_cmd
+from sofdata.cli.view_cmd import view
 
 app = typer.Typer(
     name="sofdata",
@@ -32,6 +33,7 @@ app.command("train-policy")(train_policy_cmd)
 app.command("train-flow2action")(train_flow2action_cmd)
 app.command("train-bc")(train_bc_cmd)
 app.add_typer(viz_app, name="viz")
+app.command("view")(view)
 app.command("evaluate")(evaluate)
 app.add_typer(bench_cmd.app, name="bench")
 app.add_typer(export_cmd.app, name="export")

@@ -139,3 +139,22 @@ def test_export_without_products_and_default_fps(tmp_path, cli):
     assert [b.num_frames for b in back] == [12, 10, 8]
     r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "s.zarr", ok=False)
     assert "is not a sofdata LeRobot export" in r.output
+
+
+def test_ros2_mcap_to_lerobot_v3(tmp_path, cli):
+    """The README's path: a ROS 2 MCAP recording with a dropped frame -> store -> LeRobot v3 -> store."""
+    from ros_fixtures import write_mcap_ros2
+
+    times = [100.0, 100.1, 100.2, 100.4, 100.5, 100.6]  # the frame at 100.3 s never arrived
+    write_mcap_ros2(tmp_path / "rec.mcap", times)
+    cli("ingest", "mcap", tmp_path / "rec.mcap", "--store", tmp_path / "s.zarr", "--image-topic", "/raw")
+    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--fps", "10")
+    assert "exported 1 episode(s), 7 frames at 10 fps (1 resampled)" in r.output
+    assert validate_layout(tmp_path / "ds") == []
+    row = read_episode_rows(tmp_path / "ds")[0]
+    assert row["sofdata/resample"] == "nearest" and row["sofdata/source_frames"] == 6
+    cli("ingest", "lerobot", tmp_path / "ds", "--store", tmp_path / "back.zarr")
+    src = sofdata.open_store(tmp_path / "s.zarr").episodes()[0].frames()
+    back = sofdata.open_store(tmp_path / "back.zarr").episodes()[0].frames()
+    nearest = [0, 1, 2, 2, 3, 4, 5]  # 0.3 s is as near to 0.2 s as to 0.4 s: the earlier frame wins
+    assert np.abs(back.astype(int) - src[nearest]).mean() < 4

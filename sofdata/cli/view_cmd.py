@@ -1,0 +1,36 @@
+"""`sofdata view`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from sofdata.cli.common import StoreArg, console, handle_errors
+
+
+@handle_errors
+def view(
+    store: StoreArg,
+    port: Annotated[int, typer.Option(help="Serve on http://127.0.0.1:PORT (0 picks a free port).")] = 8765,
+    out: Annotated[Path | None, typer.Option(help="Write the viewer as static files here instead of serving.")] = None,
+    episodes: Annotated[list[str] | None, typer.Option("--episodes", help="Only these episode ids (repeat or comma-separate).")] = None,
+) -> None:
+    """Browse a store: episodes, frames with a time slider, flow (colour wheel, arrows), skill tokens, actions."""
+    from sofdata.view.server import make_server, write_static
+
+    ids = [i for e in episodes for i in e.split(",") if i] if episodes else None
+    if out is not None:
+        n = write_static(store, out, episodes=ids)
+        console.print(f"wrote {n} files -> {out / 'index.html'} (open it in a browser; works offline)")
+        return
+    server = make_server(store, port, episodes=ids)
+    host, real_port = server.server_address[:2]
+    console.print(f"serving {store} on http://{host}:{real_port}/  (Ctrl+C stops)")
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
