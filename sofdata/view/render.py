@@ -56,7 +56,7 @@ def _jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
 def _upscale(img: np.ndarray, height: int = PANEL_PX) -> np.ndarray:
     if img.shape[0] >= height:
         return img
-    w = int(round(img.shape[1] * height / img.shape[0]))
+    w = round(img.shape[1] * height / img.shape[0])
     return cv2.resize(img, (w, height), interpolation=cv2.INTER_NEAREST)
 
 
@@ -135,7 +135,7 @@ class StoreRenderer:
             tops.append(float(np.percentile(np.linalg.norm(ep.flow(version, s, s + 64), axis=-1), 99)))
         return max(tops)
 
-    def _field(self, ep: Episode, version: str, j: int) -> np.ndarray:
+    def _field(self, ep: Episode, version: str, j: int) -> tuple[np.ndarray, int]:
         index = ep.flow_index(version)
         if not 0 <= j < len(index):
             raise NotFound(f"episode {ep.id} has no flow field {j} in version {version!r}")
@@ -146,7 +146,7 @@ class StoreRenderer:
         scale = self._flow_scale(ep.id, version)
         if how == "color":  # stretched to the frame's aspect, so it lines up with the frame beside it
             color = flow_to_color(field, max_magnitude=scale)
-            size = (int(round(PANEL_PX * ep.width / ep.height)), PANEL_PX)
+            size = (round(PANEL_PX * ep.width / ep.height), PANEL_PX)
             return _jpeg(cv2.resize(color, size, interpolation=cv2.INTER_LINEAR))
         big = _upscale(ep.frames(a, a + 1)[0])
         h, w = field.shape[:2]
@@ -200,7 +200,7 @@ class StoreRenderer:
         yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) - (size - 1) / 2
         color = flow_to_color(np.stack([xx, yy], -1), max_magnitude=size / 2)
         color[np.hypot(xx, yy) > size / 2] = 255
-        ok, buf = cv2.imencode(".png", cv2.cvtColor(color, cv2.COLOR_RGB2BGR))
+        _ok, buf = cv2.imencode(".png", cv2.cvtColor(color, cv2.COLOR_RGB2BGR))
         return buf.tobytes()
 
     # routing --------------------------------------------------------------

@@ -49,7 +49,7 @@ def make_server(store_path: Any, port: int = 8765, *, episodes: list[str] | None
     renderer = StoreRenderer(open_store(store_path), episodes)
 
     class Handler(BaseHTTPRequestHandler):
-        def do_GET(self) -> None:  # noqa: N802 (http.server's naming)
+        def do_GET(self) -> None:
             path = unquote(urlsplit(self.path).path)
             try:
                 body, ctype = renderer.get(path)

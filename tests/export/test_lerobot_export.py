@@ -4,6 +4,7 @@ import json
 import sys
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -11,6 +12,7 @@ import pytest
 import sofdata
 from sofdata.export.lerobot_episode import resample_plan
 from sofdata.export.lerobot_meta import read_episode_rows, validate_layout
+from sofdata.schemas import load_schema
 
 sys.path.insert(0, str(Path(__file__).parent))
 from lerobot_store import EPISODES, FLOW, SKILLS, add_episode, add_products, build_store, flow_field
@@ -85,6 +87,8 @@ def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
     assert stats["action"]["count"] == [12 + 9 + 10]  # the action-free episode does not count
     assert np.asarray(stats[CAM]["mean"]).shape == (3, 1, 1)
     lineage = json.loads((ds / "meta" / "sofdata.json").read_text())
+    jsonschema.validate(lineage, load_schema("lerobot-export"))
+    jsonschema.validate(info, load_schema("lerobot-info"))
     assert lineage["products"]["skills"]["flow"] == FLOW and lineage["resample_method"].startswith("nearest")
 
 

@@ -17,7 +17,7 @@ import pytest
 import sofdata
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "export"))
-from lerobot_store import build_store, flow_field  # noqa: E402
+from lerobot_store import build_store, flow_field
 
 CHROMIUM = Path("/usr/bin/chromium")
 
@@ -35,10 +35,7 @@ def store_path(tmp_path_factory):
 
 
 def _doc(path: Path, name: str) -> dict:
-    text = path.read_text()
-    prefix = f"SOF_DATA({json.dumps(name)}, "
-    assert text.startswith(prefix)
-    return json.loads(text[len(prefix):].rstrip().removesuffix(");"))
+    return _doc_text(path.read_bytes(), name)
 
 
 def _decode(body: bytes) -> np.ndarray:
@@ -166,3 +163,32 @@ def test_page_in_headless_chromium(mode, static_dir, server, tmp_path):
     assert img is not None and img.shape[1] == 1400
     colours = len(np.unique(img.reshape(-1, 3), axis=0))
     assert img.std() > 20 and colours > 500, (img.std(), colours)  # a rendered page, not a blank one
+
+
+def test_plans_decoded_by_the_tokenizer(tmp_path):
+    """With the skill version's tokenizer checkpoint present, hover plans are decoded from the codes."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "skills"))
+    from synthetic import pattern_store
+
+    from sofdata.skills.model import preset
+    from sofdata.skills.tokenize import run_tokenize
+    from sofdata.skills.train import train_tokenizer
+    from sofdata.view.render import StoreRenderer
+
+    pattern_store(tmp_path / "s.zarr", episodes_per_pattern=1, t=12)
+    train_tokenizer(tmp_path / "s.zarr", tmp_path / "tok", preset("tiny", horizon=8, batch=8), steps=2)
+    version = run_tokenize(tmp_path / "s.zarr", tmp_path / "tok", stride=4).version
+    renderer = StoreRenderer(sofdata.open_store(tmp_path / "s.zarr"))
+    eid = renderer.ids[0]
+    doc = _doc_text(renderer.get(f"data/ep/{eid}.js")[0], f"ep/{eid}")
+    assert doc["skills"][version]["decoder"] == "tokenizer"
+    assert [s["start"] for s in doc["skills"][version]["segments"]] == [0, 4, 8]
+    body, ctype = renderer.get(f"img/{eid}/plan/{version}/1.jpg")
+    assert ctype == "image/jpeg" and _decode(body).shape == (192, 192, 3)
+
+
+def _doc_text(body: bytes, name: str) -> dict:
+    prefix = f"SOF_DATA({json.dumps(name)}, "
+    text = body.decode()
+    assert text.startswith(prefix)
+    return json.loads(text[len(prefix):].rstrip().removesuffix(");"))
