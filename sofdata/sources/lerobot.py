@@ -114,8 +114,12 @@ class LeRobotSource:
                 fps: float, cam: str, extra: dict) -> EpisodeRecord:
         ts = np.asarray(table["timestamp"], dtype=np.float64)[rows]
         actions = np.asarray([table["action"][i] for i in rows], np.float32) if "action" in table else None
-        if actions is not None and np.isnan(actions).all():  # sofdata's export of an action-free episode
-            actions = None
+        if actions is not None:  # sofdata's export writes NaN where an episode has no action
+            missing = np.isnan(actions).all(1)
+            if missing.all():
+                actions = None
+            elif missing[-1] and not missing[:-1].any():  # T frames, T-1 actions (BridgeData)
+                actions = actions[:-1]
         states = {}
         if "observation.state" in table:
             states["observation.state"] = np.asarray([table["observation.state"][i] for i in rows], np.float32)

@@ -94,7 +94,9 @@ def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
 
 def test_rerun_appends_only_new_episodes(tmp_path, cli):
     store = build_store(tmp_path / "s.zarr", {k: EPISODES[k] for k in ("a-0", "c-0")})
-    _export(cli, tmp_path)
+    assert "exported 1 episode(s)" in _export(cli, tmp_path, "--episodes", "a-0").output
+    r = _export(cli, tmp_path)
+    assert "exported 1 episode(s)" in r.output and "skipped 1" in r.output
     before = _files(tmp_path / "ds")
     r = _export(cli, tmp_path)
     assert "exported 0 episode(s)" in r.output and "skipped 2" in r.output
@@ -104,7 +106,7 @@ def test_rerun_appends_only_new_episodes(tmp_path, cli):
     r = _export(cli, tmp_path)
     assert "exported 1 episode(s)" in r.output and "skipped 2" in r.output
     after = _files(tmp_path / "ds")
-    assert {k: after[k] for k in before} == before and "data/chunk-000/file-001.parquet" in after
+    assert {k: after[k] for k in before} == before and "data/chunk-000/file-002.parquet" in after
     assert validate_layout(tmp_path / "ds") == []
     rows = read_episode_rows(tmp_path / "ds")
     assert [r["episode_index"] for r in rows] == [0, 1, 2] and rows[2]["dataset_from_index"] == 12 + 8
@@ -162,3 +164,22 @@ def test_ros2_mcap_to_lerobot_v3(tmp_path, cli):
     back = sofdata.open_store(tmp_path / "back.zarr").episodes()[0].frames()
     nearest = [0, 1, 2, 2, 3, 4, 5]  # 0.3 s is as near to 0.2 s as to 0.4 s: the earlier frame wins
     assert np.abs(back.astype(int) - src[nearest]).mean() < 4
+
+
+def test_bridge_trajectory_flow_export_ingest(tmp_path, cli):
+    """BridgeData layout (T+1 images, T actions) -> DIS flow -> export with flow -> ingest: same frames and actions."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "sources"))
+    from test_bridge import raw_root
+
+    cli("ingest", "bridge", raw_root(tmp_path), "--store", tmp_path / "s.zarr")
+    cli("flow", "--store", tmp_path / "s.zarr", "--estimator", "dis", "--name", "dis")
+    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--flow", "dis")
+    assert "exported 3 episode(s)" in r.output and "at 5 fps (0 resampled)" in r.output
+    cli("ingest", "lerobot", tmp_path / "ds", "--store", tmp_path / "back.zarr", "--camera",
+        "observation.images.images0")
+    src = sofdata.open_store(tmp_path / "s.zarr").episodes()
+    back = sofdata.open_store(tmp_path / "back.zarr").episodes()
+    assert [b.num_frames for b in back] == [e.num_frames for e in src]
+    for a, b in zip(src, back):
+        np.testing.assert_array_equal(b.actions(), a.actions())  # (T, 7) for T+1 frames, as ingested
+        assert np.abs(b.frames().astype(int) - a.frames()).mean() < 4 and b.language == a.language
