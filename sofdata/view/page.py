@@ -275,7 +275,7 @@ async function main() {
   S.index = await load("index");
   $("store-name").textContent = S.index.store;
   const n = S.index.episodes.length, frames = S.index.episodes.reduce((a, e) => a + e.num_frames, 0);
-  $("store-summary").textContent = `${n} episodes · ${frames} frames · flow: ${S.index.products.flow.join(", ") || "none"} · skills: ${S.index.products.skills.join(", ") || "none"}`;
+  $("store-summary").textContent = `${n} episode${n === 1 ? "" : "s"} · ${frames} frames · flow: ${S.index.products.flow.join(", ") || "none"} · skills: ${S.index.products.skills.join(", ") || "none"}`;
   $("filter").oninput = renderList;
   $("frame-slider").oninput = e => setFrame(+e.target.value);
   $("flow-select").onchange = e => { S.flow = e.target.value; renderFlow(); };

@@ -83,6 +83,11 @@ def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
     assert valid[:-1].all() and not valid[-1]
     want = flow_field(8, seed=1)[3]
     assert field[3][..., 0].mean() == pytest.approx(4 * want[..., 0].mean(), rel=0.02)
+    # LeRobot loads the data files with `datasets` and formats them as torch tensors
+    import datasets
+
+    hf = datasets.Dataset.from_parquet(str(ds / "data" / "chunk-000" / "file-000.parquet")).with_format("torch")
+    assert len(hf) == 39 and hf[0]["action"].shape == (3,) and hf[0]["observation.flow.field"].shape == (32, 32, 2)
     stats = json.loads((ds / "meta" / "stats.json").read_text())
     assert stats["action"]["count"] == [12 + 9 + 10]  # the action-free episode does not count
     assert np.asarray(stats[CAM]["mean"]).shape == (3, 1, 1)
