@@ -188,3 +188,25 @@ def test_bridge_trajectory_flow_export_ingest(tmp_path, cli):
     for a, b in zip(src, back):
         np.testing.assert_array_equal(b.actions(), a.actions())  # (T, 7) for T+1 frames, as ingested
         assert np.abs(b.frames().astype(int) - a.frames()).mean() < 4 and b.language == a.language
+
+
+def test_stats_exact_and_pooled():
+    from sofdata.export.lerobot_meta import ImageStats, aggregate_stats, array_stats, stats_columns
+
+    rng = np.random.default_rng(0)
+    a, b = rng.integers(0, 256, (5, 6, 7, 3), dtype=np.uint8), rng.integers(30, 200, (3, 6, 7, 3), dtype=np.uint8)
+    img = ImageStats()
+    img.add(a)
+    img.add(b)
+    x = np.concatenate([a, b]).reshape(-1, 3) / 255.0
+    got = img.result(8)
+    np.testing.assert_allclose(np.ravel(got["mean"]), x.mean(0))
+    np.testing.assert_allclose(np.ravel(got["std"]), x.std(0))
+    np.testing.assert_allclose(np.ravel(got["max"]), x.max(0))
+    acts = [rng.normal(size=(n, 4)) for n in (10, 3)]
+    rows = [stats_columns({"action": array_stats(v)}) for v in acts]
+    pooled = aggregate_stats(rows)["action"]
+    allv = np.concatenate(acts)
+    np.testing.assert_allclose(pooled["mean"], allv.mean(0))
+    np.testing.assert_allclose(pooled["std"], allv.std(0))
+    assert pooled["count"] == [13] and np.allclose(pooled["min"], allv.min(0))
