@@ -44,13 +44,16 @@ def export_lerobot_cmd(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete an earlier export at --out first.")] = False,
 ) -> None:
     """A LeRobot v3.0 dataset: frames as mp4, actions, states, tasks; optionally flow and skill tokens."""
-    from sofdata.cli.common import print_errors, print_warnings
+    from sofdata.cli.common import print_errors, print_warnings, progress
     from sofdata.export.lerobot import LeRobotExportConfig, export_lerobot
 
     ids = [i for e in episodes for i in e.split(",") if i] if episodes else None
     config = LeRobotExportConfig(fps=fps, flow=flow, skills=skills, flow_size=flow_size, codec=codec,  # type: ignore[arg-type]
                                  file_size_mb=file_size_mb)
-    r = export_lerobot(store, out, config, episodes=ids, overwrite=overwrite)
+    with progress() as bar:
+        task = bar.add_task("export lerobot", total=None)
+        r = export_lerobot(store, out, config, episodes=ids, overwrite=overwrite,
+                           on_episode=lambda _id, _err: bar.advance(task))
     print_errors(r.errors)
     if r.stale:
         print_warnings([(f"{len(r.stale)} episode(s) changed in the store since their export (kept as exported; "

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sofdata.cli.common import StoreArg, console, handle_errors
+from sofdata.cli.common import StoreArg, console, handle_errors, print_warnings
 
 
 @handle_errors
@@ -22,7 +22,8 @@ def view(
 
     ids = [i for e in episodes for i in e.split(",") if i] if episodes else None
     if out is not None:
-        n = write_static(store, out, episodes=ids)
+        n, errors = write_static(store, out, episodes=ids)
+        print_warnings(errors[:20] + ([f"... and {len(errors) - 20} more"] if len(errors) > 20 else []))
         console.print(f"wrote {n} files -> {out / 'index.html'} (open it in a browser; works offline)")
         return
     server = make_server(store, port, episodes=ids)

@@ -243,20 +243,10 @@ def _prepare_out(out: Path, overwrite: bool) -> dict[str, Any] | None:
     return record
 
 
-def export_lerobot(store_path: Any, out_dir: Any, config: LeRobotExportConfig = LeRobotExportConfig(), *,
-                   episodes: list[str] | None = None, overwrite: bool = False,
-                   on_episode: Callable[[str, str | None], None] | None = None) -> LeRobotExportReport:
-    """Append the store's not yet exported episodes to the LeRobot v3.0 dataset at ``out_dir``."""
-    t0 = time.perf_counter()
-    store = open_store(store_path)
-    out = Path(out_dir).expanduser().resolve()
-    record = _prepare_out(out, overwrite)
-    eps = store.episodes(episodes)
-    spec = existing_spec(out, record, config) if record else new_spec(store, eps, config)
-    record = record or _lineage(store, spec)
-    rows = M.read_episode_rows(out)
+def _not_exported(eps: list[Episode], rows: list[dict[str, Any]], spec: _Spec,
+                  report: LeRobotExportReport) -> list[Episode]:
+    """The episodes to export; the others are recorded as skipped (and stale if changed since)."""
     done = {r["sofdata/episode_id"]: r.get("sofdata/fingerprint") for r in rows}
-    report = LeRobotExportReport(out, spec.fps)
     todo = []
     for ep in eps:
         if ep.id not in done:
@@ -265,15 +255,71 @@ def export_lerobot(store_path: Any, out_dir: Any, config: LeRobotExportConfig = 
         report.skipped.append(ep.id)
         if done[ep.id] != episode_fingerprint(ep, spec):
             report.stale.append(ep.id)
+    return todo
+
+
+class _Run:
+    """One export run's loop state: the open batch, the running totals, the task table."""
+
+    def __init__(self, out: Path, spec: _Spec, config: LeRobotExportConfig, rows: list[dict[str, Any]],
+                 report: LeRobotExportReport) -> None:
+        self.out, self.spec, self.config, self.report = out, spec, config, report
+        self.tasks = M.read_tasks(out)
+        self.episodes, self.frames = len(rows), sum(int(r["length"]) for r in rows)
+        self.batch: _Batch | None = None
+
+    def add(self, p: _Payload) -> None:
+        if self.batch is None:
+            self.batch = _Batch(self.out, M.next_file_number(self.out), self.spec)
+        try:
+            self.batch.add(p, self.episodes, self.frames, self.tasks.setdefault(p.task, len(self.tasks)))
+        except READ_ERRORS as err:
+            raise StoreError(f"episode {p.ep.id}: failed while encoding ({_one_line(err)}); the episodes "
+                             "since the last committed file are discarded, rerun to resume") from err
+        self.episodes, self.frames = self.episodes + 1, self.frames + len(p.src)
+        self.report.exported.append(p.ep.id)
+        self.report.frames += len(p.src)
+        if p.method != "none":
+            self.report.resampled.append(p.ep.id)
+        if self.batch.size_bytes() >= self.config.file_size_mb * 2**20:
+            self.commit()
+
+    def commit(self) -> None:
+        if self.batch is not None:
+            self.batch.commit(self.tasks)
+            self.batch = None
+            _write_dataset_meta(self.out, self.spec, self.config)
+
+    def abort(self) -> None:
+        if self.batch is not None:
+            self.batch.abort()
+            self.batch = None
+
+
+def export_lerobot(store_path: Any, out_dir: Any, config: LeRobotExportConfig = LeRobotExportConfig(), *,
+                   episodes: list[str] | None = None, overwrite: bool = False,
+                   on_episode: Callable[[str, str | None], None] | None = None) -> LeRobotExportReport:
+    """Append the store's not yet exported episodes to the LeRobot v3.0 dataset at ``out_dir``.
+
+    An episode that cannot be read becomes one line in ``report.errors`` and the others go on.
+    """
+    t0 = time.perf_counter()
+    store = open_store(store_path)
+    out = Path(out_dir).expanduser().resolve()
+    record = _prepare_out(out, overwrite)
+    eps = store.episodes(episodes)
+    spec = existing_spec(out, record, config) if record else new_spec(store, eps, config)
+    record = record or _lineage(store, spec)
+    rows = M.read_episode_rows(out)
+    report = LeRobotExportReport(out, spec.fps)
+    todo = _not_exported(eps, rows, spec, report)
     out.mkdir(parents=True, exist_ok=True)
     M.write_json_atomic(out / M.SOFDATA, record)
-    tasks = M.read_tasks(out)
-    n_eps, n_frames = len(rows), sum(int(r["length"]) for r in rows)
-    batch: _Batch | None = None
+    run = _Run(out, spec, config, rows, report)
     try:
         for ep in todo:
             try:
-                p = gather(ep, store, spec)
+                payload = gather(ep, store, spec)
             except READ_ERRORS as err:
                 msg = f"episode {ep.id}: {_one_line(err)}"
                 log.debug("%s", msg)
@@ -281,31 +327,13 @@ def export_lerobot(store_path: Any, out_dir: Any, config: LeRobotExportConfig = 
                 if on_episode:
                     on_episode(ep.id, msg)
                 continue
-            if batch is None:
-                batch = _Batch(out, M.next_file_number(out), spec)
-            try:
-                batch.add(p, n_eps, n_frames, tasks.setdefault(p.task, len(tasks)))
-            except READ_ERRORS as err:
-                raise StoreError(f"episode {ep.id}: failed while encoding ({_one_line(err)}); the episodes "
-                                 "since the last committed file are discarded, rerun to resume") from err
-            n_eps, n_frames = n_eps + 1, n_frames + len(p.src)
-            report.exported.append(ep.id)
-            report.frames += len(p.src)
-            if p.method != "none":
-                report.resampled.append(ep.id)
+            run.add(payload)
             if on_episode:
                 on_episode(ep.id, None)
-            if batch.size_bytes() >= config.file_size_mb * 2**20:
-                batch.commit(tasks)
-                batch = None
-                _write_dataset_meta(out, spec, config)
-        if batch is not None:
-            batch.commit(tasks)
-            batch = None
+        run.commit()
     finally:
-        if batch is not None:
-            batch.abort()
-    _write_dataset_meta(out, spec, config)
+        run.abort()
+    _write_dataset_meta(out, spec, config)  # also repairs info.json after a crash between its updates
     report.seconds = time.perf_counter() - t0
     record["runs"].append({"at": time.time(), "code_version": code_version(), "exported": len(report.exported),
                            "resampled": len(report.resampled), "errors": report.errors})

@@ -11,28 +11,36 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import unquote, urlsplit
 
-from sofdata.errors import ConfigError
+from sofdata.errors import ConfigError, SofdataError
 from sofdata.store import open_store
 from sofdata.view.render import NotFound, StoreRenderer
 
 log = logging.getLogger(__name__)
 
 HOST = "127.0.0.1"  # the store is read, never exposed beyond this machine
+# What rendering from a damaged store array can raise (zarr, numcodecs, numpy share no error root).
+RENDER_ERRORS = (SofdataError, OSError, ValueError, RuntimeError, KeyError, IndexError)
 
 
 def write_static(store_path: Any, out_dir: Any, *, episodes: list[str] | None = None,
-                 on_file: Callable[[str], None] | None = None) -> int:
+                 on_file: Callable[[str], None] | None = None) -> tuple[int, list[str]]:
     """Write every viewer path under ``out_dir`` (open ``index.html``; works from file://).
-    Built beside ``out_dir`` and renamed into place; returns the number of files."""
+
+    Built beside ``out_dir`` and renamed into place. Returns the number of files and one line per
+    path that could not be rendered (a damaged array): the page shows those as missing."""
     renderer = StoreRenderer(open_store(store_path), episodes)
     out = Path(out_dir).expanduser().resolve()
     if out.exists() and not (out / "index.html").exists() and any(out.iterdir()):
         raise ConfigError(f"{out} exists and is not a viewer folder; choose an empty or new --out")
     tmp = out.with_name(f".{out.name}.partial.{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
-    count = 0
+    count, errors = 0, []
     for rel in renderer.paths():
-        body, _ = renderer.get(rel)
+        try:
+            body, _ = renderer.get(rel)
+        except RENDER_ERRORS as err:
+            errors.append(f"{rel}: {' '.join(str(err).split()) or type(err).__name__}")
+            continue
         path = tmp / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(body)
@@ -41,7 +49,7 @@ def write_static(store_path: Any, out_dir: Any, *, episodes: list[str] | None = 
             on_file(rel)
     shutil.rmtree(out, ignore_errors=True)
     os.rename(tmp, out)
-    return count
+    return count, errors
 
 
 def make_server(store_path: Any, port: int = 8765, *, episodes: list[str] | None = None) -> ThreadingHTTPServer:
@@ -56,6 +64,9 @@ def make_server(store_path: Any, port: int = 8765, *, episodes: list[str] | None
                 status = 200
             except NotFound as err:
                 body, ctype, status = f"not found: {err}".encode(), "text/plain; charset=utf-8", 404
+            except RENDER_ERRORS as err:
+                log.warning("%s: %s", path, err)
+                body, ctype, status = f"cannot render: {err}".encode(), "text/plain; charset=utf-8", 500
             self.send_response(status)
             self.send_header("Content-Type", ctype)
             self.send_header("Content-Length", str(len(body)))

@@ -192,3 +192,13 @@ def _doc_text(body: bytes, name: str) -> dict:
     text = body.decode()
     assert text.startswith(prefix)
     return json.loads(text[len(prefix):].rstrip().removesuffix(");"))
+
+
+def test_damaged_array_is_a_warning_not_a_crash(tmp_path, cli):
+    build_store(tmp_path / "s.zarr")
+    chunk = next(p for p in (tmp_path / "s.zarr" / "episodes" / "b-0" / "frames" / "c").rglob("*") if p.is_file())
+    chunk.write_bytes(b"garbage" * 9)
+    r = cli("view", tmp_path / "s.zarr", "--out", tmp_path / "site")
+    assert "WARNING" in r.output and "img/b-0/frame/0.jpg" in r.output
+    assert (tmp_path / "site" / "img" / "a-0" / "frame" / "0.jpg").exists()
+    assert not (tmp_path / "site" / "img" / "b-0" / "frame" / "0.jpg").exists()
