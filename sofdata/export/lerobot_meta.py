@@ -139,14 +139,14 @@ def read_tasks(root: Path) -> dict[str, int]:
 
 
 def write_tasks(root: Path, tasks: dict[str, int]) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    """tasks.parquet as LeRobot writes it: a pandas frame indexed by the task text, column task_index."""
+    import pandas as pd
 
     items = sorted(tasks.items(), key=lambda kv: kv[1])
+    frame = pd.DataFrame({"task_index": [i for _, i in items]}, index=pd.Index([t for t, _ in items], name="task"))
     tmp = root / "meta" / f".tasks.{uuid.uuid4().hex[:8]}.parquet"
     tmp.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.table({"task_index": pa.array([i for _, i in items], pa.int64()),
-                             "task": pa.array([t for t, _ in items], pa.string())}), tmp)
+    frame.to_parquet(tmp)
     os.replace(tmp, root / TASKS)
 
 
@@ -198,9 +198,9 @@ class ImageStats:
                 "count": [int(frames)]}
 
 
-def stats_columns(stats: dict[str, dict[str, list]]) -> dict[str, str]:
-    """Per-episode stats as flat episodes-parquet columns ``stats/<feature>/<stat>`` (JSON text)."""
-    return {f"stats/{feat}/{name}": json.dumps(v) for feat, s in stats.items() for name, v in s.items()}
+def stats_columns(stats: dict[str, dict[str, list]]) -> dict[str, list]:
+    """Per-episode stats as flat episodes-parquet columns ``stats/<feature>/<stat>`` (as LeRobot v3)."""
+    return {f"stats/{feat}/{name}": v for feat, s in stats.items() for name, v in s.items()}
 
 
 def aggregate_stats(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -208,11 +208,11 @@ def aggregate_stats(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     by_feat: dict[str, list[dict[str, np.ndarray]]] = {}
     for row in rows:
         feats: dict[str, dict[str, np.ndarray]] = {}
-        for col, text in row.items():
-            if not col.startswith("stats/") or text is None:
+        for col, value in row.items():
+            if not col.startswith("stats/") or value is None:
                 continue
             feat_name, _, stat = col[len("stats/"):].rpartition("/")
-            feats.setdefault(feat_name, {})[stat] = np.asarray(json.loads(text), np.float64)
+            feats.setdefault(feat_name, {})[stat] = np.asarray(value, np.float64)
         for feat_name, s in feats.items():
             if set(STAT_NAMES) <= set(s):
                 by_feat.setdefault(feat_name, []).append(s)

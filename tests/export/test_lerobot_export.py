@@ -91,6 +91,13 @@ def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
     stats = json.loads((ds / "meta" / "stats.json").read_text())
     assert stats["action"]["count"] == [12 + 9 + 10]  # the action-free episode does not count
     assert np.asarray(stats[CAM]["mean"]).shape == (3, 1, 1)
+    import pandas as pd
+
+    tasks = pd.read_parquet(ds / "meta" / "tasks.parquet")  # LeRobot looks tasks up by their text
+    a1_task = np.asarray(data["task_index"])[idx == rows["a-1"]["episode_index"]][0]
+    assert tasks.loc["push the cube", "task_index"] == a1_task and rows["a-1"]["tasks"] == ["push the cube"]
+    assert sorted(tasks.index) == ["", "pick the cube", "push the cube"]
+    assert tasks.loc["pick the cube", "task_index"] == data["task_index"][0]
     lineage = json.loads((ds / "meta" / "sofdata.json").read_text())
     jsonschema.validate(lineage, load_schema("lerobot-export"))
     jsonschema.validate(info, load_schema("lerobot-info"))
