@@ -38,8 +38,8 @@ def export_lerobot_cmd(
     skills: SkillsVersionOpt = None,
     fps: Annotated[float | None, typer.Option(help="Dataset rate; episodes off its grid are resampled.")] = None,
     episodes: Annotated[list[str] | None, typer.Option("--episodes", help="Only these episode ids (repeat or comma-separate).")] = None,
-    flow_size: Annotated[int, typer.Option(help="Resolution RxR of the raw flow feature.")] = 32,
-    codec: Annotated[str, typer.Option(help="Video codec: h264 or av1 (SVT-AV1).")] = "h264",
+    flow_size: Annotated[int | None, typer.Option(help="Resolution RxR of the raw flow feature (default 32).")] = None,
+    codec: Annotated[str | None, typer.Option(help="Video codec: h264 (default) or av1 (SVT-AV1).")] = None,
     file_size_mb: Annotated[float, typer.Option(help="Start new data/video files past this size.")] = 100.0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete an earlier export at --out first.")] = False,
 ) -> None:

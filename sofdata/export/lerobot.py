@@ -52,8 +52,8 @@ class LeRobotExportConfig:
     fps: float | None = None  # None: the dataset's (on rerun), else the most common episode rate, rounded
     flow: str | None = None
     skills: str | None = None
-    flow_size: int = 32
-    codec: Literal["h264", "av1"] = "h264"
+    flow_size: int | None = None  # None: the dataset's (on rerun), else 32
+    codec: Literal["h264", "av1"] | None = None  # None: the dataset's (on rerun), else h264
     crf: int = 18
     gop: int = 2
     file_size_mb: float = 100.0
@@ -61,9 +61,9 @@ class LeRobotExportConfig:
     def __post_init__(self) -> None:
         if self.fps is not None and not self.fps > 0:
             raise ConfigError(f"--fps must be > 0, got {self.fps}")
-        if self.flow_size < 2:
+        if self.flow_size is not None and self.flow_size < 2:
             raise ConfigError(f"--flow-size must be >= 2, got {self.flow_size}")
-        if self.codec not in ("h264", "av1"):
+        if self.codec not in (None, "h264", "av1"):
             raise ConfigError(f"--codec must be h264 or av1, got {self.codec!r}")
         if not 0 <= self.crf <= 63 or self.gop < 1 or not self.file_size_mb > 0:
             raise ConfigError(f"crf must be in 0..63 (got {self.crf}), gop >= 1 (got {self.gop}) "
@@ -115,7 +115,7 @@ def new_spec(store: Store, eps: list[Episode], config: LeRobotExportConfig) -> _
         num_tokens = int(store.product_version("skills", skills).record["num_tokens"])
     return _Spec(fps=config.fps or _common_fps(eps), camera=M.camera_feature(cams.pop() if len(cams) == 1 else ""),
                  height=h, width=w, action_dim=action_dim, states=dict(sorted(states.items())), flow=flow,
-                 flow_size=config.flow_size, skills=skills, num_tokens=num_tokens, codec=config.codec,
+                 flow_size=config.flow_size or 32, skills=skills, num_tokens=num_tokens, codec=config.codec or "h264",
                  crf=config.crf, gop=config.gop)
 
 
@@ -126,7 +126,7 @@ def existing_spec(out: Path, record: dict[str, Any], config: LeRobotExportConfig
     if spec.flow:
         asked["flow_size"] = config.flow_size
     diff = [f"{k} {getattr(spec, k)!r} (asked {v!r})" for k, v in asked.items()
-            if v != getattr(spec, k) and not (k == "fps" and v is None)]
+            if v != getattr(spec, k) and not (k in ("fps", "codec", "flow_size") and v is None)]
     if diff:
         raise ConfigError(f"{out} was exported with {', '.join(diff)}; rerun with the same options to append, "
                           "or choose a new --out (or --overwrite)")

@@ -155,6 +155,8 @@ def test_export_without_products_and_default_fps(tmp_path, cli):
     cli("ingest", "lerobot", tmp_path / "ds", "--store", tmp_path / "back.zarr")
     back = sofdata.open_store(tmp_path / "back.zarr").episodes()
     assert [b.num_frames for b in back] == [12, 10, 8]
+    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds")  # codec: the dataset's
+    assert "exported 0 episode(s)" in r.output and "skipped 3" in r.output
     r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "s.zarr", ok=False)
     assert "is not a sofdata LeRobot export" in r.output
 
