@@ -35,7 +35,7 @@ def export_lerobot_cmd(
     store: StoreOpt,
     out: Annotated[Path, typer.Option(help="Dataset folder (LeRobot v3.0); rerunning appends new episodes.")],
     flow: Annotated[str | None, typer.Option(help="Add this flow version (colour video + raw field).")] = None,
-    skills: SkillsVersionOpt = None,
+    skills: Annotated[str | None, typer.Option(help="Add this skill version (per-frame token ids).")] = None,
     fps: Annotated[float | None, typer.Option(help="Dataset rate; episodes off its grid are resampled.")] = None,
     episodes: Annotated[list[str] | None, typer.Option("--episodes", help="Only these episode ids (repeat or comma-separate).")] = None,
     flow_size: Annotated[int | None, typer.Option(help="Resolution RxR of the raw flow feature (default 32).")] = None,
