@@ -174,6 +174,7 @@ function setFrame(t) {
   const ep = S.ep; S.t = t;
   $("frame-slider").value = t;
   $("frame-img").src = `img/${ep.id}/frame/${t}.jpg`;
+  for (let k = t + 1; k < Math.min(t + 4, ep.num_frames); k++) new Image().src = `img/${ep.id}/frame/${k}.jpg`;  // smooth play
   const ts = ep.timestamps[t];
   $("frame-label").textContent = `t = ${t} / ${ep.num_frames - 1} · ${ts.toFixed(2)} s`;
   $("frame-caption").textContent = `frame ${t} · ${ts.toFixed(2)} s`;

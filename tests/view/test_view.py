@@ -155,6 +155,11 @@ def test_page_in_headless_chromium(mode, static_dir, server, tmp_path):
         page.hover("#timeline .band[data-seg='2']")
         assert "codes [4, 5]" in page.text_content("#tooltip")
         page.wait_for_function(wait_img, arg="#tooltip img")
+        page.click("#play")  # playback advances the slider, and stops again
+        page.wait_for_function("document.getElementById('frame-slider').value !== '9'", timeout=5000)
+        page.click("#play")
+        assert page.text_content("#play") == "Play"
+        page.hover("#timeline .band[data-seg='2']")
         shot = tmp_path / f"viewer-{mode}.png"
         page.screenshot(path=str(shot), full_page=True)
         browser.close()
