@@ -123,7 +123,7 @@ def test_written_metadata_matches_schemas(tmp_path, cli):
     import jsonschema
 
     import sofdata
-    from sofdata.schemas import load_schema
+    from sofdata.store.schemas import load_schema
 
     pipe = _tiny_pipeline(tmp_path)
     cli("run", pipe)

@@ -7,7 +7,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from sofdata.sources.ingest import ingest
+from sofdata.ingest.stage import ingest
 
 
 @dataclass

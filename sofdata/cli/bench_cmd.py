@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from sofdata.cli.common import JsonOpt, handle_errors, out
-from sofdata.sources.ingest import parse_hw
+from sofdata.store.frames import parse_hw
 
 app = typer.Typer(help="Measure throughput: flow estimators and stage, MetaWorld source, scale-out.",
                   no_args_is_help=True)
@@ -29,12 +29,11 @@ def bench_flow_cmd(
 ) -> None:
     """(a) bare estimator pairs/s on in-memory frames, (b) full stage store-to-store pairs/s, their ratio."""
     from sofdata.bench.flow_bench import bench_flow
+    from sofdata.flow import estimator_options
 
-    opts = {"preset": preset} if estimator == "dis" and preset else {}
-    if estimator == "neuflow":
-        opts = {"weights": weights, "device": device, "precision": precision}
+    opts = estimator_options(estimator, preset, weights, device, precision)
     hw = parse_hw(size)
-    r = bench_flow(estimator, hw, batch, seconds=seconds, options={k: v for k, v in opts.items() if v})
+    r = bench_flow(estimator, hw, batch, seconds=seconds, options=opts)
     doc = {"estimator": estimator, "options": r.options, "size": size, "batch": batch,
            "bare_pairs_per_s": round(r.bare_pairs_per_s, 2), "stage_pairs_per_s": round(r.stage_pairs_per_s, 2),
            "stage_over_bare": round(r.ratio, 3), "stage_pairs": r.pairs, "peak_rss_mb": round(r.peak_rss_mb, 1)}

@@ -11,35 +11,9 @@ from rich.table import Table
 from sofdata.cli.common import DeviceOpt, console, handle_errors, out
 from sofdata.errors import ConfigError
 
-POLICIES = ("scripted", "random", "sof", "bc")
-
-
-def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,
-                 bc_run: Path | None, device: str, execute_steps: int | None, decoding: str):
-    from sofdata.sim.bench import RandomPolicy, ScriptedPolicy
-
-    if kind == "scripted":
-        return ScriptedPolicy()
-    if kind == "random":
-        return RandomPolicy()
-    if kind == "sof":
-        if not (tokenizer and policy_run and flow2action):
-            raise ConfigError("--policy sof needs --tokenizer RUN, --policy-run RUN and --flow2action RUN")
-        from sofdata.policy.closed_loop import SOFPolicy
-
-        return SOFPolicy.from_runs(tokenizer, policy_run, flow2action, device=device,
-                                   execute_steps=execute_steps, decoding=decoding)
-    if kind == "bc":
-        if not bc_run:
-            raise ConfigError("--policy bc needs --bc-run RUN")
-        from sofdata.policy.closed_loop import BCPolicy
-
-        return BCPolicy.from_run(bc_run, device=device, execute_steps=execute_steps)
-    raise ConfigError(f"--policy {kind!r}: expected one of {', '.join(POLICIES)}")
-
 
 def print_table(results) -> None:
-    from sofdata.sim.bench import results_table
+    from sofdata.eval.bench import results_table
 
     header, rows = results_table(results)
     table = Table(title="Success rate (± standard error)")
@@ -73,19 +47,17 @@ def evaluate(
     device: DeviceOpt = "auto",
 ) -> None:
     """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table."""
-    from sofdata.sim.bench import evaluate_policy, write_results
-    from sofdata.sim.metaworld_env import PAPER_TASKS
+    from sofdata.eval.evaluate import evaluate as run_evaluation
 
     if env != "metaworld":
         raise ConfigError(f"--env {env!r}: only metaworld is available")
-    task_list = [t for t in tasks.split(",") if t] or list(PAPER_TASKS)
-    results = []
-    for kind in policy:
-        pol = build_policy(kind, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action,
-                           bc_run=bc_run, device=device, execute_steps=execute_steps, decoding=decoding)
+
+    def on_policy(kind: str, task_list: list[str]) -> None:
         console.print(f"evaluating [bold]{kind}[/] on {len(task_list)} task(s) x {episodes} episodes")
-        results.append(evaluate_policy(pol, task_list, episodes=episodes, method=kind, camera=camera, size=size,
-                                       max_steps=max_steps, video_dir=out_dir / "videos", videos_per_task=videos))
-    print_table(results)
-    js, md = write_results(results, out_dir)
-    console.print(f"wrote {js} and {md}")
+
+    ev = run_evaluation(policy, out_dir, tasks=[t for t in tasks.split(",") if t], episodes=episodes,
+                        tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action, bc_run=bc_run,
+                        device=device, execute_steps=execute_steps, decoding=decoding, camera=camera, size=size,
+                        max_steps=max_steps, videos=videos, on_policy=on_policy)
+    print_table(ev.results)
+    console.print(f"wrote {ev.json_path} and {ev.markdown_path}")

@@ -21,28 +21,7 @@ from sofdata.cli.common import (
     print_errors,
     progress,
 )
-from sofdata.sources.ingest import parse_hw
-
-
-def auto_estimator() -> str:
-    """neuflow where a GPU and the default weights are present, else dis."""
-    import torch
-
-    from sofdata.flow.neuflow.checkpoint import default_weights_path
-
-    if torch.cuda.is_available() and default_weights_path().is_file():
-        return "neuflow"
-    return "dis"
-
-
-def estimator_options(estimator: str, preset: str | None, weights: Path | None, device: str,
-                      precision: str, channels_last: bool) -> dict:
-    if estimator == "dis":
-        return {"preset": preset or "medium"}
-    if estimator == "neuflow":
-        return {"weights": str(weights) if weights else None, "device": device, "precision": precision,
-                "channels_last": channels_last or None}
-    return {}
+from sofdata.store.frames import parse_hw
 
 
 @handle_errors
@@ -71,13 +50,9 @@ def flow(
     """
     from sofdata.flow.stage import FlowConfig, run_flow
 
-    est_name = auto_estimator() if estimator == "auto" else estimator
-    config = FlowConfig(
-        estimator=est_name,
-        options={k: v for k, v in estimator_options(est_name, preset, weights, device, precision,
-                                                     channels_last).items() if v is not None},
-        size_hw=parse_hw(size), stride=stride, batch=batch,
-    )
+    config = FlowConfig.from_options(estimator, preset=preset, weights=weights, device=device, precision=precision,
+                                     channels_last=channels_last, size_hw=parse_hw(size), stride=stride, batch=batch)
+    est_name = config.estimator
     ids = [e for e in episodes.split(",") if e] if episodes else None
     with progress() as bar:
         ep_task = bar.add_task("episodes", total=None)

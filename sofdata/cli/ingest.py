@@ -19,7 +19,7 @@ from sofdata.cli.common import (
     print_warnings,
     progress,
 )
-from sofdata.sources.ingest import IngestOptions, IngestReport, UnitResult, ingest, parse_hw
+from sofdata.ingest.stage import IngestOptions, IngestReport, UnitResult, ingest, parse_hw
 
 app = typer.Typer(
     help="Read recordings (HDF5, videos, bags, MCAP, BridgeData, MetaWorld) into a store. "

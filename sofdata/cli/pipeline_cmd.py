@@ -56,8 +56,11 @@ def status_cmd(
     overrides: SetOpt = None,
 ) -> None:
     """Stages (pipeline) or products (store) with done / stale / missing, counts and when each ran."""
+    from sofdata.store import is_store
+    from sofdata.store.status import store_status
+
     path = Path(target)
-    if (path / "zarr.json").exists():
+    if is_store(path):
         rows = store_status(path)
         title = f"store {path}"
     else:
@@ -71,33 +74,6 @@ def status_cmd(
         out.print_json(json.dumps(rows, default=str))
     else:
         _status_table(rows, title)
-
-
-def store_status(path: Path) -> list[dict]:
-    """Per product version: how many episodes hold it and whether those are current."""
-    from sofdata.store import open_store
-
-    st = open_store(path)
-    eps = st.episodes()
-    rows = [{"stage": "ingest", "state": "done" if eps else "missing", "ran_at": max((e.meta["committed_at"] for e in eps), default=None),
-             "summary": {"episodes": len(eps), "frames": sum(e.num_frames for e in eps)}}]
-    for kind in ("flow", "skills"):
-        versions = st.product_versions(kind)
-        if not versions:
-            rows.append({"stage": kind, "state": "missing", "ran_at": None, "summary": {}})
-        for v in versions:
-            have, stale = 0, 0
-            for e in eps:
-                lin = e.product_lineage(kind, v.name)
-                if lin is None:
-                    continue
-                have += 1
-                if kind == "flow" and lin.get("episode_committed_at") != e.meta["committed_at"]:
-                    stale += 1
-            state = "missing" if have == 0 else ("stale" if stale or have < len(eps) else "done")
-            rows.append({"stage": f"{kind}:{v.name}", "state": state, "ran_at": v.record.get("created_at"),
-                         "summary": {"episodes": f"{have}/{len(eps)}", "stale": stale}})
-    return rows
 
 
 @handle_errors

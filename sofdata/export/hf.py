@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from sofdata.errors import ConfigError
-from sofdata.frames import take_padded
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
+from sofdata.store.frames import take_padded
 
 
 def _features(with_frames: bool, with_flow: bool, horizon: int, res: int):

@@ -1,4 +1,9 @@
-"""The estimator protocol and registry: ``load_estimator(name, **options)``.
+"""The estimator protocol and registry: ``load_estimator(name, **options)``, and what a name means.
+
+This module is the one place that decides what an estimator name implies: ``auto``
+(``resolve_estimator``), which command-line options it takes (``estimator_options``),
+whether it needs a GPU (``needs_gpu``) and how it is set up in a one-core Dask worker
+(``worker_options``).
 
 An estimator is called as ``est(frames_a, frames_b)`` on uint8 RGB arrays
 (B,H,W,3) and returns forward flow (B,H,W,2) float32 in pixels, channel 0 = x.
@@ -56,6 +61,45 @@ def load_estimator(name: str, **options: Any) -> Estimator:
         return _REGISTRY[name](**options)
     except TypeError as err:
         raise ConfigError(f"estimator {name!r}: {err}") from err
+
+
+def resolve_estimator(name: str) -> str:
+    """``auto`` -> neuflow where a GPU and the default weights are present, else dis; other names as given."""
+    if name != "auto":
+        return name
+    import torch
+
+    from sofdata.flow.neuflow.checkpoint import default_weights_path
+
+    if torch.cuda.is_available() and default_weights_path().is_file():
+        return "neuflow"
+    return "dis"
+
+
+def estimator_options(estimator: str, preset: str | None = None, weights: Any = None, device: str = "auto",
+                      precision: str = "fp32", channels_last: bool = False) -> dict[str, Any]:
+    """The options of ``estimator`` out of the user-facing ones (those left unset are dropped)."""
+    if estimator == "dis":
+        options: dict[str, Any] = {"preset": preset or "medium"}
+    elif estimator == "neuflow":
+        options = {"weights": str(weights) if weights else None, "device": device, "precision": precision,
+                   "channels_last": channels_last or None}
+    else:
+        options = {}
+    return {k: v for k, v in options.items() if v is not None}
+
+
+def needs_gpu(estimator: str, options: dict[str, Any]) -> bool:
+    """Does this estimator, so configured, run on a GPU (one per Dask worker)?"""
+    return estimator == "neuflow" and str(options.get("device", "auto")) != "cpu"
+
+
+def worker_options(estimator: str, options: dict[str, Any]) -> dict[str, Any]:
+    """The options for a Dask worker process, which has one core: no thread pool of its own."""
+    options = dict(options)
+    if estimator in ("dis", "farneback"):
+        options["threads"] = 1
+    return options
 
 
 def check_pair(frames_a: np.ndarray, frames_b: np.ndarray) -> None:

@@ -14,18 +14,26 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from typing import Any
 
 import cv2
 import numpy as np
 
-from sofdata.errors import ConfigError, ProductError
-from sofdata.flow.base import Estimator, load_estimator
-from sofdata.frames import resize_frames
-from sofdata.stages import StageReport, run_episodes
+from sofdata.errors import ConfigError, ProductError, SofdataError
+from sofdata.flow.base import (
+    Estimator,
+    estimator_options,
+    load_estimator,
+    needs_gpu,
+    resolve_estimator,
+    worker_options,
+)
 from sofdata.store import Episode, Store, open_store
-from sofdata.store.layout import FLOW_CHUNK_T
-from sofdata.store.lineage import code_version, config_hash
+from sofdata.store.frames import resize_frames
+from sofdata.store.layout import FLOW, FLOW_CHUNK_T, FLOW_INDEX
+from sofdata.store.lineage import code_version, config_hash, is_current, upstream
+from sofdata.store.stages import StageReport, run_episodes
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +75,15 @@ class FlowConfig:
         if self.stride != 1:
             parts.append(f"s{self.stride}")
         return "-".join(parts)
+
+    @classmethod
+    def from_options(cls, estimator: str = "auto", *, preset: str | None = None, weights: Any = None,
+                     device: str = "auto", precision: str = "fp32", channels_last: bool = False,
+                     size_hw: tuple[int, int] | None = None, stride: int = 1, batch: int | None = None) -> FlowConfig:
+        """The config from user-facing options (CLI and pipeline files alike); ``auto`` is resolved here."""
+        name = resolve_estimator(estimator)
+        return cls(name, estimator_options(name, preset, weights, device, precision, channels_last),
+                   size_hw, stride, batch)
 
 
 @dataclass
@@ -129,11 +146,11 @@ def _episode_batches(ep: Episode, config: FlowConfig, batch: int) -> Iterator[tu
 
 def lineage_for(ep: Episode, version: str, config: FlowConfig, record: dict[str, Any]) -> dict[str, Any]:
     return {
-        "kind": "flow",
+        "kind": FLOW,
         "version": version,
         "config_hash": config_hash(config.identity()),
         "estimator": record,
-        "episode_committed_at": ep.meta["committed_at"],
+        **upstream(ep, FLOW),
         "source_fingerprint": ep.meta.get("source_fingerprint"),
         "code_version": code_version(),
     }
@@ -141,12 +158,7 @@ def lineage_for(ep: Episode, version: str, config: FlowConfig, record: dict[str,
 
 def is_done(ep: Episode, version: str, config: FlowConfig) -> bool:
     """Complete AND made from the current frames with the same configuration."""
-    lineage = ep.product_lineage("flow", version)
-    return (
-        lineage is not None
-        and lineage.get("config_hash") == config_hash(config.identity())
-        and lineage.get("episode_committed_at") == ep.meta["committed_at"]
-    )
+    return is_current(ep, FLOW, version, config_hash(config.identity()))
 
 
 def fit_batch(estimator: Estimator, config: FlowConfig, ep: Episode) -> None:
@@ -167,8 +179,8 @@ def compute_episode_flow(
     if len(pairs) == 0:
         raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}")
     h, w = config.size_hw or (ep.height, ep.width)
-    with store.product_writer(ep.id, "flow", version) as writer:
-        writer.create("flow", (len(pairs), h, w, 2), "float16")
+    with store.product_writer(ep.id, FLOW, version) as writer:
+        writer.create(FLOW, (len(pairs), h, w, 2), "float16")
         results: queue.Queue = queue.Queue(maxsize=2)
         errors: list[BaseException] = []
 
@@ -185,7 +197,7 @@ def compute_episode_flow(
                     block = np.concatenate(pending)
                     keep = len(block) if item is None else len(block) - len(block) % FLOW_CHUNK_T
                     try:
-                        writer.write_rows("flow", row, block[:keep])
+                        writer.write_rows(FLOW, row, block[:keep])
                     except BaseException as err:
                         errors.append(err)
                     row += keep
@@ -207,7 +219,7 @@ def compute_episode_flow(
             thread.join()
         if errors:
             raise errors[0]
-        writer.write("index", pairs)
+        writer.write(FLOW_INDEX, pairs)
         writer.commit(lineage_for(ep, version, config, estimator.record()), overwrite=True)
     return len(pairs)
 
@@ -218,7 +230,7 @@ def prepare_version(store: Store, config: FlowConfig, record: dict[str, Any], na
     version = name or config.default_name(record)
     chash = config_hash(config.identity())
     try:
-        existing = store.product_version("flow", version)
+        existing = store.product_version(FLOW, version)
     except ProductError:
         existing = None
     if existing is not None and existing.record.get("config_hash") != chash and not overwrite:
@@ -228,11 +240,51 @@ def prepare_version(store: Store, config: FlowConfig, record: dict[str, Any], na
         )
     if existing is None or existing.record.get("config_hash") != chash or overwrite:
         store.register_product(
-            "flow", version,
+            FLOW, version,
             {"config": asdict(config) | {"options": config.identity()["options"]}, "config_hash": chash,
              "estimator": record, "created_at": time.time(), "code_version": code_version()},
         )
     return version
+
+
+_WORKER_ESTIMATORS: dict[str, Estimator] = {}  # per Dask worker process: each estimator is built once
+
+
+def flow_task(store_root: str, version: str, config: FlowConfig, episode_id: str) -> int:
+    """One episode's flow, on a Dask worker (its own core, or its own GPU)."""
+    key = config_hash({"e": config.estimator, "o": config.options})
+    if not _WORKER_ESTIMATORS:  # first task in this worker: one core per worker, no nested thread pools
+        cv2.setNumThreads(1)
+    if key not in _WORKER_ESTIMATORS:
+        _WORKER_ESTIMATORS[key] = load_estimator(config.estimator, **worker_options(config.estimator, config.options))
+    store = open_store(store_root)
+    ep = store.episode(episode_id)
+    fit_batch(_WORKER_ESTIMATORS[key], config, ep)  # on this worker's own GPU
+    return compute_episode_flow(store, ep, version, config, _WORKER_ESTIMATORS[key])
+
+
+def _run_flow_parallel(store: Store, episodes: list[Episode], version: str, config: FlowConfig, report: FlowReport,
+                       *, workers: int | None, scheduler: str | None,
+                       on_episode: Callable[[str, str | None], None] | None = None) -> None:
+    from sofdata.parallel.dask_runner import run_units
+
+    def commit(eid: str, pairs: int) -> None:
+        report.pairs += pairs
+        report.computed.append(eid)
+        if on_episode:
+            on_episode(eid, None)
+
+    def failed(eid: str, exc: Exception) -> None:
+        if not isinstance(exc, (SofdataError, ValueError, OSError)):
+            raise exc
+        err = f"episode {eid}: {exc}"
+        report.errors.append(err)
+        if on_episode:
+            on_episode(eid, err)
+
+    run_units(store, [ep.id for ep in episodes], partial(flow_task, str(store.root), version, config),
+              key=lambda eid: f"flow-{version}-{eid}", commit=commit, on_error=failed, workers=workers,
+              scheduler=scheduler, resources={"GPU": 1} if needs_gpu(config.estimator, config.options) else None)
 
 
 def run_flow(
@@ -260,10 +312,8 @@ def run_flow(
     store.clean_staging()
     start = time.perf_counter()
     if workers or scheduler:
-        from sofdata.parallel.dask_runner import run_flow_parallel
-
-        run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
-                          on_episode=on_episode)
+        _run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
+                           on_episode=on_episode)
     else:
         if todo:
             fit_batch(est, config, todo[0])

@@ -75,7 +75,7 @@ def write_episode_viz(frames: np.ndarray, flows: np.ndarray, index: np.ndarray, 
         cv2.imwrite(str(out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         return out
     if suffix in (".mp4", ".gif"):
-        from sofdata.sim.video import write_video
+        from sofdata.media.video import write_video
 
         write_video(out, [panel(frames[a], f) for (a, _), f in zip(index, flows)], fps=fps)
         return out

@@ -1,1 +1,1 @@
-"""Scale-out: Dask for per-episode stages, torch DDP for training."""
+"""Scale-out of per-unit stage work on Dask (local processes or a running cluster); knows no stage."""

@@ -1,7 +1,8 @@
 """Per-episode stages on Dask: a LocalCluster of processes (``--workers N``) or any running
 cluster (``--scheduler ADDRESS``: ``dask scheduler`` + ``dask worker``, dask-jobqueue, Kubernetes).
 
-The unit of work is one source file (ingest) or one episode (flow). A worker
+Generic: a stage hands ``run_units`` its units and a per-unit task (one source
+file for ingest, one episode for flow); this module knows no stage. A worker
 writes only its own episode's arrays under ``.staging`` and commits them with
 one atomic rename; the coordinator (this process) writes the store-level
 records. A worker that dies mid-task loses nothing: Dask reruns the task
@@ -14,15 +15,15 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from sofdata.errors import ConfigError, SofdataError
+from sofdata.store import layout
 
 log = logging.getLogger(__name__)
-_ESTIMATORS: dict[str, Any] = {}  # per worker process: estimators are built once
 
 
 @contextmanager
@@ -88,7 +89,7 @@ def dashboard_line(client) -> str:
 
 def check_store_visible(client, root: Path) -> None:
     """Fail early when a worker cannot see the store (it must be on a shared filesystem)."""
-    marker = str(Path(root) / "zarr.json")
+    marker = str(layout.group_meta(Path(root)))
     seen = client.run(os.path.exists, marker)
     blind = [w for w, ok in seen.items() if not ok]
     if blind:
@@ -96,81 +97,31 @@ def check_store_visible(client, root: Path) -> None:
                           "put it on a filesystem shared by all workers")
 
 
-def _ingest_task(store_root: str, source_name: str, source_options: dict, unit, options):
-    from sofdata.sources.base import get_source
-    from sofdata.sources.ingest import ingest_unit
-    from sofdata.store import open_store
+def run_units(store, units: Sequence[Any], task: Callable[[Any], Any], *, key: Callable[[Any], str],
+              commit: Callable[[Any, Any], None], workers: int | None, scheduler: str | None,
+              resources: dict[str, float] | None = None,
+              on_error: Callable[[Any, Exception], None] | None = None) -> None:
+    """Run ``task(unit)`` for every unit on Dask workers and ``commit(unit, result)`` each result here.
 
-    return ingest_unit(open_store(store_root), get_source(source_name, **source_options), unit, options)
-
-
-def run_ingest_parallel(store, source_name: str, source_options: dict[str, Any], units, options, *,
-                        workers: int | None, scheduler: str | None,
-                        on_unit: Callable[[Any], None] | None = None):
+    The stage supplies ``task`` (a picklable callable that writes the unit's own products under
+    ``.staging`` and commits them) and ``commit`` (the coordinator's store-level bookkeeping). A task
+    that raises goes to ``on_error(unit, err)``; without one it stops the run as a SofdataError.
+    ``resources`` (e.g. ``{"GPU": 1}``) are asked per task and given to the workers of a local cluster.
+    """
     from distributed import as_completed
 
-    from sofdata.sources.ingest import IngestReport, record_unit
-
-    report = IngestReport()
-    with dask_client(workers, scheduler) as client:
-        check_store_visible(client, store.root)
-        futures = [client.submit(_ingest_task, str(store.root), source_name, source_options, u, options,
-                                 key=f"ingest-{u.key}", pure=False, retries=2) for u in units]
-        for fut in as_completed(futures):
-            try:
-                res = fut.result()
-            except Exception as err:  # a worker-side crash of the task itself: report it, go on
-                raise SofdataError(f"ingest task failed on the cluster: {err}") from err
-            record_unit(store, res, options)
-            report.units.append(res)
-            if on_unit:
-                on_unit(res)
-    store.clean_staging()
-    report.units.sort(key=lambda r: units.index(r.unit))
-    return report
-
-
-def _flow_task(store_root: str, episode_id: str, version: str, config) -> int:
-    from sofdata.flow.base import load_estimator
-    from sofdata.flow.stage import compute_episode_flow, fit_batch
-    from sofdata.store import open_store
-    from sofdata.store.lineage import config_hash
-
-    key = config_hash({"e": config.estimator, "o": config.options})
-    if not _ESTIMATORS:  # first task in this worker: one core per worker, no nested thread pools
-        import cv2
-
-        cv2.setNumThreads(1)
-    if key not in _ESTIMATORS:
-        options = dict(config.options)
-        if config.estimator in ("dis", "farneback"):
-            options["threads"] = 1  # one core per worker process
-        _ESTIMATORS[key] = load_estimator(config.estimator, **options)
-    store = open_store(store_root)
-    ep = store.episode(episode_id)
-    fit_batch(_ESTIMATORS[key], config, ep)  # on this worker's own GPU
-    return compute_episode_flow(store, ep, version, config, _ESTIMATORS[key])
-
-
-def run_flow_parallel(store, episodes, version: str, config, report, *, workers: int | None,
-                      scheduler: str | None, on_episode: Callable[[str, str | None], None] | None = None) -> None:
-    from distributed import as_completed
-
-    gpu = config.estimator == "neuflow" and str(config.options.get("device", "auto")) != "cpu"
-    resources = {"GPU": 1} if gpu else None
     with dask_client(workers, scheduler, resources if not scheduler else None) as client:
         check_store_visible(client, store.root)
-        futures = {client.submit(_flow_task, str(store.root), ep.id, version, config, key=f"flow-{version}-{ep.id}",
-                                 pure=False, retries=2, resources=resources): ep.id for ep in episodes}
+        futures = {client.submit(task, unit, key=key(unit), pure=False, retries=2, resources=resources): unit
+                   for unit in units}
         for fut in as_completed(futures):
-            eid = futures[fut]
+            unit = futures[fut]
             try:
-                report.pairs += fut.result()
-                report.computed.append(eid)
-                err = None
-            except (SofdataError, ValueError, OSError) as exc:
-                err = f"episode {eid}: {exc}"
-                report.errors.append(err)
-            if on_episode:
-                on_episode(eid, err)
+                result = fut.result()
+            except Exception as err:  # a worker-side failure of the task itself
+                if on_error is None:
+                    raise SofdataError(f"task {key(unit)} failed on the cluster: {err}") from err
+                on_error(unit, err)
+                continue
+            commit(unit, result)
     store.clean_staging()

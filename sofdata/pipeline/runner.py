@@ -149,7 +149,8 @@ def _fresh_dir(path: Path) -> Path:
 
 
 def _ingest(run: PipelineRun, _opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
-    from sofdata.sources.ingest import IngestOptions, ingest, parse_hw
+    from sofdata.ingest.stage import IngestOptions, ingest
+    from sofdata.store.frames import parse_hw
 
     written = skipped = 0
     errors: list[str] = []
@@ -168,16 +169,13 @@ def _ingest(run: PipelineRun, _opts: dict[str, Any], _state: dict[str, Any]) -> 
 
 
 def _flow(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
-    from sofdata.cli.flow_cmd import auto_estimator, estimator_options
     from sofdata.flow.stage import FlowConfig, run_flow
-    from sofdata.sources.ingest import parse_hw
+    from sofdata.store.frames import parse_hw
 
-    est = opts.get("estimator", "dis")
-    est = auto_estimator() if est == "auto" else est
-    options = estimator_options(est, opts.get("preset"), opts.get("weights"), opts.get("device", "auto"),
-                                opts.get("precision", "fp32"), False)
-    config = FlowConfig(est, {k: v for k, v in options.items() if v is not None}, parse_hw(opts.get("size")),
-                        opts.get("stride", 1), opts.get("batch"))
+    config = FlowConfig.from_options(opts.get("estimator", "auto"), preset=opts.get("preset"),
+                                     weights=opts.get("weights"), device=opts.get("device", "auto"),
+                                     precision=opts.get("precision", "fp32"), size_hw=parse_hw(opts.get("size")),
+                                     stride=opts.get("stride", 1), batch=opts.get("batch"))
     report = run_flow(run.store, config, name=opts.get("name"))
     if report.errors:
         raise SofdataError("; ".join(report.errors[:3]))
@@ -238,28 +236,24 @@ def _train_bc(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
 
 
 def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
-    from sofdata.cli.evaluate_cmd import build_policy
-    from sofdata.sim.bench import evaluate_policy, to_markdown, write_results
+    from sofdata.eval.bench import to_markdown
+    from sofdata.eval.evaluate import evaluate
     from sofdata.sim.metaworld_env import PAPER_TASKS
 
-    out = run.run_dir("eval")
     # Default: the tasks the pipeline's MetaWorld sources were generated for.
     source_tasks = [t for src in run.spec["sources"] if src["kind"] == "metaworld"
                     for t in src.get("options", {}).get("tasks", PAPER_TASKS)]
     tasks = opts.get("tasks") or list(dict.fromkeys(source_tasks)) or list(PAPER_TASKS)
-    results = []
-    for kind in opts.get("policies", ["sof", "bc"]):
-        policy = build_policy(kind, tokenizer=run.run_dir("tokenizer"), policy_run=run.run_dir("policy"),
-                              flow2action=run.run_dir("flow2action"), bc_run=run.run_dir("bc"), device="auto",
-                              execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "topk"))
-        run.say(f"[evaluate] {kind}: {len(tasks)} task(s) x {opts.get('episodes', 25)} rollouts")
-        results.append(evaluate_policy(policy, tasks, episodes=opts.get("episodes", 25), method=kind,
-                                       camera=opts.get("camera", "corner"), size=opts.get("size", 128),
-                                       max_steps=opts.get("max_steps", 500), video_dir=out / "videos",
-                                       videos_per_task=opts.get("videos", 1)))
-    write_results(results, out)
-    run.say(to_markdown(results))
-    return {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in results}
+    episodes = opts.get("episodes", 25)
+    ev = evaluate(opts.get("policies", ["sof", "bc"]), run.run_dir("eval"), tasks=tasks, episodes=episodes,
+                  tokenizer=run.run_dir("tokenizer"), policy_run=run.run_dir("policy"),
+                  flow2action=run.run_dir("flow2action"), bc_run=run.run_dir("bc"), device="auto",
+                  execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "topk"),
+                  camera=opts.get("camera", "corner"), size=opts.get("size", 128),
+                  max_steps=opts.get("max_steps", 500), videos=opts.get("videos", 1),
+                  on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x {episodes} rollouts"))
+    run.say(to_markdown(ev.results))
+    return {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in ev.results}
 
 
 STAGE_FUNCS: dict[str, Callable[[PipelineRun, dict[str, Any], dict[str, Any]], dict[str, Any]]] = {

@@ -10,10 +10,10 @@ import jsonschema
 import yaml
 
 from sofdata.errors import ConfigError
-from sofdata.schemas import load_schema
+from sofdata.store.schemas import load_schema
 
 STAGES = ("ingest", "flow", "train-tokenizer", "tokenize", "train-policy", "train-flow2action", "train-bc", "evaluate")
-BUILTIN_DIR = Path(__file__).resolve().parents[2] / "pipelines"
+BUILTIN_DIR = Path(__file__).resolve().parents[1] / "pipelines"  # sofdata/pipelines links to the top-level pipelines/
 
 
 def _key_path(error: jsonschema.ValidationError) -> str:

@@ -10,7 +10,7 @@ from torch import nn
 
 from sofdata.policy.text import TaskEmbedding
 from sofdata.policy.vision import ResNet, image_to_input
-from sofdata.presets import from_preset
+from sofdata.train.presets import from_preset
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from sofdata.policy.vision import ResNet
-from sofdata.presets import from_preset
+from sofdata.train.presets import from_preset
 
 
 @dataclass(frozen=True)

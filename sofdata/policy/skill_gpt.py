@@ -17,8 +17,8 @@ from torch import nn
 from sofdata.errors import ConfigError
 from sofdata.policy.text import TaskEmbedding
 from sofdata.policy.vision import ResNet, image_to_input
-from sofdata.presets import from_preset
 from sofdata.skills.model import causal_mask
+from sofdata.train.presets import from_preset
 
 
 @dataclass(frozen=True)

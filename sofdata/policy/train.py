@@ -2,61 +2,22 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 
 from sofdata.errors import ConfigError, ProductError
-from sofdata.frames import resize_frames, take_padded
-from sofdata.parallel.ddp import is_main_process
 from sofdata.policy.bc import BCConfig, BCPolicyNet
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig
 from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
-from sofdata.runs import load_checkpoint, resolve_device, write_report
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
-from sofdata.trainer import LoopConfig, train_loop
-
-LogFn = Callable[[dict[str, Any]], None]
-
-
-@dataclass
-class RunResult:
-    run_dir: Path
-    report: dict[str, Any]
-
-
-def _check_fresh(out_dir: Path, resume: bool) -> None:
-    if (out_dir / "checkpoint.pt").exists() and not resume:
-        raise ConfigError(f"{out_dir} already holds a run; pass --resume to continue it or choose another --out")
-
-
-def _loop(cfg: Any, steps: int, seed: int, precision: str) -> LoopConfig:
-    return LoopConfig(steps=steps, batch=cfg.batch, lr=cfg.lr, weight_decay=cfg.weight_decay, seed=seed,
-                      precision=precision, eval_every=max(1, min(250, steps // 4)), ckpt_every=max(50, steps // 10))
-
-
-def _run_stage(kind: str, out_dir: Path, cfg: Any, model, loss, evaluate, num_samples: int, lineage: dict,
-               *, steps: int, seed: int, precision: str, device: torch.device, resume: bool, on_log: LogFn | None,
-               plot_groups: list, report_extra: dict | None = None, stop_after: int | None = None) -> RunResult:
-    """What every action-side trainer shares: config.json, the loop, report.json (rank 0 writes)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if is_main_process():
-        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
-    res = train_loop(kind=kind, model=model, loss=loss, evaluate=evaluate, num_samples=num_samples,
-                     loop=_loop(cfg, steps, seed, precision), run_dir=out_dir, device=device, resume=resume,
-                     extra_state={"config": cfg.to_dict(), "data": lineage}, on_log=on_log, stop_after=stop_after,
-                     plot_groups=plot_groups)
-    report = {"steps": res.step, "seconds": res.seconds, "train_samples": num_samples, **(report_extra or {}),
-              **res.final}
-    if is_main_process():
-        write_report(out_dir, report)
-    return RunResult(out_dir, report)
-
+from sofdata.store.frames import resize_frames, take_padded
+from sofdata.train.runs import load_checkpoint, resolve_device
+from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
 
 # --- skill policy ---------------------------------------------------------------------------
 
@@ -91,7 +52,7 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
                  seed: int = 0, device: str = "auto", resume: bool = False, precision: str = "fp32",
                  on_log: LogFn | None = None, stop_after: int | None = None) -> RunResult:
     out_dir = Path(out_dir)
-    _check_fresh(out_dir, resume)
+    check_fresh(out_dir, resume)
     store = open_store(store_path)
     version = store.resolve_product("skills", skills)
     record = store.product_version("skills", version).record
@@ -121,10 +82,11 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
 
     lineage = {"store": str(store.root), "skills": version, "flow": record["flow"], "tokenizer": record["tokenizer"],
                "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
-    return _run_stage("policy", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
-                      seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,
-                      plot_groups=[("NLL", ["train_nll", "val_nll"]),
-                                   ("token accuracy", ["train_token_acc", "val_token_acc"])])
+    return run_training_stage(
+        "policy", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
+        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,
+        plot_groups=[("NLL", ["train_nll", "val_nll"]),
+                     ("token accuracy", ["train_token_acc", "val_token_acc"])])
 
 
 def load_policy(run_dir: Path, device: str = "cpu") -> tuple[SkillGPT, dict[str, Any]]:
@@ -206,7 +168,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
                       tokenizer: Path | None = None, steps: int = 1000, seed: int = 0, device: str = "auto",
                       resume: bool = False, precision: str = "fp32", on_log: LogFn | None = None) -> RunResult:
     out_dir = Path(out_dir)
-    _check_fresh(out_dir, resume)
+    check_fresh(out_dir, resume)
     store = open_store(store_path)
     if tokenizer is not None:  # match the plans the tokenizer decodes: resolution, horizon, scale, flow
         tok = load_checkpoint(tokenizer, "tokenizer")
@@ -238,10 +200,11 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
 
     lineage = {"store": str(store.root), "flow": version, "tokenizer": str(tokenizer) if tokenizer else None,
                "train_episodes": train_ids, "val_episodes": val_ids}
-    return _run_stage("flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
-                      seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
-                      plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])],
-                      report_extra={"labeled_episodes": len(eps)})
+    return run_training_stage(
+        "flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
+        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
+        plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])],
+        report_extra={"labeled_episodes": len(eps)})
 
 
 def load_flow2action(run_dir: Path, device: str = "cpu") -> tuple[Flow2Action, dict[str, Any]]:
@@ -267,7 +230,7 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
              device: str = "auto", resume: bool = False, precision: str = "fp32",
              on_log: LogFn | None = None) -> RunResult:
     out_dir = Path(out_dir)
-    _check_fresh(out_dir, resume)
+    check_fresh(out_dir, resume)
     store = open_store(store_path)
     eps = labeled_episodes(store, None)
     tasks = sorted({e.task or e.language for e in eps})
@@ -290,9 +253,10 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
 
     lineage = {"store": str(store.root), "tasks": tasks, "languages": languages,
                "train_episodes": train_ids, "val_episodes": val_ids}
-    return _run_stage("bc", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
-                      seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
-                      plot_groups=[("action MSE", ["train_mse", "val_mse"])])
+    return run_training_stage(
+        "bc", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
+        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
+        plot_groups=[("action MSE", ["train_mse", "val_mse"])])
 
 
 def load_bc(run_dir: Path, device: str = "cpu") -> tuple[BCPolicyNet, dict[str, Any]]:

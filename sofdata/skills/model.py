@@ -22,7 +22,7 @@ from torch import nn
 from vector_quantize_pytorch import FSQ
 
 from sofdata.errors import ConfigError
-from sofdata.presets import from_preset
+from sofdata.train.presets import from_preset
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 
 from sofdata.errors import ProductError
-from sofdata.frames import resize_frames, take_padded
 from sofdata.store import Episode, Store
+from sofdata.store.frames import resize_frames, take_padded
 
 
 def split_episodes(episodes: list[Episode], val_fraction: float = 0.1, seed: int = 0) -> tuple[list[str], list[str]]:

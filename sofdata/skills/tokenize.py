@@ -16,14 +16,15 @@ import numpy as np
 import torch
 
 from sofdata.errors import ConfigError, ProductError
-from sofdata.frames import resize_frames
-from sofdata.runs import checkpoint_hash
 from sofdata.skills.model import SkillTokenizer
 from sofdata.skills.segments import resize_flow
 from sofdata.skills.train import load_tokenizer
-from sofdata.stages import StageReport, run_episodes
 from sofdata.store import Episode, Store, open_store
-from sofdata.store.lineage import code_version, config_hash
+from sofdata.store.frames import resize_frames
+from sofdata.store.layout import CODES, FLOW, SKILLS, STARTS
+from sofdata.store.lineage import code_version, config_hash, is_current, upstream
+from sofdata.store.stages import StageReport, run_episodes
+from sofdata.train.runs import checkpoint_hash
 
 
 @dataclass
@@ -71,11 +72,6 @@ def default_version(ckpt_sha: str, stride: int) -> str:
     return f"fsq-{ckpt_sha[:8]}" + (f"-s{stride}" if stride != 1 else "")
 
 
-def _is_done(ep: Episode, version: str, chash: str) -> bool:
-    lineage = ep.product_lineage("skills", version)
-    return lineage is not None and lineage.get("config_hash") == chash
-
-
 def run_tokenize(
     store_path: Any, tokenizer_dir: Path, *, stride: int = 1, name: str | None = None, device: str = "auto",
     episodes: list[str] | None = None, overwrite: bool = False, dry_run: bool = False,
@@ -87,20 +83,20 @@ def run_tokenize(
     model, ckpt = load_tokenizer(tokenizer_dir, device)
     dev = next(model.parameters()).device
     flow_version = ckpt["data"]["flow"]
-    store.resolve_product("flow", flow_version)
+    store.resolve_product(FLOW, flow_version)
     sha = checkpoint_hash(tokenizer_dir)
     version = name or default_version(sha, stride)
     identity = {"tokenizer_sha256": sha, "flow": flow_version, "stride": stride}
     chash = config_hash(identity)
-    eps = [ep for ep in store.episodes(episodes) if ep.has_product("flow", flow_version)]
-    todo = [ep for ep in eps if overwrite or not _is_done(ep, version, chash)]
+    eps = [ep for ep in store.episodes(episodes) if ep.has_product(FLOW, flow_version)]
+    todo = [ep for ep in eps if overwrite or not is_current(ep, SKILLS, version, chash)]
     report = TokenizeReport(version, skipped=[e.id for e in eps if e not in todo])
     if on_plan:
         on_plan(version, len(todo), len(eps))
     if dry_run:
         report.computed = [e.id for e in todo]
         return report
-    store.register_product("skills", version, {
+    store.register_product(SKILLS, version, {
         **identity, "config_hash": chash, "tokenizer": str(Path(tokenizer_dir).resolve()),
         "tokenizer_config": ckpt["config"], "num_tokens": model.cfg.num_tokens,
         "vocab_size": model.cfg.vocab_size, "horizon": model.cfg.horizon, "created_at": time.time(),
@@ -111,11 +107,11 @@ def run_tokenize(
 
     def encode(ep: Episode) -> int:
         codes, starts = encode_episode(model, ep, flow_version, stride, dev)
-        with store.product_writer(ep.id, "skills", version) as w:
-            w.write("codes", codes)
-            w.write("starts", starts)
-            w.commit({"kind": "skills", "version": version, "config_hash": chash, **identity,
-                      "flow_committed_at": ep.product_lineage("flow", flow_version)["committed_at"],
+        with store.product_writer(ep.id, SKILLS, version) as w:
+            w.write(CODES, codes)
+            w.write(STARTS, starts)
+            w.commit({"kind": SKILLS, "version": version, "config_hash": chash, **identity,
+                      **upstream(ep, SKILLS, flow_version),
                       "code_version": code_version()}, overwrite=True)
         return len(codes)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -10,13 +9,12 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from sofdata.errors import ConfigError
-from sofdata.parallel.ddp import is_main_process
-from sofdata.runs import resolve_device, write_report
 from sofdata.skills.model import SkillTokenizer, TokenizerConfig
 from sofdata.skills.segments import SegmentData, load_segments, split_episodes
 from sofdata.store import open_store
-from sofdata.trainer import LoopConfig, perplexity, train_loop
+from sofdata.train.runs import has_checkpoint, load_checkpoint, resolve_device
+from sofdata.train.stage import check_fresh, loop_config, run_training_stage
+from sofdata.train.trainer import perplexity
 
 VAL_SEGMENTS = 1024
 
@@ -79,8 +77,7 @@ def train_tokenizer(
     on_log: Callable[[dict[str, Any]], None] | None = None, stop_after: int | None = None,
 ) -> TokenizerRun:
     out_dir = Path(out_dir)
-    if out_dir.exists() and (out_dir / "checkpoint.pt").exists() and not resume:
-        raise ConfigError(f"{out_dir} already holds a tokenizer run; pass --resume to continue it or choose --out")
+    check_fresh(out_dir, resume, "a tokenizer run")
     store = open_store(store_path)
     flow_version = store.resolve_product("flow", flow)
     dev = resolve_device(device)
@@ -92,9 +89,7 @@ def train_tokenizer(
         # Normalise flow to unit scale: the std of training flow, fixed in the config.
         sample = np.concatenate([f.reshape(-1, 2)[:: max(1, f.size // 20000)] for f in train.flows])
         cfg = replace(cfg, flow_scale=float(max(sample.std(), 1e-3)))
-    if resume and (out_dir / "checkpoint.pt").exists():
-        from sofdata.runs import load_checkpoint
-
+    if resume and has_checkpoint(out_dir):
         cfg = TokenizerConfig.from_dict(load_checkpoint(out_dir, "tokenizer")["config"])
     if epochs is not None:
         steps = max(1, int(round(epochs * len(train) / cfg.batch)))
@@ -108,36 +103,25 @@ def train_tokenizer(
         value = masked_l1(recon, flow_t, valid.float())
         return value, {"l1_px": value.item() * cfg.flow_scale}
 
-    out_dir.mkdir(parents=True, exist_ok=True)
     lineage = {"store": str(store.root), "flow": flow_version,
                "flow_record": store.product_version("flow", flow_version).record,
                "train_episodes": train_ids, "val_episodes": val_ids}
-    if is_main_process():
-        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
-    loop = LoopConfig(steps=steps, batch=cfg.batch, lr=cfg.lr, weight_decay=cfg.weight_decay,
-                      grad_clip=cfg.grad_clip, seed=seed, precision=precision,
-                      eval_every=eval_every or max(1, min(250, steps // 4)), ckpt_every=max(50, steps // 10))
-    result = train_loop(
-        kind="tokenizer", model=model, loss=loss,
-        evaluate=lambda m: evaluate_tokenizer(m, val, vrows, dev), num_samples=len(train), loop=loop,
-        run_dir=out_dir, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,
-        extra_state={"config": cfg.to_dict(), "data": lineage, "seed": seed},
+    run = run_training_stage(
+        "tokenizer", out_dir, cfg, model, loss, lambda m: evaluate_tokenizer(m, val, vrows, dev), len(train), lineage,
+        steps=steps, seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,
+        loop=loop_config(cfg, steps, seed, precision, eval_every=eval_every, grad_clip=cfg.grad_clip),
+        extra_state={"config": cfg.to_dict(), "data": lineage, "seed": seed}, samples_key="train_segments",
+        report_extra={"val_segments": int(len(vrows)), "vocab_size": cfg.vocab_size},
+        report_tail=lambda res: {"flow": flow_version, "resumed_from": res.resumed_from},
         plot_groups=[("L1 (px at working resolution)", ["train_l1_px", "val_l1_px", "val_zero_l1_px",
                                                         "val_mean_l1_px"]),
                      ("codebook", ["val_code_usage"]), ("perplexity", ["val_perplexity"])],
     )
-    report = {"steps": result.step, "seconds": result.seconds, "train_segments": len(train),
-              "val_segments": int(len(vrows)), "vocab_size": cfg.vocab_size, **result.final,
-              "flow": flow_version, "resumed_from": result.resumed_from}
-    if is_main_process():
-        write_report(out_dir, report)
-    return TokenizerRun(out_dir, result.step, report, model)
+    return TokenizerRun(out_dir, run.report["steps"], run.report, model)
 
 
 def load_tokenizer(run_dir: Path, device: str = "cpu") -> tuple[SkillTokenizer, dict[str, Any]]:
     """A trained tokenizer in eval mode and its checkpoint metadata (config, data lineage)."""
-    from sofdata.runs import load_checkpoint
-
     ckpt = load_checkpoint(run_dir, "tokenizer")
     model = SkillTokenizer(TokenizerConfig.from_dict(ckpt["config"]))
     model.load_state_dict(ckpt["model"])

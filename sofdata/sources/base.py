@@ -16,7 +16,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from sofdata.errors import SourceError
 from sofdata.store.layout import sanitize_id
+from sofdata.store.lineage import file_fingerprint
 
 FrameChunks = Iterable[tuple[np.ndarray, np.ndarray]]
 
@@ -89,6 +91,19 @@ class Source(Protocol):
     def fingerprint(self, unit: Unit) -> str: ...
 
     def read(self, unit: Unit) -> Iterator[EpisodeRecord | EpisodeFailure]: ...
+
+
+class FileSource:
+    """Base of the readers whose unit is one file or folder: its fingerprint is the path's content
+    fingerprint (``file_fingerprint``), and a missing path is a SourceError named ``missing``."""
+
+    missing = "file not found"
+
+    def fingerprint(self, unit: Unit) -> str:
+        path = Path(unit.path)
+        if not path.exists():
+            raise SourceError(self.missing)
+        return file_fingerprint(path)
 
 
 def file_unit(source: str, path: Path) -> Unit:

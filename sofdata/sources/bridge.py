@@ -19,9 +19,15 @@ import cv2
 import numpy as np
 
 from sofdata.errors import SourceError
-from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, file_unit, register
+from sofdata.sources.base import (
+    EpisodeFailure,
+    EpisodeRecord,
+    FileSource,
+    Unit,
+    file_unit,
+    register,
+)
 from sofdata.sources.safe_pickle import safe_load
-from sofdata.store.lineage import file_fingerprint
 
 BRIDGE_FPS = 5.0  # WidowX teleoperation control rate
 _IM_RE = re.compile(r"^im_(\d+)\.(jpg|jpeg|png)$")
@@ -54,8 +60,9 @@ def find_trajectories(root: Path, camera: str) -> list[Path]:
                   key=lambda p: str(p))
 
 
-class BridgeSource:
+class BridgeSource(FileSource):
     name = "bridge"
+    missing = "not found"
 
     def __init__(self, camera: str = "images0", fps: float | None = None) -> None:
         self.camera = camera
@@ -78,12 +85,6 @@ class BridgeSource:
         unit = file_unit(self.name, traj)
         # traj0 is not unique across groups: name episodes after group + trajectory
         return Unit(unit.source, unit.path, f"{traj.parent.name}-{unit.name}")
-
-    def fingerprint(self, unit: Unit) -> str:
-        path = Path(unit.path)
-        if not path.exists():
-            raise SourceError("not found")
-        return file_fingerprint(path)
 
     def read(self, unit: Unit) -> Iterator[EpisodeRecord | EpisodeFailure]:
         path = Path(unit.path)

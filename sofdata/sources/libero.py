@@ -22,12 +22,12 @@ from sofdata.errors import SourceError
 from sofdata.sources.base import (
     EpisodeFailure,
     EpisodeRecord,
+    FileSource,
     Unit,
     expand_paths,
     file_unit,
     register,
 )
-from sofdata.store.lineage import file_fingerprint
 
 DEFAULT_CAMERA = "agentview_rgb"
 # robomimic's own datasets call the same camera agentview_image.
@@ -77,7 +77,7 @@ def demo_names(data: h5py.Group) -> list[str]:
     return sorted(names, key=lambda k: int(_DEMO_RE.match(k).group(1)))  # type: ignore[union-attr]
 
 
-class LiberoSource:
+class LiberoSource(FileSource):
     name = "libero"
 
     def __init__(self, camera: str | None = None, fps: float | None = None) -> None:
@@ -86,12 +86,6 @@ class LiberoSource:
 
     def units(self, paths: list[Path]) -> list[Unit]:
         return [file_unit(self.name, p) for p in expand_paths(paths, (".hdf5", ".h5"))]
-
-    def fingerprint(self, unit: Unit) -> str:
-        path = Path(unit.path)
-        if not path.exists():
-            raise SourceError("file not found")
-        return file_fingerprint(path)
 
     def _camera_key(self, obs: h5py.Group) -> str:
         wanted = self.camera or DEFAULT_CAMERA

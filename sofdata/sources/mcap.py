@@ -18,11 +18,10 @@ from typing import Any
 import numpy as np
 
 from sofdata.errors import SourceError
-from sofdata.sources.base import EpisodeRecord, Unit, expand_paths, file_unit, register
+from sofdata.sources.base import EpisodeRecord, FileSource, Unit, expand_paths, file_unit, register
 from sofdata.sources.images import compressed_to_rgb, is_image_type, raw_to_rgb, ros_message_to_rgb
 from sofdata.sources.recording import ActionSample, ImageMessage, recording_records
 from sofdata.sources.rosbag import action_vector, stamp_seconds
-from sofdata.store.lineage import file_fingerprint
 
 
 def _field(msg: Any, name: str, default: Any = None) -> Any:
@@ -50,7 +49,7 @@ def foxglove_to_rgb(schema_name: str, msg: Any) -> np.ndarray:
                       str(_field(msg, "encoding")), int(_field(msg, "step", 0) or 0))
 
 
-class McapSource:
+class McapSource(FileSource):
     name = "mcap"
 
     def __init__(self, image_topic: str | None = None, action_topic: str | None = None, language: str = "",
@@ -60,11 +59,6 @@ class McapSource:
 
     def units(self, paths: list[Path]) -> list[Unit]:
         return [file_unit(self.name, p) for p in expand_paths(paths, (".mcap",))]
-
-    def fingerprint(self, unit: Unit) -> str:
-        if not Path(unit.path).exists():
-            raise SourceError("file not found")
-        return file_fingerprint(Path(unit.path))
 
     def _decoder(self, schema, channel) -> Callable[[bytes], Any]:
         enc = channel.message_encoding

@@ -10,10 +10,9 @@ from typing import Any
 import numpy as np
 
 from sofdata.errors import SourceError
-from sofdata.sources.base import EpisodeRecord, Unit, file_unit, register
+from sofdata.sources.base import EpisodeRecord, FileSource, Unit, file_unit, register
 from sofdata.sources.images import is_image_type, ros_message_to_rgb
 from sofdata.sources.recording import ActionSample, ImageMessage, recording_records
-from sofdata.store.lineage import file_fingerprint
 
 
 def find_recordings(paths: list[Path]) -> list[Path]:
@@ -58,7 +57,7 @@ def action_vector(msgtype: str, msg: Any) -> np.ndarray:
                       "JointState, Float32/Float64MultiArray)")
 
 
-class RosbagSource:
+class RosbagSource(FileSource):
     name = "rosbag"
 
     def __init__(self, image_topic: str | None = None, action_topic: str | None = None, language: str = "",
@@ -70,11 +69,6 @@ class RosbagSource:
 
     def units(self, paths: list[Path]) -> list[Unit]:
         return [file_unit(self.name, p) for p in find_recordings(paths)]
-
-    def fingerprint(self, unit: Unit) -> str:
-        if not Path(unit.path).exists():
-            raise SourceError("file not found")
-        return file_fingerprint(Path(unit.path))
 
     def _reader(self, path: Path):
         from rosbags.highlevel import AnyReader

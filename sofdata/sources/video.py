@@ -9,14 +9,13 @@ import av
 import numpy as np
 
 from sofdata.errors import SourceError
-from sofdata.sources.base import EpisodeRecord, Unit, expand_paths, file_unit, register
-from sofdata.store.lineage import file_fingerprint
+from sofdata.sources.base import EpisodeRecord, FileSource, Unit, expand_paths, file_unit, register
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".webm", ".mkv", ".mov", ".m4v")
 CHUNK = 32
 
 
-class VideoSource:
+class VideoSource(FileSource):
     name = "video"
 
     def __init__(self, language: str = "", fps: float | None = None) -> None:
@@ -27,11 +26,6 @@ class VideoSource:
 
     def units(self, paths: list[Path]) -> list[Unit]:
         return [file_unit(self.name, p) for p in expand_paths(paths, VIDEO_SUFFIXES)]
-
-    def fingerprint(self, unit: Unit) -> str:
-        if not Path(unit.path).exists():
-            raise SourceError("file not found")
-        return file_fingerprint(Path(unit.path))
 
     def read(self, unit: Unit) -> Iterator[EpisodeRecord]:
         path = Path(unit.path)

@@ -46,6 +46,9 @@ SCHEMA_VERSION = 1
 """Bumped on any change a reader of the previous version would misread."""
 
 META_KEY = "sofdata"
+GROUP_META = "zarr.json"
+"""The metadata file of every Zarr v3 group: its presence is what makes a folder a group (a store,
+a committed episode or product)."""
 EPISODES = "episodes"
 PRODUCTS = "products"
 SOURCES = "sources"
@@ -110,3 +113,12 @@ def product_dir(root: Path, episode_id: str, kind: str, version: str) -> Path:
 
 def product_record_dir(root: Path, kind: str, version: str) -> Path:
     return root / PRODUCTS / kind / version
+
+
+def group_meta(path: Path) -> Path:
+    return Path(path) / GROUP_META
+
+
+def is_group(path: Path) -> bool:
+    """Is ``path`` a Zarr group (the store root, a committed episode, a product)?"""
+    return group_meta(path).exists()

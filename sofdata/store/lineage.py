@@ -1,4 +1,10 @@
-"""Fingerprints of inputs and configurations, and the lineage record products keep."""
+"""Fingerprints of inputs and configurations, the lineage record products keep, and staleness.
+
+A product is current when it was made with the same configuration (``config_hash``) from the
+upstream data that is in the store now: flow from the episode's committed frames, skills from the
+committed flow version they encode. ``upstream`` gives those stamps (written into the lineage by the
+producing stage) and ``is_current`` compares them; flow, tokenize and ``status`` all use these two.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,8 @@ import json
 import os
 from pathlib import Path
 from typing import Any
+
+from sofdata.store import layout
 
 _EDGE_BYTES = 1 << 20
 
@@ -52,6 +60,26 @@ def sha256_file(path: Path) -> str:
 
 
 def code_version() -> str:
-    from sofdata import __version__
+    from sofdata._version import __version__
 
     return __version__
+
+
+def upstream(ep: Any, kind: str, flow: str | None = None) -> dict[str, Any]:
+    """The stamps of what a ``kind`` product of ``ep`` is made from (skills: from flow version ``flow``)."""
+    if kind == layout.FLOW:
+        return {"episode_committed_at": ep.meta["committed_at"]}
+    if kind == layout.SKILLS:
+        flow_lineage = ep.product_lineage(layout.FLOW, flow) if flow else None
+        return {"flow_committed_at": flow_lineage.get("committed_at") if flow_lineage else None}
+    raise ValueError(f"unknown product kind {kind!r}")
+
+
+def is_current(ep: Any, kind: str, version: str, chash: str | None = None) -> bool:
+    """Is ``ep``'s ``kind`` product ``version`` complete, made from the current upstream data and (when
+    ``chash`` is given) with that configuration hash?"""
+    lineage = ep.product_lineage(kind, version)
+    if lineage is None or (chash is not None and lineage.get("config_hash") != chash):
+        return False
+    stamps = upstream(ep, kind, lineage.get("flow"))
+    return all(v is not None and lineage.get(k) == v for k, v in stamps.items())

@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 def _read_attrs(group_dir: Path) -> dict[str, Any] | None:
     """Read ``attrs['sofdata']`` of a zarr v3 group straight from its zarr.json (fast listing)."""
-    meta_file = group_dir / "zarr.json"
+    meta_file = layout.group_meta(group_dir)
     try:
         doc = json.loads(meta_file.read_text())
     except FileNotFoundError:
@@ -105,7 +105,7 @@ class Episode:
         base = self.path / kind
         if not base.is_dir():
             return []
-        return sorted(p.name for p in base.iterdir() if (p / "zarr.json").exists())
+        return sorted(p.name for p in base.iterdir() if layout.is_group(p))
 
     def product_lineage(self, kind: str, version: str) -> dict[str, Any] | None:
         return _read_attrs(layout.product_dir(self.store.root, self.id, kind, version))
@@ -150,7 +150,7 @@ class Store:
     # episodes ---------------------------------------------------------
     def episode_ids(self) -> list[str]:
         base = self.root / layout.EPISODES
-        return sorted(p.name for p in base.iterdir() if (p / "zarr.json").exists())
+        return sorted(p.name for p in base.iterdir() if layout.is_group(p))
 
     def episodes(self, ids: list[str] | None = None) -> list[Episode]:
         out = []
@@ -169,17 +169,17 @@ class Store:
         return self.episodes([episode_id])[0]
 
     def has_episode(self, episode_id: str) -> bool:
-        return (layout.episode_dir(self.root, episode_id) / "zarr.json").exists()
+        return layout.is_group(layout.episode_dir(self.root, episode_id))
 
     def __len__(self) -> int:
         return len(self.episode_ids())
 
     # writing ----------------------------------------------------------
     def episode_writer(self, episode_id: str, meta: dict[str, Any]) -> EpisodeWriter:
-        return EpisodeWriter(self, episode_id, meta)
+        return EpisodeWriter(self.root, episode_id, meta)
 
     def product_writer(self, episode_id: str, kind: str, version: str) -> ProductWriter:
-        return ProductWriter(self, episode_id, kind, version)
+        return ProductWriter(self.root, episode_id, kind, version)
 
     def clean_staging(self) -> list[str]:
         return clean_stale_staging(self.root)
@@ -291,10 +291,15 @@ def _check_meta(root: Path, meta: dict[str, Any] | None) -> dict[str, Any]:
     return meta
 
 
+def is_store(path: str | Path) -> bool:
+    """Does ``path`` hold a store (or at least a Zarr root group)? Cheap: nothing is read."""
+    return layout.is_group(Path(path).expanduser())
+
+
 def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
     """Create a store directory (or open it if it exists and ``exist_ok``)."""
     root = Path(path).expanduser().resolve()
-    if (root / "zarr.json").exists():
+    if layout.is_group(root):
         if not exist_ok:
             raise StoreError(f"{root} already exists")
         return open_store(root)
@@ -322,7 +327,7 @@ def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
         os.rename(tmp, root)
     except OSError:
         shutil.rmtree(tmp, ignore_errors=True)
-        if (root / "zarr.json").exists():  # created concurrently by another process
+        if layout.is_group(root):  # created concurrently by another process
             return open_store(root)
         raise
     return Store(root, meta)
@@ -331,7 +336,7 @@ def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
 def open_store(path: str | Path, *, create: bool = False) -> Store:
     """Open an existing store (``create=True`` makes it when missing)."""
     root = Path(path).expanduser().resolve()
-    if not (root / "zarr.json").exists():
+    if not layout.is_group(root):
         if create:
             return create_store(root)
         raise StoreError(f"no sofdata store at {root}; create one with `sofdata ingest ... --store {path}`")

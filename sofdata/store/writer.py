@@ -14,16 +14,13 @@ import socket
 import time
 import uuid
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import zarr
 
 from sofdata.errors import StoreError
 from sofdata.store import layout
-
-if TYPE_CHECKING:
-    from sofdata.store.store import Store
 
 log = logging.getLogger(__name__)
 
@@ -140,9 +137,9 @@ class _ArrayBuffer:
 class _StagedGroup:
     """A zarr group under .staging that is moved into place by ``_commit``."""
 
-    def __init__(self, store: "Store", name: str) -> None:
-        self.store = store
-        self.path = store.root / layout.STAGING / _staging_name(name)
+    def __init__(self, root: Path, name: str) -> None:
+        self.root = Path(root)  # the store's root folder
+        self.path = self.root / layout.STAGING / _staging_name(name)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.group = zarr.open_group(str(self.path), mode="w")
         self._buffers: dict[str, _ArrayBuffer] = {}
@@ -172,7 +169,7 @@ class _StagedGroup:
             buf.flush()
         self.group.attrs[layout.META_KEY] = attrs
         self._done = True
-        return _move_into_place(self.path, final, self.store.root, overwrite)
+        return _move_into_place(self.path, final, self.root, overwrite)
 
     def __enter__(self):
         return self
@@ -189,10 +186,10 @@ class EpisodeWriter(_StagedGroup):
     ``commit``) discards everything written.
     """
 
-    def __init__(self, store: "Store", episode_id: str, meta: dict[str, Any]) -> None:
+    def __init__(self, root: Path, episode_id: str, meta: dict[str, Any]) -> None:
         if not layout.is_valid_id(episode_id):
             raise StoreError(f"invalid episode id {episode_id!r}: use letters, digits, '.', '_', '-'")
-        super().__init__(store, episode_id)
+        super().__init__(root, episode_id)
         self.episode_id = episode_id
         self.meta = dict(meta)
         self._frames = self._buffer(layout.FRAMES, layout.FRAME_CHUNK_T, layout.IMAGE_CODEC)
@@ -283,19 +280,19 @@ class EpisodeWriter(_StagedGroup):
         if meta["fps"] is None and t > 1:
             span = float(timestamps[-1] - timestamps[0])
             meta["fps"] = (t - 1) / span if span > 0 else None
-        final = layout.episode_dir(self.store.root, self.episode_id)
+        final = layout.episode_dir(self.root, self.episode_id)
         return self._commit(final, meta, overwrite)
 
 
 class ProductWriter(_StagedGroup):
     """Writes one product (a flow or skill version) of one episode, committed atomically."""
 
-    def __init__(self, store: "Store", episode_id: str, kind: str, version: str) -> None:
+    def __init__(self, root: Path, episode_id: str, kind: str, version: str) -> None:
         if kind not in layout.PRODUCT_KINDS:
             raise StoreError(f"unknown product kind {kind!r}; expected one of {layout.PRODUCT_KINDS}")
         if not layout.is_valid_id(version):
             raise StoreError(f"invalid {kind} version name {version!r}")
-        super().__init__(store, f"{episode_id}.{kind}.{version}")
+        super().__init__(root, f"{episode_id}.{kind}.{version}")
         self.episode_id, self.kind, self.version = episode_id, kind, version
         self._created: dict[str, zarr.Array] = {}
 
@@ -320,12 +317,12 @@ class ProductWriter(_StagedGroup):
         self._write_whole(name, data, 4096)
 
     def commit(self, lineage: dict[str, Any], *, overwrite: bool = False) -> bool:
-        ep_dir = layout.episode_dir(self.store.root, self.episode_id)
+        ep_dir = layout.episode_dir(self.root, self.episode_id)
         if not ep_dir.is_dir():
             self.abort()
-            raise StoreError(f"episode {self.episode_id} is not in {self.store.root}")
+            raise StoreError(f"episode {self.episode_id} is not in {self.root}")
         kind_dir = ep_dir / self.kind
-        if not (kind_dir / "zarr.json").exists():
+        if not layout.is_group(kind_dir):
             zarr.open_group(str(kind_dir), mode="a")
-        final = layout.product_dir(self.store.root, self.episode_id, self.kind, self.version)
+        final = layout.product_dir(self.root, self.episode_id, self.kind, self.version)
         return self._commit(final, {**lineage, "committed_at": time.time()}, overwrite)

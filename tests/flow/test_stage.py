@@ -66,7 +66,7 @@ def test_colour_wheel_depends_on_direction():
 def _store(tmp_path, demos=None, h=32, w=40):
     f = tmp_path / "d_demo.hdf5"
     write_libero(f, demos or {0: 9, 1: 6}, h=h, w=w)
-    from sofdata.sources.ingest import ingest
+    from sofdata.ingest.stage import ingest
 
     ingest("libero", [f], tmp_path / "s.zarr")
     return tmp_path / "s.zarr"

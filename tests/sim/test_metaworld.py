@@ -13,7 +13,7 @@ pytest.importorskip("metaworld")
 
 @pytest.fixture(scope="module")
 def mw_store(tmp_path_factory):
-    from sofdata.sources.ingest import ingest
+    from sofdata.ingest.stage import ingest
 
     store = tmp_path_factory.mktemp("mw") / "mw.zarr"
     report = ingest("metaworld", [], store, source_options={

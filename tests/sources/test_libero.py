@@ -130,7 +130,7 @@ def test_modified_file_is_reingested(tmp_path, cli):
 def test_episode_metadata_matches_schema(tmp_path, cli):
     import jsonschema
 
-    from sofdata.schemas import load_schema
+    from sofdata.store.schemas import load_schema
 
     f = tmp_path / "a_demo.hdf5"
     write_libero(f, {0: 3})

@@ -8,7 +8,7 @@ from ros_fixtures import TS2, image_msg
 
 PROBE = """
 import resource, sys
-from sofdata.sources.ingest import ingest
+from sofdata.ingest.stage import ingest
 r = ingest("rosbag", [sys.argv[1]], sys.argv[2])
 assert r.ok, r.errors
 print(r.frames, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)

@@ -12,8 +12,8 @@ import torch.nn.functional as F
 from sofdata.errors import ConfigError
 from sofdata.flow.base import check_pair, register
 from sofdata.flow.neuflow.checkpoint import default_weights_path, load_model
-from sofdata.runs import resolve_device
 from sofdata.store.lineage import sha256_file
+from sofdata.train.runs import resolve_device
 
 
 def pad_to_multiple(x: torch.Tensor, multiple: int = 16, minimum: int = 32) -> tuple[torch.Tensor, tuple[int, int, int, int]]:

@@ -1,0 +1,3 @@
+from sofdata.cli.app import main
+
+main()

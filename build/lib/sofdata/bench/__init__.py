@@ -1,0 +1,1 @@
+"""Measurements behind `sofdata bench ...` (figures are measured, never asserted in tests)."""

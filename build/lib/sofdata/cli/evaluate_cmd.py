@@ -1,0 +1,63 @@
+"""`sofdata evaluate`: closed-loop success rates in the paper's table format."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from sofdata.cli.common import DeviceOpt, console, handle_errors, out
+from sofdata.errors import ConfigError
+
+
+def print_table(results) -> None:
+    from sofdata.eval.bench import results_table
+
+    header, rows = results_table(results)
+    table = Table(title="Success rate (± standard error)")
+    for col in header:
+        table.add_column(col)
+    for row in rows:
+        table.add_row(*row)
+    out.print(table)
+    for r in results:
+        if r.control_hz:
+            out.print(f"{r.method}: control frequency {r.control_hz:.1f} Hz (median, image to action)")
+
+
+@handle_errors
+def evaluate(
+    env: Annotated[str, typer.Option(help="Benchmark environment (metaworld).")] = "metaworld",
+    policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc; repeat to compare rows.")] = ["scripted"],  # noqa: B006
+    tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9).")] = "",
+    episodes: Annotated[int, typer.Option(help="Seeded rollouts per task.")] = 25,
+    tokenizer: Annotated[Path | None, typer.Option(help="sof: train-tokenizer run dir.")] = None,
+    policy_run: Annotated[Path | None, typer.Option(help="sof: train-policy run dir.")] = None,
+    flow2action: Annotated[Path | None, typer.Option(help="sof: train-flow2action run dir.")] = None,
+    bc_run: Annotated[Path | None, typer.Option(help="bc: train-bc run dir.")] = None,
+    execute_steps: Annotated[int | None, typer.Option(help="Actions executed per plan before replanning.")] = None,
+    decoding: Annotated[str, typer.Option(help="sof: greedy | topk | beam.")] = "topk",
+    camera: Annotated[str, typer.Option(help="Camera (must match training data).")] = "corner",
+    size: Annotated[int, typer.Option(help="Image size (must match training data).")] = 128,
+    max_steps: Annotated[int, typer.Option(help="Step limit per rollout.")] = 500,
+    videos: Annotated[int, typer.Option(help="Rollout videos saved per task.")] = 1,
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for results.json, results.md, videos.")] = Path("eval"),
+    device: DeviceOpt = "auto",
+) -> None:
+    """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table."""
+    from sofdata.eval.evaluate import evaluate as run_evaluation
+
+    if env != "metaworld":
+        raise ConfigError(f"--env {env!r}: only metaworld is available")
+
+    def on_policy(kind: str, task_list: list[str]) -> None:
+        console.print(f"evaluating [bold]{kind}[/] on {len(task_list)} task(s) x {episodes} episodes")
+
+    ev = run_evaluation(policy, out_dir, tasks=[t for t in tasks.split(",") if t], episodes=episodes,
+                        tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action, bc_run=bc_run,
+                        device=device, execute_steps=execute_steps, decoding=decoding, camera=camera, size=size,
+                        max_steps=max_steps, videos=videos, on_policy=on_policy)
+    print_table(ev.results)
+    console.print(f"wrote {ev.json_path} and {ev.markdown_path}")

@@ -1,0 +1,226 @@
+"""`sofdata ingest <format> ...`: read recordings into a store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from sofdata.cli.common import (
+    DryRunOpt,
+    OverwriteOpt,
+    SchedulerOpt,
+    StoreOpt,
+    WorkersOpt,
+    console,
+    handle_errors,
+    print_errors,
+    print_warnings,
+    progress,
+)
+from sofdata.ingest.stage import IngestOptions, IngestReport, UnitResult, ingest, parse_hw
+
+app = typer.Typer(
+    help="Read recordings (HDF5, videos, bags, MCAP, BridgeData, MetaWorld) into a store. "
+    "Reruns only add what is new; bad files are reported and skipped.",
+    no_args_is_help=True,
+)
+
+PathsArg = Annotated[list[Path], typer.Argument(help="Files or folders (searched recursively).")]
+ResizeOpt = Annotated[str | None, typer.Option("--resize", help="Resize frames to HxW, e.g. 128x128.")]
+
+
+def run_ingest(
+    source: str, paths: list[Path], store: Path, source_options: dict[str, Any], *,
+    resize: str | None, overwrite: bool, dry_run: bool,
+    workers: int | None = None, scheduler: str | None = None,
+) -> IngestReport:
+    options = IngestOptions(resize_hw=parse_hw(resize), overwrite=overwrite)
+    with progress() as bar:
+        units_task = bar.add_task("files", total=None)
+        frames_task = bar.add_task("frames", total=None)
+
+        def on_units(units: list) -> None:
+            bar.update(units_task, total=len(units))
+
+        def on_unit(res: UnitResult) -> None:
+            bar.advance(units_task)
+            print_errors(res.errors)
+            print_warnings(res.warnings)
+
+        report = ingest(
+            source, paths, store, source_options=source_options, options=options, dry_run=dry_run,
+            on_units=on_units, on_unit=on_unit, on_frames=lambda n: bar.advance(frames_task, n),
+            workers=workers, scheduler=scheduler,
+        )
+    if dry_run:
+        for res in report.units:
+            state = "done (skip)" if res.unit_skipped else "to ingest"
+            console.print(f"{state:12s} {res.unit.path}")
+        print_errors(report.errors)
+    else:
+        n_skip_units = sum(r.unit_skipped for r in report.units)
+        console.print(
+            f"{store}: {len(report.written)} episode(s) written ({report.frames} frames), "
+            f"{len(report.skipped)} already present"
+            + (f" ({n_skip_units} file(s) unchanged)" if n_skip_units else "")
+            + (f", [red]{len(report.errors)} error(s)[/]" if report.errors else "")
+        )
+    if report.errors:
+        raise typer.Exit(1)
+    return report
+
+
+@app.command("libero")
+@handle_errors
+def libero_cmd(
+    paths: PathsArg,
+    store: StoreOpt,
+    camera: Annotated[str | None, typer.Option(help="obs/<camera> image key (default agentview_rgb).")] = None,
+    fps: Annotated[float | None, typer.Option(help="Frame rate of the demos (default 20).")] = None,
+    resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """LIBERO / robomimic HDF5 files: one episode per data/demo_<i>, actions and low-dim obs kept.
+
+    Language comes from problem_info or the file name; images stored upside down
+    (macros_image_convention = opengl) are flipped upright and the flip is recorded.
+    """
+    run_ingest("libero", paths, store, {"camera": camera, "fps": fps}, resize=resize,
+               overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
+
+
+@app.command("video")
+@handle_errors
+def video_cmd(
+    paths: PathsArg,
+    store: StoreOpt,
+    language: Annotated[str, typer.Option(help="Instruction stored with every video.")] = "",
+    fps: Annotated[float | None, typer.Option(help="Resample to this frame rate.")] = None,
+    resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """Plain videos (mp4, avi, webm, mkv, mov) or folders of them: one episode per file."""
+    run_ingest("video", paths, store, {"language": language, "fps": fps}, resize=resize,
+               overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
+
+
+@app.command("metaworld")
+@handle_errors
+def metaworld_cmd(
+    store: StoreOpt,
+    tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9 MT9 tasks).")] = "",
+    episodes: Annotated[int, typer.Option(help="Successful episodes per task.")] = 10,
+    camera: Annotated[str, typer.Option(help="corner, corner2-4, topview, behindGripper, gripperPOV.")] = "corner",
+    size: Annotated[int, typer.Option(help="Square frame size in pixels.")] = 128,
+    seed: Annotated[int, typer.Option(help="Seed of the MT1 goals and the resets.")] = 0,
+    labeled: Annotated[int, typer.Option(help="Episodes per task kept action-labeled (the paper's D_act).")] = 0,
+    keep_failures: Annotated[bool, typer.Option("--keep-failures", help="Also keep unsuccessful episodes.")] = False,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """Scripted-expert demonstrations rendered offscreen in MetaWorld (the built-in sample data).
+
+    Successful episodes only (simulated state-only first, then rendered). Actions of
+    the unlabeled episodes are kept apart, for evaluation only.
+    """
+    opts = {"tasks": [t for t in tasks.split(",") if t] or None, "episodes": episodes, "camera": camera,
+            "size": size, "seed": seed, "labeled": labeled, "keep_failures": keep_failures}
+    run_ingest("metaworld", [], store, opts, resize=None, overwrite=overwrite, dry_run=dry_run,
+               workers=workers, scheduler=scheduler)
+
+
+ImageTopicOpt = Annotated[str | None, typer.Option(help="Image topic; without it the image topics are listed "
+                                                        "(and the only one is used).")]
+ActionTopicOpt = Annotated[str | None, typer.Option(help="Twist / JointState / Float32MultiArray topic, "
+                                                         "aligned to frames by nearest timestamp.")]
+LanguageOpt = Annotated[str, typer.Option(help="Instruction stored with every episode.")]
+FpsOpt = Annotated[float | None, typer.Option(help="Resample frames to this rate (first frame at or after each tick).")]
+GapOpt = Annotated[float | None, typer.Option("--split-gap-s", help="Start a new episode where frames are more than S seconds apart.")]
+
+
+def _recording_cmd(kind: str, paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
+                   overwrite, dry_run, workers, scheduler) -> None:
+    opts = {"image_topic": image_topic, "action_topic": action_topic, "language": language, "fps": fps,
+            "split_gap_s": split_gap_s}
+    run_ingest(kind, paths, store, opts, resize=resize, overwrite=overwrite, dry_run=dry_run,
+               workers=workers, scheduler=scheduler)
+
+
+@app.command("rosbag")
+@handle_errors
+def rosbag_cmd(
+    paths: PathsArg, store: StoreOpt, image_topic: ImageTopicOpt = None, action_topic: ActionTopicOpt = None,
+    language: LanguageOpt = "", fps: FpsOpt = None, split_gap_s: GapOpt = None, resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """ROS 1 .bag files, ROS 2 bag folders (sqlite3 or mcap storage) and bare .mcap files (rosbags).
+
+    Frames are stored as RGB whatever the encoding; timestamps come from the header stamp
+    (else the log time; which one is recorded). Corrupt frames are skipped, recorded and reported.
+    """
+    _recording_cmd("rosbag", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
+                   overwrite, dry_run, workers, scheduler)
+
+
+@app.command("mcap")
+@handle_errors
+def mcap_cmd(
+    paths: PathsArg, store: StoreOpt, image_topic: ImageTopicOpt = None, action_topic: ActionTopicOpt = None,
+    language: LanguageOpt = "", fps: FpsOpt = None, split_gap_s: GapOpt = None, resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """MCAP files (mcap library): ROS 2 CDR channels and Foxglove CompressedImage / RawImage (JSON, protobuf)."""
+    _recording_cmd("mcap", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
+                   overwrite, dry_run, workers, scheduler)
+
+
+@app.command("bridge")
+@handle_errors
+def bridge_cmd(
+    paths: Annotated[list[Path], typer.Argument(help="BridgeData V2 raw roots / trajectory folders, or out.npy files.")],
+    store: StoreOpt,
+    camera: Annotated[str, typer.Option(help="Camera folder / key: images0..images3.")] = "images0",
+    fps: Annotated[float | None, typer.Option(help="Frame rate when obs_dict has no time stamps (default 5).")] = None,
+    resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """BridgeData V2: raw traj<j> folders (JPEGs + pickles) and the preprocessed out.npy layout.
+
+    Pickles are read with a restricted unpickler (numpy arrays and builtin containers only).
+    """
+    run_ingest("bridge", paths, store, {"camera": camera, "fps": fps}, resize=resize, overwrite=overwrite,
+               dry_run=dry_run, workers=workers, scheduler=scheduler)
+
+
+@app.command("lerobot")
+@handle_errors
+def lerobot_cmd(
+    paths: Annotated[list[Path], typer.Argument(help="Local LeRobot dataset folders (v2.1 or v3.0 layout).")],
+    store: StoreOpt,
+    camera: Annotated[str | None, typer.Option(help="Video feature, e.g. observation.images.top.")] = None,
+    resize: ResizeOpt = None,
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """LeRobot datasets: parquet rows + mp4 frames decoded by timestamp; tasks become language.
+
+    The unit of work is one dataset folder: --workers spreads several datasets over processes."""
+    run_ingest("lerobot", paths, store, {"camera": camera}, resize=resize, overwrite=overwrite, dry_run=dry_run,
+               workers=workers, scheduler=scheduler)

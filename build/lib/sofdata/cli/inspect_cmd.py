@@ -1,0 +1,44 @@
+"""`sofdata inspect STORE`: what is in a store."""
+
+from __future__ import annotations
+
+import json
+
+from rich.table import Table
+
+from sofdata.cli.common import JsonOpt, StoreArg, handle_errors, out
+from sofdata.store import open_store
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024:
+            return f"{n:.0f} {unit}"
+        n /= 1024
+    return f"{n:.1f} TB"
+
+
+@handle_errors
+def inspect(store: StoreArg, as_json: JsonOpt = False) -> None:
+    """List episodes (frames, size, language, products) and the flow/skill versions."""
+    st = open_store(store)
+    summary = st.summary()
+    if as_json:
+        out.print_json(json.dumps(summary, default=str))
+        return
+    table = Table(title=f"{st.root}  (schema v{summary['schema_version']}, {_size(st.disk_bytes())})")
+    for col in ("episode", "frames", "HxW", "fps", "actions", "language", "flow", "skills"):
+        table.add_column(col, overflow="fold")
+    for ep in summary["episodes"]:
+        table.add_row(
+            ep["id"], str(ep["num_frames"]), f"{ep['height']}x{ep['width']}",
+            f"{ep['fps']:.1f}" if ep["fps"] else "-", "yes" if ep["has_actions"] else "-",
+            ep["language"][:40], ",".join(ep["flows"]) or "-", ",".join(ep["skills"]) or "-",
+        )
+    out.print(table)
+    total = sum(e["num_frames"] for e in summary["episodes"])
+    out.print(f"{len(summary['episodes'])} episodes, {total} frames")
+    for kind, versions in summary["products"].items():
+        for v in versions:
+            done = sum(v["name"] in e["flows" if kind == "flow" else "skills"] for e in summary["episodes"])
+            out.print(f"{kind} version [bold]{v['name']}[/]: {done}/{len(summary['episodes'])} episodes")

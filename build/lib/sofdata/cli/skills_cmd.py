@@ -1,0 +1,123 @@
+"""`sofdata train-tokenizer`, `sofdata tokenize`, `sofdata skills report`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from sofdata.cli.common import (
+    DeviceOpt,
+    DryRunOpt,
+    OverwriteOpt,
+    SkillsVersionOpt,
+    StoreOpt,
+    choose_product,
+    console,
+    handle_errors,
+    print_errors,
+    progress,
+)
+
+PresetOpt = Annotated[str, typer.Option(help="paper | cpu | tiny (minutes on 2 CPU cores).")]
+StepsOpt = Annotated[int, typer.Option(help="Optimizer steps.")]
+EpochsOpt = Annotated[float | None, typer.Option(help="Train for E passes over the samples instead of --steps.")]
+ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")]
+PrecisionOpt = Annotated[str, typer.Option(help="fp32 | bf16 (autocast; 1.5-2x faster on recent CPUs).")]
+
+
+def log_printer(names: list[str]):
+    def on_log(row: dict) -> None:
+        parts = [f"step {row['step']}"]
+        for k in names:
+            if k in row and row[k] not in ("", None):
+                parts.append(f"{k} {float(row[k]):.4g}")
+        console.print("  ".join(parts))
+
+    return on_log
+
+
+@handle_errors
+def train_tokenizer_cmd(
+    store: StoreOpt,
+    out: Annotated[Path, typer.Option(help="Run directory (checkpoint, metrics.csv, curves.png, report.json).")],
+    flow: Annotated[str | None, typer.Option(help="Flow version (optional when the store holds one).")] = None,
+    preset: PresetOpt = "paper",
+    steps: StepsOpt = 1000,
+    epochs: EpochsOpt = None,
+    resolution: Annotated[int | None, typer.Option(help="Flow working resolution RxR (preset default).")] = None,
+    horizon: Annotated[int | None, typer.Option(help="Skill block size H (flow steps per segment).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of init, split and batches.")] = 0,
+    device: DeviceOpt = "auto",
+    precision: PrecisionOpt = "fp32",
+    resume: ResumeOpt = False,
+) -> None:
+    """Train the FSQ skill autoencoder (paper stage 1) on flow segments of a store."""
+    from sofdata.skills.model import preset as make_preset
+    from sofdata.skills.train import train_tokenizer
+
+    overrides = {k: v for k, v in {"resolution": resolution, "horizon": horizon}.items() if v}
+    cfg = make_preset(preset, **overrides)
+    flow = choose_product(store, "flow", flow)
+    run = train_tokenizer(store, out, cfg, flow=flow, steps=steps, epochs=epochs, seed=seed, device=device,
+                          resume=resume, precision=precision,
+                          on_log=log_printer(["train_l1_px", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px",
+                                              "val_code_usage", "val_perplexity"]))
+    r = run.report
+    console.print(f"tokenizer trained: {r['steps']} steps in {r['seconds']:.0f} s; val L1 {r.get('val_l1_px', 0):.4f} px "
+                  f"(zero-flow {r.get('val_zero_l1_px', 0):.4f}, mean-flow {r.get('val_mean_l1_px', 0):.4f}); "
+                  f"codes used {r.get('val_code_usage', 0):.1%} of {r['vocab_size']}, "
+                  f"perplexity {r.get('val_perplexity', 0):.1f} -> {out}")
+
+
+@handle_errors
+def tokenize_cmd(
+    store: StoreOpt,
+    tokenizer: Annotated[Path, typer.Option(help="train-tokenizer run directory.")],
+    stride: Annotated[int, typer.Option(help="A segment starts every s flow steps.")] = 1,
+    name: Annotated[str | None, typer.Option(help="Skill version name (default fsq-<checkpoint hash>).")] = None,
+    device: DeviceOpt = "auto",
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+) -> None:
+    """Encode every episode's flow into skill tokens, stored as a skill version with its lineage."""
+    from sofdata.skills.tokenize import run_tokenize
+
+    with progress() as bar:
+        task = bar.add_task("episodes", total=None)
+
+        def on_plan(version, n_todo, n_all):
+            console.print(f"skill version [bold]{version}[/]: {n_todo} to encode, {n_all - n_todo} done")
+            bar.update(task, total=n_todo)
+
+        def on_episode(eid, err):
+            bar.advance(task)
+            if err:
+                print_errors([err])
+
+        report = run_tokenize(store, tokenizer, stride=stride, name=name, device=device, overwrite=overwrite,
+                              dry_run=dry_run, on_plan=on_plan, on_episode=on_episode)
+    console.print(f"{report.version}: {len(report.computed)} episode(s) encoded ({report.segments} segments), "
+                  f"{len(report.skipped)} already done")
+    if report.errors:
+        raise typer.Exit(1)
+
+
+skills_app = typer.Typer(help="Look at learned skills.", no_args_is_help=True)
+
+
+@skills_app.command("report")
+@handle_errors
+def report_cmd(
+    store: StoreOpt,
+    out: Annotated[Path, typer.Option(help="Folder for codebook_usage.png, gallery.png, skills_report.json.")],
+    skills: SkillsVersionOpt = None,
+    groups: Annotated[int, typer.Option(help="K-means groups.")] = 16,
+) -> None:
+    """Codebook usage histogram, K-means over code embeddings, and a gallery of decoded flow plans."""
+    from sofdata.skills.report import skills_report
+
+    summary = skills_report(store, out, skills=choose_product(store, "skills", skills), groups=groups)
+    console.print(f"{summary['skills']}: {summary['codes_used']}/{summary['vocab']} codes used over "
+                  f"{summary['segments']} segments, {summary['groups']} groups -> {out}")

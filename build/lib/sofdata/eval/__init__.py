@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: policies built from training runs, rolled out on the benchmark, scored."""

@@ -1,0 +1,191 @@
+"""Closed-loop evaluation of any policy in MetaWorld, with fixed evaluation seeds.
+
+A policy is a callable ``policy(obs) -> actions (K,4)``; the bench executes the
+K actions, then asks again (action chunking). ``obs`` carries the upright
+image, the low-dim state (for scripted experts only), the task and its
+instruction. An optional ``policy.reset(task)`` is called before each episode.
+Evaluation rollouts use MT1's test goals and reset seeds from
+``EVAL_SEED_BASE`` on, disjoint from every training episode.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from sofdata.sim.metaworld_env import EVAL_SEED_BASE, MAX_STEPS, MetaWorldTask, instruction
+
+
+@dataclass
+class Observation:
+    image: np.ndarray  # (H,W,3) uint8 RGB, upright
+    state: np.ndarray  # (39,) float32, for privileged (scripted) policies only
+    task: str
+    language: str
+    step: int
+
+
+class Policy(Protocol):
+    def __call__(self, obs: Observation) -> np.ndarray: ...
+
+
+@dataclass
+class TaskResult:
+    task: str
+    successes: list[bool]
+    steps: list[int]
+    policy_ms: list[float] = field(default_factory=list)
+
+    @property
+    def rate(self) -> float:
+        return float(np.mean(self.successes)) if self.successes else 0.0
+
+    @property
+    def stderr(self) -> float:
+        n = len(self.successes)
+        return math.sqrt(self.rate * (1 - self.rate) / n) if n else 0.0
+
+
+@dataclass
+class EvalResult:
+    method: str
+    tasks: list[TaskResult]
+    seconds: float
+    videos: list[str] = field(default_factory=list)
+
+    @property
+    def overall(self) -> float:
+        return float(np.mean([t.rate for t in self.tasks])) if self.tasks else 0.0
+
+    @property
+    def overall_stderr(self) -> float:
+        n = len(self.tasks)
+        return math.sqrt(sum(t.stderr**2 for t in self.tasks)) / n if n else 0.0
+
+    @property
+    def control_hz(self) -> float | None:
+        """Median image-to-action frequency over all policy calls."""
+        ms = [m for t in self.tasks for m in t.policy_ms]
+        return 1000.0 / float(np.median(ms)) if ms and np.median(ms) > 0 else None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method, "overall": self.overall, "overall_stderr": self.overall_stderr,
+            "control_hz": self.control_hz, "seconds": self.seconds, "videos": self.videos,
+            "tasks": {t.task: {"success_rate": t.rate, "stderr": t.stderr, "episodes": len(t.successes),
+                               "successes": [bool(s) for s in t.successes], "steps": t.steps} for t in self.tasks},
+        }
+
+
+def evaluate_policy(
+    policy: Policy, tasks: list[str], *, episodes: int = 25, method: str = "policy", camera: str = "corner",
+    size: int = 128, seed: int = 0, max_steps: int = MAX_STEPS, video_dir: Path | None = None,
+    videos_per_task: int = 0, on_episode: Callable[[str, int, bool], None] | None = None,
+) -> EvalResult:
+    """Run ``episodes`` seeded rollouts per task; returns success rates with standard errors."""
+    from sofdata.media.video import write_video
+
+    start = time.perf_counter()
+    results, videos = [], []
+    for task in tasks:
+        res = TaskResult(task, [], [])
+        with MetaWorldTask(task, seed=seed, camera=camera, size=size, split="test") as env:
+            for i in range(episodes):
+                state = env.reset(i, EVAL_SEED_BASE + seed * 100_000 + i)
+                if hasattr(policy, "reset"):
+                    policy.reset(env.task)
+                record = video_dir is not None and i < videos_per_task
+                frames, success, step = [], False, 0
+                while step < max_steps and not success:
+                    image = env.render()
+                    if record:
+                        frames.append(image)
+                    t0 = time.perf_counter()
+                    chunk = np.atleast_2d(policy(Observation(image, state, env.task, instruction(env.task), step)))
+                    res.policy_ms.append((time.perf_counter() - t0) * 1000)
+                    for action in chunk:
+                        state, success = env.step(action)
+                        step += 1
+                        if success or step >= max_steps:
+                            break
+                if record:
+                    frames.append(env.render())
+                    path = Path(video_dir) / f"{method}-{env.task}-{i:02d}.mp4"
+                    write_video(path, frames, fps=20)
+                    videos.append(str(path))
+                res.successes.append(success)
+                res.steps.append(step)
+                if on_episode:
+                    on_episode(task, i, success)
+        results.append(res)
+    return EvalResult(method, results, time.perf_counter() - start, videos)
+
+
+class ScriptedPolicy:
+    """MetaWorld's scripted expert (privileged state): the sanity anchor, near 1.0."""
+
+    def __init__(self) -> None:
+        self._experts: dict[str, Any] = {}
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        if obs.task not in self._experts:
+            from metaworld.policies import ENV_POLICY_MAP
+
+            self._experts[obs.task] = ENV_POLICY_MAP[f"{obs.task}-v3"]()
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return np.asarray(self._experts[obs.task].get_action(obs.state), dtype=np.float32)[None]
+
+
+class RandomPolicy:
+    """Uniform random actions (the floor, near 0)."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        return self.rng.uniform(-1, 1, (1, 4)).astype(np.float32)
+
+
+def results_table(results: list[EvalResult]) -> tuple[list[str], list[list[str]]]:
+    """Paper-style table: one row per method, one column per task, then the overall mean."""
+    tasks = [t.task for t in results[0].tasks] if results else []
+    header = ["method", *tasks, "overall"]
+    rows = []
+    for r in results:
+        by_task = {t.task: t for t in r.tasks}
+        rows.append([r.method, *(f"{by_task[t].rate:.2f} ± {by_task[t].stderr:.2f}" for t in tasks),
+                     f"{r.overall:.2f} ± {r.overall_stderr:.2f}"])
+    return header, rows
+
+
+def to_markdown(results: list[EvalResult]) -> str:
+    header, rows = results_table(results)
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    hz = [f"{r.method}: {r.control_hz:.1f} Hz" for r in results if r.control_hz]
+    if hz:
+        lines += ["", "Control frequency (median, image to action): " + ", ".join(hz)]
+    return "\n".join(lines) + "\n"
+
+
+def write_results(results: list[EvalResult], out_dir: Path) -> tuple[Path, Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    js, md = out_dir / "results.json", out_dir / "results.md"
+    js.write_text(json.dumps([r.to_dict() for r in results], indent=2))
+    md.write_text(to_markdown(results))
+    return js, md
+
+
+__all__ = ["EvalResult", "Observation", "RandomPolicy", "ScriptedPolicy", "TaskResult",
+           "evaluate_policy", "results_table", "to_markdown", "write_results"]

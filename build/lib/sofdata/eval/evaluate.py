@@ -1,0 +1,71 @@
+"""The evaluation stage: build each policy from its training runs and roll it out on the benchmark.
+
+One loop, used by `sofdata evaluate` and by a pipeline's ``evaluate`` stage alike.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from sofdata.errors import ConfigError
+from sofdata.eval.bench import EvalResult, evaluate_policy, write_results
+
+POLICIES = ("scripted", "random", "sof", "bc")
+
+
+def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,
+                 bc_run: Path | None, device: str, execute_steps: int | None, decoding: str):
+    from sofdata.eval.bench import RandomPolicy, ScriptedPolicy
+
+    if kind == "scripted":
+        return ScriptedPolicy()
+    if kind == "random":
+        return RandomPolicy()
+    if kind == "sof":
+        if not (tokenizer and policy_run and flow2action):
+            raise ConfigError("--policy sof needs --tokenizer RUN, --policy-run RUN and --flow2action RUN")
+        from sofdata.eval.closed_loop import SOFPolicy
+
+        return SOFPolicy.from_runs(tokenizer, policy_run, flow2action, device=device,
+                                   execute_steps=execute_steps, decoding=decoding)
+    if kind == "bc":
+        if not bc_run:
+            raise ConfigError("--policy bc needs --bc-run RUN")
+        from sofdata.eval.closed_loop import BCPolicy
+
+        return BCPolicy.from_run(bc_run, device=device, execute_steps=execute_steps)
+    raise ConfigError(f"--policy {kind!r}: expected one of {', '.join(POLICIES)}")
+
+
+@dataclass
+class Evaluation:
+    results: list[EvalResult]
+    json_path: Path
+    markdown_path: Path
+
+
+def evaluate(
+    policies: Sequence[str], out_dir: Path, *, tasks: Sequence[str] | None = None, episodes: int = 25,
+    tokenizer: Path | None = None, policy_run: Path | None = None, flow2action: Path | None = None,
+    bc_run: Path | None = None, device: str = "auto", execute_steps: int | None = None, decoding: str = "topk",
+    camera: str = "corner", size: int = 128, max_steps: int = 500, videos: int = 1,
+    on_policy: Callable[[str, list[str]], None] | None = None,
+) -> Evaluation:
+    """Seeded closed-loop rollouts of each policy on ``tasks`` (default: the paper's 9); writes
+    ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``."""
+    from sofdata.sim.metaworld_env import PAPER_TASKS
+
+    task_list = list(tasks) if tasks else list(PAPER_TASKS)
+    out_dir = Path(out_dir)
+    results = []
+    for kind in policies:
+        policy = build_policy(kind, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action,
+                              bc_run=bc_run, device=device, execute_steps=execute_steps, decoding=decoding)
+        if on_policy:
+            on_policy(kind, task_list)
+        results.append(evaluate_policy(policy, task_list, episodes=episodes, method=kind, camera=camera, size=size,
+                                       max_steps=max_steps, video_dir=out_dir / "videos", videos_per_task=videos))
+    js, md = write_results(results, out_dir)
+    return Evaluation(results, js, md)

@@ -1,0 +1,1 @@
+"""Sharing datasets: Hugging Face `datasets` export."""

@@ -1,0 +1,259 @@
+"""The ingest stage: read units from a source and commit their episodes to a store.
+
+Incremental: a unit whose source record matches its fingerprint (and whose
+episodes are all present) is skipped without being opened; inside a unit, an
+episode already in the store is skipped without being decoded. Bad input is
+reported per unit or per episode, and the rest of the batch goes on.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+from sofdata.errors import SofdataError, SourceError
+from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Source, Unit, get_source
+from sofdata.store import Store, is_store, open_store
+from sofdata.store.frames import parse_hw, resize_frames  # noqa: F401  (parse_hw: re-exported)
+from sofdata.store.lineage import config_hash
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    resize_hw: tuple[int, int] | None = None
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        if self.resize_hw is not None and (min(self.resize_hw) < 8 or max(self.resize_hw) > 4096):
+            raise SofdataError(f"--resize {self.resize_hw}: height and width must be in 8..4096")
+
+
+@dataclass
+class UnitResult:
+    unit: Unit
+    fingerprint: str = ""
+    written: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    frames: int = 0
+    unit_skipped: bool = False
+
+
+@dataclass
+class IngestReport:
+    units: list[UnitResult] = field(default_factory=list)
+
+    @property
+    def written(self) -> list[str]:
+        return [e for u in self.units for e in u.written]
+
+    @property
+    def skipped(self) -> list[str]:
+        return [e for u in self.units for e in u.skipped]
+
+    @property
+    def errors(self) -> list[str]:
+        return [e for u in self.units for e in u.errors]
+
+    @property
+    def warnings(self) -> list[str]:
+        return [w for u in self.units for w in u.warnings]
+
+    @property
+    def frames(self) -> int:
+        return sum(u.frames for u in self.units)
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors
+
+
+def episode_id(unit: Unit, record: EpisodeRecord) -> str:
+    return f"{unit.name}.{record.key}" if record.key else unit.name
+
+
+def _write_record(
+    store: Store, unit: Unit, fingerprint: str, record: EpisodeRecord, options: IngestOptions,
+    on_frames: Callable[[int], None] | None,
+) -> int:
+    eid = episode_id(unit, record)
+    transform = record.transform
+    if options.resize_hw is not None:
+        transform = f"{transform}+resize{options.resize_hw[0]}x{options.resize_hw[1]}"
+    meta: dict[str, Any] = {
+        "source": unit.path,
+        "source_kind": unit.source,
+        "source_fingerprint": record.fingerprint or fingerprint,
+        "source_key": record.key,
+        "language": record.language,
+        "fps": record.fps,
+        "camera": record.camera,
+        "task": record.task,
+        "transform": transform,
+        "extra": record.extra,
+    }
+    with store.episode_writer(eid, meta) as writer:
+        for frames, timestamps in record.chunks:
+            frames = resize_frames(frames, options.resize_hw)
+            writer.append_frames(frames, timestamps)
+            if on_frames:
+                on_frames(len(frames))
+        if record.finish is not None:
+            record.finish(record, writer.timestamps)
+            writer.meta["extra"] = record.extra
+        if record.actions is not None:
+            writer.set_actions(record.actions, heldout=record.actions_heldout)
+        for key, values in record.states.items():
+            writer.set_state(key, values)
+        writer.commit(overwrite=options.overwrite)
+        return writer.num_frames
+
+
+def ingest_unit(
+    store: Store, source: Source, unit: Unit, options: IngestOptions,
+    on_frames: Callable[[int], None] | None = None,
+) -> UnitResult:
+    """Ingest one unit; never raises for bad input (errors are collected, one line each)."""
+    result = UnitResult(unit)
+    try:
+        result.fingerprint = source.fingerprint(unit)
+    except (OSError, SofdataError) as err:
+        result.errors.append(f"{unit.path}: {_reason(err)}")
+        return result
+    record = store.source_record(unit.key)
+    if (
+        not options.overwrite
+        and record is not None
+        and record.get("fingerprint") == result.fingerprint
+        and all(store.has_episode(e) for e in record.get("episodes", []))
+    ):
+        result.unit_skipped = True
+        result.skipped.extend(record.get("episodes", []))
+        return result
+    try:
+        for item in source.read(unit):
+            if isinstance(item, EpisodeFailure):
+                result.errors.append(f"{unit.path} [{item.key}]: {item.reason}")
+                continue
+            eid = episode_id(unit, item)
+            if not options.overwrite and store.has_episode(eid):
+                existing = store.episode(eid).meta.get("source_fingerprint")
+                if existing == (item.fingerprint or result.fingerprint):
+                    result.skipped.append(eid)
+                    continue
+                log.info("%s changed since it was ingested: re-ingesting %s", unit.path, eid)
+                item_options = IngestOptions(options.resize_hw, overwrite=True)
+            else:
+                item_options = options
+            try:
+                result.frames += _write_record(store, unit, result.fingerprint, item, item_options, on_frames)
+                result.written.append(eid)
+                result.warnings += [f"{unit.path} [{eid}]: {w}" for w in item.warnings]
+            except (SofdataError, OSError, ValueError) as err:
+                result.errors.append(f"{unit.path} [{item.key}]: {_reason(err)}")
+    except (SofdataError, OSError, ValueError, KeyError, EOFError) as err:
+        result.errors.append(f"{unit.path}: {_reason(err)}")
+    return result
+
+
+def record_unit(store: Store, result: UnitResult, options: IngestOptions) -> None:
+    """Coordinator side: remember a fully ingested unit so the next run skips it unopened."""
+    if result.errors or result.unit_skipped:
+        return
+    store.write_source_record(
+        result.unit.key,
+        {
+            "source": result.unit.source,
+            "path": result.unit.path,
+            "fingerprint": result.fingerprint,
+            "episodes": sorted(result.written + result.skipped),
+            "options": config_hash({"resize": options.resize_hw}),
+        },
+    )
+
+
+def _reason(err: BaseException) -> str:
+    text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+    return text
+
+
+def ingest_task(store_root: str, source_name: str, source_options: dict, options: IngestOptions,
+                unit: Unit) -> UnitResult:
+    """One unit, on a Dask worker."""
+    return ingest_unit(open_store(store_root), get_source(source_name, **source_options), unit, options)
+
+
+def _ingest_parallel(store: Store, source_name: str, source_options: dict[str, Any], units: list[Unit],
+                     options: IngestOptions, *, workers: int | None, scheduler: str | None,
+                     on_unit: Callable[[UnitResult], None] | None = None) -> IngestReport:
+    from sofdata.parallel.dask_runner import run_units
+
+    report = IngestReport()
+
+    def commit(_unit: Unit, res: UnitResult) -> None:
+        record_unit(store, res, options)
+        report.units.append(res)
+        if on_unit:
+            on_unit(res)
+
+    def failed(_unit: Unit, err: Exception) -> None:  # a worker-side crash of the task itself
+        raise SofdataError(f"ingest task failed on the cluster: {err}") from err
+
+    run_units(store, units, partial(ingest_task, str(store.root), source_name, source_options, options),
+              key=lambda u: f"ingest-{u.key}", commit=commit, on_error=failed, workers=workers, scheduler=scheduler)
+    report.units.sort(key=lambda r: units.index(r.unit))
+    return report
+
+
+def ingest(
+    source_name: str,
+    paths: list[Path],
+    store_path: str | Path,
+    *,
+    source_options: dict[str, Any] | None = None,
+    options: IngestOptions = IngestOptions(),
+    dry_run: bool = False,
+    on_unit: Callable[[UnitResult], None] | None = None,
+    on_frames: Callable[[int], None] | None = None,
+    on_units: Callable[[list[Unit]], None] | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+) -> IngestReport:
+    """Ingest ``paths`` with the named source into the store (created if missing)."""
+    source = get_source(source_name, **(source_options or {}))
+    units = source.units([Path(p) for p in paths])
+    if not units:
+        raise SourceError(f"no {source_name} inputs found in {', '.join(map(str, paths)) or '(nothing)'}")
+    if on_units:
+        on_units(units)
+    report = IngestReport()
+    if dry_run:
+        store = open_store(store_path) if is_store(store_path) else None
+        for unit in units:
+            res = UnitResult(unit)
+            rec = store.source_record(unit.key) if store else None
+            try:
+                res.unit_skipped = rec is not None and rec.get("fingerprint") == source.fingerprint(unit)
+            except OSError as err:
+                res.errors.append(f"{unit.path}: {_reason(err)}")
+            report.units.append(res)
+        return report
+    store = open_store(store_path, create=True)
+    store.clean_staging()
+    if workers or scheduler:
+        return _ingest_parallel(store, source_name, source_options or {}, units, options,
+                                workers=workers, scheduler=scheduler, on_unit=on_unit)
+    for unit in units:
+        res = ingest_unit(store, source, unit, options, on_frames)
+        record_unit(store, res, options)
+        report.units.append(res)
+        if on_unit:
+            on_unit(res)
+    return report

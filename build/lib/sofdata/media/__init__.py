@@ -1,0 +1,1 @@
+"""Writing pictures and videos (mp4 / gif) of frames, flow and rollouts."""

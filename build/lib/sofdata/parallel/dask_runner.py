@@ -1,0 +1,127 @@
+"""Per-episode stages on Dask: a LocalCluster of processes (``--workers N``) or any running
+cluster (``--scheduler ADDRESS``: ``dask scheduler`` + ``dask worker``, dask-jobqueue, Kubernetes).
+
+Generic: a stage hands ``run_units`` its units and a per-unit task (one source
+file for ingest, one episode for flow); this module knows no stage. A worker
+writes only its own episode's arrays under ``.staging`` and commits them with
+one atomic rename; the coordinator (this process) writes the store-level
+records. A worker that dies mid-task loses nothing: Dask reruns the task
+elsewhere, the rerun skips what was already committed, and the dead worker's
+staging folder is removed at the end. The store must be on a filesystem every
+worker sees.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from sofdata.errors import ConfigError, SofdataError
+from sofdata.store import layout
+
+log = logging.getLogger(__name__)
+
+
+@contextmanager
+def dask_client(workers: int | None, scheduler: str | None, resources: dict[str, float] | None = None):
+    from distributed import Client, LocalCluster
+
+    quiet_dask_logs()
+    if scheduler:
+        client = Client(scheduler, timeout="20s")
+        cluster = None
+    else:
+        if not workers or workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {workers}")
+        try:
+            import bokeh  # noqa: F401
+
+            dashboard: str | None = ":0"
+        except ImportError:
+            dashboard = None
+        with local_worker_config():
+            cluster = LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
+                                   dashboard_address=dashboard, resources=resources, silence_logs=logging.WARNING)
+        client = Client(cluster)
+    try:
+        log.info(dashboard_line(client))
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def quiet_dask_logs() -> None:
+    """Dask's INFO lines (scheduler/nanny start-up) are noise in a CLI run; SOFDATA_DEBUG=1 keeps them."""
+    if not os.environ.get("SOFDATA_DEBUG"):
+        logging.getLogger("distributed").setLevel(logging.WARNING)
+
+
+def local_worker_config():
+    """Dask settings for the workers of a LocalCluster this command starts and stops.
+
+    Dask gives every worker ``MALLOC_TRIM_THRESHOLD_=65536``, which also turns off glibc's
+    adaptive mmap threshold, so each large numpy temporary is a fresh mmap and page faults;
+    that is right for week-long workers, not for a run-long one (measured: a DIS flow
+    episode took ~10% longer in such a worker than in-process). The statistical profiler
+    (a sample every 10 ms) is off too. Clusters given with ``--scheduler`` keep their own settings.
+    """
+    import dask
+    import distributed  # noqa: F401  (registers the distributed config)
+
+    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+    environ.pop("MALLOC_TRIM_THRESHOLD_", None)
+    return dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
+                            "distributed.worker.profile.enabled": False})
+
+
+def dashboard_line(client) -> str:
+    try:
+        return f"Dask dashboard: {client.dashboard_link}"
+    except Exception:  # no dashboard (bokeh missing)
+        return "Dask dashboard: none (install bokeh for one)"
+
+
+def check_store_visible(client, root: Path) -> None:
+    """Fail early when a worker cannot see the store (it must be on a shared filesystem)."""
+    marker = str(layout.group_meta(Path(root)))
+    seen = client.run(os.path.exists, marker)
+    blind = [w for w, ok in seen.items() if not ok]
+    if blind:
+        raise ConfigError(f"{len(blind)} Dask worker(s) cannot see the store {root} (e.g. {blind[0]}): "
+                          "put it on a filesystem shared by all workers")
+
+
+def run_units(store, units: Sequence[Any], task: Callable[[Any], Any], *, key: Callable[[Any], str],
+              commit: Callable[[Any, Any], None], workers: int | None, scheduler: str | None,
+              resources: dict[str, float] | None = None,
+              on_error: Callable[[Any, Exception], None] | None = None) -> None:
+    """Run ``task(unit)`` for every unit on Dask workers and ``commit(unit, result)`` each result here.
+
+    The stage supplies ``task`` (a picklable callable that writes the unit's own products under
+    ``.staging`` and commits them) and ``commit`` (the coordinator's store-level bookkeeping). A task
+    that raises goes to ``on_error(unit, err)``; without one it stops the run as a SofdataError.
+    ``resources`` (e.g. ``{"GPU": 1}``) are asked per task and given to the workers of a local cluster.
+    """
+    from distributed import as_completed
+
+    with dask_client(workers, scheduler, resources if not scheduler else None) as client:
+        check_store_visible(client, store.root)
+        futures = {client.submit(task, unit, key=key(unit), pure=False, retries=2, resources=resources): unit
+                   for unit in units}
+        for fut in as_completed(futures):
+            unit = futures[fut]
+            try:
+                result = fut.result()
+            except Exception as err:  # a worker-side failure of the task itself
+                if on_error is None:
+                    raise SofdataError(f"task {key(unit)} failed on the cluster: {err}") from err
+                on_error(unit, err)
+                continue
+            commit(unit, result)
+    store.clean_staging()

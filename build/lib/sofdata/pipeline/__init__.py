@@ -1,0 +1,1 @@
+"""Declarative pipelines: load + validate files, run stages with staleness, the demo."""

@@ -1,0 +1,88 @@
+"""Pipeline files: YAML validated against ``schemas/pipeline.schema.json``, with ``--set`` overrides."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import yaml
+
+from sofdata.errors import ConfigError
+from sofdata.store.schemas import load_schema
+
+STAGES = ("ingest", "flow", "train-tokenizer", "tokenize", "train-policy", "train-flow2action", "train-bc", "evaluate")
+BUILTIN_DIR = Path(__file__).resolve().parents[1] / "pipelines"  # sofdata/pipelines links to the top-level pipelines/
+
+
+def _key_path(error: jsonschema.ValidationError) -> str:
+    return ".".join(str(p) for p in error.absolute_path) or "(top level)"
+
+
+def validate(doc: Any, origin: str) -> dict[str, Any]:
+    """Raise ConfigError naming the key and what is allowed, for the first problem found."""
+    validator = jsonschema.Draft202012Validator(load_schema("pipeline"))
+    errors = sorted(validator.iter_errors(doc), key=lambda e: (len(list(e.absolute_path)), str(e.absolute_path)))
+    if errors:
+        err = errors[0]
+        allowed = ""
+        if err.validator == "enum":
+            allowed = f"; allowed: {', '.join(map(str, err.validator_value))}"
+        elif err.validator == "additionalProperties":
+            props = sorted(err.schema.get("properties", {}))
+            allowed = f"; allowed keys: {', '.join(props)}"
+        raise ConfigError(f"{origin}: invalid pipeline at {_key_path(err)}: {err.message}{allowed}")
+    return doc
+
+
+def apply_override(doc: dict[str, Any], assignment: str) -> None:
+    """``stages.flow.estimator=dis`` (values parsed as YAML scalars/lists; list items by index)."""
+    if "=" not in assignment:
+        raise ConfigError(f"--set {assignment!r}: expected key.path=value")
+    key, raw = assignment.split("=", 1)
+    value = yaml.safe_load(raw) if raw else ""
+    parts = key.strip().split(".")
+    if parts[0] in STAGES and parts[0] != "ingest":
+        parts = ["stages", *parts]  # `--set flow.estimator=dis` is short for stages.flow.estimator
+    node: Any = doc
+    for i, part in enumerate(parts[:-1]):
+        nxt = parts[i + 1]
+        if isinstance(node, list):
+            node = node[int(part)]
+        else:
+            node = node.setdefault(part, [] if nxt.isdigit() else {})
+    last = parts[-1]
+    if isinstance(node, list):
+        node[int(last)] = value
+    else:
+        node[last] = value
+
+
+def resolve(path_or_name: str | Path) -> Path:
+    """A pipeline file path, or the name of a shipped one (``metaworld-mt9``)."""
+    p = Path(path_or_name)
+    if p.is_file():
+        return p
+    builtin = BUILTIN_DIR / f"{path_or_name}.yaml"
+    if builtin.is_file():
+        return builtin
+    shipped = ", ".join(sorted(q.stem for q in BUILTIN_DIR.glob("*.yaml"))) if BUILTIN_DIR.is_dir() else "none"
+    raise ConfigError(f"no pipeline file {path_or_name!r} (shipped pipelines: {shipped})")
+
+
+def load_pipeline(path_or_name: str | Path, overrides: list[str] | None = None) -> dict[str, Any]:
+    path = resolve(path_or_name)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML ({err})") from err
+    doc = copy.deepcopy(doc) if isinstance(doc, dict) else doc
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: a pipeline file must be a mapping")
+    for assignment in overrides or []:
+        apply_override(doc, assignment)
+    validate(doc, str(path))
+    doc.setdefault("runs", f"runs/{doc['name']}")
+    doc["_path"] = str(path)
+    return doc

@@ -1,0 +1,23 @@
+# The paper's MT9 split at a CPU-feasible scale (about 45 minutes on 2 cores):
+# per task 30 episodes of which 10 action-labeled, 64x64 frames, small presets,
+# 25 seeded evaluation rollouts per task for SOF and BC.
+name: metaworld-mt9-cpu
+description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
+store: data/metaworld-mt9-cpu.zarr
+runs: runs/metaworld-mt9-cpu
+sources:
+  - kind: metaworld
+    options:
+      tasks: [door-open, door-close, bin-picking, box-close, drawer-open, faucet-close, faucet-open, handle-press, assembly]
+      episodes: 30
+      labeled: 10
+      size: 64
+      camera: corner
+stages:
+  flow: {estimator: dis, preset: medium}
+  train-tokenizer: {preset: tiny, steps: 1500}
+  tokenize: {stride: 1}
+  train-policy: {preset: tiny, steps: 1500}
+  train-flow2action: {preset: tiny, steps: 1500}
+  train-bc: {preset: tiny, steps: 1500}
+  evaluate: {env: metaworld, policies: [sof, bc], episodes: 25, size: 64, max_steps: 500, videos: 1}

@@ -1,0 +1,61 @@
+"""Stage 3 of SOF: Flow2Action, a ResNet-18-style regressor from a flow plan to an action chunk.
+
+Input: the plan (H flow fields at the tokenizer's working resolution,
+normalised by its flow scale) stacked as 2H channels, plus the current frame
+(3 channels, same size). Output: H actions. Trained on ground-truth flow of the
+action-labeled episodes; at run time it reads flow decoded from predicted tokens.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from sofdata.policy.vision import ResNet
+from sofdata.train.presets import from_preset
+
+
+@dataclass(frozen=True)
+class Flow2ActionConfig:
+    horizon: int = 32  # flow steps in, actions out
+    resolution: int = 16
+    action_dim: int = 4
+    flow_scale: float = 1.0
+    width: int = 64  # ResNet-18 stage widths width, 2w, 4w, 8w
+    stages: int = 4
+    use_frame: bool = True
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    batch: int = 128
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+F2A_PRESETS = {"paper": {}, "tiny": {"width": 16, "stages": 3, "batch": 64, "lr": 1e-3}}
+
+
+def f2a_preset(name: str, **overrides: Any) -> Flow2ActionConfig:
+    return from_preset(Flow2ActionConfig, F2A_PRESETS, name, **overrides)
+
+
+class Flow2Action(nn.Module):
+    """flow (B,H,R,R,2) in pixels + frame (B,3,R,R) uint8-range -> actions (B,H,A)."""
+
+    def __init__(self, cfg: Flow2ActionConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        in_ch = 2 * cfg.horizon + (3 if cfg.use_frame else 0)
+        self.backbone = ResNet(in_ch, cfg.width, cfg.stages, pool="avg")
+        self.head = nn.Sequential(nn.Linear(self.backbone.out_channels, 256), nn.ReLU(),
+                                  nn.Linear(256, cfg.horizon * cfg.action_dim))
+
+    def forward(self, flow: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
+        b = flow.shape[0]
+        x = (flow / self.cfg.flow_scale).permute(0, 1, 4, 2, 3).reshape(b, -1, *flow.shape[2:4])
+        if self.cfg.use_frame:
+            x = torch.cat([x, frame.float() / 127.5 - 1.0], 1)
+        return torch.tanh(self.head(self.backbone(x))).view(b, self.cfg.horizon, self.cfg.action_dim)

@@ -1,0 +1,138 @@
+"""Stage 2 of SOF: the skill policy, a decoder-only transformer over skill tokens.
+
+pi(c_1..c_n | x_t, e) = prod_i pi(c_i | c_<i, x_t, e) (paper, "Learning decision
+making with skills"); as in QueST the context is [task embedding; observation
+embedding], then [SOS, c_1 .. c_{n-1}], causally masked, trained with NLL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sofdata.errors import ConfigError
+from sofdata.policy.text import TaskEmbedding
+from sofdata.policy.vision import ResNet, image_to_input
+from sofdata.skills.model import causal_mask
+from sofdata.train.presets import from_preset
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    vocab_size: int = 1000
+    num_tokens: int = 8
+    dim: int = 384  # paper: embedding 384, 6 layers, 6 heads, dropout 0.1
+    layers: int = 6
+    heads: int = 6
+    dropout: float = 0.1
+    image_size: int = 64
+    vision_width: int = 32
+    vision_stages: int = 2  # QueST: truncated ResNet-18 (stem + layer1-2) + spatial softmax
+    task_embedding: str = "learned"
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    batch: int = 128
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+POLICY_PRESETS = {
+    "paper": {},
+    "tiny": {"dim": 128, "layers": 2, "heads": 4, "dropout": 0.0, "image_size": 32, "vision_width": 16,
+             "batch": 64, "lr": 1e-3},
+}
+
+
+def policy_preset(name: str, **overrides: Any) -> PolicyConfig:
+    return from_preset(PolicyConfig, POLICY_PRESETS, name, **overrides)
+
+
+def token_nll(logits: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean NLL, token accuracy) of logits (B,n,V) against tokens (B,n)."""
+    loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), tokens.reshape(-1))
+    return loss, (logits.argmax(-1) == tokens).float().mean()
+
+
+class SkillGPT(nn.Module):
+    """(image (B,3,S,S), task ids (B,), tokens (B,n)) -> next-token logits (B,n,V)."""
+
+    def __init__(self, cfg: PolicyConfig, tasks: list[str], languages: list[str] | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.dim
+        self.vision = ResNet(3, cfg.vision_width, cfg.vision_stages, pool="spatial_softmax")
+        self.obs_proj = nn.Linear(self.vision.out_channels, d)
+        self.task = TaskEmbedding(tasks, d, cfg.task_embedding, languages)
+        self.tok = nn.Embedding(cfg.vocab_size + 1, d)  # index vocab_size = SOS
+        self.pos = nn.Parameter(torch.zeros(1, 2 + cfg.num_tokens, d))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.TransformerEncoder(
+            nn.TransformerEncoderLayer(d, cfg.heads, 4 * d, cfg.dropout, "gelu", batch_first=True, norm_first=True),
+            cfg.layers, norm=nn.LayerNorm(d), enable_nested_tensor=False,
+        )
+        self.head = nn.Linear(d, cfg.vocab_size)
+
+    @property
+    def sos(self) -> int:
+        return self.cfg.vocab_size
+
+    def context(self, images: torch.Tensor, task_ids: torch.Tensor) -> torch.Tensor:
+        obs = self.obs_proj(self.vision(image_to_input(images)))  # (B,d)
+        return torch.stack([self.task(task_ids), obs], 1)  # (B,2,d)
+
+    def logits(self, ctx: torch.Tensor, prefix: torch.Tensor) -> torch.Tensor:
+        """ctx (B,2,d), prefix tokens (B,k) starting with SOS -> logits (B,k,V) for the next tokens."""
+        x = torch.cat([ctx, self.tok(prefix)], 1)
+        x = self.drop(x + self.pos[:, : x.shape[1]])
+        n = x.shape[1]
+        h = self.blocks(x, mask=causal_mask(n, x.device), is_causal=True)
+        # The output at prefix position j (SOS, c_1, ...) predicts token j + 1.
+        return self.head(h[:, 2 : 2 + prefix.shape[1]])
+
+    def forward(self, images: torch.Tensor, task_ids: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """Teacher forcing: logits (B,n,V) where position i predicts tokens[:, i]."""
+        sos = torch.full_like(tokens[:, :1], self.sos)
+        return self.logits(self.context(images, task_ids), torch.cat([sos, tokens[:, :-1]], 1))
+
+    def nll(self, images: torch.Tensor, task_ids: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return token_nll(self(images, task_ids, tokens), tokens)
+
+    @torch.no_grad()
+    def generate(self, images: torch.Tensor, task_ids: torch.Tensor, mode: str = "topk", k: int = 5,
+                 temperature: float = 1.0, beams: int = 5, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Decode n tokens: ``greedy``, ``topk`` (QueST's "beam size 5": top-k sampling) or true ``beam`` search."""
+        ctx = self.context(images, task_ids)
+        b, n = ctx.shape[0], self.cfg.num_tokens
+        if mode == "beam":
+            return self._beam(ctx, beams)
+        seq = torch.full((b, 1), self.sos, dtype=torch.long, device=ctx.device)
+        for _ in range(n):
+            logits = self.logits(ctx, seq)[:, -1] / max(temperature, 1e-6)
+            if mode == "greedy":
+                nxt = logits.argmax(-1)
+            elif mode == "topk":
+                top, idx = logits.topk(min(k, logits.shape[-1]), -1)
+                choice = torch.multinomial(torch.softmax(top, -1), 1, generator=generator)
+                nxt = idx.gather(1, choice).squeeze(1)
+            else:
+                raise ConfigError(f"decoding {mode!r}: expected greedy, topk or beam")
+            seq = torch.cat([seq, nxt[:, None]], 1)
+        return seq[:, 1:]
+
+    def _beam(self, ctx: torch.Tensor, beams: int) -> torch.Tensor:
+        b, n, v = ctx.shape[0], self.cfg.num_tokens, self.cfg.vocab_size
+        seq = torch.full((b, 1, 1), self.sos, dtype=torch.long, device=ctx.device)  # (B,beams,len)
+        score = torch.zeros(b, 1, device=ctx.device)
+        for _ in range(n):
+            nb = seq.shape[1]
+            logp = torch.log_softmax(self.logits(ctx.repeat_interleave(nb, 0), seq.flatten(0, 1))[:, -1], -1)
+            total = (score[:, :, None] + logp.view(b, nb, v)).view(b, -1)  # (B, nb*V)
+            score, flat = total.topk(min(beams, total.shape[1]), -1)
+            parent, token = flat // v, flat % v
+            seq = torch.cat([seq.gather(1, parent[:, :, None].expand(-1, -1, seq.shape[2])), token[:, :, None]], 2)
+        return seq[:, 0, 1:]

@@ -1,0 +1,266 @@
+"""Training of the skill policy, Flow2Action and the BC baseline from cached stores."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sofdata.errors import ConfigError, ProductError
+from sofdata.policy.bc import BCConfig, BCPolicyNet
+from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig
+from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
+from sofdata.skills.segments import resize_flow, split_episodes
+from sofdata.store import Episode, open_store
+from sofdata.store.frames import resize_frames, take_padded
+from sofdata.train.runs import load_checkpoint, resolve_device
+from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
+
+# --- skill policy ---------------------------------------------------------------------------
+
+@dataclass
+class TokenData:
+    tasks: list[str]
+    images: list[np.ndarray]  # per episode (S,s,s,3): the frame where each segment starts
+    codes: list[np.ndarray]  # per episode (S,n)
+    task_ids: list[int]
+    samples: np.ndarray  # (N,2): (episode position, segment)
+
+    def batch(self, rows: np.ndarray, device: torch.device):
+        img = np.stack([self.images[e][s] for e, s in self.samples[rows]]).transpose(0, 3, 1, 2)
+        tok = np.stack([self.codes[e][s] for e, s in self.samples[rows]]).astype(np.int64)
+        tid = np.array([self.task_ids[e] for e, _ in self.samples[rows]])
+        return (torch.from_numpy(img).to(device), torch.from_numpy(tid).to(device), torch.from_numpy(tok).to(device))
+
+
+def load_tokens(eps: list[Episode], version: str, flow: str, image_size: int, tasks: list[str]) -> TokenData:
+    images, codes, tids, samples = [], [], [], []
+    for pos, ep in enumerate(eps):
+        c, starts = ep.skills(version)
+        frame_idx = ep.flow_index(flow)[starts, 0]
+        images.append(resize_frames(ep.frames(), image_size)[frame_idx])
+        codes.append(c)
+        tids.append(tasks.index(ep.task or ep.language))
+        samples.append(np.stack([np.full(len(c), pos), np.arange(len(c))], 1))
+    return TokenData(tasks, images, codes, tids, np.concatenate(samples))
+
+
+def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: str | None = None, steps: int = 1000,
+                 seed: int = 0, device: str = "auto", resume: bool = False, precision: str = "fp32",
+                 on_log: LogFn | None = None, stop_after: int | None = None) -> RunResult:
+    out_dir = Path(out_dir)
+    check_fresh(out_dir, resume)
+    store = open_store(store_path)
+    version = store.resolve_product("skills", skills)
+    record = store.product_version("skills", version).record
+    cfg = replace(cfg, vocab_size=int(record["vocab_size"]), num_tokens=int(record["num_tokens"]))
+    eps = [ep for ep in store.episodes() if ep.has_product("skills", version)]
+    if not eps:
+        raise ProductError(f"no episode has skill version {version!r}; run `sofdata tokenize`")
+    tasks = sorted({ep.task or ep.language for ep in eps})
+    languages = [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
+    train_ids, val_ids = split_episodes(eps, 0.1, seed)
+    by_id = {e.id: e for e in eps}
+    train = load_tokens([by_id[i] for i in train_ids], version, record["flow"], cfg.image_size, tasks)
+    val = load_tokens([by_id[i] for i in (val_ids or train_ids)], version, record["flow"], cfg.image_size, tasks)
+    dev = resolve_device(device)
+    torch.manual_seed(seed)
+    model = SkillGPT(cfg, tasks, languages)
+    vrows = np.arange(min(len(val.samples), 1024))
+
+    def loss(net, rows):
+        images, task_ids, tokens = train.batch(rows, dev)
+        nll, acc = token_nll(net(images, task_ids, tokens), tokens)  # through forward: DDP syncs gradients
+        return nll, {"nll": nll.item(), "token_acc": acc.item()}
+
+    def evaluate(m):
+        nll, acc = m.nll(*val.batch(vrows, dev))
+        return {"nll": nll.item(), "token_acc": acc.item()}
+
+    lineage = {"store": str(store.root), "skills": version, "flow": record["flow"], "tokenizer": record["tokenizer"],
+               "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
+    return run_training_stage(
+        "policy", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
+        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,
+        plot_groups=[("NLL", ["train_nll", "val_nll"]),
+                     ("token accuracy", ["train_token_acc", "val_token_acc"])])
+
+
+def load_policy(run_dir: Path, device: str = "cpu") -> tuple[SkillGPT, dict[str, Any]]:
+    ckpt = load_checkpoint(run_dir, "policy")
+    model = SkillGPT(PolicyConfig(**ckpt["config"]), ckpt["data"]["tasks"], ckpt["data"]["languages"])
+    model.load_state_dict(ckpt["model"])
+    return model.to(resolve_device(device)).eval(), ckpt
+
+
+# --- Flow2Action and BC: action-labeled episodes --------------------------------------------
+
+def labeled_episodes(store, flow: str | None) -> list[Episode]:
+    eps = [ep for ep in store.episodes() if ep.has_actions and (flow is None or ep.has_product("flow", flow))]
+    if not eps:
+        raise ProductError(f"{store.root} has no action-labeled episodes"
+                           + (f" with flow {flow!r}" if flow else "") + " (ingest with --labeled K)")
+    return eps
+
+
+@dataclass
+class ActionData:
+    flows: list[np.ndarray]  # (T',R,R,2) px
+    frames: list[np.ndarray]  # (T,s,s,3)
+    actions: list[np.ndarray]  # (T-1 or T, A)
+    starts: list[np.ndarray]  # flow index (T',2)
+    task_ids: list[int]
+    samples: np.ndarray
+
+
+def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str]) -> ActionData:
+    flows, frames, actions, index, tids, samples = [], [], [], [], [], []
+    for pos, ep in enumerate(eps):
+        if flow is not None:
+            idx = ep.flow_index(flow)
+            if np.any(idx[:, 1] - idx[:, 0] != 1):
+                raise ConfigError(f"flow {flow!r} has a frame stride > 1: Flow2Action needs consecutive-frame flow")
+            flows.append(resize_flow(ep.flow(flow), resolution))
+            index.append(idx)
+            n = len(idx)
+        else:
+            n = len(ep.actions())
+        frames.append(resize_frames(ep.frames(), image_size))
+        actions.append(ep.actions())
+        tids.append(tasks.index(ep.task or ep.language) if tasks else 0)
+        samples.append(np.stack([np.full(n, pos), np.arange(n)], 1))
+    return ActionData(flows, frames, actions, index, tids, np.concatenate(samples))
+
+
+def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
+                  seed: int) -> tuple[ActionData, ActionData, list[str], list[str]]:
+    """Seeded 80/20 episode split of the labeled episodes, loaded: (train, val, train ids, val ids).
+    With a single episode, validation uses the training episode."""
+    train_ids, val_ids = split_episodes(eps, 0.2, seed)
+    by_id = {e.id: e for e in eps}
+    train = load_actions([by_id[i] for i in train_ids], flow, resolution, image_size, tasks)
+    val = load_actions([by_id[i] for i in (val_ids or train_ids)], flow, resolution, image_size, tasks)
+    return train, val, train_ids, val_ids
+
+
+def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.device):
+    flows, frames, acts, masks = [], [], [], []
+    for e, s in data.samples[rows]:
+        f, _ = take_padded(data.flows[e], s, horizon)
+        a, m = take_padded(data.actions[e], int(data.starts[e][s, 0]), horizon)
+        flows.append(f)
+        frames.append(data.frames[e][data.starts[e][s, 0]])
+        acts.append(a)
+        masks.append(m)
+    to = lambda x: torch.from_numpy(np.stack(x)).to(device)  # noqa: E731
+    return to(flows), to(frames).permute(0, 3, 1, 2), to(acts).float(), to(masks).float()
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    err = ((pred - target) ** 2).mean(-1)
+    return (err * mask).sum() / mask.sum().clamp(min=1)
+
+
+def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *, flow: str | None = None,
+                      tokenizer: Path | None = None, steps: int = 1000, seed: int = 0, device: str = "auto",
+                      resume: bool = False, precision: str = "fp32", on_log: LogFn | None = None) -> RunResult:
+    out_dir = Path(out_dir)
+    check_fresh(out_dir, resume)
+    store = open_store(store_path)
+    if tokenizer is not None:  # match the plans the tokenizer decodes: resolution, horizon, scale, flow
+        tok = load_checkpoint(tokenizer, "tokenizer")
+        tc = tok["config"]
+        cfg = replace(cfg, horizon=tc["horizon"], resolution=tc["resolution"], flow_scale=tc["flow_scale"])
+        flow = flow or tok["data"]["flow"]
+    version = store.resolve_product("flow", flow)
+    eps = labeled_episodes(store, version)
+    train, val, train_ids, val_ids = split_actions(eps, version, cfg.resolution, cfg.resolution, [], seed)
+    cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
+    if tokenizer is None and cfg.flow_scale == 1.0:
+        cfg = replace(cfg, flow_scale=float(max(np.concatenate([f.reshape(-1) for f in train.flows]).std(), 1e-3)))
+    dev = resolve_device(device)
+    torch.manual_seed(seed)
+    model = Flow2Action(cfg)
+    vrows = np.arange(min(len(val.samples), 1024))
+
+    def loss(net, rows):
+        flow_t, frame, act, mask = f2a_batch(train, rows, cfg.horizon, dev)
+        value = masked_mse(net(flow_t, frame), act, mask)
+        return value, {"mse": value.item()}
+
+    def evaluate(m):
+        flow_t, frame, act, mask = f2a_batch(val, vrows, cfg.horizon, dev)
+        pred = m(flow_t, frame)
+        mae = ((pred - act).abs().mean(-1) * mask).sum() / mask.sum()
+        zero = masked_mse(torch.zeros_like(act), act, mask)
+        return {"mse": masked_mse(pred, act, mask).item(), "mae": mae.item(), "zero_mse": zero.item()}
+
+    lineage = {"store": str(store.root), "flow": version, "tokenizer": str(tokenizer) if tokenizer else None,
+               "train_episodes": train_ids, "val_episodes": val_ids}
+    return run_training_stage(
+        "flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
+        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
+        plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])],
+        report_extra={"labeled_episodes": len(eps)})
+
+
+def load_flow2action(run_dir: Path, device: str = "cpu") -> tuple[Flow2Action, dict[str, Any]]:
+    ckpt = load_checkpoint(run_dir, "flow2action")
+    model = Flow2Action(Flow2ActionConfig(**ckpt["config"]))
+    model.load_state_dict(ckpt["model"])
+    return model.to(resolve_device(device)).eval(), ckpt
+
+
+def bc_batch(data: ActionData, rows: np.ndarray, chunk: int, device: torch.device):
+    imgs, tids, acts, masks = [], [], [], []
+    for e, t in data.samples[rows]:
+        a, m = take_padded(data.actions[e], int(t), chunk)
+        imgs.append(data.frames[e][t])
+        tids.append(data.task_ids[e])
+        acts.append(a)
+        masks.append(m)
+    to = lambda x: torch.from_numpy(np.stack(x)).to(device)  # noqa: E731
+    return to(imgs).permute(0, 3, 1, 2), to(np.array(tids)), to(acts).float(), to(masks).float()
+
+
+def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000, seed: int = 0,
+             device: str = "auto", resume: bool = False, precision: str = "fp32",
+             on_log: LogFn | None = None) -> RunResult:
+    out_dir = Path(out_dir)
+    check_fresh(out_dir, resume)
+    store = open_store(store_path)
+    eps = labeled_episodes(store, None)
+    tasks = sorted({e.task or e.language for e in eps})
+    languages = [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
+    train, val, train_ids, val_ids = split_actions(eps, None, 0, cfg.image_size, tasks, seed)
+    cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
+    dev = resolve_device(device)
+    torch.manual_seed(seed)
+    model = BCPolicyNet(cfg, tasks, languages)
+    vrows = np.arange(min(len(val.samples), 1024))
+
+    def loss(net, rows):
+        img, tid, act, mask = bc_batch(train, rows, cfg.chunk, dev)
+        value = masked_mse(net(img, tid), act, mask)
+        return value, {"mse": value.item()}
+
+    def evaluate(m):
+        img, tid, act, mask = bc_batch(val, vrows, cfg.chunk, dev)
+        return {"mse": masked_mse(m(img, tid), act, mask).item()}
+
+    lineage = {"store": str(store.root), "tasks": tasks, "languages": languages,
+               "train_episodes": train_ids, "val_episodes": val_ids}
+    return run_training_stage(
+        "bc", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
+        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
+        plot_groups=[("action MSE", ["train_mse", "val_mse"])])
+
+
+def load_bc(run_dir: Path, device: str = "cpu") -> tuple[BCPolicyNet, dict[str, Any]]:
+    ckpt = load_checkpoint(run_dir, "bc")
+    model = BCPolicyNet(BCConfig(**ckpt["config"]), ckpt["data"]["tasks"], ckpt["data"]["languages"])
+    model.load_state_dict(ckpt["model"])
+    return model.to(resolve_device(device)).eval(), ckpt

@@ -1,0 +1,1 @@
+"""Stage 1: the FSQ skill tokenizer over flow segments."""

@@ -1,0 +1,128 @@
+"""`sofdata train-tokenizer`: fit the FSQ skill autoencoder on a store's flow version."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from sofdata.skills.model import SkillTokenizer, TokenizerConfig
+from sofdata.skills.segments import SegmentData, load_segments, split_episodes
+from sofdata.store import open_store
+from sofdata.train.runs import has_checkpoint, load_checkpoint, resolve_device
+from sofdata.train.stage import check_fresh, loop_config, run_training_stage
+from sofdata.train.trainer import perplexity
+
+VAL_SEGMENTS = 1024
+
+
+@dataclass
+class TokenizerRun:
+    run_dir: Path
+    step: int
+    report: dict[str, Any]
+    model: SkillTokenizer | None = None
+
+
+def val_rows(data: SegmentData, seed: int, limit: int = VAL_SEGMENTS) -> np.ndarray:
+    rows = np.arange(len(data))
+    if len(rows) > limit:
+        rows = np.sort(np.random.default_rng(seed).choice(rows, limit, replace=False))
+    return rows
+
+
+def to_tensors(data: SegmentData, rows: np.ndarray, cfg: TokenizerConfig, device: torch.device):
+    flow, valid, images = data.batch(rows, cfg.horizon)
+    return (torch.from_numpy(flow).to(device) / cfg.flow_scale, torch.from_numpy(valid).to(device),
+            torch.from_numpy(images).to(device).float())
+
+
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean |pred - target| over the valid (non-padded) steps. Shapes (B,H,2,R,R), valid (B,H)."""
+    err = (pred - target).abs().mean(dim=(2, 3, 4))  # (B,H)
+    return (err * valid).sum() / valid.sum().clamp(min=1)
+
+
+def evaluate_tokenizer(model: SkillTokenizer, data: SegmentData, rows: np.ndarray, device: torch.device,
+                       batch: int = 128) -> dict[str, float]:
+    """Val L1 in working-resolution pixels, the zero/mean-flow baselines, codebook usage."""
+    cfg = model.cfg
+    sums = {"l1_px": 0.0, "zero_l1_px": 0.0, "mean_l1_px": 0.0}
+    count = 0.0
+    codes = []
+    for s in range(0, len(rows), batch):
+        flow, valid, images = to_tensors(data, rows[s : s + batch], cfg, device)
+        recon, idx = model(flow, images)
+        v = valid.float()
+        n = float(v.sum())
+        mean = (flow * v[:, :, None, None, None]).sum(1, keepdim=True) / v.sum(1).clamp(min=1)[:, None, None, None, None]
+        sums["l1_px"] += float(masked_l1(recon, flow, v)) * n
+        sums["zero_l1_px"] += float(masked_l1(torch.zeros_like(flow), flow, v)) * n
+        sums["mean_l1_px"] += float(masked_l1(mean.expand_as(flow), flow, v)) * n
+        count += n
+        codes.append(idx.cpu().numpy())
+    out = {k: v / max(count, 1.0) * cfg.flow_scale for k, v in sums.items()}
+    used, ppl = perplexity(np.concatenate(codes), cfg.vocab_size)
+    out.update({"code_usage": used, "perplexity": ppl})
+    return out
+
+
+def train_tokenizer(
+    store_path: Any, out_dir: Path, cfg: TokenizerConfig, *, flow: str | None = None, steps: int = 1000,
+    epochs: float | None = None, seed: int = 0, device: str = "auto", resume: bool = False,
+    val_fraction: float = 0.1, precision: str = "fp32", eval_every: int | None = None,
+    on_log: Callable[[dict[str, Any]], None] | None = None, stop_after: int | None = None,
+) -> TokenizerRun:
+    out_dir = Path(out_dir)
+    check_fresh(out_dir, resume, "a tokenizer run")
+    store = open_store(store_path)
+    flow_version = store.resolve_product("flow", flow)
+    dev = resolve_device(device)
+    data = load_segments(store, flow_version, cfg.resolution, cfg.image_size)
+    eps = store.episodes(data.episode_ids)
+    train_ids, val_ids = split_episodes(eps, val_fraction, seed)
+    train, val = data.subset(set(train_ids)), data.subset(set(val_ids or train_ids))
+    if cfg.flow_scale == 1.0:
+        # Normalise flow to unit scale: the std of training flow, fixed in the config.
+        sample = np.concatenate([f.reshape(-1, 2)[:: max(1, f.size // 20000)] for f in train.flows])
+        cfg = replace(cfg, flow_scale=float(max(sample.std(), 1e-3)))
+    if resume and has_checkpoint(out_dir):
+        cfg = TokenizerConfig.from_dict(load_checkpoint(out_dir, "tokenizer")["config"])
+    if epochs is not None:
+        steps = max(1, int(round(epochs * len(train) / cfg.batch)))
+    torch.manual_seed(seed)
+    model = SkillTokenizer(cfg)
+    vrows = val_rows(val, seed)
+
+    def loss(net, rows):
+        flow_t, valid, images = to_tensors(train, rows, cfg, dev)
+        recon, _ = net(flow_t, images)
+        value = masked_l1(recon, flow_t, valid.float())
+        return value, {"l1_px": value.item() * cfg.flow_scale}
+
+    lineage = {"store": str(store.root), "flow": flow_version,
+               "flow_record": store.product_version("flow", flow_version).record,
+               "train_episodes": train_ids, "val_episodes": val_ids}
+    run = run_training_stage(
+        "tokenizer", out_dir, cfg, model, loss, lambda m: evaluate_tokenizer(m, val, vrows, dev), len(train), lineage,
+        steps=steps, seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,
+        loop=loop_config(cfg, steps, seed, precision, eval_every=eval_every, grad_clip=cfg.grad_clip),
+        extra_state={"config": cfg.to_dict(), "data": lineage, "seed": seed}, samples_key="train_segments",
+        report_extra={"val_segments": int(len(vrows)), "vocab_size": cfg.vocab_size},
+        report_tail=lambda res: {"flow": flow_version, "resumed_from": res.resumed_from},
+        plot_groups=[("L1 (px at working resolution)", ["train_l1_px", "val_l1_px", "val_zero_l1_px",
+                                                        "val_mean_l1_px"]),
+                     ("codebook", ["val_code_usage"]), ("perplexity", ["val_perplexity"])],
+    )
+    return TokenizerRun(out_dir, run.report["steps"], run.report, model)
+
+
+def load_tokenizer(run_dir: Path, device: str = "cpu") -> tuple[SkillTokenizer, dict[str, Any]]:
+    """A trained tokenizer in eval mode and its checkpoint metadata (config, data lineage)."""
+    ckpt = load_checkpoint(run_dir, "tokenizer")
+    model = SkillTokenizer(TokenizerConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["model"])
+    return model.to(resolve_device(device)).eval(), ckpt

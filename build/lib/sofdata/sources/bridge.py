@@ -1,0 +1,166 @@
+"""BridgeData V2: the raw folder layout and the preprocessed numpy layout (``out.npy``).
+
+Raw: ``.../raw/traj_group<k>/traj<j>/`` with ``images0/im_<t>.jpg`` (T+1 frames),
+``policy_out.pkl`` (T actions: a list of dicts with ``actions``, or of plain
+arrays in older data), ``obs_dict.pkl`` (T+1 states, ``time_stamp``) and an
+optional ``lang.txt`` (instruction lines, then a ``confidence:`` line that is
+dropped). Numpy: a pickled list of trajectory dicts (``observations`` with
+``images0``, ``actions``, ``language``). Every pickle goes through the
+restricted unpickler: these files are data, never code.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from sofdata.errors import SourceError
+from sofdata.sources.base import (
+    EpisodeFailure,
+    EpisodeRecord,
+    FileSource,
+    Unit,
+    file_unit,
+    register,
+)
+from sofdata.sources.safe_pickle import safe_load
+
+BRIDGE_FPS = 5.0  # WidowX teleoperation control rate
+_IM_RE = re.compile(r"^im_(\d+)\.(jpg|jpeg|png)$")
+
+
+def read_language(traj: Path) -> str:
+    f = traj / "lang.txt"
+    if not f.exists():
+        return ""
+    lines = [ln.strip() for ln in f.read_text(errors="replace").splitlines()]
+    kept = [ln for ln in lines if ln and not ln.lower().startswith("confidence")]
+    return kept[0] if kept else ""
+
+
+def read_actions(traj: Path) -> np.ndarray | None:
+    f = traj / "policy_out.pkl"
+    if not f.exists():
+        return None
+    data = safe_load(f)
+    if isinstance(data, dict) and "actions" in data:
+        data = data["actions"]
+    rows = [d["actions"] if isinstance(d, dict) else d for d in data]
+    return np.asarray(rows, dtype=np.float32).reshape(len(rows), -1)
+
+
+def find_trajectories(root: Path, camera: str) -> list[Path]:
+    if (root / camera).is_dir() or (root / "policy_out.pkl").exists():
+        return [root]
+    return sorted({p.parent for p in root.rglob(camera) if p.is_dir() and p.parent.name.startswith("traj")},
+                  key=lambda p: str(p))
+
+
+class BridgeSource(FileSource):
+    name = "bridge"
+    missing = "not found"
+
+    def __init__(self, camera: str = "images0", fps: float | None = None) -> None:
+        self.camera = camera
+        self.fps = fps or BRIDGE_FPS
+
+    def units(self, paths: list[Path]) -> list[Unit]:
+        units = []
+        for p in map(Path, paths):
+            if p.is_file() and p.suffix == ".npy":
+                units.append(file_unit(self.name, p))
+            elif p.is_dir():
+                npys = sorted(p.rglob("out.npy"))
+                trajs = find_trajectories(p, self.camera)
+                units += [self._traj_unit(t) for t in trajs] + [file_unit(self.name, q) for q in npys]
+            else:
+                units.append(file_unit(self.name, p))
+        return units
+
+    def _traj_unit(self, traj: Path) -> Unit:
+        unit = file_unit(self.name, traj)
+        # traj0 is not unique across groups: name episodes after group + trajectory
+        return Unit(unit.source, unit.path, f"{traj.parent.name}-{unit.name}")
+
+    def read(self, unit: Unit) -> Iterator[EpisodeRecord | EpisodeFailure]:
+        path = Path(unit.path)
+        if path.is_file():
+            yield from self._read_numpy(path)
+        else:
+            yield self._read_raw(path)
+
+    def _read_raw(self, traj: Path) -> EpisodeRecord:
+        cam = traj / self.camera
+        if not cam.is_dir():
+            have = sorted(p.name for p in traj.iterdir() if p.is_dir() and p.name.startswith("images"))
+            raise SourceError(f"no camera folder {self.camera!r} (have: {', '.join(have) or 'none'}; pass --camera)")
+        images = {}
+        for f in cam.iterdir():
+            m = _IM_RE.match(f.name)
+            if m:
+                images[int(m.group(1))] = f
+        if not images:
+            raise SourceError(f"{cam}: no im_<t>.jpg images")
+        n = max(images) + 1
+        missing = sorted(set(range(n)) - set(images))
+        if missing:
+            raise SourceError(f"{cam}: images missing for t = {missing[:5]}{'...' if len(missing) > 5 else ''}")
+        actions = read_actions(traj)
+        if actions is not None and len(actions) not in (n, n - 1):
+            raise SourceError(f"{n} images but {len(actions)} actions (expected T+1 images for T actions)")
+        states, stamps = {}, None
+        if (traj / "obs_dict.pkl").exists():
+            obs = safe_load(traj / "obs_dict.pkl")
+            for key, value in obs.items():
+                arr = np.asarray(value)
+                if key == "time_stamp" and arr.ndim == 1 and len(arr) == n:
+                    stamps = arr.astype(np.float64) - float(arr[0])
+                elif arr.dtype.kind in "fiu" and arr.ndim == 2 and len(arr) == n:
+                    states[key] = arr.astype(np.float32)
+        if stamps is None or not np.all(np.diff(stamps) > 0):
+            stamps = np.arange(n) / self.fps
+
+        def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+            for s in range(0, n, 32):
+                block = []
+                for t in range(s, min(n, s + 32)):
+                    img = cv2.imread(str(images[t]), cv2.IMREAD_COLOR)
+                    if img is None:
+                        raise SourceError(f"{images[t]}: corrupt image (frame {t})")
+                    block.append(img[..., ::-1])
+                yield np.ascontiguousarray(np.stack(block)), stamps[s : s + len(block)]
+
+        language = read_language(traj)
+        return EpisodeRecord(key="", chunks=chunks(), language=language, task=language, fps=self.fps,
+                             camera=self.camera, actions=actions, states=states,
+                             extra={"layout": "raw", "date_folder": traj.parents[2].name if len(traj.parents) > 2 else ""})
+
+    def _read_numpy(self, path: Path) -> Iterator[EpisodeRecord | EpisodeFailure]:
+        data = safe_load(path)
+        for i, traj in enumerate(data):
+            key = f"traj{i:04d}"
+            try:
+                obs = traj["observations"]
+                frames = np.stack([np.asarray(o[self.camera], dtype=np.uint8) for o in obs])
+                if frames.ndim != 4 or frames.shape[-1] != 3:
+                    raise SourceError(f"{self.camera} frames have shape {frames.shape}")
+                actions = np.asarray(traj.get("actions", []), dtype=np.float32)
+                language = traj.get("language", [""])
+                language = str(language[0] if isinstance(language, (list, tuple, np.ndarray)) and len(language) else language)
+                states = {}
+                state = [o.get("state") for o in obs]
+                if all(s is not None for s in state):
+                    states["state"] = np.stack(state).astype(np.float32)
+                yield EpisodeRecord.from_arrays(
+                    key, frames, np.arange(len(frames)) / self.fps, language=language, task=language, fps=self.fps,
+                    camera=self.camera, actions=actions if actions.size else None, states=states,
+                    extra={"layout": "numpy", "index": i})
+            except (KeyError, TypeError, ValueError, SourceError) as err:
+                yield EpisodeFailure(key, f"malformed trajectory ({type(err).__name__}: {err})")
+
+
+register("bridge")(BridgeSource)

@@ -1,0 +1,174 @@
+"""Local LeRobot datasets, layouts v2.1 (one parquet + mp4 per episode) and v3.0 (many episodes per file).
+
+Frames are decoded from the mp4 files with PyAV by timestamp: each parquet
+row's ``timestamp`` (plus, in v3.0, the episode's ``from_timestamp`` in the
+shared video file) picks the nearest decoded frame. Tasks become the language;
+``action`` and ``observation.state`` are carried over.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import av
+import numpy as np
+
+from sofdata.errors import SourceError
+from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, file_unit, register
+from sofdata.store.lineage import file_fingerprint
+
+SUPPORTED = ("v2.0", "v2.1", "v3.0")
+
+
+def _read_parquet(path: Path) -> dict[str, list]:
+    import pyarrow.parquet as pq
+
+    if not path.exists():
+        raise SourceError(f"missing parquet file {path}")
+    return pq.read_table(path).to_pydict()
+
+
+def _rows(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def decode_by_timestamp(video: Path, times_s: np.ndarray, fps: float) -> np.ndarray:
+    """Frames (T,H,W,3) RGB of ``video`` nearest to each of ``times_s`` (seconds into the file)."""
+    if not video.exists():
+        raise SourceError(f"missing video file {video}")
+    tol = 0.5 / fps + 1e-4
+    out: list[np.ndarray | None] = [None] * len(times_s)
+    want = np.asarray(times_s, dtype=np.float64)
+    try:
+        with av.open(str(video)) as c:
+            stream = c.streams.video[0]
+            start = max(0.0, float(want.min()) - 1.0)
+            if start > 0:
+                c.seek(int(start / stream.time_base), stream=stream, backward=True, any_frame=False)
+            for frame in c.decode(stream):
+                t = float(frame.pts * stream.time_base)
+                if t > want.max() + tol:
+                    break
+                hits = np.flatnonzero(np.abs(want - t) <= tol)
+                if len(hits):
+                    img = frame.to_ndarray(format="rgb24")
+                    for h in hits:
+                        out[h] = img
+    except av.error.FFmpegError as err:
+        raise SourceError(f"{video}: cannot decode ({err})") from err
+    missing = [i for i, f in enumerate(out) if f is None]
+    if missing:
+        raise SourceError(f"{video}: no frame near t={want[missing[0]]:.3f}s ({len(missing)} of {len(want)} missing)")
+    return np.stack(out)  # type: ignore[arg-type]
+
+
+class LeRobotSource:
+    name = "lerobot"
+
+    def __init__(self, camera: str | None = None) -> None:
+        self.camera = camera
+
+    def units(self, paths: list[Path]) -> list[Unit]:
+        return [file_unit(self.name, Path(p)) for p in paths]
+
+    def fingerprint(self, unit: Unit) -> str:
+        path = Path(unit.path)
+        if not (path / "meta" / "info.json").exists():
+            raise SourceError("not a LeRobot dataset folder (no meta/info.json)")
+        return file_fingerprint(path / "meta")
+
+    def _info(self, root: Path) -> dict[str, Any]:
+        info = json.loads((root / "meta" / "info.json").read_text())
+        version = info.get("codebase_version")
+        if version not in SUPPORTED:
+            raise SourceError(f"unknown LeRobot codebase_version {version!r} (supported: {', '.join(SUPPORTED)})")
+        return info
+
+    def _camera(self, info: dict[str, Any]) -> str:
+        feats = info.get("features", {})
+        cams = sorted(k for k, v in feats.items() if v.get("dtype") == "video")
+        key = self.camera or (cams[0] if len(cams) == 1 else None)
+        if key is None:
+            raise SourceError(f"several cameras ({', '.join(cams)}): pass --camera")
+        if key not in feats:
+            raise SourceError(f"no feature {key!r} (cameras: {', '.join(cams) or 'none'})")
+        if feats[key].get("dtype") != "video":
+            raise SourceError(f"feature {key!r} is not a camera (dtype {feats[key].get('dtype')!r}); "
+                              f"cameras: {', '.join(cams) or 'none'}")
+        return key
+
+    def read(self, unit: Unit) -> Iterator[EpisodeRecord | EpisodeFailure]:
+        root = Path(unit.path)
+        info = self._info(root)
+        cam = self._camera(info)
+        fps = float(info["fps"])
+        if info["codebase_version"] == "v3.0":
+            yield from self._read_v3(root, info, cam, fps)
+        else:
+            yield from self._read_v2(root, info, cam, fps)
+
+    def _record(self, key: str, frames: np.ndarray, table: dict[str, list], rows: np.ndarray, task: str,
+                fps: float, cam: str, extra: dict) -> EpisodeRecord:
+        ts = np.asarray(table["timestamp"], dtype=np.float64)[rows]
+        actions = np.asarray([table["action"][i] for i in rows], np.float32) if "action" in table else None
+        states = {}
+        if "observation.state" in table:
+            states["observation.state"] = np.asarray([table["observation.state"][i] for i in rows], np.float32)
+        return EpisodeRecord.from_arrays(key, frames, ts - ts[0], language=task, task=task, fps=fps, camera=cam,
+                                         actions=actions, states=states, extra=extra)
+
+    def _read_v2(self, root: Path, info: dict, cam: str, fps: float) -> Iterator[EpisodeRecord | EpisodeFailure]:
+        chunk_size = int(info.get("chunks_size", 1000))
+        tasks = {r["task_index"]: r["task"] for r in _rows(root / "meta" / "tasks.jsonl")}
+        data_tpl = info.get("data_path", "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")
+        video_tpl = info.get("video_path", "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
+        for ep in _rows(root / "meta" / "episodes.jsonl"):
+            e = int(ep["episode_index"])
+            key = f"episode_{e:06d}"
+            try:
+                fmt = {"episode_chunk": e // chunk_size, "episode_index": e, "video_key": cam}
+                table = _read_parquet(root / data_tpl.format(**fmt))
+                rows = np.arange(len(table["timestamp"]))
+                frames = decode_by_timestamp(root / video_tpl.format(**fmt), np.asarray(table["timestamp"]), fps)
+                task = (ep.get("tasks") or [tasks.get(table.get("task_index", [0])[0], "")])[0]
+                yield self._record(key, frames, table, rows, task, fps, cam, {"lerobot": info["codebase_version"],
+                                                                               "episode_index": e})
+            except SourceError as err:
+                yield EpisodeFailure(key, str(err))
+
+    def _read_v3(self, root: Path, info: dict, cam: str, fps: float) -> Iterator[EpisodeRecord | EpisodeFailure]:
+        tasks_tab = _read_parquet(root / "meta" / "tasks.parquet")
+        task_names = tasks_tab.get("task") or tasks_tab.get("__index_level_0__") or []
+        tasks = dict(zip(tasks_tab["task_index"], task_names))
+        ep_rows: list[dict] = []
+        for f in sorted((root / "meta" / "episodes").rglob("*.parquet")):
+            t = _read_parquet(f)
+            ep_rows += [{k: t[k][i] for k in t} for i in range(len(t["episode_index"]))]
+        data_tpl = info.get("data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
+        video_tpl = info.get("video_path", "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
+        tables: dict[Path, dict] = {}
+        for ep in sorted(ep_rows, key=lambda r: r["episode_index"]):
+            e = int(ep["episode_index"])
+            key = f"episode_{e:06d}"
+            try:
+                dpath = root / data_tpl.format(chunk_index=ep.get("data/chunk_index", 0),
+                                               file_index=ep.get("data/file_index", 0))
+                if dpath not in tables:
+                    tables = {dpath: _read_parquet(dpath)}  # one data file in memory at a time
+                table = tables[dpath]
+                rows = np.flatnonzero(np.asarray(table["episode_index"]) == e)
+                vpath = root / video_tpl.format(video_key=cam, chunk_index=ep.get(f"videos/{cam}/chunk_index", 0),
+                                                file_index=ep.get(f"videos/{cam}/file_index", 0))
+                offset = float(ep.get(f"videos/{cam}/from_timestamp", 0.0))
+                frames = decode_by_timestamp(vpath, offset + np.asarray(table["timestamp"])[rows], fps)
+                names = ep.get("tasks") or [tasks.get(table["task_index"][rows[0]], "")]
+                yield self._record(key, frames, table, rows, str(names[0]), fps, cam,
+                                   {"lerobot": "v3.0", "episode_index": e})
+            except (SourceError, KeyError) as err:
+                yield EpisodeFailure(key, str(err))
+
+
+register("lerobot")(LeRobotSource)

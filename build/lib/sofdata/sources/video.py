@@ -1,0 +1,77 @@
+"""Plain video files (mp4, avi, webm, mkv, mov) decoded with PyAV, streamed in chunks."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import av
+import numpy as np
+
+from sofdata.errors import SourceError
+from sofdata.sources.base import EpisodeRecord, FileSource, Unit, expand_paths, file_unit, register
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".webm", ".mkv", ".mov", ".m4v")
+CHUNK = 32
+
+
+class VideoSource(FileSource):
+    name = "video"
+
+    def __init__(self, language: str = "", fps: float | None = None) -> None:
+        if fps is not None and fps <= 0:
+            raise SourceError(f"--fps must be positive, got {fps}")
+        self.language = language
+        self.fps = fps
+
+    def units(self, paths: list[Path]) -> list[Unit]:
+        return [file_unit(self.name, p) for p in expand_paths(paths, VIDEO_SUFFIXES)]
+
+    def read(self, unit: Unit) -> Iterator[EpisodeRecord]:
+        path = Path(unit.path)
+        try:
+            container = av.open(str(path))
+        except (av.error.FFmpegError, OSError) as err:
+            raise SourceError(f"cannot open as video ({err})") from err
+        if not container.streams.video:
+            container.close()
+            raise SourceError("no video stream")
+        stream = container.streams.video[0]
+        native_fps = float(stream.average_rate) if stream.average_rate else None
+        yield EpisodeRecord(
+            key="",
+            chunks=self._chunks(container, stream, path),
+            language=self.language,
+            fps=self.fps or native_fps,
+            task=self.language,
+            extra={"native_fps": native_fps, "codec": stream.codec_context.name},
+        )
+
+    def _chunks(self, container, stream, path: Path) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        frames: list[np.ndarray] = []
+        stamps: list[float] = []
+        next_tick = None
+        t0 = None
+        try:
+            for frame in container.decode(stream):
+                t = float(frame.pts * stream.time_base) if frame.pts is not None else len(stamps)
+                t0 = t if t0 is None else t0
+                t -= t0
+                if self.fps is not None:
+                    if next_tick is not None and t < next_tick - 1e-6:
+                        continue
+                    next_tick = (0.0 if next_tick is None else next_tick) + 1.0 / self.fps
+                frames.append(frame.to_ndarray(format="rgb24"))
+                stamps.append(t)
+                if len(frames) == CHUNK:
+                    yield np.stack(frames), np.array(stamps)
+                    frames, stamps = [], []
+        except av.error.FFmpegError as err:
+            raise SourceError(f"decode error after {len(stamps)} frames of this chunk ({err})") from err
+        finally:
+            container.close()
+        if frames:
+            yield np.stack(frames), np.array(stamps)
+
+
+register("video")(VideoSource)
