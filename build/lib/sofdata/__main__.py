@@ -1,3 +1,0 @@
-from sofdata.cli.app import main
-
-main()

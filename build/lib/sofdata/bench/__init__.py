@@ -1,1 +1,0 @@
-"""Measurements behind `sofdata bench ...` (figures are measured, never asserted in tests)."""

@@ -1,1 +1,0 @@
-"""Closed-loop evaluation: policies built from training runs, rolled out on the benchmark, scored."""

@@ -1,1 +1,0 @@
-"""Sharing datasets: Hugging Face `datasets` export."""

@@ -1,1 +1,0 @@
-"""Writing pictures and videos (mp4 / gif) of frames, flow and rollouts."""

@@ -1,1 +1,0 @@
-"""Scale-out of per-unit stage work on Dask (local processes or a running cluster); knows no stage."""

@@ -1,1 +1,0 @@
-"""Declarative pipelines: load + validate files, run stages with staleness, the demo."""
