@@ -3,6 +3,26 @@
 The public API mirrors the CLI: ``open_store`` / ``create_store`` for the episode
 store, ``sofdata.flow.load_estimator`` for flow estimators, and one function per
 stage in the stage subpackages.
+
+Rooms, in dependency order (a room imports only rooms below it; ``tests/test_layering.py`` checks
+that nothing imports ``cli`` and that no two rooms import each other, directly or round a cycle)::
+
+    cli/        Typer commands: parse options, call one library function, format the result
+    pipeline/   declarative pipeline files, the stage runner with its fingerprints, the demo
+    bench/      throughput measurements behind `sofdata bench`
+    export/     Hugging Face datasets export of a store
+    eval/       closed-loop evaluation: policies built from runs, the MetaWorld bench, `evaluate()`
+    policy/     the skill policy, Flow2Action and BC models and their training
+    skills/     the FSQ skill tokenizer: model, segments, training, tokenize stage, report
+    flow/       flow estimators, what an estimator name means, the flow stage, flow pictures
+    ingest/     the ingest stage: source units -> committed episodes (incremental, on Dask too)
+    sources/    the format readers (one module per format) and their registry, FileSource base
+    sim/        the simulated MetaWorld environment (used by the metaworld source and eval)
+    media/      video writer (mp4 / gif)
+    parallel/   the generic Dask runner: maps a stage's per-unit task over units, commits results
+    train/      training machinery: the loop, run folders and checkpoints, presets, DDP, stage tail
+    store/      the Zarr layout, readers and writers, staleness (is_current), status, frames, schemas
+    errors.py   the error root SofdataError and its kinds
 """
 
 from sofdata._version import __version__

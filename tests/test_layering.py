@@ -117,3 +117,19 @@ def test_the_cycle_finder_finds_cycles():
 def test_store_and_writer_do_not_import_each_other():
     graph = _graph()
     assert "sofdata.store.store" not in graph["sofdata.store.writer"]
+
+
+# Top to bottom, as drawn in sofdata/__init__.py: a room may import only rooms after it in this list.
+LAYERS = ["cli", "pipeline", "bench", "export", "eval", "policy", "skills", "flow", "ingest", "sources", "sim",
+          "media", "parallel", "train", "store", "errors"]
+
+
+def test_rooms_import_only_downward():
+    rank = {f"sofdata.{name}": i for i, name in enumerate(LAYERS)}
+    upward = sorted(
+        f"{mod} imports {dep}"
+        for mod, deps in _graph().items()
+        for dep in deps
+        if _room(mod) in rank and _room(dep) in rank and rank[_room(dep)] < rank[_room(mod)]
+    )
+    assert upward == [], "imports against the layer order (see sofdata/__init__.py):\n" + "\n".join(upward)
