@@ -1,6 +1,6 @@
 """Run directories shared by the training stages: checkpoints, metric logs, curve plots.
 
-A run directory holds ``checkpoint.pt`` (latest state, written atomically),
+A run directory holds ``checkpoint.pt`` (``CHECKPOINT``) (latest state, written atomically),
 ``metrics.csv`` (one row per logged step), ``curves.png`` and ``report.json``
 (final figures). Checkpoints carry their config so a run rebuilds itself, and
 are read with ``torch.load(..., weights_only=True)``: they are plain data.
@@ -47,6 +47,10 @@ def save_checkpoint(run_dir: Path, payload: dict[str, Any]) -> Path:
     torch.save(payload, tmp)
     os.replace(tmp, path)
     return path
+
+
+def has_checkpoint(run_dir: Path) -> bool:
+    return (Path(run_dir) / CHECKPOINT).exists()
 
 
 def load_checkpoint(run_dir: Path, kind: str) -> dict[str, Any]:

@@ -90,7 +90,7 @@ def evaluate_policy(
     videos_per_task: int = 0, on_episode: Callable[[str, int, bool], None] | None = None,
 ) -> EvalResult:
     """Run ``episodes`` seeded rollouts per task; returns success rates with standard errors."""
-    from sofdata.sim.video import write_video
+    from sofdata.media.video import write_video
 
     start = time.perf_counter()
     results, videos = [], []

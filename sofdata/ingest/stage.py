@@ -11,13 +11,14 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 from sofdata.errors import SofdataError, SourceError
-from sofdata.frames import resize_frames
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Source, Unit, get_source
-from sofdata.store import Store, open_store
+from sofdata.store import Store, is_store, open_store
+from sofdata.store.frames import parse_hw, resize_frames  # noqa: F401  (parse_hw: re-exported)
 from sofdata.store.lineage import config_hash
 
 log = logging.getLogger(__name__)
@@ -72,21 +73,6 @@ class IngestReport:
     @property
     def ok(self) -> bool:
         return not self.errors
-
-
-def parse_hw(text: str | None) -> tuple[int, int] | None:
-    """'128x160' -> (128, 160); '128' -> (128, 128)."""
-    if not text:
-        return None
-    try:
-        parts = [int(p) for p in text.lower().split("x")]
-    except ValueError as err:
-        raise SofdataError(f"size {text!r}: expected HxW such as 128x128") from err
-    if len(parts) == 1:
-        parts = parts * 2
-    if len(parts) != 2 or min(parts) <= 0:
-        raise SofdataError(f"size {text!r}: expected HxW such as 128x128")
-    return parts[0], parts[1]
 
 
 def episode_id(unit: Unit, record: EpisodeRecord) -> str:
@@ -198,6 +184,34 @@ def _reason(err: BaseException) -> str:
     return text
 
 
+def ingest_task(store_root: str, source_name: str, source_options: dict, options: IngestOptions,
+                unit: Unit) -> UnitResult:
+    """One unit, on a Dask worker."""
+    return ingest_unit(open_store(store_root), get_source(source_name, **source_options), unit, options)
+
+
+def _ingest_parallel(store: Store, source_name: str, source_options: dict[str, Any], units: list[Unit],
+                     options: IngestOptions, *, workers: int | None, scheduler: str | None,
+                     on_unit: Callable[[UnitResult], None] | None = None) -> IngestReport:
+    from sofdata.parallel.dask_runner import run_units
+
+    report = IngestReport()
+
+    def commit(_unit: Unit, res: UnitResult) -> None:
+        record_unit(store, res, options)
+        report.units.append(res)
+        if on_unit:
+            on_unit(res)
+
+    def failed(_unit: Unit, err: Exception) -> None:  # a worker-side crash of the task itself
+        raise SofdataError(f"ingest task failed on the cluster: {err}") from err
+
+    run_units(store, units, partial(ingest_task, str(store.root), source_name, source_options, options),
+              key=lambda u: f"ingest-{u.key}", commit=commit, on_error=failed, workers=workers, scheduler=scheduler)
+    report.units.sort(key=lambda r: units.index(r.unit))
+    return report
+
+
 def ingest(
     source_name: str,
     paths: list[Path],
@@ -221,7 +235,7 @@ def ingest(
         on_units(units)
     report = IngestReport()
     if dry_run:
-        store = open_store(store_path) if Path(store_path, "zarr.json").exists() else None
+        store = open_store(store_path) if is_store(store_path) else None
         for unit in units:
             res = UnitResult(unit)
             rec = store.source_record(unit.key) if store else None
@@ -234,12 +248,8 @@ def ingest(
     store = open_store(store_path, create=True)
     store.clean_staging()
     if workers or scheduler:
-        from sofdata.parallel.dask_runner import run_ingest_parallel
-
-        return run_ingest_parallel(
-            store, source_name, source_options or {}, units, options,
-            workers=workers, scheduler=scheduler, on_unit=on_unit,
-        )
+        return _ingest_parallel(store, source_name, source_options or {}, units, options,
+                                workers=workers, scheduler=scheduler, on_unit=on_unit)
     for unit in units:
         res = ingest_unit(store, source, unit, options, on_frames)
         record_unit(store, res, options)

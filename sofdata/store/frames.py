@@ -1,9 +1,11 @@
-"""Frame-array helpers every stage shares: resizing frames and taking padded time windows."""
+"""Frame-array helpers every stage shares: frame sizes (``parse_hw``), resizing frames, padded time windows."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from sofdata.errors import SofdataError
 
 
 def resize_frames(frames: np.ndarray, size: int | tuple[int, int] | None) -> np.ndarray:
@@ -20,3 +22,18 @@ def take_padded(x: np.ndarray, start: int, n: int) -> tuple[np.ndarray, np.ndarr
     """x[start:start+n] padded past the end by repeating the last row, and the (n,) validity mask."""
     idx = start + np.arange(n)
     return x[np.minimum(idx, len(x) - 1)], idx < len(x)
+
+
+def parse_hw(text: str | None) -> tuple[int, int] | None:
+    """'128x160' -> (128, 160); '128' -> (128, 128)."""
+    if not text:
+        return None
+    try:
+        parts = [int(p) for p in text.lower().split("x")]
+    except ValueError as err:
+        raise SofdataError(f"size {text!r}: expected HxW such as 128x128") from err
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or min(parts) <= 0:
+        raise SofdataError(f"size {text!r}: expected HxW such as 128x128")
+    return parts[0], parts[1]

@@ -22,10 +22,11 @@ import torch
 from torch import nn
 
 from sofdata.errors import ConfigError
-from sofdata.parallel import ddp
-from sofdata.runs import (
+from sofdata.train import ddp
+from sofdata.train.runs import (
     MetricLog,
     cosine_lr,
+    has_checkpoint,
     load_checkpoint,
     plot_curves,
     save_checkpoint,
@@ -82,7 +83,7 @@ def train_loop(
     warmup = max(1, min(100, loop.steps // 20))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: cosine_lr(s, loop.steps, warmup))
     start, resumed_from = 0, None
-    if resume and (run_dir / "checkpoint.pt").exists():
+    if resume and has_checkpoint(run_dir):
         ckpt = load_checkpoint(run_dir, kind)
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])

@@ -1,4 +1,8 @@
-"""JSON Schemas of what sofdata writes (they live in the repository's ``schemas/`` folder)."""
+"""JSON Schemas of what sofdata writes.
+
+They live in the repository's top-level ``schemas/`` folder; ``sofdata/schemas`` links to it, so the
+same files are package data of the installed wheel (``pyproject.toml``) and of an editable checkout.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +13,7 @@ from typing import Any
 
 from sofdata.errors import ConfigError
 
-SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"
+SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas"  # sofdata/schemas
 
 
 @cache
