@@ -10,7 +10,8 @@ that nothing imports ``cli`` and that no two rooms import each other, directly o
     cli/        Typer commands: parse options, call one library function, format the result
     pipeline/   declarative pipeline files, the stage runner with its fingerprints, the demo
     bench/      throughput measurements behind `sofdata bench`
-    export/     Hugging Face datasets export of a store
+    view/       the store viewer: pages rendered from the store, static or served on 127.0.0.1
+    export/     Hugging Face datasets and LeRobot v3.0 exports of a store
     eval/       closed-loop evaluation: policies built from runs, the MetaWorld bench, `evaluate()`
     policy/     the skill policy, Flow2Action and BC models and their training
     skills/     the FSQ skill tokenizer: model, segments, training, tokenize stage, report

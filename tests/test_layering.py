@@ -120,7 +120,7 @@ def test_store_and_writer_do_not_import_each_other():
 
 
 # Top to bottom, as drawn in sofdata/__init__.py: a room may import only rooms after it in this list.
-LAYERS = ["cli", "pipeline", "bench", "export", "eval", "policy", "skills", "flow", "ingest", "sources", "sim",
+LAYERS = ["cli", "pipeline", "bench", "view", "export", "eval", "policy", "skills", "flow", "ingest", "sources", "sim",
           "media", "parallel", "train", "store", "errors"]
 
 

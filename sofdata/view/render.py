@@ -163,7 +163,7 @@ class StoreRenderer:
         path = record.get("tokenizer")
         if path and Path(path).exists():
             try:
-                from sofdata.runs import checkpoint_hash
+                from sofdata.train.runs import checkpoint_hash
                 from sofdata.skills.train import load_tokenizer
 
                 if checkpoint_hash(Path(path)) == record.get("tokenizer_sha256"):

@@ -12,7 +12,7 @@ import pytest
 import sofdata
 from sofdata.export.lerobot_episode import resample_plan
 from sofdata.export.lerobot_meta import read_episode_rows, validate_layout
-from sofdata.schemas import load_schema
+from sofdata.store.schemas import load_schema
 
 sys.path.insert(0, str(Path(__file__).parent))
 from lerobot_store import EPISODES, FLOW, SKILLS, add_episode, add_products, build_store, flow_field
