@@ -21,6 +21,7 @@ import numpy as np
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, file_unit, register
 from sofdata.sources.safe_pickle import safe_load
+from sofdata.store.layout import sanitize_id
 from sofdata.store.lineage import file_fingerprint
 
 BRIDGE_FPS = 5.0  # WidowX teleoperation control rate
@@ -43,8 +44,35 @@ def read_actions(traj: Path) -> np.ndarray | None:
     data = safe_load(f)
     if isinstance(data, dict) and "actions" in data:
         data = data["actions"]
-    rows = [d["actions"] if isinstance(d, dict) else d for d in data]
-    return np.asarray(rows, dtype=np.float32).reshape(len(rows), -1)
+    if not isinstance(data, (list, tuple, np.ndarray)):
+        raise SourceError(f"{f}: holds {_kind(data)}, expected a list of actions (dicts with 'actions' or arrays)")
+    try:
+        rows = [d["actions"] if isinstance(d, dict) else d for d in data]
+        return np.asarray(rows, dtype=np.float32).reshape(len(rows), -1)
+    except (KeyError, TypeError, ValueError) as err:
+        raise SourceError(f"{f}: not a list of equal-length numeric actions ({type(err).__name__}: {err})") from None
+
+
+def read_states(f: Path, n: int) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+    """obs_dict.pkl -> (per-frame numeric (n, d) arrays, time stamps or None); other keys are ignored."""
+    obs = safe_load(f)
+    if not isinstance(obs, dict):
+        raise SourceError(f"{f}: holds {_kind(obs)}, expected a dict of per-frame arrays")
+    states, stamps = {}, None
+    for key, value in obs.items():
+        try:
+            arr = np.asarray(value)
+        except (TypeError, ValueError):  # ragged lists and other non-array values: not a state
+            continue
+        if key == "time_stamp" and arr.ndim == 1 and len(arr) == n and arr.dtype.kind in "fiu":
+            stamps = arr.astype(np.float64) - float(arr[0])
+        elif isinstance(key, str) and arr.dtype.kind in "fiu" and arr.ndim == 2 and len(arr) == n:
+            states[key] = arr.astype(np.float32)
+    return states, stamps
+
+
+def _kind(value: object) -> str:
+    return f"a {type(value).__name__}" if value is not None else "None"
 
 
 def find_trajectories(root: Path, camera: str) -> list[Path]:
@@ -77,7 +105,8 @@ class BridgeSource:
     def _traj_unit(self, traj: Path) -> Unit:
         unit = file_unit(self.name, traj)
         # traj0 is not unique across groups: name episodes after group + trajectory
-        return Unit(unit.source, unit.path, f"{traj.parent.name}-{unit.name}")
+        # (sanitised like every id component: group folders may hold spaces or non-ASCII names)
+        return Unit(unit.source, unit.path, f"{sanitize_id(traj.parent.name)}-{unit.name}")
 
     def fingerprint(self, unit: Unit) -> str:
         path = Path(unit.path)
@@ -113,13 +142,7 @@ class BridgeSource:
             raise SourceError(f"{n} images but {len(actions)} actions (expected T+1 images for T actions)")
         states, stamps = {}, None
         if (traj / "obs_dict.pkl").exists():
-            obs = safe_load(traj / "obs_dict.pkl")
-            for key, value in obs.items():
-                arr = np.asarray(value)
-                if key == "time_stamp" and arr.ndim == 1 and len(arr) == n:
-                    stamps = arr.astype(np.float64) - float(arr[0])
-                elif arr.dtype.kind in "fiu" and arr.ndim == 2 and len(arr) == n:
-                    states[key] = arr.astype(np.float32)
+            states, stamps = read_states(traj / "obs_dict.pkl", n)
         if stamps is None or not np.all(np.diff(stamps) > 0):
             stamps = np.arange(n) / self.fps
 
@@ -140,6 +163,8 @@ class BridgeSource:
 
     def _read_numpy(self, path: Path) -> Iterator[EpisodeRecord | EpisodeFailure]:
         data = safe_load(path)
+        if not isinstance(data, (list, tuple, np.ndarray)) or (isinstance(data, np.ndarray) and data.ndim != 1):
+            raise SourceError(f"{path}: holds {_kind(data)}, expected a list (object array) of trajectory dicts")
         for i, traj in enumerate(data):
             key = f"traj{i:04d}"
             try:
@@ -158,7 +183,7 @@ class BridgeSource:
                     key, frames, np.arange(len(frames)) / self.fps, language=language, task=language, fps=self.fps,
                     camera=self.camera, actions=actions if actions.size else None, states=states,
                     extra={"layout": "numpy", "index": i})
-            except (KeyError, TypeError, ValueError, SourceError) as err:
+            except (KeyError, TypeError, ValueError, AttributeError, IndexError, SourceError) as err:
                 yield EpisodeFailure(key, f"malformed trajectory ({type(err).__name__}: {err})")
 
 

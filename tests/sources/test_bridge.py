@@ -101,3 +101,32 @@ def test_numpy_layout(tmp_path, cli):
     assert [e.num_frames for e in eps] == [4, 4]
     np.testing.assert_array_equal(eps[1].frames()[3], smooth_rgb(3))
     assert eps[1].language == "open the drawer" and eps[1].actions().shape == (3, 7)
+
+
+def test_wrong_types_and_odd_group_names(tmp_path, cli):
+    """Pickles of the wrong type fail their trajectory in one line, the rest of a multi-folder ingest goes on;
+    group folders named with spaces or non-ASCII are sanitised into the episode id."""
+    raw = tmp_path / "raw"
+    bad = {}
+    for k, (fname, obj) in enumerate([("obs_dict.pkl", [1, 2]), ("obs_dict.pkl", 7), ("obs_dict.pkl", None),
+                                      ("policy_out.pkl", 3.5), ("policy_out.pkl", [{"no": 1}]),
+                                      ("policy_out.pkl", [np.zeros(7), np.zeros(3)])]):
+        write_traj(raw / f"bad{k}" / "traj0", t=2)
+        (raw / f"bad{k}" / "traj0" / fname).write_bytes(pickle.dumps(obj))
+        bad[k] = raw / f"bad{k}" / "traj0" / fname
+    write_traj(raw / "grüne Gruppe 1" / "traj0", t=2)
+    write_traj(raw / "group two" / "traj0", t=2)
+    # obs_dict values that are not per-frame arrays are ignored, not fatal
+    write_traj(raw / "odd_obs" / "traj0", t=2)
+    (raw / "odd_obs" / "traj0" / "obs_dict.pkl").write_bytes(pickle.dumps(
+        {"qpos": np.ones((3, 6)), "ragged": [[1], [1, 2]], "note": "x", 5: np.ones((3, 2))}))
+    np.save(tmp_path / "bad.npy", np.array(5, dtype=object), allow_pickle=True)
+    r = cli("ingest", "bridge", raw, tmp_path / "bad.npy", "--store", tmp_path / "s.zarr", ok=False)
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    for f in bad.values():
+        assert sum(str(f) in line for line in r.output.splitlines()) == 1, r.output
+    assert "bad.npy: holds" in r.output
+    eps = sofdata.open_store(tmp_path / "s.zarr").episodes()
+    assert sorted(e.meta["source"].split("/")[-2] for e in eps) == ["group two", "grüne Gruppe 1", "odd_obs"]
+    assert any(e.id.startswith("gr_ne_Gruppe_1-traj0") or "Gruppe_1" in e.id for e in eps), [e.id for e in eps]
+    assert set(next(e for e in eps if "odd_obs" in e.meta["source"]).states()) == {"qpos"}
