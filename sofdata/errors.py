@@ -27,3 +27,11 @@ class ConfigError(SofdataError):
 
 class UnsafeInputError(SofdataError):
     """An untrusted file asked for something we refuse to do (e.g. a pickle importing code)."""
+
+
+class DamagedDataError(StoreError, ValueError):
+    """A committed array of the store is missing a chunk, fails its checksum or cannot be decoded.
+
+    Also a ``ValueError`` so that every per-item loop that already fails one item on bad values
+    fails the damaged item the same way and goes on. ``sofdata verify --repair`` removes it.
+    """

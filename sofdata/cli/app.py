@@ -13,6 +13,7 @@ from sofdata.cli.inspect_cmd import inspect
 from sofdata.cli.pipeline_cmd import demo_cmd, run_cmd, status_cmd
 from sofdata.cli.policy_cmd import train_bc_cmd, train_flow2action_cmd, train_policy_cmd
 from sofdata.cli.skills_cmd import skills_app, tokenize_cmd, train_tokenizer_cmd
+from sofdata.cli.verify_cmd import verify
 
 app = typer.Typer(
     name="sofdata",
@@ -24,6 +25,7 @@ app = typer.Typer(
 )
 app.add_typer(ingest_cli.app, name="ingest")
 app.command("inspect")(inspect)
+app.command("verify")(verify)
 app.command("flow")(flow)
 app.command("train-tokenizer")(train_tokenizer_cmd)
 app.command("tokenize")(tokenize_cmd)

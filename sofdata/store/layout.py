@@ -40,7 +40,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from zarr.codecs import BloscCodec, BloscShuffle
+from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
 SCHEMA_VERSION = 1
 """Bumped on any change a reader of the previous version would misread."""
@@ -110,3 +110,25 @@ def product_dir(root: Path, episode_id: str, kind: str, version: str) -> Path:
 
 def product_record_dir(root: Path, kind: str, version: str) -> Path:
     return root / PRODUCTS / kind / version
+
+
+# -- integrity -------------------------------------------------------------
+# Every array's codec pipeline ends in a crc32c checksum of the stored (compressed) chunk bytes,
+# and the metadata written at commit (episode attrs, product lineage) holds INTEGRITY_KEY: per
+# array, its chunk count and the keys of the chunks zarr did not write (all fill value). A chunk
+# that should be there and is not is damage, not zeros; `sofdata verify` checks both.
+CHECKSUM_CODEC = Crc32cCodec()
+CHECKSUM_NAME = "crc32c"
+CHECKSUM_BYTES = 4  # appended to each stored chunk
+INTEGRITY_KEY = "integrity"
+CHUNK_PREFIX = "c"  # zarr v3 default chunk key encoding: c/<i>/<j>/...
+
+
+def checksummed(*compressors: object) -> list[object]:
+    """The compressor list of a stored array: its compressors, then the chunk checksum."""
+    return [*compressors, CHECKSUM_CODEC]
+
+
+def chunk_key(index: tuple[int, ...]) -> str:
+    """Relative path of a chunk of an array under the default v3 key encoding ("c" for 0-d arrays)."""
+    return "/".join((CHUNK_PREFIX, *map(str, index)))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -15,8 +14,9 @@ from typing import Any
 import numpy as np
 import zarr
 
-from sofdata.errors import ProductError, StoreError
+from sofdata.errors import DamagedDataError, ProductError, StoreError
 from sofdata.store import layout
+from sofdata.store.integrity import CheckedArray, open_checked, read_json
 from sofdata.store.writer import (
     EpisodeWriter,
     ProductWriter,
@@ -28,15 +28,20 @@ log = logging.getLogger(__name__)
 
 
 def _read_attrs(group_dir: Path) -> dict[str, Any] | None:
-    """Read ``attrs['sofdata']`` of a zarr v3 group straight from its zarr.json (fast listing)."""
+    """Read ``attrs['sofdata']`` of a zarr v3 group straight from its zarr.json (fast listing).
+
+    None when there is no zarr.json; DamagedDataError (one line) when it is not readable JSON metadata.
+    """
     meta_file = group_dir / "zarr.json"
     try:
-        doc = json.loads(meta_file.read_text())
-    except FileNotFoundError:
+        doc = read_json(meta_file)
+    except (FileNotFoundError, NotADirectoryError):
         return None
-    except json.JSONDecodeError as err:
-        raise StoreError(f"{meta_file}: corrupt metadata ({err})") from err
-    return doc.get("attributes", {}).get(layout.META_KEY)
+    attrs = doc.get("attributes", {}) if isinstance(doc, dict) else None
+    meta = attrs.get(layout.META_KEY) if isinstance(attrs, dict) else None
+    if not isinstance(doc, dict) or not isinstance(attrs, dict) or (meta is not None and not isinstance(meta, dict)):
+        raise DamagedDataError(f"{meta_file}: corrupt metadata (not a zarr group document)")
+    return meta
 
 
 @dataclass(frozen=True)
@@ -72,8 +77,11 @@ class Episode:
     task = property(lambda self: self.meta.get("task", ""))
     has_actions = property(lambda self: bool(self.meta.get("has_actions")))
 
-    def _array(self, name: str) -> zarr.Array:
-        return zarr.open_array(str(self.path / name), mode="r")
+    def _array(self, name: str) -> CheckedArray:
+        """An array of the episode whose reads fail (DamagedDataError naming it) on missing or corrupt chunks."""
+        record = (self.meta.get(layout.INTEGRITY_KEY) or {}).get("arrays", {})
+        return open_checked(self.path / name, f"episode {self.id}: {name}",
+                            record.get(name, {}) if record else None)
 
     def frames(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """(T,H,W,3) uint8 RGB frames in true orientation (or the slice ``start:stop``)."""
@@ -108,19 +116,27 @@ class Episode:
         return sorted(p.name for p in base.iterdir() if (p / "zarr.json").exists())
 
     def product_lineage(self, kind: str, version: str) -> dict[str, Any] | None:
-        return _read_attrs(layout.product_dir(self.store.root, self.id, kind, version))
+        """The product's lineage; None when absent or damaged (a damaged product is then computed again)."""
+        try:
+            return _read_attrs(layout.product_dir(self.store.root, self.id, kind, version))
+        except DamagedDataError as err:
+            log.warning("%s: the %s product is treated as absent (run `sofdata verify`)", err, kind)
+            return None
 
     def has_product(self, kind: str, version: str) -> bool:
         return self.product_lineage(kind, version) is not None
 
-    def _product_array(self, kind: str, name: str | None, array: str) -> zarr.Array:
+    def _product_array(self, kind: str, name: str | None, array: str) -> CheckedArray:
         version = self.store.resolve_product(kind, name)
         path = layout.product_dir(self.store.root, self.id, kind, version)
         if not path.is_dir():
             raise ProductError(
                 f"episode {self.id} has no {kind} version {version!r}; run the {kind} stage first"
             )
-        return zarr.open_array(str(path / array), mode="r")
+        lineage = _read_attrs(path) or {}
+        record = (lineage.get(layout.INTEGRITY_KEY) or {}).get("arrays", {})
+        return open_checked(path / array, f"episode {self.id}: {kind} {version}/{array}",
+                            record.get(array, {}) if record else None)
 
     def flow(self, name: str | None = None, start: int = 0, stop: int | None = None) -> np.ndarray:
         """(T-1,h,w,2) float32 forward flow in pixels of (h,w); channel 0 = x."""
@@ -153,9 +169,17 @@ class Store:
         return sorted(p.name for p in base.iterdir() if (p / "zarr.json").exists())
 
     def episodes(self, ids: list[str] | None = None) -> list[Episode]:
+        """The committed episodes (or those of ``ids``). Listing all, an episode whose metadata is damaged is
+        left out with one warning naming it (`sofdata verify` reports it); asked for by id, it is an error."""
         out = []
         for eid in ids if ids is not None else self.episode_ids():
-            meta = _read_attrs(layout.episode_dir(self.root, eid))
+            try:
+                meta = _read_attrs(layout.episode_dir(self.root, eid))
+            except DamagedDataError as err:
+                if ids is not None:
+                    raise
+                log.warning("episode %s left out: %s (run `sofdata verify %s`)", eid, err, self.root)
+                continue
             if meta is None:
                 if ids is not None:
                     raise StoreError(f"no episode {eid!r} in {self.root}")
@@ -194,10 +218,38 @@ class Store:
         return self.root / layout.SOURCES / f"{key}.json"
 
     def source_record(self, key: str) -> dict[str, Any] | None:
+        """The record of a fully ingested source, None if absent; a damaged record counts as absent (the
+        source is then read again) and is said once."""
+        path = self._source_file(key)
         try:
-            return json.loads(self._source_file(key).read_text())
+            record = read_json(path)
         except FileNotFoundError:
             return None
+        except DamagedDataError as err:
+            log.warning("%s: ignored, the source is read again", err)
+            return None
+        if not isinstance(record, dict):
+            log.warning("%s: ignored (not a source record), the source is read again", path)
+            return None
+        return record
+
+    def source_records(self) -> dict[str, dict[str, Any] | None]:
+        """Every source record by key (None where damaged)."""
+        base = self.root / layout.SOURCES
+        if not base.is_dir():
+            return {}
+        out: dict[str, dict[str, Any] | None] = {}
+        for f in sorted(base.glob("*.json")):
+            try:
+                rec = read_json(f)
+            except DamagedDataError:
+                rec = None
+            out[f.stem] = rec if isinstance(rec, dict) else None
+        return out
+
+    def forget_source(self, key: str) -> None:
+        """Drop a source record: the next ingest reads that source again."""
+        self._source_file(key).unlink(missing_ok=True)
 
     def write_source_record(self, key: str, record: dict[str, Any]) -> None:
         write_json_atomic(self._source_file(key), {**record, "written_at": time.time()})
@@ -291,9 +343,15 @@ def _check_meta(root: Path, meta: dict[str, Any] | None) -> dict[str, Any]:
     return meta
 
 
+def _check_dir(root: Path) -> None:
+    if root.exists() and not root.is_dir():
+        raise StoreError(f"{root} is a file, not a store directory; pass the NAME.zarr folder")
+
+
 def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
     """Create a store directory (or open it if it exists and ``exist_ok``)."""
     root = Path(path).expanduser().resolve()
+    _check_dir(root)
     if (root / "zarr.json").exists():
         if not exist_ok:
             raise StoreError(f"{root} already exists")
@@ -331,6 +389,7 @@ def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
 def open_store(path: str | Path, *, create: bool = False) -> Store:
     """Open an existing store (``create=True`` makes it when missing)."""
     root = Path(path).expanduser().resolve()
+    _check_dir(root)
     if not (root / "zarr.json").exists():
         if create:
             return create_store(root)

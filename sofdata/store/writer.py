@@ -21,6 +21,7 @@ import zarr
 
 from sofdata.errors import StoreError
 from sofdata.store import layout
+from sofdata.store.integrity import chunk_record
 
 if TYPE_CHECKING:
     from sofdata.store.store import Store
@@ -119,7 +120,7 @@ class _ArrayBuffer:
                 shape=(0, *rows.shape[1:]),
                 dtype=rows.dtype,
                 chunks=(self.chunk_t, *rows.shape[1:]),
-                compressors=[self.codec],
+                compressors=layout.checksummed(self.codec),
             )
         elif rows.shape[1:] != self.array.shape[1:]:
             raise StoreError(
@@ -158,7 +159,7 @@ class _StagedGroup:
         chunks = (max(1, min(chunk_t, len(data))), *data.shape[1:]) if data.ndim else ()
         arr = self.group.create_array(
             name, shape=data.shape, dtype=data.dtype, chunks=chunks or None,
-            compressors=[layout.NUMERIC_CODEC],
+            compressors=layout.checksummed(layout.NUMERIC_CODEC),
         )
         arr[...] = data
 
@@ -170,6 +171,8 @@ class _StagedGroup:
     def _commit(self, final: Path, attrs: dict[str, Any], overwrite: bool) -> bool:
         for buf in self._buffers.values():
             buf.flush()
+        # which chunks were written, so that a reader can tell a lost chunk from a fill-value one
+        attrs = {**attrs, layout.INTEGRITY_KEY: chunk_record(self.path)}
         self.group.attrs[layout.META_KEY] = attrs
         self._done = True
         return _move_into_place(self.path, final, self.store.root, overwrite)
@@ -309,7 +312,8 @@ class ProductWriter(_StagedGroup):
         # each chunk byte by byte before writing (2% of a DIS flow run) and flow is rarely all zero.
         # That setting lives only on this array object (it is not in the metadata), so it is kept.
         self._created[name] = self.group.create_array(
-            name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]), compressors=[layout.FLOW_CODEC],
+            name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]),
+            compressors=layout.checksummed(layout.FLOW_CODEC),
             config={"write_empty_chunks": True})
 
     def write_rows(self, name: str, start: int, rows: np.ndarray) -> None:

@@ -1,0 +1,246 @@
+"""Chunk records and checks: what makes a committed array verifiable (see ``layout``, "integrity").
+
+At commit the writer calls :func:`chunk_record` on the staged group: per array, the number of
+chunks of its grid and the keys of those zarr did not write (chunks equal to the fill value are
+skipped by zarr). A reader then knows that any other chunk file must exist; with the crc32c
+codec at the end of every pipeline, it also knows the stored bytes of each chunk are the ones
+written. :class:`CheckedArray` applies the first check to every read of the store, decoding
+applies the second; :func:`check_array` does both for ``sofdata verify`` without decompressing.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sofdata.errors import DamagedDataError
+from sofdata.store import layout
+
+RECORD_VERSION = 1
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err).strip()
+    first = text.splitlines()[0] if text else type(err).__name__
+    return first[:200]
+
+
+def read_json(path: Path) -> Any:
+    """A zarr.json (or any JSON file) of the store; a missing file raises FileNotFoundError, a damaged one
+    DamagedDataError (binary, truncated, not JSON)."""
+    try:
+        raw = path.read_bytes()
+    except IsADirectoryError as err:
+        raise DamagedDataError(f"{path}: not a file") from err
+    try:
+        return json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise DamagedDataError(f"{path}: corrupt metadata ({type(err).__name__}: {_one_line(err)})") from None
+
+
+@dataclass(frozen=True)
+class ArrayMeta:
+    shape: tuple[int, ...]
+    chunks: tuple[int, ...]
+    codecs: tuple[str, ...]
+    default_keys: bool  # default chunk key encoding with "/": the keys layout.chunk_key spells
+
+    @property
+    def grid(self) -> tuple[int, ...]:
+        return tuple(math.ceil(s / c) if c else 0 for s, c in zip(self.shape, self.chunks, strict=True))
+
+    @property
+    def num_chunks(self) -> int:
+        return math.prod(self.grid)
+
+    @property
+    def checksummed(self) -> bool:
+        return bool(self.codecs) and self.codecs[-1] == layout.CHECKSUM_NAME
+
+    def chunk_keys(self, rows: range | None = None) -> Iterator[str]:
+        """Chunk keys of the grid, or of the chunks holding ``rows`` of axis 0."""
+        ranges = [range(g) for g in self.grid]
+        if rows is not None and self.shape:
+            ranges[0] = range(rows.start // self.chunks[0], math.ceil(rows.stop / self.chunks[0])) if len(rows) else \
+                range(0)
+        for idx in itertools.product(*ranges):
+            yield layout.chunk_key(idx)
+
+
+def array_meta(array_dir: Path) -> ArrayMeta:
+    doc = read_json(array_dir / "zarr.json")
+    try:
+        if doc.get("node_type") != "array":
+            raise ValueError("not an array")
+        shape = tuple(int(n) for n in doc["shape"])
+        chunks = tuple(int(n) for n in doc["chunk_grid"]["configuration"]["chunk_shape"])
+        codecs = tuple(str(c.get("name")) for c in doc.get("codecs", []))
+        enc = doc.get("chunk_key_encoding", {})
+        default = enc.get("name") == "default" and enc.get("configuration", {}).get("separator", "/") == "/"
+    except (AttributeError, KeyError, TypeError, ValueError) as err:
+        raise DamagedDataError(f"{array_dir / 'zarr.json'}: not zarr array metadata ({_one_line(err)})") from None
+    if len(chunks) != len(shape):
+        raise DamagedDataError(f"{array_dir / 'zarr.json'}: chunk shape {chunks} does not match shape {shape}")
+    return ArrayMeta(shape, chunks, codecs, default)
+
+
+def array_dirs(group_dir: Path) -> Iterator[tuple[str, Path]]:
+    """(relative name, dir) of the arrays in a group and its sub-groups, not descending into products."""
+    for dirpath, dirnames, filenames in os.walk(group_dir):
+        here = Path(dirpath)
+        if here != group_dir and "zarr.json" in filenames:
+            try:
+                node = read_json(here / "zarr.json").get("node_type")
+            except (DamagedDataError, AttributeError):
+                node = "array"  # reported by the check
+            if node == "array":
+                dirnames[:] = []
+                yield here.relative_to(group_dir).as_posix(), here
+                continue
+        if here != group_dir and here.parent == group_dir and here.name in layout.PRODUCT_KINDS:
+            dirnames[:] = []  # an episode's products have their own records
+        dirnames.sort()
+
+
+def chunk_record(group_dir: Path) -> dict[str, Any]:
+    """The record written at commit: per array, its chunk count and the chunks zarr left unwritten."""
+    arrays = {}
+    for name, path in array_dirs(group_dir):
+        meta = array_meta(path)
+        absent = [k for k in meta.chunk_keys() if not (path / k).is_file()]
+        arrays[name] = {"chunks": meta.num_chunks, "absent": absent}
+    return {"version": RECORD_VERSION, "arrays": arrays}
+
+
+class CheckedArray:
+    """A read-only zarr array whose reads fail (DamagedDataError) on a missing or corrupt chunk instead of
+    returning fill values. ``record`` is the array's entry of the chunk record (None: written before
+    records existed; then only undecodable chunks are caught)."""
+
+    def __init__(self, array: Any, path: Path, label: str, record: dict[str, Any] | None) -> None:
+        self._array, self._path, self._label = array, path, label
+        self._absent = set(record.get("absent", [])) if record else None
+        self._chunks = tuple(array.chunks)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._array, name)
+
+    def __len__(self) -> int:
+        return len(self._array)
+
+    def _rows(self, selection: Any) -> range:
+        n = self._array.shape[0] if self._array.shape else 1
+        first = selection[0] if isinstance(selection, tuple) and selection else selection
+        if isinstance(first, slice):
+            return range(*first.indices(n))
+        if isinstance(first, (int, np.integer)):
+            i = int(first) + (n if first < 0 else 0)
+            return range(i, i + 1)
+        return range(n)
+
+    def __getitem__(self, selection: Any) -> np.ndarray:
+        if self._absent is not None:
+            meta = ArrayMeta(tuple(self._array.shape), self._chunks, (), True)
+            rows = self._rows(selection)
+            if rows.step != 1:
+                rows = range(min(rows, default=0), max(rows, default=-1) + 1)
+            for key in meta.chunk_keys(rows if self._array.shape else None):
+                if key not in self._absent and not (self._path / key).is_file():
+                    raise DamagedDataError(f"{self._label}: chunk {key} is missing (run `sofdata verify --repair`)")
+        try:
+            return self._array[selection]
+        except DamagedDataError:
+            raise
+        except Exception as err:  # noqa: BLE001 - checksum mismatch, blosc/zstd errors, short files
+            raise DamagedDataError(f"{self._label}: a chunk is corrupt ({type(err).__name__}: {_one_line(err)}; "
+                                   "run `sofdata verify --repair`)") from None
+
+
+def open_checked(array_dir: Path, label: str, record: dict[str, Any] | None) -> CheckedArray:
+    import zarr
+
+    try:
+        array = zarr.open_array(str(array_dir), mode="r")
+    except Exception as err:  # noqa: BLE001 - missing or damaged array metadata
+        if not (array_dir / "zarr.json").exists():
+            raise DamagedDataError(f"{label}: array is missing ({array_dir})") from None
+        raise DamagedDataError(f"{label}: unreadable array metadata ({type(err).__name__}: {_one_line(err)})") \
+            from None
+    return CheckedArray(array, array_dir, label, record)
+
+
+@dataclass
+class ArrayCheck:
+    problems: list[str] = field(default_factory=list)
+    unchecked: list[str] = field(default_factory=list)
+    bytes: int = 0
+
+
+def _crc32c(data: bytes) -> bytes:
+    import google_crc32c
+
+    return np.uint32(google_crc32c.value(data)).tobytes()
+
+
+def check_array(array_dir: Path, record: dict[str, Any] | None, label: str) -> ArrayCheck:
+    """Every chunk the record expects is there, and its stored bytes match their crc32c.
+
+    Without a checksum in the pipeline (arrays written before it) each chunk is decoded instead.
+    """
+    out = ArrayCheck()
+    try:
+        meta = array_meta(array_dir)
+    except FileNotFoundError:
+        out.problems.append(f"{label}: array is missing")
+        return out
+    except DamagedDataError as err:
+        out.problems.append(str(err))
+        return out
+    if not meta.default_keys:
+        out.unchecked.append(f"{label}: non-default chunk key encoding, chunks not checked")
+        return out
+    absent = set(record.get("absent", [])) if record else None
+    if record is not None and int(record.get("chunks", -1)) != meta.num_chunks:
+        out.problems.append(f"{label}: {meta.num_chunks} chunks in the metadata, {record.get('chunks')} when committed")
+    if record is None:
+        out.unchecked.append(f"{label}: no chunk record (committed before records), missing chunks read as zeros")
+    if not meta.checksummed:
+        out.unchecked.append(f"{label}: no checksums (committed before crc32c), chunks decoded instead")
+    decoded = None
+    for key in meta.chunk_keys():
+        path = array_dir / key
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            if absent is not None and key not in absent:
+                out.problems.append(f"{label}: chunk {key} is missing")
+            continue
+        except OSError as err:
+            out.problems.append(f"{label}: chunk {key} unreadable ({_one_line(err)})")
+            continue
+        out.bytes += len(data)
+        if absent is not None and key in absent:
+            out.problems.append(f"{label}: chunk {key} exists but was not written at commit")
+        if meta.checksummed:
+            if len(data) < layout.CHECKSUM_BYTES or _crc32c(data[:-4]) != data[-4:]:
+                out.problems.append(f"{label}: chunk {key} fails its crc32c checksum")
+        else:
+            if decoded is None:
+                import zarr
+
+                decoded = zarr.open_array(str(array_dir), mode="r")
+            idx = tuple(int(p) for p in key.split("/")[1:])
+            sel = tuple(slice(i * c, (i + 1) * c) for i, c in zip(idx, meta.chunks, strict=True))
+            try:
+                decoded[sel]
+            except Exception as err:  # noqa: BLE001
+                out.problems.append(f"{label}: chunk {key} cannot be decoded ({type(err).__name__})")
+    return out
