@@ -101,3 +101,29 @@ def bench_scale_cmd(
               f"without the estimator) {r.io_ceiling:.2f}x")
     if r.steal is not None:
         out.print(f"CPU time taken by the hypervisor (steal) during the run: {r.steal:.1%}")
+
+
+@app.command("verify")
+@handle_errors
+def bench_verify_cmd(
+    store: Annotated[str | None, typer.Option("--store", "-s", help="Store to measure (default: a synthetic one).")]
+    = None,
+    episodes: Annotated[int, typer.Option(min=1, help="Synthetic store: episodes.")] = 8,
+    frames: Annotated[int, typer.Option(min=2, help="Synthetic store: frames per episode.")] = 256,
+    size: Annotated[int, typer.Option(min=8, help="Synthetic store: frame size.")] = 128,
+    as_json: JsonOpt = False,
+) -> None:
+    """MB/s of `sofdata verify` vs reading the same arrays without checks and through the checked accessors."""
+    from sofdata.bench.verify_bench import bench_verify
+
+    r = bench_verify(store, episodes=episodes, frames=frames, size=size)
+    doc = {"stored_mb": round(r.stored_mb, 1), "verify_mb_s": round(r.verify_mb_s, 1),
+           "plain_read_mb_s": round(r.plain_read_mb_s, 1), "checked_read_mb_s": round(r.checked_read_mb_s, 1),
+           "no_crc_read_mb_s": round(r.no_crc_read_mb_s, 1),
+           "verify_over_plain_read": round(r.verify_over_plain, 2)}
+    if as_json:
+        out.print_json(json.dumps(doc))
+    else:
+        out.print(f"verify bench ({r.stored_mb:.1f} MB stored): verify {r.verify_mb_s:.0f} MB/s, plain read "
+                  f"{r.plain_read_mb_s:.0f} MB/s (ratio {r.verify_over_plain:.2f}), checked read "
+                  f"{r.checked_read_mb_s:.0f} MB/s; a twin store without crc32c reads at {r.no_crc_read_mb_s:.0f} MB/s")

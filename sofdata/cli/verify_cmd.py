@@ -35,8 +35,8 @@ def verify(
         if verbose:
             print_warnings(report.unchecked)
         else:
-            print_warnings([f"{len(report.unchecked)} item(s) could only be partly checked (written by an older "
-                            "sofdata: no chunk record or no checksums); --verbose lists them"])
+            print_warnings([(f"{len(report.unchecked)} item(s) could only be partly checked (written by an older "
+                             "sofdata: no chunk record or no checksums); --verbose lists them")])
     for line in report.staging:
         console.print(f"staging: {line}" + (" (removed)" if repair and "interrupted" in line else ""))
     mb = report.bytes_checked / 1e6

@@ -78,7 +78,7 @@ def test_deleted_chunk_is_an_error_and_repair_recomputes_exactly_it(flowed, cli)
     r = cli("flow", "--store", store, "--estimator", "farneback", ok=False)
     assert r.exit_code != 0 and "Traceback" not in r.output
     assert sum(bad.id in line for line in r.output.splitlines()) == 1, r.output
-    fb = st.resolve_product("flow", [v.name for v in st.product_versions("flow") if v.name != "dis-fast"][0])
+    fb = st.resolve_product("flow", next(v.name for v in st.product_versions("flow") if v.name != "dis-fast"))
     assert [e.has_product("flow", fb) for e in st.episodes()] == [True, False, True]
     # repair: the episode goes, its source record too; ingest writes exactly it again, flow computes exactly it
     r = cli("verify", store, "--repair")
