@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -145,13 +146,22 @@ ActionTopicOpt = Annotated[str | None, typer.Option(help="Twist / JointState / F
                                                          "aligned to frames by nearest timestamp.")]
 LanguageOpt = Annotated[str, typer.Option(help="Instruction stored with every episode.")]
 FpsOpt = Annotated[float | None, typer.Option(help="Resample frames to this rate (first frame at or after each tick).")]
+class CorruptFrame(str, Enum):
+    fail = "fail"
+    skip = "skip"
+
+
+CorruptFrameOpt = Annotated[CorruptFrame, typer.Option(
+    "--on-corrupt-frame", case_sensitive=False,
+    help="A truncated or damaged JPEG/PNG frame: fail its episode (one line) or skip the frame (a warning, "
+         "recorded in extra.skipped_frames).")]
 GapOpt = Annotated[float | None, typer.Option("--split-gap-s", help="Start a new episode where frames are more than S seconds apart.")]
 
 
 def _recording_cmd(kind: str, paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
-                   overwrite, dry_run, workers, scheduler) -> None:
+                   overwrite, dry_run, workers, scheduler, on_corrupt_frame: str = "fail") -> None:
     opts = {"image_topic": image_topic, "action_topic": action_topic, "language": language, "fps": fps,
-            "split_gap_s": split_gap_s}
+            "split_gap_s": split_gap_s, "on_corrupt_frame": CorruptFrame(on_corrupt_frame).value}
     run_ingest(kind, paths, store, opts, resize=resize, overwrite=overwrite, dry_run=dry_run,
                workers=workers, scheduler=scheduler)
 
@@ -162,15 +172,16 @@ def rosbag_cmd(
     paths: PathsArg, store: StoreOpt, image_topic: ImageTopicOpt = None, action_topic: ActionTopicOpt = None,
     language: LanguageOpt = "", fps: FpsOpt = None, split_gap_s: GapOpt = None, resize: ResizeOpt = None,
     overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
-    scheduler: SchedulerOpt = None,
+    scheduler: SchedulerOpt = None, on_corrupt_frame: CorruptFrameOpt = CorruptFrame.fail,
 ) -> None:
     """ROS 1 .bag files, ROS 2 bag folders (sqlite3 or mcap storage) and bare .mcap files (rosbags).
 
     Frames are stored as RGB whatever the encoding; timestamps come from the header stamp
-    (else the log time; which one is recorded). Corrupt frames are skipped, recorded and reported.
+    (else the log time; which one is recorded). A truncated or damaged frame fails its episode
+    (--on-corrupt-frame skip drops it instead, recorded and reported).
     """
     _recording_cmd("rosbag", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
-                   overwrite, dry_run, workers, scheduler)
+                   overwrite, dry_run, workers, scheduler, on_corrupt_frame)
 
 
 @app.command("mcap")
@@ -179,11 +190,11 @@ def mcap_cmd(
     paths: PathsArg, store: StoreOpt, image_topic: ImageTopicOpt = None, action_topic: ActionTopicOpt = None,
     language: LanguageOpt = "", fps: FpsOpt = None, split_gap_s: GapOpt = None, resize: ResizeOpt = None,
     overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
-    scheduler: SchedulerOpt = None,
+    scheduler: SchedulerOpt = None, on_corrupt_frame: CorruptFrameOpt = CorruptFrame.fail,
 ) -> None:
     """MCAP files (mcap library): ROS 2 CDR channels and Foxglove CompressedImage / RawImage (JSON, protobuf)."""
     _recording_cmd("mcap", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
-                   overwrite, dry_run, workers, scheduler)
+                   overwrite, dry_run, workers, scheduler, on_corrupt_frame)
 
 
 @app.command("bridge")
@@ -198,12 +209,15 @@ def bridge_cmd(
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
+    on_corrupt_frame: CorruptFrameOpt = CorruptFrame.fail,
 ) -> None:
     """BridgeData V2: raw traj<j> folders (JPEGs + pickles) and the preprocessed out.npy layout.
 
-    Pickles are read with a restricted unpickler (numpy arrays and builtin containers only).
+    Pickles are read with a restricted unpickler (numpy arrays, scalars, dtypes and containers only;
+    see the README). A truncated or damaged JPEG fails its trajectory (--on-corrupt-frame skip drops it).
     """
-    run_ingest("bridge", paths, store, {"camera": camera, "fps": fps}, resize=resize, overwrite=overwrite,
+    run_ingest("bridge", paths, store, {"camera": camera, "fps": fps, "on_corrupt_frame": CorruptFrame(on_corrupt_frame).value},
+               resize=resize, overwrite=overwrite,
                dry_run=dry_run, workers=workers, scheduler=scheduler)
 
 

@@ -15,11 +15,11 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, file_unit, register
+from sofdata.sources.images import check_policy, decode_image_bytes, decode_with_policy
 from sofdata.sources.safe_pickle import safe_load
 from sofdata.store.layout import sanitize_id
 from sofdata.store.lineage import file_fingerprint
@@ -85,9 +85,10 @@ def find_trajectories(root: Path, camera: str) -> list[Path]:
 class BridgeSource:
     name = "bridge"
 
-    def __init__(self, camera: str = "images0", fps: float | None = None) -> None:
+    def __init__(self, camera: str = "images0", fps: float | None = None, on_corrupt_frame: str = "fail") -> None:
         self.camera = camera
         self.fps = fps or BRIDGE_FPS
+        self.on_corrupt_frame = check_policy(on_corrupt_frame)
 
     def units(self, paths: list[Path]) -> list[Unit]:
         units = []
@@ -146,19 +147,38 @@ class BridgeSource:
         if stamps is None or not np.all(np.diff(stamps) > 0):
             stamps = np.arange(n) / self.fps
 
+        skipped: list[int] = []
+        warnings: list[str] = []
+
         def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
             for s in range(0, n, 32):
-                block = []
+                block, kept = [], []
                 for t in range(s, min(n, s + 32)):
-                    img = cv2.imread(str(images[t]), cv2.IMREAD_COLOR)
-                    if img is None:
-                        raise SourceError(f"{images[t]}: corrupt image (frame {t})")
-                    block.append(img[..., ::-1])
-                yield np.ascontiguousarray(np.stack(block)), stamps[s : s + len(block)]
+                    f = images[t]
+                    img = decode_with_policy(lambda f=f: decode_image_bytes(f.read_bytes(), f.name), f"{f} (frame {t})",
+                                             self.on_corrupt_frame, t, skipped, warnings)
+                    if img is not None:
+                        block.append(img)
+                        kept.append(t)
+                if block:
+                    yield np.ascontiguousarray(np.stack(block)), stamps[kept]
+            if len(skipped) == n:
+                raise SourceError(f"{cam}: no decodable image ({n} corrupt)")
+
+        def finish(record: EpisodeRecord, _frame_times: np.ndarray) -> None:
+            # --on-corrupt-frame skip: the frames' time stamps keep the gap; the action leaving a dropped
+            # frame goes with it, so actions stay one per kept transition
+            record.warnings += warnings
+            record.extra["skipped_frames"] = list(skipped)
+            if skipped and record.actions is not None:
+                drop = [t for t in skipped if t < len(record.actions)]
+                record.actions = np.delete(record.actions, drop, axis=0)
+            for key in list(record.states):
+                record.states[key] = np.delete(record.states[key], skipped, axis=0)
 
         language = read_language(traj)
         return EpisodeRecord(key="", chunks=chunks(), language=language, task=language, fps=self.fps,
-                             camera=self.camera, actions=actions, states=states,
+                             camera=self.camera, actions=actions, states=states, finish=finish,
                              extra={"layout": "raw", "date_folder": traj.parents[2].name if len(traj.parents) > 2 else ""})
 
     def _read_numpy(self, path: Path) -> Iterator[EpisodeRecord | EpisodeFailure]:

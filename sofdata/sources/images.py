@@ -4,14 +4,203 @@ Covers ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8, with row
 padding via ``step`` and ``is_bigendian``), ``sensor_msgs/CompressedImage``
 (jpeg/png, including format strings such as ``"rgb8; jpeg compressed bgr8"``)
 and the Foxglove ``RawImage`` / ``CompressedImage`` schemas.
+
+Frames that are really there: decoders accept a JPEG cut short or with damaged scan data and
+return a partly grey or garbled frame with at most a warning on stderr. Before decoding, every
+encoded frame (ROS/MCAP compressed messages, BridgeData image files) is checked structurally:
+JPEG from start-of-image through every segment and the entropy-coded data to an end-of-image
+marker at the end (a marker that cannot occur there, which is what libjpeg's "premature end of
+data segment" and "extraneous bytes" warnings report, is damage); PNG chunk by chunk with each
+chunk's CRC, through IEND. A damaged frame raises :class:`CorruptFrameError`; what then happens is
+the one policy of :func:`decode_with_policy` (``--on-corrupt-frame fail|skip``, default fail: the
+episode is not ingested, one line names the frame). JPEG carries no checksum: noise inside the
+entropy-coded data that stays well-formed cannot be detected by any reader.
 """
 
 from __future__ import annotations
 
+import os
+import re
+import sys
+import tempfile
+import threading
+import zlib
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 
-from sofdata.errors import SourceError
+from sofdata.errors import ConfigError, SourceError
+
+
+class CorruptFrameError(SourceError):
+    """An encoded frame is truncated or damaged (it would decode to a partly invented image)."""
+
+
+CORRUPT_FRAME_POLICIES = ("fail", "skip")
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# markers that may follow a scan: another scan's tables (progressive / multi-scan), comments, EOI
+_BETWEEN_SCANS = {0xC4, 0xCC, 0xDA, 0xDB, 0xDD, 0xFE, *range(0xE0, 0xF0)}
+
+
+def jpeg_problem(buf: bytes) -> str | None:
+    """Why these JPEG bytes are not a complete, well-formed image; None when they are."""
+    end = len(buf)
+    if end < 4 or buf[:2] != b"\xff\xd8":
+        return "not a JPEG (no start-of-image marker)"
+    while end > 4 and buf[end - 1] == 0 and buf[end - 2] != 0xFF:  # zero padding after EOI (some cameras)
+        end -= 1
+    if buf[end - 2 : end] != b"\xff\xd9":
+        return "truncated JPEG (no end-of-image marker)"
+    i, scans = 2, 0
+    while i < end - 2:
+        if buf[i] != 0xFF:
+            return f"damaged JPEG (data where a marker belongs, offset {i})"
+        while i + 1 < end and buf[i + 1] == 0xFF:  # fill bytes
+            i += 1
+        marker = buf[i + 1]
+        if marker == 0xD9:
+            return "damaged JPEG (end-of-image marker before the end)"
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:
+            i += 2
+            continue
+        if marker < 0xC0:
+            return f"damaged JPEG (invalid marker 0x{marker:02X} at offset {i})"
+        if i + 4 > end:
+            return "truncated JPEG (segment header cut)"
+        length = int.from_bytes(buf[i + 2 : i + 4], "big")
+        if length < 2 or i + 2 + length > end - 2:
+            return f"damaged JPEG (segment 0x{marker:02X} runs past the end)"
+        i += 2 + length
+        if marker != 0xDA:
+            continue
+        scans += 1
+        j = i  # entropy-coded data: 0xFF only as FF00 (stuffing), FFD0-D7 (restart) or fill, until a marker
+        while True:
+            k = buf.find(b"\xff", j, end)
+            if k < 0 or k + 1 >= end:
+                return "truncated JPEG (scan data cut)"
+            nxt = buf[k + 1]
+            if nxt == 0x00 or 0xD0 <= nxt <= 0xD7 or nxt == 0xFF:
+                j = k + 1 if nxt == 0xFF else k + 2
+                continue
+            break
+        if k == end - 2:
+            return None
+        if nxt not in _BETWEEN_SCANS:
+            return f"damaged JPEG (marker 0x{nxt:02X} inside the image data, offset {k})"
+        i = k
+    return None if scans else "damaged JPEG (no image data)"
+
+
+def png_problem(buf: bytes) -> str | None:
+    """Why these PNG bytes are not complete and intact (signature, chunk CRCs, IEND); None when they are."""
+    if buf[:8] != _PNG_SIGNATURE:
+        return "not a PNG (bad signature)"
+    i, first = 8, True
+    while True:
+        if i + 12 > len(buf):
+            return "truncated PNG (no IEND chunk)"
+        length = int.from_bytes(buf[i : i + 4], "big")
+        ctype = buf[i + 4 : i + 8]
+        if length > len(buf) - i - 12:
+            return f"truncated PNG ({ctype.decode('latin1')!r} chunk cut)"
+        crc = int.from_bytes(buf[i + 8 + length : i + 12 + length], "big")
+        if zlib.crc32(buf[i + 4 : i + 8 + length]) != crc:
+            return f"damaged PNG ({ctype.decode('latin1')!r} chunk fails its CRC)"
+        if first and ctype != b"IHDR":
+            return "damaged PNG (first chunk is not IHDR)"
+        first = False
+        if ctype == b"IEND":
+            return None
+        i += 12 + length
+
+
+def check_encoded_image(buf: bytes) -> None:
+    """Raise CorruptFrameError when JPEG/PNG bytes are truncated or damaged (other formats are left to the decoder)."""
+    problem = jpeg_problem(buf) if buf[:2] == b"\xff\xd8" else png_problem(buf) if buf[:4] == b"\x89PNG" else None
+    if problem:
+        raise CorruptFrameError(f"{problem}, {len(buf)} bytes")
+
+
+# libjpeg / libpng report recoverable damage ("Corrupt JPEG data: bad Huffman code", "Premature end of JPEG
+# file", "libpng warning: ...") on stderr and decode anyway; OpenCV offers no hook for them, so the C-level
+# stderr is captured around each decode. Other output caught in that window (a progress bar's refresh) is
+# passed on unchanged.
+_DECODER_WARNING = re.compile(rb"^(Corrupt JPEG data|Premature end of JPEG|Invalid JPEG|Unsupported marker|"
+                              rb"Warning:|libpng (warning|error)|JPEG datastream|Bogus|Inconsistent)", re.IGNORECASE)
+_capture_lock = threading.Lock()
+_capture_file = None
+
+
+def _decode_capturing(buf: np.ndarray, flags: int) -> tuple[np.ndarray | None, str]:
+    """cv2.imdecode, with the decoder's stderr warnings returned instead of printed."""
+    global _capture_file
+    with _capture_lock:
+        if _capture_file is None:
+            _capture_file = tempfile.TemporaryFile()  # noqa: SIM115 - kept open for the process
+        try:
+            sys.stderr.flush()
+        except (AttributeError, ValueError, OSError):
+            pass
+        _capture_file.seek(0)
+        _capture_file.truncate()
+        saved = os.dup(2)
+        try:
+            os.dup2(_capture_file.fileno(), 2)
+            img = cv2.imdecode(buf, flags)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        _capture_file.seek(0)
+        captured = _capture_file.read()
+    warnings, passthrough = [], []
+    for line in captured.splitlines(keepends=True):
+        (warnings if _DECODER_WARNING.match(line.strip()) else passthrough).append(line)
+    if passthrough:
+        os.write(2, b"".join(passthrough))
+    return img, b" ".join(w.strip() for w in warnings).decode("utf-8", "replace")
+
+
+def decode_checked(data: bytes | np.ndarray, flags: int, what: str) -> np.ndarray:
+    """Structural check, then decode; a decoder warning or failure is a CorruptFrameError."""
+    buf = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
+    check_encoded_image(buf.tobytes())
+    img, warned = _decode_capturing(buf, flags)
+    if warned:
+        raise CorruptFrameError(f"{what}: damaged image data (decoder: {warned[:160]}), {len(buf)} bytes")
+    if img is None:
+        raise CorruptFrameError(f"{what}: not a decodable image ({len(buf)} bytes)")
+    return img
+
+
+def check_policy(policy: str) -> str:
+    if policy not in CORRUPT_FRAME_POLICIES:
+        raise ConfigError(f"--on-corrupt-frame {policy!r}: expected one of {', '.join(CORRUPT_FRAME_POLICIES)}")
+    return policy
+
+
+def decode_with_policy(decode: Callable[[], np.ndarray], where: str, policy: str, index: int,
+                       skipped: list[int], warnings: list[str]) -> np.ndarray | None:
+    """The one corrupt-frame policy of every image reader: ``decode()`` or, when the frame is damaged or
+    undecodable, fail the episode (``fail``) or drop the frame (``skip``: None, the index appended to
+    ``skipped`` and a warning naming ``where``)."""
+    try:
+        return decode()
+    except SourceError as err:
+        if policy == "skip":
+            skipped.append(index)
+            warnings.append(f"{where}: {err} (frame skipped)")
+            return None
+        raise SourceError(f"{where}: {err} (the episode is not ingested; --on-corrupt-frame skip drops such "
+                          "frames instead)") from None
+
+
+def decode_image_bytes(data: bytes, what: str = "image") -> np.ndarray:
+    """Checked JPEG/PNG bytes (a BridgeData image file, say) -> (H,W,3) uint8 RGB."""
+    img = decode_checked(data, cv2.IMREAD_COLOR, what)
+    return np.ascontiguousarray(img[..., ::-1])
 
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3, "8uc4": 4}
 SUPPORTED_RAW = tuple(sorted(_CHANNELS))
@@ -52,9 +241,7 @@ def compressed_to_rgb(data: bytes | np.ndarray, fmt: str = "") -> np.ndarray:
     f = fmt.lower()
     if any(x in f for x in ("16uc1", "32fc1", "compresseddepth")):
         raise SourceError(f"unsupported compressed image format {fmt!r} (depth); expected a colour jpeg or png")
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise SourceError(f"corrupt or unsupported compressed image (format {fmt!r}, {len(buf)} bytes)")
+    img = decode_checked(buf, cv2.IMREAD_UNCHANGED, f"compressed image (format {fmt!r})")
     if img.ndim == 2:
         return np.repeat(img[..., None], 3, axis=2)
     if img.dtype != np.uint8:

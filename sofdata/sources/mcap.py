@@ -19,7 +19,7 @@ import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeRecord, Unit, expand_paths, file_unit, register
-from sofdata.sources.images import compressed_to_rgb, is_image_type, raw_to_rgb, ros_message_to_rgb
+from sofdata.sources.images import check_policy, compressed_to_rgb, is_image_type, raw_to_rgb, ros_message_to_rgb
 from sofdata.sources.recording import ActionSample, ImageMessage, recording_records
 from sofdata.sources.rosbag import action_vector, stamp_seconds
 from sofdata.store.lineage import file_fingerprint
@@ -54,7 +54,8 @@ class McapSource:
     name = "mcap"
 
     def __init__(self, image_topic: str | None = None, action_topic: str | None = None, language: str = "",
-                 fps: float | None = None, split_gap_s: float | None = None) -> None:
+                 fps: float | None = None, split_gap_s: float | None = None, on_corrupt_frame: str = "fail") -> None:
+        self.on_corrupt_frame = check_policy(on_corrupt_frame)
         self.image_topic, self.action_topic = image_topic, action_topic
         self.language, self.fps, self.split_gap_s = language, fps, split_gap_s
 
@@ -177,6 +178,7 @@ class McapSource:
             for record in recording_records(
                 self._messages(reader, topic), fps=self.fps, split_gap_s=self.split_gap_s, language=self.language,
                 actions=(lambda: self._actions(path)) if self.action_topic else None, camera=topic,
+                on_corrupt_frame=self.on_corrupt_frame,
                 extra={"topic": topic, "format": "mcap"},
             ):
                 count += 1

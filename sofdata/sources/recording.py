@@ -7,9 +7,11 @@ resamples to ``--fps``, decodes frames in chunks (memory stays bounded by a
 chunk, whatever the recording size) and aligns actions to frames by nearest
 timestamp, recording the tolerance that was needed.
 
-Corrupt frames: a frame that cannot be decoded is skipped; the episode records
-the message indices it skipped (``extra.skipped_frames``) and the ingest prints
-a warning for it. A recording where every frame is corrupt is an error.
+Corrupt frames follow the one policy of ``images.decode_with_policy``
+(``--on-corrupt-frame``): ``fail`` (default) fails the episode with one line
+naming the message; ``skip`` drops the frame, records the message indices it
+skipped (``extra.skipped_frames``) and the ingest prints a warning for each. A
+recording where every frame is corrupt is an error.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeRecord
+from sofdata.sources.images import decode_with_policy
 
 CHUNK = 32
 
@@ -94,19 +97,20 @@ def resample(messages: Iterator[ImageMessage], fps: float | None) -> Iterator[Im
 
 def recording_records(
     messages: Iterator[ImageMessage], *, fps: float | None, split_gap_s: float | None, language: str,
-    actions: Callable[[], list[ActionSample]] | None, camera: str, extra: dict,
+    actions: Callable[[], list[ActionSample]] | None, camera: str, extra: dict, on_corrupt_frame: str = "fail",
 ) -> Iterator[EpisodeRecord]:
     """Episodes of one recording as lazily decoded records."""
     for k, ep_msgs in enumerate(split_stream(messages, split_gap_s)):
         record = EpisodeRecord(key=f"ep{k:03d}" if split_gap_s is not None else "", chunks=iter(()),
                                language=language, task=language, fps=fps, camera=camera, extra=dict(extra))
-        record.chunks = _chunks(resample(ep_msgs, fps), record)
+        record.chunks = _chunks(resample(ep_msgs, fps), record, on_corrupt_frame)
         if actions is not None:
             record.finish = _action_finisher(actions)
         yield record
 
 
-def _chunks(messages: Iterator[ImageMessage], record: EpisodeRecord) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+def _chunks(messages: Iterator[ImageMessage], record: EpisodeRecord,
+            on_corrupt_frame: str = "fail") -> Iterator[tuple[np.ndarray, np.ndarray]]:
     frames: list[np.ndarray] = []
     stamps: list[float] = []
     skipped: list[int] = []
@@ -114,11 +118,9 @@ def _chunks(messages: Iterator[ImageMessage], record: EpisodeRecord) -> Iterator
     sources = set()
     decoded = 0
     for msg in messages:
-        try:
-            img = msg.decode()
-        except SourceError as err:
-            skipped.append(msg.index)
-            record.warnings.append(f"message {msg.index} at t={msg.t:.3f}s: {err} (frame skipped)")
+        img = decode_with_policy(msg.decode, f"message {msg.index} at t={msg.t:.3f}s", on_corrupt_frame,
+                                 msg.index, skipped, record.warnings)
+        if img is None:
             continue
         if frames and img.shape != frames[0].shape:
             raise SourceError(f"message {msg.index}: frame size changed from {frames[0].shape} to {img.shape}")

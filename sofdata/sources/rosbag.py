@@ -11,7 +11,7 @@ import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeRecord, Unit, file_unit, register
-from sofdata.sources.images import is_image_type, ros_message_to_rgb
+from sofdata.sources.images import check_policy, is_image_type, ros_message_to_rgb
 from sofdata.sources.recording import ActionSample, ImageMessage, recording_records
 from sofdata.store.lineage import file_fingerprint
 
@@ -62,7 +62,8 @@ class RosbagSource:
     name = "rosbag"
 
     def __init__(self, image_topic: str | None = None, action_topic: str | None = None, language: str = "",
-                 fps: float | None = None, split_gap_s: float | None = None) -> None:
+                 fps: float | None = None, split_gap_s: float | None = None, on_corrupt_frame: str = "fail") -> None:
+        self.on_corrupt_frame = check_policy(on_corrupt_frame)
         if fps is not None and fps <= 0:
             raise SourceError(f"--fps must be positive, got {fps}")
         self.image_topic, self.action_topic = image_topic, action_topic
@@ -166,6 +167,7 @@ class RosbagSource:
             for record in recording_records(
                 self._messages(reader, topic), fps=self.fps, split_gap_s=self.split_gap_s, language=self.language,
                 actions=(lambda: self._actions(path)) if self.action_topic else None, camera=topic,
+                on_corrupt_frame=self.on_corrupt_frame,
                 extra={"topic": topic, "format": "ros1" if path.suffix == ".bag" else "ros2"},
             ):
                 count += 1

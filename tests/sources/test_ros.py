@@ -119,10 +119,13 @@ def test_fps_resampling(tmp_path, cli):
     np.testing.assert_allclose(np.diff(ep.timestamps()), 0.2, atol=1e-6)
 
 
-def test_corrupt_jpeg_skipped_and_reported(tmp_path, cli):
+def test_corrupt_jpeg_fails_episode_or_is_skipped(tmp_path, cli):
     bag = tmp_path / "c"
     write_ros2(bag, TIMES, compressed=True, corrupt_index=3)
-    r = cli("ingest", "rosbag", bag, "--store", tmp_path / "s.zarr")
+    r = cli("ingest", "rosbag", bag, "--store", tmp_path / "s.zarr", ok=False)  # default: --on-corrupt-frame fail
+    assert r.exit_code == 1 and "message 3" in r.output and "--on-corrupt-frame skip" in r.output
+    assert len(_eps(tmp_path / "s.zarr")) == 0
+    r = cli("ingest", "rosbag", bag, "--store", tmp_path / "s.zarr", "--on-corrupt-frame", "skip")
     assert "WARNING" in r.output and "message 3" in r.output and "frame skipped" in r.output
     (ep,) = _eps(tmp_path / "s.zarr")
     assert ep.num_frames == 7 and ep.meta["extra"]["skipped_frames"] == [3]
