@@ -65,6 +65,7 @@ def run_ingest(
         console.print(
             f"{store}: {len(report.written)} episode(s) written ({report.frames} frames), "
             f"{len(report.skipped)} already present"
+            + (f" ({len(report.raced)} committed meanwhile by another process)" if report.raced else "")
             + (f" ({n_skip_units} file(s) unchanged)" if n_skip_units else "")
             + (f", [red]{len(report.errors)} error(s)[/]" if report.errors else "")
         )

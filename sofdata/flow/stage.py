@@ -26,6 +26,7 @@ from sofdata.stages import StageReport, run_episodes
 from sofdata.store import Episode, Store, open_store
 from sofdata.store.layout import FLOW_CHUNK_T
 from sofdata.store.lineage import code_version, config_hash
+from sofdata.store.writers import writing
 
 log = logging.getLogger(__name__)
 
@@ -259,15 +260,17 @@ def run_flow(
     version = prepare_version(store, config, record, name, overwrite)
     store.clean_staging()
     start = time.perf_counter()
-    if workers or scheduler:
-        from sofdata.parallel.dask_runner import run_flow_parallel
+    with writing(store, "flow"):  # says so when another process writes to the store too
+        if workers or scheduler:
+            from sofdata.parallel.dask_runner import run_flow_parallel
 
-        run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
-                          on_episode=on_episode)
-    else:
-        if todo:
-            fit_batch(est, config, todo[0])
-        report.pairs += run_episodes(todo, lambda ep: compute_episode_flow(store, ep, version, config, est, on_pairs),
-                                     report, (ProductError, ConfigError, ValueError, OSError), on_episode)
+            run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
+                              on_episode=on_episode)
+        else:
+            if todo:
+                fit_batch(est, config, todo[0])
+            report.pairs += run_episodes(
+                todo, lambda ep: compute_episode_flow(store, ep, version, config, est, on_pairs),
+                report, (ProductError, ConfigError, ValueError, OSError), on_episode)
     report.seconds = time.perf_counter() - start
     return report

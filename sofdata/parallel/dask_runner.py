@@ -39,7 +39,8 @@ def dask_client(workers: int | None, scheduler: str | None, resources: dict[str,
         try:
             import bokeh  # noqa: F401
 
-            dashboard: str | None = ":0"
+            # localhost only, unless the user asks otherwise (SOFDATA_DASHBOARD=0.0.0.0:8787, say)
+            dashboard: str | None = os.environ.get("SOFDATA_DASHBOARD") or "127.0.0.1:0"
         except ImportError:
             dashboard = None
         with local_worker_config():

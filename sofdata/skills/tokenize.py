@@ -24,6 +24,7 @@ from sofdata.skills.train import load_tokenizer
 from sofdata.stages import StageReport, run_episodes
 from sofdata.store import Episode, Store, open_store
 from sofdata.store.lineage import code_version, config_hash
+from sofdata.store.writers import writing
 
 
 @dataclass
@@ -119,6 +120,7 @@ def run_tokenize(
                       "code_version": code_version()}, overwrite=True)
         return len(codes)
 
-    report.segments += run_episodes(todo, encode, report, (ProductError, OSError, ValueError), on_episode)
+    with writing(store, "tokenize"):  # says so when another process writes to the store too
+        report.segments += run_episodes(todo, encode, report, (ProductError, OSError, ValueError), on_episode)
     report.seconds = time.perf_counter() - t0
     return report

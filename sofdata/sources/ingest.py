@@ -19,6 +19,7 @@ from sofdata.frames import resize_frames
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Source, Unit, get_source
 from sofdata.store import Store, open_store
 from sofdata.store.lineage import config_hash
+from sofdata.store.writers import writing
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +39,8 @@ class UnitResult:
     unit: Unit
     fingerprint: str = ""
     written: list[str] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)  # already present (also: committed first by another process)
+    raced: list[str] = field(default_factory=list)  # of skipped: read here, but another process committed it first
     errors: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     frames: int = 0
@@ -48,6 +50,11 @@ class UnitResult:
 @dataclass
 class IngestReport:
     units: list[UnitResult] = field(default_factory=list)
+    others: list[str] = field(default_factory=list)  # other processes seen writing to the store at the start
+
+    @property
+    def raced(self) -> list[str]:
+        return [e for u in self.units for e in u.raced]
 
     @property
     def written(self) -> list[str]:
@@ -96,7 +103,9 @@ def episode_id(unit: Unit, record: EpisodeRecord) -> str:
 def _write_record(
     store: Store, unit: Unit, fingerprint: str, record: EpisodeRecord, options: IngestOptions,
     on_frames: Callable[[int], None] | None,
-) -> int:
+) -> tuple[int, bool]:
+    """Write one episode; (frames, committed). committed is False when another process committed the same
+    episode first (lock-free commits: exactly one rename wins)."""
     eid = episode_id(unit, record)
     transform = record.transform
     if options.resize_hw is not None:
@@ -126,8 +135,8 @@ def _write_record(
             writer.set_actions(record.actions, heldout=record.actions_heldout)
         for key, values in record.states.items():
             writer.set_state(key, values)
-        writer.commit(overwrite=options.overwrite)
-        return writer.num_frames
+        committed = writer.commit(overwrite=options.overwrite)
+        return writer.num_frames, committed
 
 
 def ingest_unit(
@@ -167,7 +176,12 @@ def ingest_unit(
             else:
                 item_options = options
             try:
-                result.frames += _write_record(store, unit, result.fingerprint, item, item_options, on_frames)
+                frames, committed = _write_record(store, unit, result.fingerprint, item, item_options, on_frames)
+                if not committed:  # another process committed it while we read it: present, not written by us
+                    result.skipped.append(eid)
+                    result.raced.append(eid)
+                    continue
+                result.frames += frames
                 result.written.append(eid)
                 result.warnings += [f"{unit.path} [{eid}]: {w}" for w in item.warnings]
             except (SofdataError, OSError, ValueError) as err:
@@ -233,17 +247,21 @@ def ingest(
         return report
     store = open_store(store_path, create=True)
     store.clean_staging()
-    if workers or scheduler:
-        from sofdata.parallel.dask_runner import run_ingest_parallel
+    with writing(store, "ingest") as others:
+        report.others = others
+        if workers or scheduler:
+            from sofdata.parallel.dask_runner import run_ingest_parallel
 
-        return run_ingest_parallel(
-            store, source_name, source_options or {}, units, options,
-            workers=workers, scheduler=scheduler, on_unit=on_unit,
-        )
-    for unit in units:
-        res = ingest_unit(store, source, unit, options, on_frames)
-        record_unit(store, res, options)
-        report.units.append(res)
-        if on_unit:
-            on_unit(res)
+            parallel = run_ingest_parallel(
+                store, source_name, source_options or {}, units, options,
+                workers=workers, scheduler=scheduler, on_unit=on_unit,
+            )
+            parallel.others = others
+            return parallel
+        for unit in units:
+            res = ingest_unit(store, source, unit, options, on_frames)
+            record_unit(store, res, options)
+            report.units.append(res)
+            if on_unit:
+                on_unit(res)
     return report
