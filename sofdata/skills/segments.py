@@ -7,6 +7,7 @@ repeating the last flow field, and its ``valid`` mask marks the padding.
 
 from __future__ import annotations
 
+import logging
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -14,9 +15,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from sofdata.errors import ProductError
+from sofdata.errors import DamagedDataError, ProductError
 from sofdata.frames import resize_frames, take_padded
 from sofdata.store import Episode, Store
+
+log = logging.getLogger(__name__)
 
 
 def split_episodes(episodes: list[Episode], val_fraction: float = 0.1, seed: int = 0) -> tuple[list[str], list[str]]:
@@ -103,10 +106,15 @@ def load_segments(
     if not eps:
         raise ProductError(f"no episode of {store.root} has flow version {flow_version!r}; run `sofdata flow` first")
     ids, tasks, langs, flows, images, samples = [], [], [], [], [], []
-    for pos, ep in enumerate(eps):
-        flow = resize_flow(ep.flow(flow_version), resolution)
-        index = ep.flow_index(flow_version)
-        frames = resize_frames(ep.frames(), image_size)[index[:, 0]]
+    for ep in eps:
+        try:
+            flow = resize_flow(ep.flow(flow_version), resolution)
+            index = ep.flow_index(flow_version)
+            frames = resize_frames(ep.frames(), image_size)[index[:, 0]]
+        except DamagedDataError as err:  # one line, and train on the others
+            log.warning("%s: left out of training", err)
+            continue
+        pos = len(ids)
         ids.append(ep.id)
         tasks.append(ep.task or ep.language)
         langs.append(ep.language)
@@ -115,4 +123,7 @@ def load_segments(
         samples.append(np.stack([np.full(len(flow), pos), np.arange(len(flow))], 1))
         if on_episode:
             on_episode(ep.id)
+    if not ids:
+        raise ProductError(f"every episode with flow version {flow_version!r} in {store.root} is damaged; "
+                           "run `sofdata verify --repair`")
     return SegmentData(ids, tasks, langs, flows, images, np.concatenate(samples).astype(np.int64))

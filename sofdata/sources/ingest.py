@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sofdata.errors import SofdataError, SourceError
+from sofdata.errors import DamagedDataError, SofdataError, SourceError
 from sofdata.frames import resize_frames
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Source, Unit, get_source
 from sofdata.store import Store, open_store
@@ -139,6 +139,14 @@ def _write_record(
         return writer.num_frames, committed
 
 
+def _present(store: Store, episode_id: str) -> bool:
+    """Committed with readable metadata (an episode whose zarr.json is damaged is written again)."""
+    try:
+        return bool(store.episodes([episode_id]))
+    except SofdataError:
+        return False
+
+
 def ingest_unit(
     store: Store, source: Source, unit: Unit, options: IngestOptions,
     on_frames: Callable[[int], None] | None = None,
@@ -155,7 +163,7 @@ def ingest_unit(
         not options.overwrite
         and record is not None
         and record.get("fingerprint") == result.fingerprint
-        and all(store.has_episode(e) for e in record.get("episodes", []))
+        and all(_present(store, e) for e in record.get("episodes", []))
     ):
         result.unit_skipped = True
         result.skipped.extend(record.get("episodes", []))
@@ -167,7 +175,11 @@ def ingest_unit(
                 continue
             eid = episode_id(unit, item)
             if not options.overwrite and store.has_episode(eid):
-                existing = store.episode(eid).meta.get("source_fingerprint")
+                try:
+                    existing = store.episode(eid).meta.get("source_fingerprint")
+                except DamagedDataError as err:  # its metadata is damaged: written again from the source
+                    log.warning("%s: re-ingesting %s", err, eid)
+                    existing = None
                 if existing == (item.fingerprint or result.fingerprint):
                     result.skipped.append(eid)
                     continue

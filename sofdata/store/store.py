@@ -357,6 +357,8 @@ def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
             raise StoreError(f"{root} already exists")
         return open_store(root)
     if root.exists() and any(root.iterdir()):
+        if (root / "zarr.json").exists():  # created meanwhile by another process
+            return open_store(root)
         raise StoreError(f"{root} exists and is not a sofdata store; choose an empty or new path")
     from sofdata.store.lineage import code_version
 
@@ -375,7 +377,10 @@ def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
     group.create_group(layout.EPISODES)
     group.create_group(layout.PRODUCTS)
     if root.exists():
-        root.rmdir()  # the empty directory checked above
+        try:
+            root.rmdir()  # the empty directory checked above
+        except OSError:
+            pass  # filled meanwhile by another process: the rename below fails and sorts it out
     try:
         os.rename(tmp, root)
     except OSError:

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from fixtures import write_libero
 
 import sofdata
@@ -40,6 +41,7 @@ def test_lost_commit_race_is_already_present_not_written(tmp_path):
     assert res.errors == [] and res.frames == 0
 
 
+@pytest.mark.slow  # two CLI processes ingesting 2 x 960 frames: 10-70 s on a shared 2-core machine
 def test_two_identical_ingests_in_two_processes_count_8_written(tmp_path):
     src = tmp_path / "d_demo.hdf5"
     write_libero(src, {i: 120 for i in range(8)}, h=96, w=128)  # long enough for the two runs to overlap

@@ -185,3 +185,20 @@ def test_half_written_staging_and_old_stores(flowed, cli):
     r = cli("verify", store, "--verbose", "--repair")
     assert "committed before chunk records" in r.output and f"episode {ep.id}" in r.output and "all intact" in r.output
     assert not stage.exists()
+
+
+def test_ingest_rewrites_an_episode_with_damaged_metadata_and_training_skips_damage(flowed, cli, caplog):
+    src, store = flowed
+    st = sofdata.open_store(store)
+    eps = st.episodes()
+    (eps[0].path / "zarr.json").write_text("{")
+    r = cli("ingest", "libero", src, "--store", store)
+    assert "1 episode(s) written" in r.output and "re-ingesting" in caplog.text
+    assert verify_store(store).ok
+    from sofdata.skills.segments import load_segments
+
+    _chunk(eps[1], "frames", 0).unlink()
+    data = load_segments(st, "dis-fast", 8, 16)
+    # demo_0 was written again (its old flow went with it), demo_1 is damaged: demo_2 is trained on
+    assert data.episode_ids == [eps[2].id] and "left out of training" in caplog.text
+    assert data.samples[:, 0].max() == 0  # positions of the episodes kept
