@@ -261,7 +261,11 @@ class Store:
             return []
         out = []
         for p in sorted(base.iterdir()):
-            record = _read_attrs(p)
+            try:
+                record = _read_attrs(p)
+            except DamagedDataError as err:  # registered again by the next run of its stage
+                log.warning("%s: %s version %s left out (run `sofdata verify`)", err, kind, p.name)
+                continue
             if record is not None:
                 out.append(ProductVersion(kind, p.name, record))
         return out
@@ -277,6 +281,10 @@ class Store:
         if not layout.is_valid_id(name):
             raise ProductError(f"invalid {kind} version name {name!r}")
         path = layout.product_record_dir(self.root, kind, name)
+        try:
+            _read_attrs(path)
+        except DamagedDataError:
+            (path / "zarr.json").unlink()  # a damaged record is replaced by this one
         group = zarr.open_group(str(path), mode="a")
         group.attrs[layout.META_KEY] = {**record, "name": name, "kind": kind}
 

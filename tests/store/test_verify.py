@@ -202,3 +202,43 @@ def test_ingest_rewrites_an_episode_with_damaged_metadata_and_training_skips_dam
     # demo_0 was written again (its old flow went with it), demo_1 is damaged: demo_2 is trained on
     assert data.episode_ids == [eps[2].id] and "left out of training" in caplog.text
     assert data.samples[:, 0].max() == 0  # positions of the episodes kept
+
+
+def test_store_written_before_checksums_and_records(tmp_path, cli, monkeypatch):
+    """A store from an older sofdata (no crc32c codec, no chunk record) opens, reads, and verify decodes its
+    chunks instead; a noisy chunk there is one line naming the episode, not a blosc traceback."""
+    from sofdata.store import layout, writer
+
+    src = tmp_path / "d_demo.hdf5"
+    write_libero(src, {0: 40, 1: 40}, h=16, w=20)
+    with monkeypatch.context() as m:
+        m.setattr(layout, "checksummed", lambda *codecs: list(codecs))
+        m.setattr(writer, "chunk_record", lambda _path: None)
+        cli("ingest", "libero", src, "--store", tmp_path / "s.zarr")
+    st = sofdata.open_store(tmp_path / "s.zarr")
+    eps = st.episodes()
+    assert "crc32c" not in (eps[0].path / "frames" / "zarr.json").read_text() and not eps[0].meta.get("integrity")
+    report = verify_store(st.root)
+    assert report.ok and any("committed before chunk records" in u for u in report.unchecked)
+    assert any("no checksums" in u for u in report.unchecked)
+    f = _chunk(eps[1], i=0)
+    data = bytearray(f.read_bytes())
+    data[20:80] = os.urandom(60)
+    f.write_bytes(bytes(data))
+    report = verify_store(st.root)
+    assert [d.name for d in report.damaged] == [eps[1].id] and "cannot be decoded" in report.damaged[0].reasons[0]
+    with pytest.raises(DamagedDataError, match=f"episode {eps[1].id}: frames: a chunk is corrupt"):
+        eps[1].frames()
+    r = cli("flow", "--store", st.root, "--estimator", "dis", "--preset", "fast", ok=False)
+    assert r.exit_code != 0 and "Traceback" not in r.output and len(r.output.splitlines()) < 6, r.output
+    assert st.episode(eps[0].id).has_product("flow", "dis-fast")
+
+
+def test_damaged_version_record_is_replaced(flowed, cli, caplog):
+    _, store = flowed
+    rec = store / "products" / "flow" / "dis-fast" / "zarr.json"
+    rec.write_text("{")
+    assert [d.kind for d in verify_store(store).damaged] == ["version record"]
+    r = cli("flow", "--store", store, "--estimator", "dis", "--preset", "fast")
+    assert "Traceback" not in r.output and "left out" in caplog.text
+    assert verify_store(store).ok and json.loads(rec.read_text())["attributes"]["sofdata"]["name"] == "dis-fast"
