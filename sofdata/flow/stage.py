@@ -34,6 +34,7 @@ from sofdata.store.frames import resize_frames
 from sofdata.store.layout import FLOW, FLOW_CHUNK_T, FLOW_INDEX
 from sofdata.store.lineage import code_version, config_hash, is_current, upstream
 from sofdata.store.stages import StageReport, run_episodes
+from sofdata.store.writers import writing
 
 log = logging.getLogger(__name__)
 
@@ -311,13 +312,15 @@ def run_flow(
     version = prepare_version(store, config, record, name, overwrite)
     store.clean_staging()
     start = time.perf_counter()
-    if workers or scheduler:
-        _run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
-                           on_episode=on_episode)
-    else:
-        if todo:
-            fit_batch(est, config, todo[0])
-        report.pairs += run_episodes(todo, lambda ep: compute_episode_flow(store, ep, version, config, est, on_pairs),
-                                     report, (ProductError, ConfigError, ValueError, OSError), on_episode)
+    with writing(store, "flow"):  # says so when another process writes to the store too
+        if workers or scheduler:
+            _run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
+                               on_episode=on_episode)
+        else:
+            if todo:
+                fit_batch(est, config, todo[0])
+            report.pairs += run_episodes(
+                todo, lambda ep: compute_episode_flow(store, ep, version, config, est, on_pairs),
+                report, (ProductError, ConfigError, ValueError, OSError), on_episode)
     report.seconds = time.perf_counter() - start
     return report

@@ -15,11 +15,12 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from sofdata.errors import SofdataError, SourceError
+from sofdata.errors import DamagedDataError, SofdataError, SourceError
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Source, Unit, get_source
 from sofdata.store import Store, is_store, open_store
 from sofdata.store.frames import parse_hw, resize_frames  # noqa: F401  (parse_hw: re-exported)
 from sofdata.store.lineage import config_hash
+from sofdata.store.writers import writing
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +40,8 @@ class UnitResult:
     unit: Unit
     fingerprint: str = ""
     written: list[str] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)  # already present (also: committed first by another process)
+    raced: list[str] = field(default_factory=list)  # of skipped: read here, but another process committed it first
     errors: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     frames: int = 0
@@ -49,6 +51,11 @@ class UnitResult:
 @dataclass
 class IngestReport:
     units: list[UnitResult] = field(default_factory=list)
+    others: list[str] = field(default_factory=list)  # other processes seen writing to the store at the start
+
+    @property
+    def raced(self) -> list[str]:
+        return [e for u in self.units for e in u.raced]
 
     @property
     def written(self) -> list[str]:
@@ -82,7 +89,9 @@ def episode_id(unit: Unit, record: EpisodeRecord) -> str:
 def _write_record(
     store: Store, unit: Unit, fingerprint: str, record: EpisodeRecord, options: IngestOptions,
     on_frames: Callable[[int], None] | None,
-) -> int:
+) -> tuple[int, bool]:
+    """Write one episode; (frames, committed). committed is False when another process committed the same
+    episode first (lock-free commits: exactly one rename wins)."""
     eid = episode_id(unit, record)
     transform = record.transform
     if options.resize_hw is not None:
@@ -112,8 +121,16 @@ def _write_record(
             writer.set_actions(record.actions, heldout=record.actions_heldout)
         for key, values in record.states.items():
             writer.set_state(key, values)
-        writer.commit(overwrite=options.overwrite)
-        return writer.num_frames
+        committed = writer.commit(overwrite=options.overwrite)
+        return writer.num_frames, committed
+
+
+def _present(store: Store, episode_id: str) -> bool:
+    """Committed with readable metadata (an episode whose zarr.json is damaged is written again)."""
+    try:
+        return bool(store.episodes([episode_id]))
+    except SofdataError:
+        return False
 
 
 def ingest_unit(
@@ -132,7 +149,7 @@ def ingest_unit(
         not options.overwrite
         and record is not None
         and record.get("fingerprint") == result.fingerprint
-        and all(store.has_episode(e) for e in record.get("episodes", []))
+        and all(_present(store, e) for e in record.get("episodes", []))
     ):
         result.unit_skipped = True
         result.skipped.extend(record.get("episodes", []))
@@ -144,7 +161,11 @@ def ingest_unit(
                 continue
             eid = episode_id(unit, item)
             if not options.overwrite and store.has_episode(eid):
-                existing = store.episode(eid).meta.get("source_fingerprint")
+                try:
+                    existing = store.episode(eid).meta.get("source_fingerprint")
+                except DamagedDataError as err:  # its metadata is damaged: written again from the source
+                    log.warning("%s: re-ingesting %s", err, eid)
+                    existing = None
                 if existing == (item.fingerprint or result.fingerprint):
                     result.skipped.append(eid)
                     continue
@@ -153,7 +174,12 @@ def ingest_unit(
             else:
                 item_options = options
             try:
-                result.frames += _write_record(store, unit, result.fingerprint, item, item_options, on_frames)
+                frames, committed = _write_record(store, unit, result.fingerprint, item, item_options, on_frames)
+                if not committed:  # another process committed it while we read it: present, not written by us
+                    result.skipped.append(eid)
+                    result.raced.append(eid)
+                    continue
+                result.frames += frames
                 result.written.append(eid)
                 result.warnings += [f"{unit.path} [{eid}]: {w}" for w in item.warnings]
             except (SofdataError, OSError, ValueError) as err:
@@ -247,13 +273,17 @@ def ingest(
         return report
     store = open_store(store_path, create=True)
     store.clean_staging()
-    if workers or scheduler:
-        return _ingest_parallel(store, source_name, source_options or {}, units, options,
-                                workers=workers, scheduler=scheduler, on_unit=on_unit)
-    for unit in units:
-        res = ingest_unit(store, source, unit, options, on_frames)
-        record_unit(store, res, options)
-        report.units.append(res)
-        if on_unit:
-            on_unit(res)
+    with writing(store, "ingest") as others:
+        report.others = others
+        if workers or scheduler:
+            parallel = _ingest_parallel(store, source_name, source_options or {}, units, options,
+                                        workers=workers, scheduler=scheduler, on_unit=on_unit)
+            parallel.others = others
+            return parallel
+        for unit in units:
+            res = ingest_unit(store, source, unit, options, on_frames)
+            record_unit(store, res, options)
+            report.units.append(res)
+            if on_unit:
+                on_unit(res)
     return report

@@ -24,6 +24,7 @@ from sofdata.store.frames import resize_frames
 from sofdata.store.layout import CODES, FLOW, SKILLS, STARTS
 from sofdata.store.lineage import code_version, config_hash, is_current, upstream
 from sofdata.store.stages import StageReport, run_episodes
+from sofdata.store.writers import writing
 from sofdata.train.runs import checkpoint_hash
 
 
@@ -115,6 +116,7 @@ def run_tokenize(
                       "code_version": code_version()}, overwrite=True)
         return len(codes)
 
-    report.segments += run_episodes(todo, encode, report, (ProductError, OSError, ValueError), on_episode)
+    with writing(store, "tokenize"):  # says so when another process writes to the store too
+        report.segments += run_episodes(todo, encode, report, (ProductError, OSError, ValueError), on_episode)
     report.seconds = time.perf_counter() - t0
     return report

@@ -15,7 +15,6 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from sofdata.errors import SourceError
@@ -27,7 +26,9 @@ from sofdata.sources.base import (
     file_unit,
     register,
 )
+from sofdata.sources.images import check_policy, decode_image_bytes, decode_with_policy
 from sofdata.sources.safe_pickle import safe_load
+from sofdata.store.layout import sanitize_id
 
 BRIDGE_FPS = 5.0  # WidowX teleoperation control rate
 _IM_RE = re.compile(r"^im_(\d+)\.(jpg|jpeg|png)$")
@@ -49,8 +50,35 @@ def read_actions(traj: Path) -> np.ndarray | None:
     data = safe_load(f)
     if isinstance(data, dict) and "actions" in data:
         data = data["actions"]
-    rows = [d["actions"] if isinstance(d, dict) else d for d in data]
-    return np.asarray(rows, dtype=np.float32).reshape(len(rows), -1)
+    if not isinstance(data, (list, tuple, np.ndarray)):
+        raise SourceError(f"{f}: holds {_kind(data)}, expected a list of actions (dicts with 'actions' or arrays)")
+    try:
+        rows = [d["actions"] if isinstance(d, dict) else d for d in data]
+        return np.asarray(rows, dtype=np.float32).reshape(len(rows), -1)
+    except (KeyError, TypeError, ValueError) as err:
+        raise SourceError(f"{f}: not a list of equal-length numeric actions ({type(err).__name__}: {err})") from None
+
+
+def read_states(f: Path, n: int) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+    """obs_dict.pkl -> (per-frame numeric (n, d) arrays, time stamps or None); other keys are ignored."""
+    obs = safe_load(f)
+    if not isinstance(obs, dict):
+        raise SourceError(f"{f}: holds {_kind(obs)}, expected a dict of per-frame arrays")
+    states, stamps = {}, None
+    for key, value in obs.items():
+        try:
+            arr = np.asarray(value)
+        except (TypeError, ValueError):  # ragged lists and other non-array values: not a state
+            continue
+        if key == "time_stamp" and arr.ndim == 1 and len(arr) == n and arr.dtype.kind in "fiu":
+            stamps = arr.astype(np.float64) - float(arr[0])
+        elif isinstance(key, str) and arr.dtype.kind in "fiu" and arr.ndim == 2 and len(arr) == n:
+            states[key] = arr.astype(np.float32)
+    return states, stamps
+
+
+def _kind(value: object) -> str:
+    return f"a {type(value).__name__}" if value is not None else "None"
 
 
 def find_trajectories(root: Path, camera: str) -> list[Path]:
@@ -64,9 +92,10 @@ class BridgeSource(FileSource):
     name = "bridge"
     missing = "not found"
 
-    def __init__(self, camera: str = "images0", fps: float | None = None) -> None:
+    def __init__(self, camera: str = "images0", fps: float | None = None, on_corrupt_frame: str = "fail") -> None:
         self.camera = camera
         self.fps = fps or BRIDGE_FPS
+        self.on_corrupt_frame = check_policy(on_corrupt_frame)
 
     def units(self, paths: list[Path]) -> list[Unit]:
         units = []
@@ -84,7 +113,8 @@ class BridgeSource(FileSource):
     def _traj_unit(self, traj: Path) -> Unit:
         unit = file_unit(self.name, traj)
         # traj0 is not unique across groups: name episodes after group + trajectory
-        return Unit(unit.source, unit.path, f"{traj.parent.name}-{unit.name}")
+        # (sanitised like every id component: group folders may hold spaces or non-ASCII names)
+        return Unit(unit.source, unit.path, f"{sanitize_id(traj.parent.name)}-{unit.name}")
 
     def read(self, unit: Unit) -> Iterator[EpisodeRecord | EpisodeFailure]:
         path = Path(unit.path)
@@ -114,33 +144,48 @@ class BridgeSource(FileSource):
             raise SourceError(f"{n} images but {len(actions)} actions (expected T+1 images for T actions)")
         states, stamps = {}, None
         if (traj / "obs_dict.pkl").exists():
-            obs = safe_load(traj / "obs_dict.pkl")
-            for key, value in obs.items():
-                arr = np.asarray(value)
-                if key == "time_stamp" and arr.ndim == 1 and len(arr) == n:
-                    stamps = arr.astype(np.float64) - float(arr[0])
-                elif arr.dtype.kind in "fiu" and arr.ndim == 2 and len(arr) == n:
-                    states[key] = arr.astype(np.float32)
+            states, stamps = read_states(traj / "obs_dict.pkl", n)
         if stamps is None or not np.all(np.diff(stamps) > 0):
             stamps = np.arange(n) / self.fps
 
+        skipped: list[int] = []
+        warnings: list[str] = []
+
         def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
             for s in range(0, n, 32):
-                block = []
+                block, kept = [], []
                 for t in range(s, min(n, s + 32)):
-                    img = cv2.imread(str(images[t]), cv2.IMREAD_COLOR)
-                    if img is None:
-                        raise SourceError(f"{images[t]}: corrupt image (frame {t})")
-                    block.append(img[..., ::-1])
-                yield np.ascontiguousarray(np.stack(block)), stamps[s : s + len(block)]
+                    f = images[t]
+                    img = decode_with_policy(lambda f=f: decode_image_bytes(f.read_bytes(), f.name), f"{f} (frame {t})",
+                                             self.on_corrupt_frame, t, skipped, warnings)
+                    if img is not None:
+                        block.append(img)
+                        kept.append(t)
+                if block:
+                    yield np.ascontiguousarray(np.stack(block)), stamps[kept]
+            if len(skipped) == n:
+                raise SourceError(f"{cam}: no decodable image ({n} corrupt)")
+
+        def finish(record: EpisodeRecord, _frame_times: np.ndarray) -> None:
+            # --on-corrupt-frame skip: the frames' time stamps keep the gap; the action leaving a dropped
+            # frame goes with it, so actions stay one per kept transition
+            record.warnings += warnings
+            record.extra["skipped_frames"] = list(skipped)
+            if skipped and record.actions is not None:
+                drop = [t for t in skipped if t < len(record.actions)]
+                record.actions = np.delete(record.actions, drop, axis=0)
+            for key in list(record.states):
+                record.states[key] = np.delete(record.states[key], skipped, axis=0)
 
         language = read_language(traj)
         return EpisodeRecord(key="", chunks=chunks(), language=language, task=language, fps=self.fps,
-                             camera=self.camera, actions=actions, states=states,
+                             camera=self.camera, actions=actions, states=states, finish=finish,
                              extra={"layout": "raw", "date_folder": traj.parents[2].name if len(traj.parents) > 2 else ""})
 
     def _read_numpy(self, path: Path) -> Iterator[EpisodeRecord | EpisodeFailure]:
         data = safe_load(path)
+        if not isinstance(data, (list, tuple, np.ndarray)) or (isinstance(data, np.ndarray) and data.ndim != 1):
+            raise SourceError(f"{path}: holds {_kind(data)}, expected a list (object array) of trajectory dicts")
         for i, traj in enumerate(data):
             key = f"traj{i:04d}"
             try:
@@ -159,7 +204,7 @@ class BridgeSource(FileSource):
                     key, frames, np.arange(len(frames)) / self.fps, language=language, task=language, fps=self.fps,
                     camera=self.camera, actions=actions if actions.size else None, states=states,
                     extra={"layout": "numpy", "index": i})
-            except (KeyError, TypeError, ValueError, SourceError) as err:
+            except (KeyError, TypeError, ValueError, AttributeError, IndexError, SourceError) as err:
                 yield EpisodeFailure(key, f"malformed trajectory ({type(err).__name__}: {err})")
 
 
