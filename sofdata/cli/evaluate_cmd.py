@@ -71,8 +71,15 @@ def evaluate(
     videos: Annotated[int, typer.Option(help="Rollout videos saved per task.")] = 1,
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for results.json, results.md, videos.")] = Path("eval"),
     device: DeviceOpt = "auto",
+    offline: Annotated[bool, typer.Option(
+        "--offline", help="No rollouts: decompose the SOF chain on the store's held-out labeled episodes "
+        "(Flow2Action fed store flow, tokenizer reconstruction, policy tokens; BC; flow signal figures).")] = False,
+    store: Annotated[Path | None, typer.Option("--store", "-s", help="--offline: the store.")] = None,
+    every: Annotated[int, typer.Option(help="--offline: a segment every N steps.")] = 8,
 ) -> None:
     """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table."""
+    if offline:
+        return _offline(store, tokenizer, policy_run, flow2action, bc_run, out_dir, every, execute_steps, device)
     from sofdata.sim.bench import evaluate_policy, write_results
     from sofdata.sim.metaworld_env import PAPER_TASKS
 
@@ -88,4 +95,17 @@ def evaluate(
                                        max_steps=max_steps, video_dir=out_dir / "videos", videos_per_task=videos))
     print_table(results)
     js, md = write_results(results, out_dir)
+    console.print(f"wrote {js} and {md}")
+
+
+def _offline(store: Path | None, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,
+             bc_run: Path | None, out_dir: Path, every: int, execute_steps: int | None, device: str) -> None:
+    from sofdata.policy.offline_eval import decompose, write_decomposition
+
+    if not (store and tokenizer and flow2action):
+        raise ConfigError("--offline needs --store, --tokenizer RUN and --flow2action RUN (and --policy-run, --bc-run)")
+    result = decompose(store, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action, bc_run=bc_run,
+                       every=every, execute_steps=execute_steps or 8, device=device)
+    out.print(result.to_markdown())
+    js, md = write_decomposition(result, out_dir)
     console.print(f"wrote {js} and {md}")
