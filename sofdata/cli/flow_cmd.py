@@ -56,6 +56,8 @@ def flow(
     channels_last: Annotated[bool, typer.Option("--channels-last", help="neuflow: channels-last memory format.")] = False,
     size: Annotated[str | None, typer.Option(help="Resize frames to HxW before estimation.")] = None,
     stride: Annotated[int, typer.Option(help="Flow between frames t and t+k, every k frames.")] = 1,
+    gap: Annotated[int | None, typer.Option(help="Frames between the two frames of a pair (default: the stride); "
+                                            "--gap k --stride 1: a flow per frame spanning k frames.")] = None,
     batch: Annotated[int | None, typer.Option(help="Pairs per estimator call.")] = None,
     name: Annotated[str | None, typer.Option(help="Version name (default from estimator and parameters).")] = None,
     episodes: Annotated[str | None, typer.Option(help="Comma-separated episode ids (default: all).")] = None,
@@ -69,14 +71,14 @@ def flow(
     Incremental: episodes whose flow for this version is complete are skipped; an
     interrupted run resumes where it stopped. Several versions live side by side.
     """
-    from sofdata.flow.stage import FlowConfig, run_flow
+    from sofdata.flow.stage import FlowConfig, frame_pairs, run_flow
 
     est_name = auto_estimator() if estimator == "auto" else estimator
     config = FlowConfig(
         estimator=est_name,
         options={k: v for k, v in estimator_options(est_name, preset, weights, device, precision,
                                                      channels_last).items() if v is not None},
-        size_hw=parse_hw(size), stride=stride, batch=batch,
+        size_hw=parse_hw(size), stride=stride, batch=batch, gap=gap,
     )
     ids = [e for e in episodes.split(",") if e] if episodes else None
     with progress() as bar:
@@ -87,7 +89,7 @@ def flow(
             console.print(f"flow version [bold]{version}[/] ({est_name}): {len(todo)} to compute, "
                           f"{len(all_eps) - len(todo)} done")
             bar.update(ep_task, total=len(todo))
-            bar.update(pair_task, total=sum(max(0, (e.num_frames - 1) // stride) for e in todo))
+            bar.update(pair_task, total=sum(len(frame_pairs(e.num_frames, stride, gap)) for e in todo))
 
         def on_episode(eid, error):
             bar.advance(ep_task)

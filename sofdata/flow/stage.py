@@ -34,24 +34,39 @@ FLOAT16_MAX = 65504.0
 
 @dataclass(frozen=True)
 class FlowConfig:
-    """What defines a flow version: estimator, its options, resize and stride."""
+    """What defines a flow version: estimator, its options, resize, stride and gap.
+
+    ``stride``: a pair starts every ``stride`` frames; ``gap``: frames between the two frames of a
+    pair (default: the stride). ``gap=k, stride=1`` gives one flow per frame, each spanning k frames:
+    k times the motion of consecutive frames of a high-rate video, against the same estimator noise.
+    """
 
     estimator: str = "dis"
     options: dict[str, Any] = field(default_factory=dict)
     size_hw: tuple[int, int] | None = None
     stride: int = 1
     batch: int | None = None
+    gap: int | None = None
 
     def __post_init__(self) -> None:
         if self.stride < 1:
             raise ConfigError(f"--stride must be >= 1, got {self.stride}")
+        if self.gap is not None and self.gap < 1:
+            raise ConfigError(f"--gap must be >= 1, got {self.gap}")
+
+    @property
+    def frame_gap(self) -> int:
+        return self.gap or self.stride
         if self.batch is not None and self.batch < 1:
             raise ConfigError(f"--batch must be >= 1, got {self.batch}")
 
     def identity(self) -> dict[str, Any]:
         """The fields that change the numbers (batch size and device do not)."""
         opts = {k: v for k, v in self.options.items() if k not in ("device", "threads", "weights")}
-        return {"estimator": self.estimator, "options": opts, "size_hw": self.size_hw, "stride": self.stride}
+        ident = {"estimator": self.estimator, "options": opts, "size_hw": self.size_hw, "stride": self.stride}
+        if self.frame_gap != self.stride:  # only then: versions made before the option keep their hash
+            ident["gap"] = self.frame_gap
+        return ident
 
     def default_name(self, record: dict[str, Any]) -> str:
         parts = [self.estimator]
@@ -66,6 +81,8 @@ class FlowConfig:
             parts.append(f"{self.size_hw[0]}x{self.size_hw[1]}")
         if self.stride != 1:
             parts.append(f"s{self.stride}")
+        if self.frame_gap != self.stride:
+            parts.append(f"g{self.frame_gap}")
         return "-".join(parts)
 
 
@@ -88,10 +105,11 @@ def to_float16(flow: np.ndarray) -> np.ndarray:
     return np.asarray(half).reshape(flow.shape)
 
 
-def frame_pairs(num_frames: int, stride: int) -> np.ndarray:
-    """(T',2) int32 frame index pairs (t, t+stride) for t = 0, stride, 2*stride, ..."""
-    starts = np.arange(0, num_frames - stride, stride, dtype=np.int32)
-    return np.stack([starts, starts + stride], 1) if len(starts) else np.zeros((0, 2), np.int32)
+def frame_pairs(num_frames: int, stride: int, gap: int | None = None) -> np.ndarray:
+    """(T',2) int32 frame index pairs (t, t+gap) for t = 0, stride, 2*stride, ... (gap defaults to stride)."""
+    gap = gap or stride
+    starts = np.arange(0, num_frames - gap, stride, dtype=np.int32)
+    return np.stack([starts, starts + gap], 1) if len(starts) else np.zeros((0, 2), np.int32)
 
 
 def _prefetch(iterator: Iterator[Any], depth: int = 2) -> Iterator[Any]:
@@ -119,7 +137,7 @@ def _prefetch(iterator: Iterator[Any], depth: int = 2) -> Iterator[Any]:
 
 def _episode_batches(ep: Episode, config: FlowConfig, batch: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Yield (frames_a, frames_b) batches; frames are read once, in chunks."""
-    pairs = frame_pairs(ep.num_frames, config.stride)
+    pairs = frame_pairs(ep.num_frames, config.stride, config.frame_gap)
     for s in range(0, len(pairs), batch):
         chunk = pairs[s : s + batch]
         lo, hi = int(chunk[:, 0].min()), int(chunk[:, 1].max()) + 1
@@ -132,6 +150,8 @@ def lineage_for(ep: Episode, version: str, config: FlowConfig, record: dict[str,
         "kind": "flow",
         "version": version,
         "config_hash": config_hash(config.identity()),
+        "stride": config.stride,
+        "gap": config.frame_gap,
         "estimator": record,
         "episode_committed_at": ep.meta["committed_at"],
         "source_fingerprint": ep.meta.get("source_fingerprint"),
@@ -163,9 +183,9 @@ def compute_episode_flow(
 ) -> int:
     """Compute and commit the flow of one episode; returns the number of flow fields."""
     batch = config.batch or getattr(estimator, "auto_batch", None) or estimator.default_batch
-    pairs = frame_pairs(ep.num_frames, config.stride)
+    pairs = frame_pairs(ep.num_frames, config.stride, config.frame_gap)
     if len(pairs) == 0:
-        raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}")
+        raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}, gap {config.frame_gap}")
     h, w = config.size_hw or (ep.height, ep.width)
     with store.product_writer(ep.id, "flow", version) as writer:
         writer.create("flow", (len(pairs), h, w, 2), "float16")

@@ -177,7 +177,7 @@ def _flow(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dic
     options = estimator_options(est, opts.get("preset"), opts.get("weights"), opts.get("device", "auto"),
                                 opts.get("precision", "fp32"), False)
     config = FlowConfig(est, {k: v for k, v in options.items() if v is not None}, parse_hw(opts.get("size")),
-                        opts.get("stride", 1), opts.get("batch"))
+                        opts.get("stride", 1), opts.get("batch"), opts.get("gap"))
     report = run_flow(run.store, config, name=opts.get("name"))
     if report.errors:
         raise SofdataError("; ".join(report.errors[:3]))
@@ -194,7 +194,7 @@ def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, An
     from sofdata.skills.model import preset
     from sofdata.skills.train import train_tokenizer
 
-    overrides = {k: opts[k] for k in ("resolution", "horizon") if k in opts}
+    overrides = {k: opts[k] for k in ("resolution", "horizon", "moving_weight") if k in opts}
     res = train_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")), preset(opts.get("preset", "paper"), **overrides),
                           flow=state.get("flow", {}).get("summary", {}).get("version"), **_training_common(opts))
     return {k: res.report.get(k) for k in ("steps", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px", "val_code_usage",

@@ -159,8 +159,9 @@ def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_si
     for pos, ep in enumerate(eps):
         if flow is not None:
             idx = ep.flow_index(flow)
-            if np.any(idx[:, 1] - idx[:, 0] != 1):
-                raise ConfigError(f"flow {flow!r} has a frame stride > 1: Flow2Action needs consecutive-frame flow")
+            if len(idx) > 1 and np.any(np.diff(idx[:, 0]) != 1):
+                raise ConfigError(f"flow {flow!r} has a stride > 1: Flow2Action needs a flow field starting at every "
+                                  "frame (a --gap is fine)")
             flows.append(resize_flow(ep.flow(flow), resolution))
             index.append(idx)
             n = len(idx)

@@ -47,6 +47,10 @@ class TokenizerConfig:
     batch: int = 256
     grad_clip: float = 100.0
     flow_scale: float = 1.0  # flow is divided by this (set from the training data)
+    # Reconstruction loss weight of a pixel: 1 + moving_weight * |flow| / mean |flow| of the training data
+    # (0: plain L1). Raises the moving pixels (the arm, the objects) over a static background's estimator noise.
+    moving_weight: float = 0.0
+    flow_mean_abs: float = 0.0  # mean |flow| magnitude of the training data, px (set with moving_weight)
 
     def __post_init__(self) -> None:
         if self.horizon % self.downsample:
@@ -57,6 +61,8 @@ class TokenizerConfig:
             raise ConfigError(f"resolution must be a multiple of 8, got {self.resolution}")
         if self.image_size % 16:
             raise ConfigError(f"image_size must be a multiple of 16, got {self.image_size}")
+        if self.moving_weight < 0:
+            raise ConfigError(f"moving_weight must be >= 0, got {self.moving_weight}")
 
     @property
     def num_tokens(self) -> int:

@@ -48,6 +48,24 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> 
     return (err * valid).sum() / valid.sum().clamp(min=1)
 
 
+def pixel_weights(target: torch.Tensor, cfg: TokenizerConfig) -> torch.Tensor | None:
+    """(B,H,1,R,R) loss weights 1 + w |flow| / mean|flow| (None when ``cfg.moving_weight`` is 0);
+    ``target`` is normalised flow (B,H,2,R,R)."""
+    if cfg.moving_weight <= 0 or cfg.flow_mean_abs <= 0:
+        return None
+    mag = target.norm(dim=2, keepdim=True) * cfg.flow_scale
+    return 1.0 + cfg.moving_weight * mag / cfg.flow_mean_abs
+
+
+def weighted_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, cfg: TokenizerConfig) -> torch.Tensor:
+    """The training loss: masked L1, with the moving-pixel weights of ``cfg`` (normalised to mean 1 per batch)."""
+    w = pixel_weights(target, cfg)
+    if w is None:
+        return masked_l1(pred, target, valid)
+    err = ((pred - target).abs() * w).mean(dim=(2, 3, 4)) / w.mean()
+    return (err * valid).sum() / valid.sum().clamp(min=1)
+
+
 def evaluate_tokenizer(model: SkillTokenizer, data: SegmentData, rows: np.ndarray, device: torch.device,
                        batch: int = 128) -> dict[str, float]:
     """Val L1 in working-resolution pixels, the zero/mean-flow baselines, codebook usage."""
@@ -92,6 +110,9 @@ def train_tokenizer(
         # Normalise flow to unit scale: the std of training flow, fixed in the config.
         sample = np.concatenate([f.reshape(-1, 2)[:: max(1, f.size // 20000)] for f in train.flows])
         cfg = replace(cfg, flow_scale=float(max(sample.std(), 1e-3)))
+    if cfg.moving_weight > 0 and cfg.flow_mean_abs <= 0:
+        sample = np.concatenate([f.reshape(-1, 2)[:: max(1, f.size // 20000)] for f in train.flows])
+        cfg = replace(cfg, flow_mean_abs=float(max(np.linalg.norm(sample, axis=1).mean(), 1e-6)))
     if resume and (out_dir / "checkpoint.pt").exists():
         from sofdata.runs import load_checkpoint
 
@@ -105,8 +126,8 @@ def train_tokenizer(
     def loss(net, rows):
         flow_t, valid, images = to_tensors(train, rows, cfg, dev)
         recon, _ = net(flow_t, images)
-        value = masked_l1(recon, flow_t, valid.float())
-        return value, {"l1_px": value.item() * cfg.flow_scale}
+        value = weighted_l1(recon, flow_t, valid.float(), cfg)
+        return value, {"l1_px": masked_l1(recon.detach(), flow_t, valid.float()).item() * cfg.flow_scale}
 
     out_dir.mkdir(parents=True, exist_ok=True)
     lineage = {"store": str(store.root), "flow": flow_version,

@@ -1,0 +1,106 @@
+"""Options that raise the flow signal (issue 15): each is validated by the pipeline schema, recorded in the
+lineage, and changes the fingerprint so stale products are recomputed."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+import sofdata
+from sofdata.errors import ConfigError
+from sofdata.flow.stage import FlowConfig, frame_pairs, is_done
+from sofdata.pipeline.runner import PipelineRun
+from sofdata.pipeline.spec import BUILTIN_DIR, validate
+from sofdata.skills.model import preset
+from sofdata.skills.train import masked_l1, pixel_weights, weighted_l1
+from sofdata.store.lineage import config_hash
+
+
+def test_frame_gap_pairs_and_identity():
+    assert frame_pairs(7, 1, 3).tolist() == [[0, 3], [1, 4], [2, 5], [3, 6]]
+    assert frame_pairs(7, 2).tolist() == [[0, 2], [2, 4], [4, 6]]  # gap defaults to the stride
+    base, gap = FlowConfig("dis", {"preset": "fast"}), FlowConfig("dis", {"preset": "fast"}, gap=4)
+    assert config_hash(base.identity()) == config_hash(FlowConfig("dis", {"preset": "fast"}, gap=1).identity())
+    assert config_hash(base.identity()) != config_hash(gap.identity())
+    assert gap.default_name({"params": {"preset": "fast"}}) == "dis-fast-g4"
+    with pytest.raises(ConfigError, match="gap"):
+        FlowConfig(gap=0)
+
+
+def _store(root, episodes=3, t=20, size=32):
+    rng = np.random.default_rng(0)
+    store = sofdata.create_store(root)
+    for e in range(episodes):
+        import cv2
+
+        base = cv2.resize(rng.integers(0, 255, (size // 4, size // 2, 3), dtype=np.uint8), (size * 2, size),
+                          interpolation=cv2.INTER_CUBIC)
+        frames = np.stack([np.roll(base, i, axis=1)[:, :size] for i in range(t)])  # content moves right 1 px/frame
+        with store.episode_writer(f"ep{e}", {"task": "roll", "language": "roll"}) as wr:
+            wr.append_frames(frames, np.arange(t) / 20)
+            wr.set_actions(rng.uniform(-1, 1, (t - 1, 4)).astype(np.float32))
+            wr.commit()
+    return store
+
+
+def test_gap_flow_through_cli_recorded_and_trainable(tmp_path, cli):
+    from sofdata.policy.flow2action import f2a_preset
+    from sofdata.policy.train import train_flow2action
+
+    store = _store(tmp_path / "s.zarr")
+    cli("flow", "--store", tmp_path / "s.zarr", "--estimator", "dis", "--preset", "fast", "--gap", "3")
+    ep = store.episodes()[0]
+    assert "dis-fast-g3" in ep.product_names("flow")
+    assert np.all(np.diff(ep.flow_index("dis-fast-g3"), axis=1) == 3) and len(ep.flow_index("dis-fast-g3")) == 17
+    lineage = ep.product_lineage("flow", "dis-fast-g3")
+    assert lineage["gap"] == 3 and lineage["stride"] == 1
+    assert is_done(ep, "dis-fast-g3", FlowConfig("dis", {"preset": "fast"}, gap=3))
+    assert not is_done(ep, "dis-fast-g3", FlowConfig("dis", {"preset": "fast"}, gap=2))
+    # the rolled texture moves 1 px per frame: 3 px over the gap
+    assert np.median(ep.flow("dis-fast-g3")[..., 0]) == pytest.approx(3.0, abs=0.5)
+    res = train_flow2action(tmp_path / "s.zarr", tmp_path / "f2a", f2a_preset("tiny", horizon=4, resolution=16),
+                            flow="dis-fast-g3", steps=2, device="cpu")
+    assert res.report["steps"] == 2
+    cli("flow", "--store", tmp_path / "s.zarr", "--estimator", "dis", "--preset", "fast", "--stride", "2")
+    with pytest.raises(ConfigError, match="stride > 1"):
+        train_flow2action(tmp_path / "s.zarr", tmp_path / "f2b", f2a_preset("tiny", horizon=4, resolution=16),
+                          flow="dis-fast-s2", steps=2, device="cpu")
+
+
+def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
+    doc = yaml.safe_load((BUILTIN_DIR / "demo.yaml").read_text())
+    doc["store"], doc["runs"] = str(tmp_path / "s.zarr"), str(tmp_path / "runs")
+    base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
+    for stage, key, value in (("flow", "gap", 5), ("train-tokenizer", "moving_weight", 3.5)):
+        changed = json.loads(json.dumps(doc))
+        changed["stages"][stage][key] = value
+        prints = PipelineRun(validate(changed, "x")).fingerprints()
+        assert prints[stage] != base[stage] and prints["evaluate"] != base["evaluate"]
+        assert prints["ingest"] == base["ingest"]
+        bad = json.loads(json.dumps(doc))
+        bad["stages"][stage][key] = -1
+        with pytest.raises(ConfigError, match=key):
+            validate(bad, "x")
+
+
+def test_moving_weight_loss_and_lineage(tmp_path, cli):
+    cfg = preset("tiny", moving_weight=4.0, flow_mean_abs=0.5, flow_scale=2.0)
+    target = torch.zeros(1, 2, 2, 8, 8)
+    target[:, :, 0, :2, :2] = 1.0  # 4 moving pixels, |flow| = 2 px
+    w = pixel_weights(target, cfg)
+    assert w[0, 0, 0, 0, 0].item() == pytest.approx(1 + 4.0 * 2.0 / 0.5) and w[0, 0, 0, 7, 7].item() == 1.0
+    valid = torch.ones(1, 2)
+    miss_moving = weighted_l1(torch.zeros_like(target), target, valid, cfg)
+    assert miss_moving > masked_l1(torch.zeros_like(target), target, valid)  # the moving pixels weigh more
+    assert pixel_weights(target, preset("tiny")) is None
+    store = _store(tmp_path / "s.zarr")
+    cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "fast")
+    from sofdata.skills.train import train_tokenizer
+
+    run = train_tokenizer(store.root, tmp_path / "tok", preset("tiny", horizon=8, moving_weight=2.0), steps=2,
+                          device="cpu")
+    saved = json.loads((tmp_path / "tok" / "config.json").read_text())["config"]
+    assert saved["moving_weight"] == 2.0 and saved["flow_mean_abs"] > 0
+    assert run.report["steps"] == 2
