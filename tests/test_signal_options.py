@@ -72,16 +72,18 @@ def test_gap_flow_through_cli_recorded_and_trainable(tmp_path, cli):
 def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
     doc = yaml.safe_load((BUILTIN_DIR / "demo.yaml").read_text())
     doc["store"], doc["runs"] = str(tmp_path / "s.zarr"), str(tmp_path / "runs")
+    doc["stages"]["train-flow2action"].pop("inputs", None)
     base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
-    for stage, key, value in (("flow", "gap", 5), ("train-tokenizer", "moving_weight", 3.5)):
+    for stage, key, value in (("flow", "gap", 5), ("train-tokenizer", "moving_weight", 3.5),
+                              ("train-flow2action", "inputs", "recon")):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage][key] = value
         prints = PipelineRun(validate(changed, "x")).fingerprints()
         assert prints[stage] != base[stage] and prints["evaluate"] != base["evaluate"]
         assert prints["ingest"] == base["ingest"]
         bad = json.loads(json.dumps(doc))
-        bad["stages"][stage][key] = -1
-        with pytest.raises(ConfigError, match=key):
+        bad["stages"][stage][key] = -1 if key != "inputs" else "pixels"
+        with pytest.raises(ConfigError, match=key if key != "inputs" else "allowed: flow, recon"):
             validate(bad, "x")
 
 
@@ -104,3 +106,19 @@ def test_moving_weight_loss_and_lineage(tmp_path, cli):
     saved = json.loads((tmp_path / "tok" / "config.json").read_text())["config"]
     assert saved["moving_weight"] == 2.0 and saved["flow_mean_abs"] > 0
     assert run.report["steps"] == 2
+
+
+def test_flow2action_trained_on_tokenizer_reconstructions(tmp_path, cli):
+    from sofdata.policy.train import load_flow2action
+
+    store = _store(tmp_path / "s.zarr")
+    cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "fast")
+    cli("train-tokenizer", "--store", store.root, "--out", tmp_path / "tok", "--preset", "tiny", "--steps", "2",
+        "--horizon", "8")
+    cli("train-flow2action", "--store", store.root, "--out", tmp_path / "f2a", "--tokenizer", tmp_path / "tok",
+        "--preset", "tiny", "--steps", "2", "--inputs", "recon")
+    model, ckpt = load_flow2action(tmp_path / "f2a")
+    assert ckpt["config"]["inputs"] == "recon" and model.cfg.horizon == 8
+    r = cli("train-flow2action", "--store", store.root, "--out", tmp_path / "f2b", "--preset", "tiny", "--steps", "2",
+            "--inputs", "recon", ok=False)
+    assert r.exit_code != 0 and "needs --tokenizer" in r.output

@@ -54,6 +54,8 @@ def write_report(out: Path, run: PipelineRun, state: dict[str, Any], seconds: fl
         if src.exists():
             shutil.copy(src, pics / f"curves-{name}.png")
     results_md = (run.run_dir("eval") / "results.md").read_text() if (run.run_dir("eval") / "results.md").exists() else ""
+    offline_md = run.run_dir("eval") / "offline.md"
+    offline_md = offline_md.read_text() if offline_md.exists() else "(not computed)\n"
     stage_lines = [f"| {s} | {state[s].get('seconds', 0):.0f} s | {_short(state[s].get('summary', {}))} |"
                    for s in run.stages() if s in state]
     tok = state["train-tokenizer"]["summary"]
@@ -64,6 +66,9 @@ def write_report(out: Path, run: PipelineRun, state: dict[str, Any], seconds: fl
         f"(target {TARGET_S} s on 2 CPU cores; up-to-date stages are skipped on a rerun).", "",
         "| stage | time | result |", "|---|---|---|", *stage_lines, "",
         "## Closed-loop success", "", results_md,
+        "## Where the chain loses (offline decomposition)", "",
+        "Flow2Action's action error on held-out labeled episodes when fed the store's flow, the tokenizer's "
+        "reconstruction of it and the flow decoded from the skill policy's tokens, beside BC:", "", offline_md,
         "## Optical flow", "", "Frame, colour-wheel flow and arrows:", "", "![flow](report/flow.png)", "",
         "## Skill tokenizer", "",
         f"Val L1 {tok.get('val_l1_px', 0):.4f} px at the working resolution (zero-flow baseline "

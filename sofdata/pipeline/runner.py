@@ -223,7 +223,9 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], _state: dict[str,
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
-    res = train_flow2action(run.store, _fresh_dir(run.run_dir("flow2action")), f2a_preset(opts.get("preset", "paper")),
+    overrides = {k: opts[k] for k in ("inputs",) if k in opts}
+    res = train_flow2action(run.store, _fresh_dir(run.run_dir("flow2action")),
+                            f2a_preset(opts.get("preset", "paper"), **overrides),
                             tokenizer=run.run_dir("tokenizer"), **_training_common(opts))
     return {k: res.report.get(k) for k in ("steps", "val_mse", "val_zero_mse", "val_mae", "labeled_episodes", "seconds")}
 
@@ -259,7 +261,19 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
                                        videos_per_task=opts.get("videos", 1)))
     write_results(results, out)
     run.say(to_markdown(results))
-    return {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in results}
+    summary: dict[str, Any] = {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in results}
+    if opts.get("offline", True) and (run.run_dir("flow2action") / "checkpoint.pt").exists():
+        from sofdata.policy.offline_eval import decompose, write_decomposition
+
+        policy_run, bc_run = run.run_dir("policy"), run.run_dir("bc")
+        dec = decompose(run.store, tokenizer=run.run_dir("tokenizer"), flow2action=run.run_dir("flow2action"),
+                        policy_run=policy_run if (policy_run / "checkpoint.pt").exists() else None,
+                        bc_run=bc_run if (bc_run / "checkpoint.pt").exists() else None,
+                        execute_steps=opts.get("execute_steps") or 8)
+        write_decomposition(dec, out)
+        run.say(dec.to_markdown())
+        summary["offline"] = {r.link: r.exec_mse for r in dec.rows}
+    return summary
 
 
 STAGE_FUNCS: dict[str, Callable[[PipelineRun, dict[str, Any], dict[str, Any]], dict[str, Any]]] = {

@@ -27,6 +27,9 @@ class Flow2ActionConfig:
     width: int = 64  # ResNet-18 stage widths width, 2w, 4w, 8w
     stages: int = 4
     use_frame: bool = True
+    # What the plans it is trained on are: "flow" (the store's flow) or "recon" (that flow passed through
+    # the tokenizer, encode + decode: the kind of plan it reads in closed loop).
+    inputs: str = "flow"
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128

@@ -152,6 +152,7 @@ class ActionData:
     starts: list[np.ndarray]  # flow index (T',2)
     task_ids: list[int]
     samples: np.ndarray
+    plans: list[np.ndarray] | None = None  # per episode (T',H,R,R,2) float16: a plan per start (Flow2Action "recon")
 
 
 def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str]) -> ActionData:
@@ -188,7 +189,7 @@ def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_s
 def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.device):
     flows, frames, acts, masks = [], [], [], []
     for e, s in data.samples[rows]:
-        f, _ = take_padded(data.flows[e], s, horizon)
+        f = data.plans[e][s].astype(np.float32) if data.plans is not None else take_padded(data.flows[e], s, horizon)[0]
         a, m = take_padded(data.actions[e], int(data.starts[e][s, 0]), horizon)
         flows.append(f)
         frames.append(data.frames[e][data.starts[e][s, 0]])
@@ -218,6 +219,16 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     eps = labeled_episodes(store, version)
     train, val, train_ids, val_ids = split_actions(eps, version, cfg.resolution, cfg.resolution, [], seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
+    if cfg.inputs not in ("flow", "recon"):
+        raise ConfigError(f"Flow2Action inputs {cfg.inputs!r}: expected flow or recon")
+    if cfg.inputs == "recon":
+        if tokenizer is None:
+            raise ConfigError("Flow2Action inputs 'recon' needs --tokenizer (the plans are its reconstructions)")
+        from sofdata.policy.recon_plans import attach_reconstructions
+
+        by_id = {e.id: e for e in eps}
+        attach_reconstructions(tokenizer, train, [by_id[i] for i in train_ids], device)
+        attach_reconstructions(tokenizer, val, [by_id[i] for i in (val_ids or train_ids)], device)
     if tokenizer is None and cfg.flow_scale == 1.0:
         cfg = replace(cfg, flow_scale=float(max(np.concatenate([f.reshape(-1) for f in train.flows]).std(), 1e-3)))
     dev = resolve_device(device)

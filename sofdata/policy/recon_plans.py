@@ -1,0 +1,50 @@
+"""Flow2Action trained on the plans it reads at run time: the tokenizer's reconstruction of each segment.
+
+Trained on the store's flow, Flow2Action meets in closed loop a different input: flow decoded from
+skill tokens, smoother and weaker than the estimate (the offline decomposition measures the gap). With
+``inputs="recon"`` every training segment is passed through the tokenizer (encode, quantise, decode with
+the segment's first frame) once, before training, and Flow2Action learns from those plans.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from sofdata.frames import resize_frames, take_padded
+
+if TYPE_CHECKING:
+    from sofdata.policy.train import ActionData
+
+
+@torch.no_grad()
+def reconstruct_segments(model, flow: np.ndarray, first_frames: np.ndarray, starts: np.ndarray,
+                         batch: int = 128) -> np.ndarray:
+    """(S,H,R,R,2) float16 reconstructions of the segments of ``flow`` (T',R,R,2 px at the tokenizer's
+    resolution) starting at ``starts``; ``first_frames`` (S,h,w,3) are the frames where they start."""
+    cfg = model.cfg
+    dev = next(model.parameters()).device
+    images = resize_frames(first_frames, cfg.image_size).transpose(0, 3, 1, 2)
+    out = np.empty((len(starts), cfg.horizon, cfg.resolution, cfg.resolution, 2), np.float16)
+    for s in range(0, len(starts), batch):
+        seg = np.stack([take_padded(flow, int(t), cfg.horizon)[0] for t in starts[s : s + batch]])
+        x = torch.from_numpy(np.ascontiguousarray(seg.transpose(0, 1, 4, 2, 3))).float().to(dev) / cfg.flow_scale
+        img = torch.from_numpy(np.ascontiguousarray(images[s : s + batch])).float().to(dev)
+        recon, _ = model(x, img)
+        out[s : s + batch] = (recon * cfg.flow_scale).permute(0, 1, 3, 4, 2).cpu().numpy().astype(np.float16)
+    return out
+
+
+def attach_reconstructions(tokenizer: Path, data: "ActionData", episodes: list, device: str = "cpu") -> None:
+    """Fill ``data.plans``: per episode (``episodes`` in ``data``'s order), the reconstruction of the segment
+    at every flow step, conditioned on the stored frame (as the closed loop conditions on the camera frame)."""
+    from sofdata.skills.train import load_tokenizer
+
+    model, _ = load_tokenizer(tokenizer, device)
+    plans = []
+    for ep, flow, index in zip(episodes, data.flows, data.starts):
+        plans.append(reconstruct_segments(model, flow, ep.frames()[index[:, 0]], np.arange(len(flow))))
+    data.plans = plans
