@@ -38,7 +38,7 @@ def _store(root, episodes=3, t=20, size=32):
         base = cv2.resize(rng.integers(0, 255, (size // 4, size // 2, 3), dtype=np.uint8), (size * 2, size),
                           interpolation=cv2.INTER_CUBIC)
         frames = np.stack([np.roll(base, i, axis=1)[:, :size] for i in range(t)])  # content moves right 1 px/frame
-        with store.episode_writer(f"ep{e}", {"task": "roll", "language": "roll"}) as wr:
+        with store.episode_writer(f"ep{e}", {"task": "roll", "language": "roll", "fps": 20.0}) as wr:
             wr.append_frames(frames, np.arange(t) / 20)
             wr.set_actions(rng.uniform(-1, 1, (t - 1, 4)).astype(np.float32))
             wr.commit()
@@ -60,6 +60,12 @@ def test_gap_flow_through_cli_recorded_and_trainable(tmp_path, cli):
     assert not is_done(ep, "dis-fast-g3", FlowConfig("dis", {"preset": "fast"}, gap=2))
     # the rolled texture moves 1 px per frame: 3 px over the gap
     assert np.median(ep.flow("dis-fast-g3")[..., 0]) == pytest.approx(3.0, abs=0.5)
+    # the same gap as a time: 0.15 s at 20 fps = 3 frames, a version of its own
+    cli("flow", "--store", tmp_path / "s.zarr", "--estimator", "dis", "--preset", "fast", "--gap-seconds", "0.15")
+    assert np.all(np.diff(ep.flow_index("dis-fast-g0.15s"), axis=1) == 3)
+    assert ep.product_lineage("flow", "dis-fast-g0.15s")["gap"] == 3
+    with pytest.raises(ConfigError, match="not both"):
+        FlowConfig(gap=2, gap_seconds=0.1)
     res = train_flow2action(tmp_path / "s.zarr", tmp_path / "f2a", f2a_preset("tiny", horizon=4, resolution=16),
                             flow="dis-fast-g3", steps=2, device="cpu")
     assert res.report["steps"] == 2
@@ -74,14 +80,16 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
     doc["store"], doc["runs"] = str(tmp_path / "s.zarr"), str(tmp_path / "runs")
     doc["stages"]["train-flow2action"].pop("inputs", None)
     base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
-    for stage, key, value in (("flow", "gap", 5), ("train-tokenizer", "moving_weight", 3.5),
+    for stage, key, value in (("flow", "gap", 5), ("flow", "gap_seconds", 0.3), ("train-tokenizer", "moving_weight", 3.5),
                               ("train-flow2action", "inputs", "recon")):
         changed = json.loads(json.dumps(doc))
+        changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value
         prints = PipelineRun(validate(changed, "x")).fingerprints()
         assert prints[stage] != base[stage] and prints["evaluate"] != base["evaluate"]
         assert prints["ingest"] == base["ingest"]
         bad = json.loads(json.dumps(doc))
+        bad["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         bad["stages"][stage][key] = -1 if key != "inputs" else "pixels"
         with pytest.raises(ConfigError, match=key if key != "inputs" else "allowed: flow, recon"):
             validate(bad, "x")

@@ -58,6 +58,7 @@ def flow(
     stride: Annotated[int, typer.Option(help="Flow between frames t and t+k, every k frames.")] = 1,
     gap: Annotated[int | None, typer.Option(help="Frames between the two frames of a pair (default: the stride); "
                                             "--gap k --stride 1: a flow per frame spanning k frames.")] = None,
+    gap_seconds: Annotated[float | None, typer.Option(help="The gap as a time: round(s * fps) frames per episode.")] = None,
     batch: Annotated[int | None, typer.Option(help="Pairs per estimator call.")] = None,
     name: Annotated[str | None, typer.Option(help="Version name (default from estimator and parameters).")] = None,
     episodes: Annotated[str | None, typer.Option(help="Comma-separated episode ids (default: all).")] = None,
@@ -78,7 +79,7 @@ def flow(
         estimator=est_name,
         options={k: v for k, v in estimator_options(est_name, preset, weights, device, precision,
                                                      channels_last).items() if v is not None},
-        size_hw=parse_hw(size), stride=stride, batch=batch, gap=gap,
+        size_hw=parse_hw(size), stride=stride, batch=batch, gap=gap, gap_seconds=gap_seconds,
     )
     ids = [e for e in episodes.split(",") if e] if episodes else None
     with progress() as bar:
@@ -89,7 +90,7 @@ def flow(
             console.print(f"flow version [bold]{version}[/] ({est_name}): {len(todo)} to compute, "
                           f"{len(all_eps) - len(todo)} done")
             bar.update(ep_task, total=len(todo))
-            bar.update(pair_task, total=sum(len(frame_pairs(e.num_frames, stride, gap)) for e in todo))
+            bar.update(pair_task, total=sum(len(frame_pairs(e.num_frames, stride, config.gap_for(e))) for e in todo))
 
         def on_episode(eid, error):
             bar.advance(ep_task)

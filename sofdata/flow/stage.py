@@ -47,8 +47,15 @@ class FlowConfig:
     stride: int = 1
     batch: int | None = None
     gap: int | None = None
+    # Or the gap as a time: k = round(gap_seconds * fps) frames (at least 1), per episode, so one setting
+    # gives comparable motion per flow field for an 80 Hz simulator and a 5 Hz real dataset.
+    gap_seconds: float | None = None
 
     def __post_init__(self) -> None:
+        if self.gap is not None and self.gap_seconds is not None:
+            raise ConfigError("give --gap or --gap-seconds, not both")
+        if self.gap_seconds is not None and self.gap_seconds <= 0:
+            raise ConfigError(f"--gap-seconds must be > 0, got {self.gap_seconds}")
         if self.stride < 1:
             raise ConfigError(f"--stride must be >= 1, got {self.stride}")
         if self.gap is not None and self.gap < 1:
@@ -57,6 +64,12 @@ class FlowConfig:
     @property
     def frame_gap(self) -> int:
         return self.gap or self.stride
+
+    def gap_for(self, ep: Episode) -> int:
+        """The frame gap of ``ep``'s pairs: from ``gap_seconds`` and its fps when set (no fps: 1 frame)."""
+        if self.gap_seconds is None:
+            return self.frame_gap
+        return max(1, int(round(self.gap_seconds * float(ep.fps or 0)))) if ep.fps else 1
         if self.batch is not None and self.batch < 1:
             raise ConfigError(f"--batch must be >= 1, got {self.batch}")
 
@@ -66,6 +79,8 @@ class FlowConfig:
         ident = {"estimator": self.estimator, "options": opts, "size_hw": self.size_hw, "stride": self.stride}
         if self.frame_gap != self.stride:  # only then: versions made before the option keep their hash
             ident["gap"] = self.frame_gap
+        if self.gap_seconds is not None:
+            ident["gap_seconds"] = self.gap_seconds
         return ident
 
     def default_name(self, record: dict[str, Any]) -> str:
@@ -83,6 +98,8 @@ class FlowConfig:
             parts.append(f"s{self.stride}")
         if self.frame_gap != self.stride:
             parts.append(f"g{self.frame_gap}")
+        if self.gap_seconds is not None:
+            parts.append(f"g{self.gap_seconds:g}s")
         return "-".join(parts)
 
 
@@ -137,7 +154,7 @@ def _prefetch(iterator: Iterator[Any], depth: int = 2) -> Iterator[Any]:
 
 def _episode_batches(ep: Episode, config: FlowConfig, batch: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Yield (frames_a, frames_b) batches; frames are read once, in chunks."""
-    pairs = frame_pairs(ep.num_frames, config.stride, config.frame_gap)
+    pairs = frame_pairs(ep.num_frames, config.stride, config.gap_for(ep))
     for s in range(0, len(pairs), batch):
         chunk = pairs[s : s + batch]
         lo, hi = int(chunk[:, 0].min()), int(chunk[:, 1].max()) + 1
@@ -151,7 +168,7 @@ def lineage_for(ep: Episode, version: str, config: FlowConfig, record: dict[str,
         "version": version,
         "config_hash": config_hash(config.identity()),
         "stride": config.stride,
-        "gap": config.frame_gap,
+        "gap": config.gap_for(ep),
         "estimator": record,
         "episode_committed_at": ep.meta["committed_at"],
         "source_fingerprint": ep.meta.get("source_fingerprint"),
@@ -183,9 +200,10 @@ def compute_episode_flow(
 ) -> int:
     """Compute and commit the flow of one episode; returns the number of flow fields."""
     batch = config.batch or getattr(estimator, "auto_batch", None) or estimator.default_batch
-    pairs = frame_pairs(ep.num_frames, config.stride, config.frame_gap)
+    pairs = frame_pairs(ep.num_frames, config.stride, config.gap_for(ep))
     if len(pairs) == 0:
-        raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}, gap {config.frame_gap}")
+        raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}, "
+                           f"gap {config.gap_for(ep)}")
     h, w = config.size_hw or (ep.height, ep.width)
     with store.product_writer(ep.id, "flow", version) as writer:
         writer.create("flow", (len(pairs), h, w, 2), "float16")
