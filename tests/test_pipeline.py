@@ -113,6 +113,7 @@ def test_demo_small_end_to_end_with_report(tmp_path, cli):
     assert "demo finished in" in r.output
     report = (tmp_path / "demo" / "REPORT.md").read_text()
     assert "| sof |" in report and "| bc |" in report and "handle-press" in report
+    assert "(c) Flow2Action on policy tokens (topk)" in report and "| BC |" in report  # the offline decomposition
     for pic in ("flow.png", "curves-tokenizer.png", "curves-policy.png", "skills/gallery.png"):
         assert (tmp_path / "demo" / "report" / pic).stat().st_size > 1000
     r = cli(*args)
