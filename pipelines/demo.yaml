@@ -12,6 +12,6 @@ stages:
   train-tokenizer: {preset: tiny, steps: 500}
   tokenize: {stride: 1}
   train-policy: {preset: tiny, steps: 400}
-  train-flow2action: {preset: tiny, steps: 400}
+  train-flow2action: {preset: tiny, steps: 400, inputs: recon}
   train-bc: {preset: tiny, steps: 400}
-  evaluate: {env: metaworld, policies: [sof, bc], episodes: 5, size: 64, max_steps: 200, videos: 1}
+  evaluate: {env: metaworld, policies: [sof, bc], episodes: 5, size: 64, max_steps: 200, videos: 1, decoding: greedy}

@@ -18,6 +18,6 @@ stages:
   train-tokenizer: {preset: tiny, steps: 1500}
   tokenize: {stride: 1}
   train-policy: {preset: tiny, steps: 1500}
-  train-flow2action: {preset: tiny, steps: 1500}
+  train-flow2action: {preset: tiny, steps: 1500, inputs: recon}
   train-bc: {preset: tiny, steps: 1500}
-  evaluate: {env: metaworld, policies: [sof, bc], episodes: 25, size: 64, max_steps: 500, videos: 1}
+  evaluate: {env: metaworld, policies: [sof, bc], episodes: 25, size: 64, max_steps: 500, videos: 1, decoding: greedy}

@@ -64,7 +64,7 @@ def evaluate(
     flow2action: Annotated[Path | None, typer.Option(help="sof: train-flow2action run dir.")] = None,
     bc_run: Annotated[Path | None, typer.Option(help="bc: train-bc run dir.")] = None,
     execute_steps: Annotated[int | None, typer.Option(help="Actions executed per plan before replanning.")] = None,
-    decoding: Annotated[str, typer.Option(help="sof: greedy | topk | beam.")] = "topk",
+    decoding: Annotated[str, typer.Option(help="sof: greedy | topk (the paper's \"beam 5\") | beam.")] = "greedy",
     camera: Annotated[str, typer.Option(help="Camera (must match training data).")] = "corner",
     size: Annotated[int, typer.Option(help="Image size (must match training data).")] = 128,
     max_steps: Annotated[int, typer.Option(help="Step limit per rollout.")] = 500,

@@ -49,14 +49,15 @@ def train_flow2action_cmd(
     tokenizer: Annotated[Path | None, typer.Option(help="Tokenizer run: match its resolution, horizon, flow scale.")] = None,
     preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
-    inputs: Annotated[str, typer.Option(help="flow: train on the store's flow; recon: on the tokenizer's "
-                                        "reconstruction of it (what closed loop reads).")] = "flow",
+    inputs: Annotated[str | None, typer.Option(help="flow: train on the store's flow; recon: on the tokenizer's "
+                                               "reconstruction of it, what closed loop reads (default: recon with "
+                                               "--tokenizer, else flow).")] = None,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
-    run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
+    run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow')), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision,
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))
     r = run.report

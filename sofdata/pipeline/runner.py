@@ -223,7 +223,7 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], _state: dict[str,
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
-    overrides = {k: opts[k] for k in ("inputs",) if k in opts}
+    overrides = {"inputs": opts.get("inputs", "recon")}  # measured (issue 15): recon beats flow in closed loop
     res = train_flow2action(run.store, _fresh_dir(run.run_dir("flow2action")),
                             f2a_preset(opts.get("preset", "paper"), **overrides),
                             tokenizer=run.run_dir("tokenizer"), **_training_common(opts))
@@ -253,7 +253,7 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
     for kind in opts.get("policies", ["sof", "bc"]):
         policy = build_policy(kind, tokenizer=run.run_dir("tokenizer"), policy_run=run.run_dir("policy"),
                               flow2action=run.run_dir("flow2action"), bc_run=run.run_dir("bc"), device="auto",
-                              execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "topk"))
+                              execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "greedy"))
         run.say(f"[evaluate] {kind}: {len(tasks)} task(s) x {opts.get('episodes', 25)} rollouts")
         results.append(evaluate_policy(policy, tasks, episodes=opts.get("episodes", 25), method=kind,
                                        camera=opts.get("camera", "corner"), size=opts.get("size", 128),
