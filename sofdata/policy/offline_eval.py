@@ -274,7 +274,8 @@ def decompose(
                      or (k.endswith("(stored)") and sig["size"] == [tc.resolution, tc.resolution]))
     gen = torch.Generator(device=dev).manual_seed(seed)
     h = tc.horizon
-    accs = {"flow": _Acc(), "recon": _Acc(), **{f"policy-{d}": _Acc() for d in decodings}, "bc": _Acc(), "zero": _Acc()}
+    accs = {"flow": _Acc(), "recon": _Acc(), **{f"policy-{d}": _Acc() for d in decodings}, "f2a-zero": _Acc(),
+            "bc": _Acc(), "zero": _Acc()}
     token_hits = {d: [0, 0] for d in decodings}
     for ep in eps:
         flow = resize_flow(ep.flow(version), tc.resolution)
@@ -299,6 +300,7 @@ def decompose(
                 accs[key].add_flow(plan, seg, valid, floor)
 
             f2a_err(seg, "flow")
+            f2a_err(np.zeros_like(seg), "f2a-zero")
             norm = _to(seg.transpose(0, 1, 4, 2, 3), dev).float() / tc.flow_scale
             recon, true_idx = tok(norm, _to(tok_frames[f0].transpose(0, 3, 1, 2), dev).float())
             f2a_err((recon * tc.flow_scale).permute(0, 1, 3, 4, 2).cpu().numpy(), "recon")
@@ -320,7 +322,8 @@ def decompose(
             accs["zero"].add_flow(np.zeros_like(seg), seg, valid, floor)
     names = {"flow": "(a) Flow2Action on store flow", "recon": "(b) Flow2Action on tokenizer reconstruction",
              **{f"policy-{d}": f"(c) Flow2Action on policy tokens ({d})" for d in decodings},
-             "bc": "BC", "zero": "zero action / zero flow"}
+             "f2a-zero": "(d) Flow2Action on zero flow (its frame input only)", "bc": "BC",
+             "zero": "zero action / zero flow"}
     rows = [accs[k].row(names[k]) for k in accs if accs[k].samples and (k != "bc" or bc is not None)]
     notes = {"flow_version": version, "noise_floor_px_working_res": floor,
              "token_accuracy": {d: (hit / tot if tot else None) for d, (hit, tot) in token_hits.items()} if pol else {},

@@ -102,7 +102,7 @@ def test_offline_decomposition_cli_end_to_end(tmp_path, cli):
     links = [row["link"] for row in doc["rows"]]
     assert links == ["(a) Flow2Action on store flow", "(b) Flow2Action on tokenizer reconstruction",
                      "(c) Flow2Action on policy tokens (topk)", "(c) Flow2Action on policy tokens (greedy)",
-                     "BC", "zero action / zero flow"]
+                     "(d) Flow2Action on zero flow (its frame input only)", "BC", "zero action / zero flow"]
     f2a_val = json.loads((runs / "f2a" / "config.json").read_text())["data"]["val_episodes"]
     assert doc["episodes"] == f2a_val and all(row["samples"] > 0 for row in doc["rows"])
     for row in doc["rows"]:
