@@ -7,11 +7,14 @@ runs: runs
 sources:
   - kind: metaworld
     options: {tasks: [handle-press, drawer-open, door-open], episodes: 10, labeled: 4, size: 64, camera: corner}
+# Measured on the demo data (issue 15, 20 rollouts/task): Flow2Action trained on the tokenizer's
+# reconstructions (inputs: recon) and greedy skill decoding took SOF from 0.47 to 0.75-0.80 (BC 0.85);
+# flow over frames 0.1 s apart (flow.gap_seconds: 0.1) raised the flow signal but not the success rate.
 stages:
   flow: {estimator: dis, preset: medium}
   train-tokenizer: {preset: tiny, steps: 500}
   tokenize: {stride: 1}
   train-policy: {preset: tiny, steps: 400}
-  train-flow2action: {preset: tiny, steps: 400, inputs: recon}
+  train-flow2action: {preset: tiny, steps: 1200, inputs: recon}
   train-bc: {preset: tiny, steps: 400}
   evaluate: {env: metaworld, policies: [sof, bc], episodes: 5, size: 64, max_steps: 200, videos: 1, decoding: greedy}

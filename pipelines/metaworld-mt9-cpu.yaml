@@ -13,6 +13,9 @@ sources:
       labeled: 10
       size: 64
       camera: corner
+# Measured on the demo data (issue 15, 20 rollouts/task): Flow2Action trained on the tokenizer's
+# reconstructions (inputs: recon) and greedy skill decoding took SOF from 0.47 to 0.75-0.80 (BC 0.85);
+# flow over frames 0.1 s apart (flow.gap_seconds: 0.1) raised the flow signal but not the success rate.
 stages:
   flow: {estimator: dis, preset: medium}
   train-tokenizer: {preset: tiny, steps: 1500}
