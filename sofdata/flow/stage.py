@@ -43,24 +43,54 @@ FLOAT16_MAX = 65504.0
 
 @dataclass(frozen=True)
 class FlowConfig:
-    """What defines a flow version: estimator, its options, resize and stride."""
+    """What defines a flow version: estimator, its options, resize, stride and gap.
+
+    ``stride``: a pair starts every ``stride`` frames; ``gap``: frames between the two frames of a
+    pair (default: the stride). ``gap=k, stride=1`` gives one flow per frame, each spanning k frames:
+    k times the motion of consecutive frames of a high-rate video, against the same estimator noise.
+    """
 
     estimator: str = "dis"
     options: dict[str, Any] = field(default_factory=dict)
     size_hw: tuple[int, int] | None = None
     stride: int = 1
     batch: int | None = None
+    gap: int | None = None
+    # Or the gap as a time: k = round(gap_seconds * fps) frames (at least 1), per episode, so one setting
+    # gives comparable motion per flow field for an 80 Hz simulator and a 5 Hz real dataset.
+    gap_seconds: float | None = None
 
     def __post_init__(self) -> None:
+        if self.gap is not None and self.gap_seconds is not None:
+            raise ConfigError("give --gap or --gap-seconds, not both")
+        if self.gap_seconds is not None and self.gap_seconds <= 0:
+            raise ConfigError(f"--gap-seconds must be > 0, got {self.gap_seconds}")
         if self.stride < 1:
             raise ConfigError(f"--stride must be >= 1, got {self.stride}")
+        if self.gap is not None and self.gap < 1:
+            raise ConfigError(f"--gap must be >= 1, got {self.gap}")
+
+    @property
+    def frame_gap(self) -> int:
+        return self.gap or self.stride
+
+    def gap_for(self, ep: Episode) -> int:
+        """The frame gap of ``ep``'s pairs: from ``gap_seconds`` and its fps when set (no fps: 1 frame)."""
+        if self.gap_seconds is None:
+            return self.frame_gap
+        return max(1, int(round(self.gap_seconds * float(ep.fps or 0)))) if ep.fps else 1
         if self.batch is not None and self.batch < 1:
             raise ConfigError(f"--batch must be >= 1, got {self.batch}")
 
     def identity(self) -> dict[str, Any]:
         """The fields that change the numbers (batch size and device do not)."""
         opts = {k: v for k, v in self.options.items() if k not in ("device", "threads", "weights")}
-        return {"estimator": self.estimator, "options": opts, "size_hw": self.size_hw, "stride": self.stride}
+        ident = {"estimator": self.estimator, "options": opts, "size_hw": self.size_hw, "stride": self.stride}
+        if self.frame_gap != self.stride:  # only then: versions made before the option keep their hash
+            ident["gap"] = self.frame_gap
+        if self.gap_seconds is not None:
+            ident["gap_seconds"] = self.gap_seconds
+        return ident
 
     def default_name(self, record: dict[str, Any]) -> str:
         parts = [self.estimator]
@@ -75,16 +105,21 @@ class FlowConfig:
             parts.append(f"{self.size_hw[0]}x{self.size_hw[1]}")
         if self.stride != 1:
             parts.append(f"s{self.stride}")
+        if self.frame_gap != self.stride:
+            parts.append(f"g{self.frame_gap}")
+        if self.gap_seconds is not None:
+            parts.append(f"g{self.gap_seconds:g}s")
         return "-".join(parts)
 
     @classmethod
     def from_options(cls, estimator: str = "auto", *, preset: str | None = None, weights: Any = None,
                      device: str = "auto", precision: str = "fp32", channels_last: bool = False,
-                     size_hw: tuple[int, int] | None = None, stride: int = 1, batch: int | None = None) -> FlowConfig:
+                     size_hw: tuple[int, int] | None = None, stride: int = 1, batch: int | None = None,
+                     gap: int | None = None, gap_seconds: float | None = None) -> FlowConfig:
         """The config from user-facing options (CLI and pipeline files alike); ``auto`` is resolved here."""
         name = resolve_estimator(estimator)
         return cls(name, estimator_options(name, preset, weights, device, precision, channels_last),
-                   size_hw, stride, batch)
+                   size_hw, stride, batch, gap, gap_seconds)
 
 
 @dataclass
@@ -106,10 +141,11 @@ def to_float16(flow: np.ndarray) -> np.ndarray:
     return np.asarray(half).reshape(flow.shape)
 
 
-def frame_pairs(num_frames: int, stride: int) -> np.ndarray:
-    """(T',2) int32 frame index pairs (t, t+stride) for t = 0, stride, 2*stride, ..."""
-    starts = np.arange(0, num_frames - stride, stride, dtype=np.int32)
-    return np.stack([starts, starts + stride], 1) if len(starts) else np.zeros((0, 2), np.int32)
+def frame_pairs(num_frames: int, stride: int, gap: int | None = None) -> np.ndarray:
+    """(T',2) int32 frame index pairs (t, t+gap) for t = 0, stride, 2*stride, ... (gap defaults to stride)."""
+    gap = gap or stride
+    starts = np.arange(0, num_frames - gap, stride, dtype=np.int32)
+    return np.stack([starts, starts + gap], 1) if len(starts) else np.zeros((0, 2), np.int32)
 
 
 def _prefetch(iterator: Iterator[Any], depth: int = 2) -> Iterator[Any]:
@@ -137,7 +173,7 @@ def _prefetch(iterator: Iterator[Any], depth: int = 2) -> Iterator[Any]:
 
 def _episode_batches(ep: Episode, config: FlowConfig, batch: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Yield (frames_a, frames_b) batches; frames are read once, in chunks."""
-    pairs = frame_pairs(ep.num_frames, config.stride)
+    pairs = frame_pairs(ep.num_frames, config.stride, config.gap_for(ep))
     for s in range(0, len(pairs), batch):
         chunk = pairs[s : s + batch]
         lo, hi = int(chunk[:, 0].min()), int(chunk[:, 1].max()) + 1
@@ -150,6 +186,8 @@ def lineage_for(ep: Episode, version: str, config: FlowConfig, record: dict[str,
         "kind": FLOW,
         "version": version,
         "config_hash": config_hash(config.identity()),
+        "stride": config.stride,
+        "gap": config.gap_for(ep),
         "estimator": record,
         **upstream(ep, FLOW),
         "source_fingerprint": ep.meta.get("source_fingerprint"),
@@ -176,9 +214,10 @@ def compute_episode_flow(
 ) -> int:
     """Compute and commit the flow of one episode; returns the number of flow fields."""
     batch = config.batch or getattr(estimator, "auto_batch", None) or estimator.default_batch
-    pairs = frame_pairs(ep.num_frames, config.stride)
+    pairs = frame_pairs(ep.num_frames, config.stride, config.gap_for(ep))
     if len(pairs) == 0:
-        raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}")
+        raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}, "
+                           f"gap {config.gap_for(ep)}")
     h, w = config.size_hw or (ep.height, ep.width)
     with store.product_writer(ep.id, FLOW, version) as writer:
         writer.create(FLOW, (len(pairs), h, w, 2), "float16")

@@ -22,6 +22,7 @@ from sofdata.errors import ConfigError, SofdataError
 from sofdata.pipeline.spec import STAGES
 from sofdata.store.lineage import code_version, config_hash
 from sofdata.store.writer import write_json_atomic
+from sofdata.train.runs import has_checkpoint
 
 STATE_FILE = "pipeline-state.json"
 Say = Callable[[str], None]
@@ -175,7 +176,8 @@ def _flow(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dic
     config = FlowConfig.from_options(opts.get("estimator", "auto"), preset=opts.get("preset"),
                                      weights=opts.get("weights"), device=opts.get("device", "auto"),
                                      precision=opts.get("precision", "fp32"), size_hw=parse_hw(opts.get("size")),
-                                     stride=opts.get("stride", 1), batch=opts.get("batch"))
+                                     stride=opts.get("stride", 1), batch=opts.get("batch"), gap=opts.get("gap"),
+                                     gap_seconds=opts.get("gap_seconds"))
     report = run_flow(run.store, config, name=opts.get("name"))
     if report.errors:
         raise SofdataError("; ".join(report.errors[:3]))
@@ -192,7 +194,7 @@ def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, An
     from sofdata.skills.model import preset
     from sofdata.skills.train import train_tokenizer
 
-    overrides = {k: opts[k] for k in ("resolution", "horizon") if k in opts}
+    overrides = {k: opts[k] for k in ("resolution", "horizon", "moving_weight") if k in opts}
     res = train_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")), preset(opts.get("preset", "paper"), **overrides),
                           flow=state.get("flow", {}).get("summary", {}).get("version"), **_training_common(opts))
     return {k: res.report.get(k) for k in ("steps", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px", "val_code_usage",
@@ -221,7 +223,9 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], _state: dict[str,
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
-    res = train_flow2action(run.store, _fresh_dir(run.run_dir("flow2action")), f2a_preset(opts.get("preset", "paper")),
+    overrides = {"inputs": opts.get("inputs", "recon")}  # measured (issue 15): recon beats flow in closed loop
+    res = train_flow2action(run.store, _fresh_dir(run.run_dir("flow2action")),
+                            f2a_preset(opts.get("preset", "paper"), **overrides),
                             tokenizer=run.run_dir("tokenizer"), **_training_common(opts))
     return {k: res.report.get(k) for k in ("steps", "val_mse", "val_zero_mse", "val_mae", "labeled_episodes", "seconds")}
 
@@ -248,12 +252,24 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
     ev = evaluate(opts.get("policies", ["sof", "bc"]), run.run_dir("eval"), tasks=tasks, episodes=episodes,
                   tokenizer=run.run_dir("tokenizer"), policy_run=run.run_dir("policy"),
                   flow2action=run.run_dir("flow2action"), bc_run=run.run_dir("bc"), device="auto",
-                  execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "topk"),
+                  execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "greedy"),
                   camera=opts.get("camera", "corner"), size=opts.get("size", 128),
                   max_steps=opts.get("max_steps", 500), videos=opts.get("videos", 1),
                   on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x {episodes} rollouts"))
     run.say(to_markdown(ev.results))
-    return {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in ev.results}
+    summary: dict[str, Any] = {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in ev.results}
+    if opts.get("offline", True) and has_checkpoint(run.run_dir("flow2action")):
+        from sofdata.policy.offline_eval import decompose, write_decomposition
+
+        policy_run, bc_run = run.run_dir("policy"), run.run_dir("bc")
+        dec = decompose(run.store, tokenizer=run.run_dir("tokenizer"), flow2action=run.run_dir("flow2action"),
+                        policy_run=policy_run if has_checkpoint(policy_run) else None,
+                        bc_run=bc_run if has_checkpoint(bc_run) else None,
+                        execute_steps=opts.get("execute_steps") or 8)
+        write_decomposition(dec, run.run_dir("eval"))
+        run.say(dec.to_markdown())
+        summary["offline"] = {r.link: r.exec_mse for r in dec.rows}
+    return summary
 
 
 STAGE_FUNCS: dict[str, Callable[[PipelineRun, dict[str, Any], dict[str, Any]], dict[str, Any]]] = {

@@ -114,6 +114,7 @@ class ActionData:
     starts: list[np.ndarray]  # flow index (T',2)
     task_ids: list[int]
     samples: np.ndarray
+    plans: list[np.ndarray] | None = None  # per episode (T',H,R,R,2) float16: a plan per start (Flow2Action "recon")
 
 
 def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str]) -> ActionData:
@@ -121,8 +122,9 @@ def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_si
     for pos, ep in enumerate(eps):
         if flow is not None:
             idx = ep.flow_index(flow)
-            if np.any(idx[:, 1] - idx[:, 0] != 1):
-                raise ConfigError(f"flow {flow!r} has a frame stride > 1: Flow2Action needs consecutive-frame flow")
+            if len(idx) > 1 and np.any(np.diff(idx[:, 0]) != 1):
+                raise ConfigError(f"flow {flow!r} has a stride > 1: Flow2Action needs a flow field starting at every "
+                                  "frame (a --gap is fine)")
             flows.append(resize_flow(ep.flow(flow), resolution))
             index.append(idx)
             n = len(idx)
@@ -149,7 +151,7 @@ def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_s
 def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.device):
     flows, frames, acts, masks = [], [], [], []
     for e, s in data.samples[rows]:
-        f, _ = take_padded(data.flows[e], s, horizon)
+        f = data.plans[e][s].astype(np.float32) if data.plans is not None else take_padded(data.flows[e], s, horizon)[0]
         a, m = take_padded(data.actions[e], int(data.starts[e][s, 0]), horizon)
         flows.append(f)
         frames.append(data.frames[e][data.starts[e][s, 0]])
@@ -179,6 +181,16 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     eps = labeled_episodes(store, version)
     train, val, train_ids, val_ids = split_actions(eps, version, cfg.resolution, cfg.resolution, [], seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
+    if cfg.inputs not in ("flow", "recon"):
+        raise ConfigError(f"Flow2Action inputs {cfg.inputs!r}: expected flow or recon")
+    if cfg.inputs == "recon":
+        if tokenizer is None:
+            raise ConfigError("Flow2Action inputs 'recon' needs --tokenizer (the plans are its reconstructions)")
+        from sofdata.policy.recon_plans import attach_reconstructions
+
+        by_id = {e.id: e for e in eps}
+        attach_reconstructions(tokenizer, train, [by_id[i] for i in train_ids], device)
+        attach_reconstructions(tokenizer, val, [by_id[i] for i in (val_ids or train_ids)], device)
     if tokenizer is None and cfg.flow_scale == 1.0:
         cfg = replace(cfg, flow_scale=float(max(np.concatenate([f.reshape(-1) for f in train.flows]).std(), 1e-3)))
     dev = resolve_device(device)
