@@ -57,6 +57,8 @@ def flow(
     size: Annotated[str | None, typer.Option(help="Resize frames to HxW before estimation.")] = None,
     stride: Annotated[int, typer.Option(help="Flow between frames t and t+k, every k frames.")] = 1,
     batch: Annotated[int | None, typer.Option(help="Pairs per estimator call.")] = None,
+    flow_encoding: Annotated[str, typer.Option(help="fixed16 (int16, 1/64 px steps, <= 0.0078 px off, +-512 px) "
+                                                    "| float16 (the encoding of earlier versions).")] = "fixed16",
     name: Annotated[str | None, typer.Option(help="Version name (default from estimator and parameters).")] = None,
     episodes: Annotated[str | None, typer.Option(help="Comma-separated episode ids (default: all).")] = None,
     overwrite: OverwriteOpt = False,
@@ -76,7 +78,7 @@ def flow(
         estimator=est_name,
         options={k: v for k, v in estimator_options(est_name, preset, weights, device, precision,
                                                      channels_last).items() if v is not None},
-        size_hw=parse_hw(size), stride=stride, batch=batch,
+        size_hw=parse_hw(size), stride=stride, batch=batch, encoding=flow_encoding,
     )
     ids = [e for e in episodes.split(",") if e] if episodes else None
     with progress() as bar:

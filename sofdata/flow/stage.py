@@ -1,14 +1,24 @@
 """The flow stage: forward flow of every episode, written back to the store as a named version.
 
-Frames are read, decoded and resized in a background thread while the
-estimator runs, and the float16 results are compressed and written in
-another, so the estimator is never waiting on the store. Memory is bounded by
-a few batches, whatever the episode or store size.
+The in-process stage is a pipeline across episodes (``run_pipeline``): a pool of
+reader threads reads, decodes and resizes the frames of the next episodes, each
+frame chunk once; the calling thread only feeds the estimator, batch after
+batch, whatever episode they belong to; one writer thread behind a bounded
+queue encodes the flow and writes it, committing each episode with one atomic
+rename when its last batch is written. Memory is bounded by the queue depths
+(a few batches), whatever the episode or store size. A failure while reading,
+estimating or writing one episode discards that episode's staging folder and
+the others go on. ``compute_episode_flow`` is the one-episode form (Dask tasks).
+
+Flow is stored as ``fixed16`` (int16 fixed point, 1/64 px steps, at most
+0.0078 px off, the default) or ``float16`` (the encoding of versions made
+before it); the measured storage error is kept in each episode's lineage.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -24,12 +34,15 @@ from sofdata.flow.base import Estimator, load_estimator
 from sofdata.frames import resize_frames
 from sofdata.stages import StageReport, run_episodes
 from sofdata.store import Episode, Store, open_store
+from sofdata.store import layout
 from sofdata.store.layout import FLOW_CHUNK_T
 from sofdata.store.lineage import code_version, config_hash
 
 log = logging.getLogger(__name__)
 
 FLOAT16_MAX = 65504.0
+ENCODINGS = ("fixed16", "float16")
+STAGE_ERRORS = (ProductError, ConfigError, ValueError, OSError)
 
 
 @dataclass(frozen=True)
@@ -41,8 +54,11 @@ class FlowConfig:
     size_hw: tuple[int, int] | None = None
     stride: int = 1
     batch: int | None = None
+    encoding: str = "fixed16"
 
     def __post_init__(self) -> None:
+        if self.encoding not in ENCODINGS:
+            raise ConfigError(f"flow encoding {self.encoding!r}: expected one of {', '.join(ENCODINGS)}")
         if self.stride < 1:
             raise ConfigError(f"--stride must be >= 1, got {self.stride}")
         if self.batch is not None and self.batch < 1:
@@ -50,8 +66,11 @@ class FlowConfig:
 
     def identity(self) -> dict[str, Any]:
         """The fields that change the numbers (batch size and device do not)."""
-        opts = {k: v for k, v in self.options.items() if k not in ("device", "threads", "weights")}
-        return {"estimator": self.estimator, "options": opts, "size_hw": self.size_hw, "stride": self.stride}
+        opts = {k: v for k, v in self.options.items() if k not in ("device", "threads", "weights", "backend")}
+        ident = {"estimator": self.estimator, "options": opts, "size_hw": self.size_hw, "stride": self.stride}
+        if self.encoding != "float16":  # versions made before encodings existed keep their hash
+            ident["encoding"] = self.encoding
+        return ident
 
     def default_name(self, record: dict[str, Any]) -> str:
         parts = [self.estimator]
@@ -88,6 +107,36 @@ def to_float16(flow: np.ndarray) -> np.ndarray:
     return np.asarray(half).reshape(flow.shape)
 
 
+def max_abs(flow: np.ndarray) -> float:
+    """max |flow| in one vectorised pass (NaN-free estimator output)."""
+    flow = np.ascontiguousarray(flow, dtype=np.float32)
+    return float(cv2.norm(flow.reshape(-1, flow.shape[-2] * flow.shape[-1]), cv2.NORM_INF)) if flow.size else 0.0
+
+
+def fixed16_rows(flow: np.ndarray, peak: float) -> tuple[np.ndarray, int]:
+    """Flow ready for the fixed-point array (float32, clipped to its range) and the number of values clipped."""
+    flow = np.ascontiguousarray(flow, dtype=np.float32)
+    if peak <= layout.FLOW_FIXED_LIMIT:
+        return flow, 0
+    clipped = int(np.count_nonzero(np.abs(flow) > layout.FLOW_FIXED_LIMIT))
+    return np.clip(flow, -layout.FLOW_FIXED_LIMIT, layout.FLOW_FIXED_LIMIT), clipped
+
+
+def storage_record(encoding: str, peak: float, clipped: int) -> dict[str, Any]:
+    """What storing the flow cost in accuracy, in px: the bound of the rounding error given the largest
+    |flow| of the episode (plus the excess of clipped values), kept in each episode's lineage."""
+    if encoding == "fixed16":
+        bound = 0.5 / layout.FLOW_FIXED_SCALE
+        excess = max(0.0, peak - layout.FLOW_FIXED_LIMIT)
+        return {"encoding": "fixed16", "scale": layout.FLOW_FIXED_SCALE, "dtype_stored": "int16",
+                "max_abs_flow_px": round(peak, 4), "clipped_values": clipped,
+                "max_abs_error_px": max(bound, excess)}
+    # float16: half an ulp at the largest magnitude (relative 2^-11), exact below 2^-14 steps
+    excess = max(0.0, peak - FLOAT16_MAX)
+    return {"encoding": "float16", "dtype_stored": "float16", "max_abs_flow_px": round(peak, 4),
+            "clipped_values": None if not excess else "some", "max_abs_error_px": max(min(peak, FLOAT16_MAX) * 2.0**-11, excess)}
+
+
 def frame_pairs(num_frames: int, stride: int) -> np.ndarray:
     """(T',2) int32 frame index pairs (t, t+stride) for t = 0, stride, 2*stride, ..."""
     starts = np.arange(0, num_frames - stride, stride, dtype=np.int32)
@@ -117,26 +166,61 @@ def _prefetch(iterator: Iterator[Any], depth: int = 2) -> Iterator[Any]:
         yield item
 
 
+class _FrameWindow:
+    """The frames of one episode for batches that move forward through it: read in whole frame chunks
+    and resized once each (batch edges no longer decode a chunk twice)."""
+
+    def __init__(self, ep: Episode, size_hw: tuple[int, int] | None, chunk: int = layout.FRAME_CHUNK_T) -> None:
+        self.ep, self.size_hw, self.chunk = ep, size_hw, chunk
+        self.start = 0
+        self.buf: np.ndarray | None = None
+
+    def get(self, lo: int, hi: int) -> np.ndarray:
+        """Frames lo..hi-1; ``lo`` never goes back."""
+        if self.buf is not None and lo > self.start:
+            drop = min(lo - self.start, len(self.buf))
+            self.buf, self.start = self.buf[drop:], self.start + drop
+        if self.buf is None or not len(self.buf):
+            self.buf, self.start = None, lo
+        end = self.start + (0 if self.buf is None else len(self.buf))
+        if hi > end:
+            stop = max(hi, min(self.ep.num_frames, -(-hi // self.chunk) * self.chunk))
+            new = resize_frames(self.ep.frames(end, stop), self.size_hw)
+            self.buf = new if self.buf is None else np.concatenate([self.buf, new])
+        assert self.buf is not None
+        return self.buf[lo - self.start : hi - self.start]
+
+
 def _episode_batches(ep: Episode, config: FlowConfig, batch: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """Yield (frames_a, frames_b) batches; frames are read once, in chunks."""
+    """Yield (frames_a, frames_b) batches of the episode's pairs (views: every frame is read, decoded and
+    resized once)."""
     pairs = frame_pairs(ep.num_frames, config.stride)
-    for s in range(0, len(pairs), batch):
-        chunk = pairs[s : s + batch]
-        lo, hi = int(chunk[:, 0].min()), int(chunk[:, 1].max()) + 1
-        frames = resize_frames(ep.frames(lo, hi), config.size_hw)
-        yield frames[chunk[:, 0] - lo], frames[chunk[:, 1] - lo]
+    window = _FrameWindow(ep, config.size_hw)
+    s = config.stride
+    for i in range(0, len(pairs), batch):
+        n = min(batch, len(pairs) - i)
+        lo = int(pairs[i, 0])
+        frames = window.get(lo, lo + n * s + 1)
+        yield frames[0 : n * s : s], frames[s : s + n * s : s]
 
 
-def lineage_for(ep: Episode, version: str, config: FlowConfig, record: dict[str, Any]) -> dict[str, Any]:
-    return {
+def lineage_for(ep: Episode, version: str, config: FlowConfig, record: dict[str, Any],
+                storage: dict[str, Any] | None = None) -> dict[str, Any]:
+    out = {
         "kind": "flow",
         "version": version,
         "config_hash": config_hash(config.identity()),
         "estimator": record,
+        "size_hw": list(config.size_hw) if config.size_hw else [ep.height, ep.width],
+        "resized": config.size_hw is not None and tuple(config.size_hw) != (ep.height, ep.width),
+        "stride": config.stride,
         "episode_committed_at": ep.meta["committed_at"],
         "source_fingerprint": ep.meta.get("source_fingerprint"),
         "code_version": code_version(),
     }
+    if storage is not None:
+        out["storage"] = storage
+    return out
 
 
 def is_done(ep: Episode, version: str, config: FlowConfig) -> bool:
@@ -157,44 +241,96 @@ def fit_batch(estimator: Estimator, config: FlowConfig, ep: Episode) -> None:
         estimator.auto_batch = estimator.probe_batch(h, w)
 
 
+def batch_size(config: FlowConfig, estimator: Estimator) -> int:
+    return config.batch or getattr(estimator, "auto_batch", None) or estimator.default_batch
+
+
+class _EpisodeOutput:
+    """The staged flow product of one episode, fed batch by batch and written in whole chunks (no chunk is
+    ever read back and rewritten). Only ever used by one thread: one writer per array."""
+
+    def __init__(self, store: Store, ep: Episode, version: str, config: FlowConfig, pairs: np.ndarray) -> None:
+        self.ep, self.config, self.pairs = ep, config, pairs
+        h, w = config.size_hw or (ep.height, ep.width)
+        self.writer = store.product_writer(ep.id, "flow", version)
+        try:
+            if config.encoding == "fixed16":
+                self.writer.create("flow", (len(pairs), h, w, 2), "float32", fixed_scale=layout.FLOW_FIXED_SCALE)
+            else:
+                self.writer.create("flow", (len(pairs), h, w, 2), "float16")
+        except BaseException:
+            self.writer.abort()
+            raise
+        self.pending: list[np.ndarray] = []
+        self.row = 0
+        self.peak = 0.0
+        self.clipped = 0
+
+    def add(self, flow: np.ndarray) -> None:
+        peak = max_abs(flow)
+        self.peak = max(self.peak, peak)
+        if self.config.encoding == "fixed16":
+            rows, clipped = fixed16_rows(flow, peak)
+            self.clipped += clipped
+        else:
+            rows = to_float16(flow)
+        self.pending.append(rows)
+        if sum(len(p) for p in self.pending) >= FLOW_CHUNK_T:
+            self._flush(final=False)
+
+    def _flush(self, final: bool) -> None:
+        if not self.pending:
+            return
+        block = self.pending[0] if len(self.pending) == 1 else np.concatenate(self.pending)
+        keep = len(block) if final else len(block) - len(block) % FLOW_CHUNK_T
+        if keep:
+            self.writer.write_rows("flow", self.row, block[:keep])
+            self.row += keep
+        self.pending = [block[keep:]] if keep < len(block) else []
+
+    def commit(self, record: dict[str, Any], version: str) -> int:
+        self._flush(final=True)
+        if self.row != len(self.pairs):
+            raise ProductError(f"episode {self.ep.id}: {self.row} flow fields for {len(self.pairs)} pairs")
+        self.writer.write("index", self.pairs)
+        storage = storage_record(self.config.encoding, self.peak, self.clipped)
+        self.writer.commit(lineage_for(self.ep, version, self.config, record, storage), overwrite=True)
+        return len(self.pairs)
+
+    def abort(self) -> None:
+        self.writer.abort()
+
+
+def _pairs_or_error(ep: Episode, config: FlowConfig) -> np.ndarray:
+    pairs = frame_pairs(ep.num_frames, config.stride)
+    if len(pairs) == 0:
+        raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}")
+    return pairs
+
+
 def compute_episode_flow(
     store: Store, ep: Episode, version: str, config: FlowConfig, estimator: Estimator,
     on_pairs: Callable[[int], None] | None = None,
 ) -> int:
-    """Compute and commit the flow of one episode; returns the number of flow fields."""
-    batch = config.batch or getattr(estimator, "auto_batch", None) or estimator.default_batch
-    pairs = frame_pairs(ep.num_frames, config.stride)
-    if len(pairs) == 0:
-        raise ProductError(f"episode {ep.id}: {ep.num_frames} frame(s) give no pair at stride {config.stride}")
-    h, w = config.size_hw or (ep.height, ep.width)
-    with store.product_writer(ep.id, "flow", version) as writer:
-        writer.create("flow", (len(pairs), h, w, 2), "float16")
-        results: queue.Queue = queue.Queue(maxsize=2)
-        errors: list[BaseException] = []
+    """Compute and commit the flow of one episode (reading ahead of the estimator, writing behind it);
+    returns the number of flow fields. The sequential form of ``run_pipeline``, same output bit for bit."""
+    batch = batch_size(config, estimator)
+    pairs = _pairs_or_error(ep, config)
+    out = _EpisodeOutput(store, ep, version, config, pairs)
+    results: queue.Queue = queue.Queue(maxsize=2)
+    errors: list[BaseException] = []
 
-        def write() -> None:
-            # Rows are written in whole chunks so no chunk is ever read back and rewritten.
-            pending: list[np.ndarray] = []
-            row = 0
-            while True:
-                item = results.get()
-                if item is not None:
-                    pending.append(to_float16(item))
-                n = sum(len(p) for p in pending)
-                if pending and (item is None or n >= FLOW_CHUNK_T):
-                    block = np.concatenate(pending)
-                    keep = len(block) if item is None else len(block) - len(block) % FLOW_CHUNK_T
-                    try:
-                        writer.write_rows("flow", row, block[:keep])
-                    except BaseException as err:
-                        errors.append(err)
-                    row += keep
-                    pending = [block[keep:]] if keep < len(block) else []
-                if item is None:
-                    return
+    def write() -> None:
+        while (item := results.get()) is not None:
+            if not errors:
+                try:
+                    out.add(item)
+                except BaseException as err:
+                    errors.append(err)
 
-        thread = threading.Thread(target=write, daemon=True)
-        thread.start()
+    thread = threading.Thread(target=write, daemon=True)
+    thread.start()
+    try:
         try:
             for frames_a, frames_b in _prefetch(_episode_batches(ep, config, batch)):
                 if errors:
@@ -207,9 +343,183 @@ def compute_episode_flow(
             thread.join()
         if errors:
             raise errors[0]
-        writer.write("index", pairs)
-        writer.commit(lineage_for(ep, version, config, estimator.record()), overwrite=True)
-    return len(pairs)
+        return out.commit(estimator.record(), version)
+    except BaseException:
+        out.abort()
+        raise
+
+
+_END, _ABORT = object(), object()
+
+
+class _Job:
+    """One episode on its way through the pipeline: the batches its reader prepared, in order."""
+
+    def __init__(self, ep: Episode, pairs: np.ndarray, depth: int) -> None:
+        self.ep, self.pairs = ep, pairs
+        self.batches: queue.Queue = queue.Queue(maxsize=depth)
+        self.cancelled = threading.Event()  # reader: stop; set by the estimator loop or the writer
+
+    def read(self, config: FlowConfig, batch: int) -> None:
+        try:
+            for item in _episode_batches(self.ep, config, batch):
+                if self.cancelled.is_set():
+                    break
+                self.batches.put(item)
+        except BaseException as err:  # handed to the estimator loop
+            self.batches.put(err)
+        self.batches.put(_END)
+
+    def drain(self) -> None:
+        """Cancel and consume what the reader still puts, until it has stopped."""
+        self.cancelled.set()
+        while self.batches.get() is not _END:
+            pass
+
+
+class _WriteBehind(threading.Thread):
+    """The one writer thread: encodes and writes each episode's flow from a bounded queue, commits it
+    after its last batch, and reports (job, pairs or error) in episode order."""
+
+    def __init__(self, store: Store, version: str, config: FlowConfig, record: dict[str, Any], depth: int) -> None:
+        super().__init__(name="sofdata-flow-writer", daemon=True)
+        self.store, self.version, self.config, self.record = store, version, config, record
+        self.inbox: queue.Queue = queue.Queue(maxsize=depth)
+        self.done: queue.Queue = queue.Queue()
+        self.current: tuple[_Job, _EpisodeOutput | None, BaseException | None] | None = None
+
+    def run(self) -> None:
+        while (item := self.inbox.get()) is not None:
+            job, payload = item
+            if self.current is None or self.current[0] is not job:
+                try:
+                    self.current = (job, _EpisodeOutput(self.store, job.ep, self.version, self.config, job.pairs), None)
+                except Exception as err:
+                    self.current = (job, None, err)
+                    job.cancelled.set()
+            _, out, error = self.current
+            if payload is _ABORT or payload is _END:
+                result: int | BaseException | None = None
+                if payload is _END and error is None and out is not None:
+                    try:
+                        result = out.commit(self.record, self.version)
+                    except Exception as err:
+                        error = err
+                if result is None and out is not None:
+                    out.abort()
+                if payload is _END:
+                    self.done.put((job, error if result is None else result))
+                self.current = None
+            elif error is None and out is not None:
+                try:
+                    out.add(payload)
+                except Exception as err:
+                    self.current = (job, out, err)
+                    job.cancelled.set()  # the estimator loop stops feeding this episode
+        if self.current is not None and self.current[1] is not None:
+            self.current[1].abort()
+
+
+def default_readers() -> int:
+    return max(1, min(2, len(os.sched_getaffinity(0))))
+
+
+def run_pipeline(
+    store: Store, todo: list[Episode], version: str, config: FlowConfig, estimator: Estimator,
+    report: FlowReport, on_episode: Callable[[str, str | None], None] | None = None,
+    on_pairs: Callable[[int], None] | None = None, *, readers: int | None = None, read_depth: int = 2,
+    write_depth: int = 2,
+) -> int:
+    """Flow of ``todo``, overlapped across episodes: ``readers`` threads read ahead (at most readers + 1
+    episodes, ``read_depth`` batches each), this thread runs the estimator, and one writer thread behind a
+    queue of ``write_depth`` batches writes and commits. Returns the pairs of the committed episodes; a
+    failing episode becomes a report entry and leaves nothing behind. Errors outside ``STAGE_ERRORS``
+    stop the run (after every staging folder of it is removed)."""
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    batch = batch_size(config, estimator)
+    readers = readers or default_readers()
+    writer = _WriteBehind(store, version, config, estimator.record(), write_depth)
+    writer.start()
+    pool = ThreadPoolExecutor(readers, thread_name_prefix="sofdata-flow-reader")
+    jobs: deque[_Job] = deque()
+    episodes = iter(todo)
+    total = 0
+
+    def finish(job: _Job, result: Any) -> None:
+        nonlocal total
+        if isinstance(result, BaseException) and not isinstance(result, STAGE_ERRORS):
+            raise result
+        if isinstance(result, BaseException):
+            msg = f"episode {job.ep.id}: {result}"
+            report.errors.append(msg)
+        else:
+            total += result
+            report.computed.append(job.ep.id)
+            msg = None
+        if on_episode:
+            on_episode(job.ep.id, msg)
+
+    def collect() -> None:
+        while True:
+            try:
+                job, result = writer.done.get_nowait()
+            except queue.Empty:
+                return
+            finish(job, result)
+
+    def refill() -> None:
+        while len(jobs) < readers + 1:
+            ep = next(episodes, None)
+            if ep is None:
+                return
+            try:
+                pairs = _pairs_or_error(ep, config)
+            except STAGE_ERRORS as err:
+                finish(_Job(ep, np.zeros((0, 2), np.int32), 1), err)
+                continue
+            job = _Job(ep, pairs, read_depth)
+            pool.submit(job.read, config, batch)
+            jobs.append(job)
+
+    try:
+        refill()
+        while jobs:
+            job = jobs.popleft()
+            refill()
+            try:
+                while (item := job.batches.get()) is not _END:
+                    if isinstance(item, BaseException):
+                        raise item
+                    if job.cancelled.is_set():  # the writer failed this episode: stop feeding it
+                        job.drain()
+                        break
+                    frames_a, frames_b = item
+                    writer.inbox.put((job, estimator(frames_a, frames_b)))
+                    if on_pairs:
+                        on_pairs(len(frames_a))
+                    collect()
+                writer.inbox.put((job, _END))
+            except STAGE_ERRORS as err:
+                job.drain()
+                writer.inbox.put((job, _ABORT))
+                finish(job, err)
+        writer.inbox.put(None)
+        writer.join()
+        collect()
+    except BaseException:
+        for job in jobs:
+            job.cancelled.set()
+        for job in jobs:
+            job.drain()
+        if writer.is_alive():
+            writer.inbox.put(None)
+            writer.join()
+        raise
+    finally:
+        pool.shutdown(wait=True)
+    return total
 
 
 def prepare_version(store: Store, config: FlowConfig, record: dict[str, Any], name: str | None,
@@ -242,8 +552,12 @@ def run_flow(
     on_episode: Callable[[str, str | None], None] | None = None,
     on_pairs: Callable[[int], None] | None = None,
     estimator: Estimator | None = None, workers: int | None = None, scheduler: str | None = None,
+    overlap: bool = True,
 ) -> FlowReport:
-    """Compute the flow version defined by ``config`` for the episodes that lack it."""
+    """Compute the flow version defined by ``config`` for the episodes that lack it.
+
+    In-process, episodes are overlapped (``run_pipeline``); ``overlap=False`` computes them one after
+    the other (``compute_episode_flow``), with the same output bit for bit."""
     store = open_store(store_path)
     est = estimator or load_estimator(config.estimator, **config.options)
     record = est.record()
@@ -267,7 +581,11 @@ def run_flow(
     else:
         if todo:
             fit_batch(est, config, todo[0])
-        report.pairs += run_episodes(todo, lambda ep: compute_episode_flow(store, ep, version, config, est, on_pairs),
-                                     report, (ProductError, ConfigError, ValueError, OSError), on_episode)
+        if overlap:
+            report.pairs += run_pipeline(store, todo, version, config, est, report, on_episode, on_pairs)
+        else:
+            report.pairs += run_episodes(
+                todo, lambda ep: compute_episode_flow(store, ep, version, config, est, on_pairs),
+                report, STAGE_ERRORS, on_episode)
     report.seconds = time.perf_counter() - start
     return report

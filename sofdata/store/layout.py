@@ -38,6 +38,7 @@ chunks of one shard or resize one array).
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 from zarr.codecs import BloscCodec, BloscShuffle
@@ -83,6 +84,17 @@ NUMERIC_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle=BloscShuffle.shuffle)
 # zstd-1 + byteshuffle on all three counts: MetaWorld 64 px: encode 3.2x and
 # decode 2.1x faster, 2% smaller; moving texture 128 px: 2.5x / 2.0x, 9% smaller.
 FLOW_CODEC = BloscCodec(cname="lz4", clevel=1, shuffle=BloscShuffle.bitshuffle)
+# Fixed-point flow ("fixed16", the default of new flow versions): float32 arrays whose chunks hold
+# round(flow * FLOW_FIXED_SCALE) as int16 (numcodecs' FixedScaleOffset filter, decoded back to float32
+# by any zarr reader with numcodecs), so the storage error is at most 1/(2*scale) = 0.0078 px within
+# +-FLOW_FIXED_LIMIT px. zstd-1 + byte shuffle was the smallest of lz4/zstd x shuffle/bitshuffle on
+# DIS flow at 128x160 (6.4 KB per pair on moving texture vs 14 KB with lz4 + bitshuffle).
+FLOW_FIXED_SCALE = 64
+FLOW_FIXED_LIMIT = 32767 / FLOW_FIXED_SCALE
+FLOW_FIXED_CODEC = BloscCodec(cname="zstd", clevel=1, shuffle=BloscShuffle.shuffle)
+# zarr warns on every open of such an array that numcodecs filters are not in the v3 spec: known, documented
+# (readers need zarr-python >= 3.1.3 with numcodecs, or any reader of the numcodecs.fixedscaleoffset codec).
+warnings.filterwarnings("ignore", message="Numcodecs codecs are not in the Zarr version 3 specification")
 
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
 _UNSAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")

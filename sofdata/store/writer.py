@@ -303,13 +303,25 @@ class ProductWriter(_StagedGroup):
         """Append rows of unknown total count (resizes the array as it grows)."""
         self._buffer(name, chunk_t, layout.NUMERIC_CODEC).append(rows)
 
-    def create(self, name: str, shape: tuple[int, ...], dtype: str, chunk_t: int = layout.FLOW_CHUNK_T) -> None:
-        """Preallocate an array whose row count is known: rows are then written in place, no resizing."""
+    def create(self, name: str, shape: tuple[int, ...], dtype: str, chunk_t: int = layout.FLOW_CHUNK_T,
+               fixed_scale: int | None = None) -> None:
+        """Preallocate an array whose row count is known: rows are then written in place, no resizing.
+
+        ``fixed_scale``: a float32 array stored as int16 fixed point, round(x * fixed_scale) (the caller
+        clips to the int16 range first); readers get float32 back through the zarr filter.
+        """
         # Every chunk is stored, even all-zero ones: zarr's "is this chunk empty?" test compares
         # each chunk byte by byte before writing (2% of a DIS flow run) and flow is rarely all zero.
         # That setting lives only on this array object (it is not in the metadata), so it is kept.
+        codecs: dict[str, Any] = {"compressors": [layout.FLOW_CODEC]}
+        if fixed_scale is not None:
+            from zarr.codecs.numcodecs import FixedScaleOffset
+
+            dtype = "float32"
+            codecs = {"filters": [FixedScaleOffset(offset=0, scale=fixed_scale, dtype="<f4", astype="<i2")],
+                      "compressors": [layout.FLOW_FIXED_CODEC]}
         self._created[name] = self.group.create_array(
-            name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]), compressors=[layout.FLOW_CODEC],
+            name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]), **codecs,
             config={"write_empty_chunks": True})
 
     def write_rows(self, name: str, start: int, rows: np.ndarray) -> None:
