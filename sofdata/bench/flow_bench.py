@@ -1,11 +1,28 @@
-"""`sofdata bench flow`: bare estimator throughput vs the full store-to-store stage, in one run."""
+"""`sofdata bench flow`: in one run, the bare estimator, the store work alone and the stage store to store.
+
+Figures (pairs/s, medians of ``repeats`` interleaved rounds: a shared machine drifts, interleaving keeps
+the comparison fair):
+
+- ``bare_one``: the estimator on in-memory frames on one thread (CPU estimators; OpenCV's pool too);
+- ``bare_all``: the same on all threads (CPU), or the batched model (GPU);
+- ``store_alone``: the stage with the estimator replaced by a replay of its output: reading, decoding
+  and resizing frames, encoding, compressing and committing flow, without estimation;
+- ``stage``: the stage store to store (``run_flow``), what a user waits for.
+
+The ceiling of the stage is the lower of ``bare_all`` and ``store_alone``. Where both run on the same CPU
+cores they also take time from each other: ``shared_cpu`` = 1 / (1/bare_all + 1/store_alone) is what
+perfect overlap gives then, printed beside it (on a GPU the estimator does not share the cores).
+"""
 
 from __future__ import annotations
 
+import os
 import resource
+import statistics
 import tempfile
 import time
-from dataclasses import dataclass
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -42,41 +59,141 @@ def texture_store(path: Path, episodes: int, frames: int, h: int, w: int):
     return store
 
 
+class _Replay:
+    """Stands in for the estimator in the store-work-alone run: returns a copy of its real output."""
+
+    def __init__(self, estimator: Any, flow: np.ndarray) -> None:
+        self.name, self.default_batch, self.flow, self._record = estimator.name, len(flow), flow, estimator.record()
+
+    def __call__(self, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
+        return self.flow[: len(frames_a)].copy()
+
+    def record(self) -> dict[str, Any]:
+        return self._record
+
+
+@contextmanager
+def opencv_threads(n: int | None):
+    if n is None:
+        yield
+        return
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+def load_average() -> float | None:
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
+
+
 @dataclass
 class FlowBenchResult:
     estimator: str
     size_hw: tuple[int, int]
     batch: int
-    bare_pairs_per_s: float
-    stage_pairs_per_s: float
-    pairs: int
-    peak_rss_mb: float
+    pairs: int  # per stage run
+    cores: int
+    gpu: bool
     options: dict[str, Any]
+    encoding: str
+    runs: dict[str, list[float]] = field(default_factory=dict)  # figure -> pairs/s of each round
+    peak_rss_mb: float = 0.0
+    load_before: float | None = None
+    load_after: float | None = None
+
+    def median(self, key: str) -> float:
+        return statistics.median(self.runs[key]) if self.runs.get(key) else 0.0
+
+    @property
+    def bare_pairs_per_s(self) -> float:
+        return self.median("bare_all")
+
+    @property
+    def stage_pairs_per_s(self) -> float:
+        return self.median("stage")
 
     @property
     def ratio(self) -> float:
+        """Stage over the bare estimator on all threads (or the batched model)."""
         return self.stage_pairs_per_s / self.bare_pairs_per_s if self.bare_pairs_per_s else 0.0
+
+    @property
+    def ceiling(self) -> tuple[str, float]:
+        """The bound that applies: the lower of the bare estimator and the store work alone."""
+        bare, store = self.median("bare_all"), self.median("store_alone")
+        return ("bare estimator", bare) if bare <= store else ("store work alone", store)
+
+    @property
+    def shared_cpu(self) -> float | None:
+        """Perfect overlap when estimation and store work share the same cores (CPU estimators)."""
+        bare, store = self.median("bare_all"), self.median("store_alone")
+        return None if self.gpu or not bare or not store else 1.0 / (1.0 / bare + 1.0 / store)
+
+    def as_dict(self) -> dict[str, Any]:
+        name, value = self.ceiling
+        return {
+            "estimator": self.estimator, "options": self.options, "size": f"{self.size_hw[0]}x{self.size_hw[1]}",
+            "batch": self.batch, "encoding": self.encoding, "cores": self.cores, "gpu": self.gpu,
+            "pairs_per_stage_run": self.pairs,
+            "pairs_per_s": {k: round(self.median(k), 1) for k in self.runs},
+            "runs": {k: [round(x, 1) for x in v] for k, v in self.runs.items()},
+            "ceiling": name, "ceiling_pairs_per_s": round(value, 1),
+            "stage_over_ceiling": round(self.stage_pairs_per_s / value, 3) if value else None,
+            "stage_over_bare": round(self.ratio, 3),
+            "shared_cpu_pairs_per_s": None if self.shared_cpu is None else round(self.shared_cpu, 1),
+            "stage_over_shared_cpu": None if not self.shared_cpu else round(self.stage_pairs_per_s / self.shared_cpu, 3),
+            "peak_rss_mb": round(self.peak_rss_mb, 1), "load_average": [self.load_before, self.load_after],
+        }
+
+
+def _rate(est: Any, a: np.ndarray, b: np.ndarray, seconds: float) -> float:
+    est(a, b)  # warm-up (thread pools, caches, lazy init, CUDA kernels)
+    t0, n = time.perf_counter(), 0
+    while time.perf_counter() - t0 < seconds or n == 0:
+        est(a, b)
+        n += len(a)
+    return n / (time.perf_counter() - t0)
 
 
 def bench_flow(estimator: str, size_hw: tuple[int, int], batch: int, *, seconds: float = 5.0,
-               episode_frames: int = 64, options: dict[str, Any] | None = None) -> FlowBenchResult:
+               episode_frames: int = 64, options: dict[str, Any] | None = None, repeats: int = 3,
+               encoding: str = "fixed16") -> FlowBenchResult:
     options = dict(options or {})
     est = load_estimator(estimator, **options)
+    gpu = getattr(getattr(est, "device", None), "type", "cpu") == "cuda"
+    cpu_threads = estimator in ("dis", "farneback")
+    one = load_estimator(estimator, **{**options, "threads": 1}) if cpu_threads else None
     h, w = size_hw
     frames = moving_texture(batch + 1, h, w)
     a, b = frames[:-1], frames[1:]
-    est(a, b)  # warm-up (thread pools, caches, lazy init)
-    t0, n = time.perf_counter(), 0
-    while time.perf_counter() - t0 < seconds:
-        est(a, b)
-        n += batch
-    bare = n / (time.perf_counter() - t0)
-
-    target_pairs = max(batch, int(bare * seconds))
-    n_eps = max(1, int(np.ceil(target_pairs / (episode_frames - 1))))
+    replay = _Replay(est, est(a, b))
+    cores = len(os.sched_getaffinity(0))
+    result = FlowBenchResult(estimator, size_hw, batch, 0, cores, gpu, options, encoding,
+                             {k: [] for k in (["bare_one"] if one else []) + ["bare_all", "store_alone", "stage"]},
+                             load_before=load_average())
+    bare_guess = _rate(est, a, b, min(1.0, seconds / 4))
+    n_eps = max(1, int(np.ceil(max(batch, bare_guess * seconds) / (episode_frames - 1))))
+    cfg = FlowConfig(estimator=estimator, options=options, batch=batch, encoding=encoding)
     with tempfile.TemporaryDirectory(prefix="sofdata-bench-") as tmp:
         store = texture_store(Path(tmp) / "bench.zarr", n_eps, episode_frames, h, w)
-        report = run_flow(store.root, FlowConfig(estimator=estimator, options=options, batch=batch), estimator=est)
-        stage = report.pairs / report.seconds
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return FlowBenchResult(estimator, size_hw, batch, bare, stage, report.pairs, rss, options)
+        for r in range(repeats):
+            if one is not None:
+                with opencv_threads(1):
+                    result.runs["bare_one"].append(_rate(one, a, b, seconds / 2))
+            result.runs["bare_all"].append(_rate(est, a, b, seconds / 2))
+            rep = run_flow(store.root, cfg, name=f"alone-{r}", estimator=replay)
+            result.runs["store_alone"].append(rep.pairs / rep.seconds)
+            rep = run_flow(store.root, cfg, name=f"stage-{r}", estimator=est)
+            if rep.errors:
+                raise RuntimeError(f"stage run failed: {rep.errors[0]}")
+            result.runs["stage"].append(rep.pairs / rep.seconds)
+            result.pairs = rep.pairs
+    result.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    result.load_after = load_average()
+    return result

@@ -74,6 +74,12 @@ class ScaleBenchResult:
         """The same for the store work (decode, convert, compress) without the estimator."""
         return statistics.median(self.io_all) / statistics.median(self.io_one)
 
+    @property
+    def cluster_over_ceiling(self) -> float:
+        """The cluster's scaling over one core as a share of what N processes can get on this machine
+        (the lower of its compute and memory ceilings): 1.0 = as good as the machine allows."""
+        return self.speedup_per_core / min(self.ceiling, self.io_ceiling)
+
     def as_dict(self) -> dict:
         return {
             "episodes": self.episodes, "pairs": self.pairs, "workers": self.workers, "cores": self.cores,
@@ -84,6 +90,7 @@ class ScaleBenchResult:
             "cluster_over_one_core": round(self.speedup_per_core, 3),
             "machine_ceiling": round(self.ceiling, 3),
             "memory_ceiling": round(self.io_ceiling, 3),
+            "cluster_over_machine_ceiling": round(self.cluster_over_ceiling, 3),
             "cpu_steal": None if self.steal is None else round(self.steal, 4),
             "bare_pairs_per_s": {"one_process": [round(x, 1) for x in self.bare_one],
                                  "all_processes": [round(x, 1) for x in self.bare_all]},
@@ -116,11 +123,10 @@ def _bare_dis_rate(preset: str, size: int, pairs: int = 160) -> float:
 
 def _bare_io_rate(size: int, batches: int = 40) -> float:
     """Batches/s of the stage's work around the estimator: decode a 16-frame chunk with the
-    frame codec, clip/convert a 32-pair flow batch to float16 and compress it with the flow codec."""
+    frame codec, encode a 32-pair flow batch as fixed16 and compress it with the flow codec."""
     import numcodecs
     import numpy as np
 
-    from sofdata.flow.stage import to_float16
     from sofdata.store import layout
 
     def numcodecs_of(codec) -> numcodecs.Blosc:  # the store's codec, called directly
@@ -130,13 +136,14 @@ def _bare_io_rate(size: int, batches: int = 40) -> float:
 
     numcodecs.blosc.use_threads = False  # one thread, as in a worker
     rng = np.random.default_rng(0)
-    frames_codec, flow_codec = numcodecs_of(layout.IMAGE_CODEC), numcodecs_of(layout.FLOW_CODEC)
+    frames_codec, flow_codec = numcodecs_of(layout.IMAGE_CODEC), numcodecs_of(layout.FLOW_FIXED_CODEC)
+    fixed = numcodecs.FixedScaleOffset(offset=0, scale=layout.FLOW_FIXED_SCALE, dtype="<f4", astype="<i2")
     encoded = frames_codec.encode(rng.integers(0, 60, (16, size, size, 3), dtype=np.uint8))
     flow = (rng.normal(size=(32, size, size, 2)) * 0.5).astype(np.float32)
     t0 = time.perf_counter()
     for _ in range(batches):
         frames_codec.decode(encoded)
-        flow_codec.encode(to_float16(flow.copy()))
+        flow_codec.encode(fixed.encode(flow.copy()))
     return batches / (time.perf_counter() - t0)
 
 

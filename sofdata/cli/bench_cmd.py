@@ -14,36 +14,55 @@ app = typer.Typer(help="Measure throughput: flow estimators and stage, MetaWorld
                   no_args_is_help=True)
 
 
+def _load(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.1f}"
+
+
 @app.command("flow")
 @handle_errors
 def bench_flow_cmd(
     estimator: Annotated[str, typer.Option(help="dis | farneback | neuflow.")] = "dis",
     size: Annotated[str, typer.Option(help="Frame size HxW.")] = "128x128",
-    batch: Annotated[int, typer.Option(help="Pairs per estimator call.")] = 8,
+    batch: Annotated[int, typer.Option(help="Pairs per estimator call.")] = 32,
     preset: Annotated[str | None, typer.Option(help="dis preset.")] = None,
     weights: Annotated[str | None, typer.Option(help="neuflow weights file.")] = None,
     device: Annotated[str, typer.Option(help="neuflow device.")] = "auto",
     precision: Annotated[str, typer.Option(help="neuflow precision fp32 | fp16 | bf16.")] = "fp32",
-    seconds: Annotated[float, typer.Option(help="Target duration of each measurement.")] = 5.0,
+    backend: Annotated[str | None, typer.Option(help="neuflow backend: torch | onnxruntime.")] = None,
+    flow_encoding: Annotated[str, typer.Option(help="fixed16 | float16.")] = "fixed16",
+    seconds: Annotated[float, typer.Option(help="Target duration of each stage run.")] = 5.0,
+    repeats: Annotated[int, typer.Option(help="Interleaved rounds; medians are printed.")] = 3,
     as_json: JsonOpt = False,
 ) -> None:
-    """(a) bare estimator pairs/s on in-memory frames, (b) full stage store-to-store pairs/s, their ratio."""
+    """Bare estimator (one thread and all threads; batched model on a GPU), store work alone (read +
+    write without estimation) and the stage store to store, in one run; which ceiling applies."""
     from sofdata.bench.flow_bench import bench_flow
 
     opts = {"preset": preset} if estimator == "dis" and preset else {}
     if estimator == "neuflow":
-        opts = {"weights": weights, "device": device, "precision": precision}
-    hw = parse_hw(size)
-    r = bench_flow(estimator, hw, batch, seconds=seconds, options={k: v for k, v in opts.items() if v})
-    doc = {"estimator": estimator, "options": r.options, "size": size, "batch": batch,
-           "bare_pairs_per_s": round(r.bare_pairs_per_s, 2), "stage_pairs_per_s": round(r.stage_pairs_per_s, 2),
-           "stage_over_bare": round(r.ratio, 3), "stage_pairs": r.pairs, "peak_rss_mb": round(r.peak_rss_mb, 1)}
+        opts = {"weights": weights, "device": device, "precision": precision, "backend": backend}
+    r = bench_flow(estimator, parse_hw(size), batch, seconds=seconds, repeats=repeats, encoding=flow_encoding,
+                   options={k: v for k, v in opts.items() if v})
+    doc = r.as_dict()
     if as_json:
         out.print_json(json.dumps(doc))
-    else:
-        out.print(f"flow bench {estimator} {r.options} {size} batch {batch}: bare {r.bare_pairs_per_s:.1f} pairs/s, "
-                  f"stage {r.stage_pairs_per_s:.1f} pairs/s ({r.pairs} pairs), ratio {r.ratio:.2f}, "
-                  f"peak RSS {r.peak_rss_mb:.0f} MB")
+        return
+    rates = doc["pairs_per_s"]
+    out.print(f"flow bench {estimator} {r.options} {size} batch {batch} {flow_encoding}, {r.cores} cores"
+              f"{' + GPU' if r.gpu else ''}, median of {repeats} interleaved rounds, {r.pairs} pairs per stage run "
+              f"(load average {_load(r.load_before)} -> {_load(r.load_after)})")
+    labels = {"bare_one": "bare estimator, 1 thread", "bare_all": "bare batched model" if r.gpu else
+              f"bare estimator, all {r.cores} threads", "store_alone": "store work alone (no estimation)",
+              "stage": "stage store to store"}
+    for key, label in labels.items():
+        if key in rates:
+            out.print(f"  {label:<36} {rates[key]:8.1f} pairs/s   ({' '.join(f'{x:.0f}' for x in doc['runs'][key])})")
+    out.print(f"  ceiling that applies: {doc['ceiling']} ({doc['ceiling_pairs_per_s']:.1f} pairs/s); "
+              f"stage / ceiling = {doc['stage_over_ceiling']:.2f}, stage / bare = {doc['stage_over_bare']:.2f}")
+    if doc["shared_cpu_pairs_per_s"]:
+        out.print(f"  estimation and store work share the cores: perfect overlap gives "
+                  f"{doc['shared_cpu_pairs_per_s']:.1f} pairs/s; stage / that = {doc['stage_over_shared_cpu']:.2f}")
+    out.print(f"  peak RSS {r.peak_rss_mb:.0f} MB")
 
 
 @app.command("metaworld")
@@ -99,5 +118,9 @@ def bench_scale_cmd(
     out.print(f"machine ceilings, {r.workers} processes at once vs one alone: compute (bare DIS) {r.ceiling:.2f}x "
               f"({' '.join(f'{a:.0f}/{b:.0f}' for a, b in zip(r.bare_all, r.bare_one))} pairs/s), memory (store work "
               f"without the estimator) {r.io_ceiling:.2f}x")
+    ceiling = min(r.ceiling, r.io_ceiling)
+    out.print(f"Dask figure: {r.workers} workers = {r.speedup_per_core:.2f}x one core = "
+              f"{r.cluster_over_ceiling:.2f} of the machine's measured {r.workers}-process ceiling ({ceiling:.2f}x), "
+              f"and {r.speedup:.2f}x in-process (default threads)")
     if r.steal is not None:
         out.print(f"CPU time taken by the hypervisor (steal) during the run: {r.steal:.1%}")

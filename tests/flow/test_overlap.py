@@ -270,3 +270,13 @@ def test_flow_cli_size_and_encoding_are_in_lineage(tmp_path, cli):
     assert ep.product_lineage("flow", "f16")["storage"]["encoding"] == "float16"
     r = cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "ultrafast", "--size", "32x40")
     assert "0 episode(s) computed" in r.output
+
+
+def test_bench_flow_prints_bare_store_alone_and_stage(cli):
+    import json
+
+    doc = json.loads(cli("bench", "flow", "--size", "32x32", "--batch", "4", "--seconds", "0.2", "--repeats", "1",
+                         "--preset", "ultrafast", "--json").output)
+    assert set(doc["pairs_per_s"]) == {"bare_one", "bare_all", "store_alone", "stage"}
+    assert all(v > 0 for v in doc["pairs_per_s"].values())
+    assert doc["ceiling"] in ("bare estimator", "store work alone") and doc["shared_cpu_pairs_per_s"] > 0
