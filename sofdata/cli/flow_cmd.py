@@ -36,12 +36,12 @@ def auto_estimator() -> str:
 
 
 def estimator_options(estimator: str, preset: str | None, weights: Path | None, device: str,
-                      precision: str, channels_last: bool) -> dict:
+                      precision: str, channels_last: bool, backend: str | None = None) -> dict:
     if estimator == "dis":
         return {"preset": preset or "medium"}
     if estimator == "neuflow":
         return {"weights": str(weights) if weights else None, "device": device, "precision": precision,
-                "channels_last": channels_last or None}
+                "channels_last": channels_last or None, "backend": backend}
     return {}
 
 
@@ -54,6 +54,8 @@ def flow(
     device: DeviceOpt = "auto",
     precision: Annotated[str, typer.Option(help="neuflow: fp32 | fp16 | bf16.")] = "fp32",
     channels_last: Annotated[bool, typer.Option("--channels-last", help="neuflow: channels-last memory format.")] = False,
+    backend: Annotated[str | None, typer.Option(help="neuflow: torch (eager, the reference) | onnxruntime (CPU, "
+                                                     "same weights exported to ONNX; pip install 'sofdata[onnx]').")] = None,
     size: Annotated[str | None, typer.Option(help="Resize frames to HxW before estimation.")] = None,
     stride: Annotated[int, typer.Option(help="Flow between frames t and t+k, every k frames.")] = 1,
     batch: Annotated[int | None, typer.Option(help="Pairs per estimator call.")] = None,
@@ -77,7 +79,7 @@ def flow(
     config = FlowConfig(
         estimator=est_name,
         options={k: v for k, v in estimator_options(est_name, preset, weights, device, precision,
-                                                     channels_last).items() if v is not None},
+                                                     channels_last, backend).items() if v is not None},
         size_hw=parse_hw(size), stride=stride, batch=batch, encoding=flow_encoding,
     )
     ids = [e for e in episodes.split(",") if e] if episodes else None

@@ -440,6 +440,7 @@ def run_pipeline(
 
     batch = batch_size(config, estimator)
     readers = readers or default_readers()
+    submit = getattr(estimator, "submit", None)  # asynchronous estimators (NeuFlow on CUDA)
     writer = _WriteBehind(store, version, config, estimator.record(), write_depth)
     writer.start()
     pool = ThreadPoolExecutor(readers, thread_name_prefix="sofdata-flow-reader")
@@ -489,6 +490,7 @@ def run_pipeline(
             job = jobs.popleft()
             refill()
             try:
+                pending: Callable[[], np.ndarray] | None = None
                 while (item := job.batches.get()) is not _END:
                     if isinstance(item, BaseException):
                         raise item
@@ -496,10 +498,18 @@ def run_pipeline(
                         job.drain()
                         break
                     frames_a, frames_b = item
-                    writer.inbox.put((job, estimator(frames_a, frames_b)))
+                    if submit is None:
+                        writer.inbox.put((job, estimator(frames_a, frames_b)))
+                    else:  # GPU: this batch runs while the previous one comes back and is written
+                        started = submit(frames_a, frames_b)
+                        if pending is not None:
+                            writer.inbox.put((job, pending()))
+                        pending = started
                     if on_pairs:
                         on_pairs(len(frames_a))
                     collect()
+                if pending is not None:
+                    writer.inbox.put((job, pending()))
                 writer.inbox.put((job, _END))
             except STAGE_ERRORS as err:
                 job.drain()
