@@ -114,12 +114,16 @@ def max_abs(flow: np.ndarray) -> float:
 
 
 def fixed16_rows(flow: np.ndarray, peak: float) -> tuple[np.ndarray, int]:
-    """Flow ready for the fixed-point array (float32, clipped to its range) and the number of values clipped."""
+    """(B,H,W,2) int16 round(flow * FLOW_FIXED_SCALE), half to even like numpy's around, clipped to
+    +-FLOW_FIXED_LIMIT px (one OpenCV pass), and the number of values clipped."""
     flow = np.ascontiguousarray(flow, dtype=np.float32)
-    if peak <= layout.FLOW_FIXED_LIMIT:
-        return flow, 0
-    clipped = int(np.count_nonzero(np.abs(flow) > layout.FLOW_FIXED_LIMIT))
-    return np.clip(flow, -layout.FLOW_FIXED_LIMIT, layout.FLOW_FIXED_LIMIT), clipped
+    clipped = 0
+    if peak > layout.FLOW_FIXED_LIMIT:
+        clipped = int(np.count_nonzero(np.abs(flow) > layout.FLOW_FIXED_LIMIT))
+        flow = np.clip(flow, -layout.FLOW_FIXED_LIMIT, layout.FLOW_FIXED_LIMIT)
+    fixed = cv2.multiply(flow.reshape(-1, flow.shape[-2] * flow.shape[-1]), float(layout.FLOW_FIXED_SCALE),
+                         dtype=cv2.CV_16S)
+    return np.asarray(fixed).reshape(flow.shape), clipped
 
 
 def storage_record(encoding: str, peak: float, clipped: int) -> dict[str, Any]:
@@ -255,7 +259,7 @@ class _EpisodeOutput:
         self.writer = store.product_writer(ep.id, "flow", version)
         try:
             if config.encoding == "fixed16":
-                self.writer.create("flow", (len(pairs), h, w, 2), "float32", fixed_scale=layout.FLOW_FIXED_SCALE)
+                self.writer.create("flow", (len(pairs), h, w, 2), "int16", fixed_scale=layout.FLOW_FIXED_SCALE)
             else:
                 self.writer.create("flow", (len(pairs), h, w, 2), "float16")
         except BaseException:

@@ -87,11 +87,12 @@ FLOW_CODEC = BloscCodec(cname="lz4", clevel=1, shuffle=BloscShuffle.bitshuffle)
 # Fixed-point flow ("fixed16", the default of new flow versions): float32 arrays whose chunks hold
 # round(flow * FLOW_FIXED_SCALE) as int16 (numcodecs' FixedScaleOffset filter, decoded back to float32
 # by any zarr reader with numcodecs), so the storage error is at most 1/(2*scale) = 0.0078 px within
-# +-FLOW_FIXED_LIMIT px. zstd-1 + byte shuffle was the smallest of lz4/zstd x shuffle/bitshuffle on
-# DIS flow at 128x160 (6.4 KB per pair on moving texture vs 14 KB with lz4 + bitshuffle).
+# +-FLOW_FIXED_LIMIT px. On int16 DIS flow at 128x160 (8-pair chunks, one core) lz4-5 + byte shuffle gave
+# 12.4 KB per pair, encode 0.071 / decode 0.029 ms per pair; zstd-1 was smaller (5.4 KB) but 2.2x slower
+# to encode and 3.2x slower to decode, and float16 with FLOW_CODEC took 43.7 KB.
 FLOW_FIXED_SCALE = 64
 FLOW_FIXED_LIMIT = 32767 / FLOW_FIXED_SCALE
-FLOW_FIXED_CODEC = BloscCodec(cname="zstd", clevel=1, shuffle=BloscShuffle.shuffle)
+FLOW_FIXED_CODEC = BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle)
 # zarr warns on every open of such an array that numcodecs filters are not in the v3 spec: known, documented
 # (readers need zarr-python >= 3.1.3 with numcodecs, or any reader of the numcodecs.fixedscaleoffset codec).
 warnings.filterwarnings("ignore", message="Numcodecs codecs are not in the Zarr version 3 specification")

@@ -6,6 +6,7 @@ then moved into place with one ``os.rename``; see ``layout`` for why.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -287,6 +288,19 @@ class EpisodeWriter(_StagedGroup):
         return self._commit(final, meta, overwrite)
 
 
+@functools.lru_cache(maxsize=64)
+def _fixed_point_metadata(shape: tuple[int, ...], chunk_t: int, scale: int) -> bytes:
+    """zarr.json of a float32 array stored as int16 through FixedScaleOffset, as zarr itself writes it."""
+    from zarr.codecs.numcodecs import FixedScaleOffset
+    from zarr.core.buffer import default_buffer_prototype
+
+    array = zarr.create_array(
+        store=zarr.storage.MemoryStore(), shape=shape, dtype="float32", chunks=(chunk_t, *shape[1:]),
+        filters=[FixedScaleOffset(offset=0, scale=scale, dtype="<f4", astype="<i2")],
+        compressors=[layout.FLOW_FIXED_CODEC], fill_value=0)
+    return array.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+
+
 class ProductWriter(_StagedGroup):
     """Writes one product (a flow or skill version) of one episode, committed atomically."""
 
@@ -298,6 +312,7 @@ class ProductWriter(_StagedGroup):
         super().__init__(store, f"{episode_id}.{kind}.{version}")
         self.episode_id, self.kind, self.version = episode_id, kind, version
         self._created: dict[str, zarr.Array] = {}
+        self._final_meta: dict[str, bytes] = {}
 
     def append(self, name: str, rows: np.ndarray, chunk_t: int = layout.FLOW_CHUNK_T) -> None:
         """Append rows of unknown total count (resizes the array as it grows)."""
@@ -307,21 +322,22 @@ class ProductWriter(_StagedGroup):
                fixed_scale: int | None = None) -> None:
         """Preallocate an array whose row count is known: rows are then written in place, no resizing.
 
-        ``fixed_scale``: a float32 array stored as int16 fixed point, round(x * fixed_scale) (the caller
-        clips to the int16 range first); readers get float32 back through the zarr filter.
+        ``fixed_scale``: a float32 array stored as int16 fixed point (x = stored / fixed_scale): the caller
+        writes the int16 values, round(x * fixed_scale) clipped to the int16 range, and readers get float32
+        back through numcodecs' FixedScaleOffset filter. The chunks are written by an int16 array of the
+        same chunk encoding (bytes, then ``FLOW_FIXED_CODEC``: what the filter's own output would go
+        through) and the float32 metadata, made by zarr, replaces its zarr.json at commit: zarr's filter
+        path cost 2-3x the CPU of the rounding done by the caller in one vectorised pass.
         """
         # Every chunk is stored, even all-zero ones: zarr's "is this chunk empty?" test compares
         # each chunk byte by byte before writing (2% of a DIS flow run) and flow is rarely all zero.
         # That setting lives only on this array object (it is not in the metadata), so it is kept.
-        codecs: dict[str, Any] = {"compressors": [layout.FLOW_CODEC]}
+        compressor = layout.FLOW_CODEC
         if fixed_scale is not None:
-            from zarr.codecs.numcodecs import FixedScaleOffset
-
-            dtype = "float32"
-            codecs = {"filters": [FixedScaleOffset(offset=0, scale=fixed_scale, dtype="<f4", astype="<i2")],
-                      "compressors": [layout.FLOW_FIXED_CODEC]}
+            dtype, compressor = "int16", layout.FLOW_FIXED_CODEC
+            self._final_meta[name] = _fixed_point_metadata(tuple(shape), chunk_t, fixed_scale)
         self._created[name] = self.group.create_array(
-            name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]), **codecs,
+            name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]), compressors=[compressor],
             config={"write_empty_chunks": True})
 
     def write_rows(self, name: str, start: int, rows: np.ndarray) -> None:
@@ -339,5 +355,7 @@ class ProductWriter(_StagedGroup):
         kind_dir = ep_dir / self.kind
         if not (kind_dir / "zarr.json").exists():
             zarr.open_group(str(kind_dir), mode="a")
+        for name, meta in self._final_meta.items():  # fixed-point arrays: their float32 metadata
+            (self.path / name / "zarr.json").write_bytes(meta)
         final = layout.product_dir(self.store.root, self.episode_id, self.kind, self.version)
         return self._commit(final, {**lineage, "committed_at": time.time()}, overwrite)
