@@ -546,9 +546,12 @@ def prepare_version(store: Store, config: FlowConfig, record: dict[str, Any], na
     except ProductError:
         existing = None
     if existing is not None and existing.record.get("config_hash") != chash and not overwrite:
+        old_encoding = (existing.record.get("config") or {}).get("encoding", "float16")
+        hint = (f"; it is stored as {old_encoding}: pass --flow-encoding {old_encoding} to go on with it"
+                if old_encoding != config.encoding else "")
         raise ProductError(
             f"flow version {version!r} already exists with other parameters "
-            f"({existing.record.get('config')}); choose another --name or pass --overwrite"
+            f"({existing.record.get('config')}){hint}; choose another --name or pass --overwrite"
         )
     if existing is None or existing.record.get("config_hash") != chash or overwrite:
         store.register_product(

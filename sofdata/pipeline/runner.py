@@ -177,7 +177,7 @@ def _flow(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dic
     options = estimator_options(est, opts.get("preset"), opts.get("weights"), opts.get("device", "auto"),
                                 opts.get("precision", "fp32"), False)
     config = FlowConfig(est, {k: v for k, v in options.items() if v is not None}, parse_hw(opts.get("size")),
-                        opts.get("stride", 1), opts.get("batch"))
+                        opts.get("stride", 1), opts.get("batch"), opts.get("encoding", "fixed16"))
     report = run_flow(run.store, config, name=opts.get("name"))
     if report.errors:
         raise SofdataError("; ".join(report.errors[:3]))

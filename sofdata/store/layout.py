@@ -12,7 +12,8 @@ A store is a Zarr v3 hierarchy in a local directory ``NAME.zarr``::
           heldout_actions (T,A)   float32 actions withheld from training (evaluation only)
           states/<key>  (T,D)     float32 low-dimensional observations
           flow/<version>/         a committed flow product; attrs["sofdata"] = lineage
-            flow        (T',h,w,2) float16 pixels at (h,w); channel 0 = x
+            flow        (T',h,w,2) float32 pixels at (h,w), channel 0 = x: stored as int16 round(x*64)
+                                  (FixedScaleOffset filter, "fixed16") or, in older versions, as float16
             index       (T',2)     int32   (frame a, frame b) of each flow field
           skills/<version>/       a committed skill product; attrs["sofdata"] = lineage
             codes       (S,n)     int16   FSQ indices

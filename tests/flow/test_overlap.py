@@ -280,3 +280,17 @@ def test_bench_flow_prints_bare_store_alone_and_stage(cli):
     assert set(doc["pairs_per_s"]) == {"bare_one", "bare_all", "store_alone", "stage"}
     assert all(v > 0 for v in doc["pairs_per_s"].values())
     assert doc["ceiling"] in ("bare estimator", "store work alone") and doc["shared_cpu_pairs_per_s"] > 0
+
+
+def test_a_float16_version_made_before_encodings_still_counts_as_done(tmp_path, cli):
+    """Old versions (float16, no encoding in their config) keep their hash: reruns skip them, and asking
+    for the default fixed16 under the same name says how to go on."""
+    store = _store(tmp_path, [5, 4])
+    est = load_estimator("dis", preset="ultrafast")
+    old = FlowConfig("dis", {"preset": "ultrafast"}, encoding="float16")
+    assert "encoding" not in old.identity()
+    run_flow(store.root, old, estimator=est)
+    r = cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "ultrafast", "--flow-encoding", "float16")
+    assert "0 episode(s) computed" in r.output
+    r = cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "ultrafast", ok=False)
+    assert r.exit_code != 0 and "--flow-encoding float16" in r.output
