@@ -363,6 +363,7 @@ class _Job:
         self.ep, self.pairs = ep, pairs
         self.batches: queue.Queue = queue.Queue(maxsize=depth)
         self.cancelled = threading.Event()  # reader: stop; set by the estimator loop or the writer
+        self.ended = False  # the estimator loop has taken the reader's last item
 
     def read(self, config: FlowConfig, batch: int) -> None:
         try:
@@ -374,11 +375,16 @@ class _Job:
             self.batches.put(err)
         self.batches.put(_END)
 
+    def next(self) -> Any:
+        item = self.batches.get()
+        self.ended = item is _END
+        return item
+
     def drain(self) -> None:
         """Cancel and consume what the reader still puts, until it has stopped."""
         self.cancelled.set()
-        while self.batches.get() is not _END:
-            pass
+        while not self.ended:
+            self.next()
 
 
 class _WriteBehind(threading.Thread):
@@ -491,11 +497,11 @@ def run_pipeline(
     try:
         refill()
         while jobs:
-            job = jobs.popleft()
+            job = jobs[0]
             refill()
             try:
                 pending: Callable[[], np.ndarray] | None = None
-                while (item := job.batches.get()) is not _END:
+                while (item := job.next()) is not _END:
                     if isinstance(item, BaseException):
                         raise item
                     if job.cancelled.is_set():  # the writer failed this episode: stop feeding it
@@ -519,6 +525,7 @@ def run_pipeline(
                 job.drain()
                 writer.inbox.put((job, _ABORT))
                 finish(job, err)
+            jobs.popleft()
         writer.inbox.put(None)
         writer.join()
         collect()
