@@ -197,3 +197,45 @@ def bench_flow(estimator: str, size_hw: tuple[int, int], batch: int, *, seconds:
     result.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     result.load_after = load_average()
     return result
+
+
+@dataclass
+class BackendBenchResult:
+    size_hw: tuple[int, int]
+    batch: int
+    threads: int | None
+    seconds: dict[str, list[float]]  # backend -> seconds per batch of each interleaved repeat
+    max_abs_diff_px: float  # onnxruntime vs eager torch on the same frames
+
+    def median(self, backend: str) -> float:
+        return statistics.median(self.seconds[backend])
+
+    @property
+    def speedup(self) -> float:
+        """Eager torch time over ONNX Runtime time (medians)."""
+        return self.median("torch") / self.median("onnxruntime")
+
+
+def bench_neuflow_backends(weights: str | Path, size_hw: tuple[int, int] = (128, 128), batch: int = 1,
+                           repeats: int = 7, threads: int | None = None) -> BackendBenchResult:
+    """NeuFlow on the CPU: eager torch vs ONNX Runtime on the same weights and frames, interleaved."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        eager = load_estimator("neuflow", weights=weights, device="cpu")
+        ort = load_estimator("neuflow", weights=weights, device="cpu", backend="onnxruntime", threads=threads)
+        frames = moving_texture(batch + 1, *size_hw)
+        a, b = frames[:-1], frames[1:]
+        diff = float(np.abs(eager(a, b) - ort(a, b)).max())  # also the warm-up (export, first run)
+        times: dict[str, list[float]] = {"torch": [], "onnxruntime": []}
+        for _ in range(repeats):
+            for name, est in (("torch", eager), ("onnxruntime", ort)):
+                t0 = time.perf_counter()
+                est(a, b)
+                times[name].append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(before)
+    return BackendBenchResult(size_hw, batch, threads, times, diff)

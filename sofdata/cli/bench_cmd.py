@@ -65,6 +65,32 @@ def bench_flow_cmd(
     out.print(f"  peak RSS {r.peak_rss_mb:.0f} MB")
 
 
+@app.command("neuflow-cpu")
+@handle_errors
+def bench_neuflow_cpu_cmd(
+    weights: Annotated[str, typer.Option(help="NeuFlow v2 weights file.")],
+    size: Annotated[str, typer.Option(help="Frame size HxW.")] = "128x128",
+    batch: Annotated[int, typer.Option(help="Pairs per call.")] = 1,
+    threads: Annotated[int | None, typer.Option(help="CPU threads for both (default: torch's).")] = None,
+    repeats: Annotated[int, typer.Option(help="Interleaved repeats; medians are compared.")] = 7,
+    as_json: JsonOpt = False,
+) -> None:
+    """NeuFlow on the CPU: eager torch vs ONNX Runtime (same weights, same frames), and their difference."""
+    from sofdata.bench.flow_bench import bench_neuflow_backends
+
+    r = bench_neuflow_backends(weights, parse_hw(size), batch, repeats, threads)
+    doc = {"size": size, "batch": batch, "threads": threads, "max_abs_diff_px": r.max_abs_diff_px,
+           "ms_per_batch": {k: round(r.median(k) * 1e3, 1) for k in r.seconds},
+           "runs_ms": {k: [round(x * 1e3, 1) for x in v] for k, v in r.seconds.items()},
+           "onnxruntime_speedup": round(r.speedup, 3)}
+    if as_json:
+        out.print_json(json.dumps(doc))
+        return
+    out.print(f"neuflow CPU {size} batch {batch} threads {threads or 'default'}: eager torch "
+              f"{doc['ms_per_batch']['torch']:.0f} ms, onnxruntime {doc['ms_per_batch']['onnxruntime']:.0f} ms per batch "
+              f"(medians of {repeats}): {r.speedup:.2f}x; max |difference| {r.max_abs_diff_px:.2e} px")
+
+
 @app.command("metaworld")
 @handle_errors
 def bench_metaworld_cmd(

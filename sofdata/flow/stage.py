@@ -33,8 +33,7 @@ from sofdata.errors import ConfigError, ProductError
 from sofdata.flow.base import Estimator, load_estimator
 from sofdata.frames import resize_frames
 from sofdata.stages import StageReport, run_episodes
-from sofdata.store import Episode, Store, open_store
-from sofdata.store import layout
+from sofdata.store import Episode, Store, layout, open_store
 from sofdata.store.layout import FLOW_CHUNK_T
 from sofdata.store.lineage import code_version, config_hash
 

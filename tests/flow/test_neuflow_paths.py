@@ -112,3 +112,13 @@ def test_gpu_probe_finds_a_batch_that_runs():
     frames = np.zeros((batch, 128, 128, 3), np.uint8)
     handles = [est.submit(frames, frames) for _ in range(2)]  # two in flight, as the stage does
     assert all(h().shape == (batch, 128, 128, 2) for h in handles)
+
+
+@needs_ort
+@pytest.mark.slow
+def test_bench_neuflow_cpu_runs(cli):
+    import json
+
+    doc = json.loads(cli("bench", "neuflow-cpu", "--weights", WEIGHTS, "--size", "32x32", "--repeats", "1",
+                         "--json").output)
+    assert doc["max_abs_diff_px"] <= 1e-3 and doc["onnxruntime_speedup"] > 0

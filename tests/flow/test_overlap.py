@@ -10,8 +10,7 @@ import zarr
 
 import sofdata
 from sofdata.bench.flow_bench import moving_texture
-from sofdata.flow import load_estimator
-from sofdata.flow import stage
+from sofdata.flow import load_estimator, stage
 from sofdata.flow.stage import FlowConfig, run_flow
 from sofdata.store import create_store, layout
 
@@ -33,8 +32,8 @@ def _flows(store, version):
 
 def _same_bits(a: dict, b: dict) -> None:
     assert a.keys() == b.keys() and a
-    for k in a:
-        assert a[k].shape == b[k].shape and np.array_equal(a[k].view(np.uint32), b[k].view(np.uint32)), k
+    for k, x in a.items():
+        assert x.shape == b[k].shape and np.array_equal(x.view(np.uint32), b[k].view(np.uint32)), k
 
 
 @pytest.mark.parametrize(("estimator", "options", "encoding", "stride", "size"), [
