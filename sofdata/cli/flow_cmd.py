@@ -33,12 +33,16 @@ def flow(
     device: DeviceOpt = "auto",
     precision: Annotated[str, typer.Option(help="neuflow: fp32 | fp16 | bf16.")] = "fp32",
     channels_last: Annotated[bool, typer.Option("--channels-last", help="neuflow: channels-last memory format.")] = False,
+    backend: Annotated[str | None, typer.Option(help="neuflow: torch (eager, the reference) | onnxruntime (CPU, "
+                                                     "same weights exported to ONNX; pip install 'sofdata[onnx]').")] = None,
     size: Annotated[str | None, typer.Option(help="Resize frames to HxW before estimation.")] = None,
     stride: Annotated[int, typer.Option(help="Flow between frames t and t+k, every k frames.")] = 1,
     gap: Annotated[int | None, typer.Option(help="Frames between the two frames of a pair (default: the stride); "
                                             "--gap k --stride 1: a flow per frame spanning k frames.")] = None,
     gap_seconds: Annotated[float | None, typer.Option(help="The gap as a time: round(s * fps) frames per episode.")] = None,
     batch: Annotated[int | None, typer.Option(help="Pairs per estimator call.")] = None,
+    flow_encoding: Annotated[str, typer.Option(help="fixed16 (int16, 1/64 px steps, <= 0.0078 px off, +-512 px) "
+                                                    "| float16 (the encoding of earlier versions).")] = "fixed16",
     name: Annotated[str | None, typer.Option(help="Version name (default from estimator and parameters).")] = None,
     episodes: Annotated[str | None, typer.Option(help="Comma-separated episode ids (default: all).")] = None,
     overwrite: OverwriteOpt = False,
@@ -55,7 +59,7 @@ def flow(
 
     config = FlowConfig.from_options(estimator, preset=preset, weights=weights, device=device, precision=precision,
                                      channels_last=channels_last, size_hw=parse_hw(size), stride=stride, batch=batch,
-                                     gap=gap, gap_seconds=gap_seconds)
+                                     gap=gap, gap_seconds=gap_seconds, encoding=flow_encoding, backend=backend)
     est_name = config.estimator
     ids = [e for e in episodes.split(",") if e] if episodes else None
     with progress() as bar:

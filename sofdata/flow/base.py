@@ -77,13 +77,14 @@ def resolve_estimator(name: str) -> str:
 
 
 def estimator_options(estimator: str, preset: str | None = None, weights: Any = None, device: str = "auto",
-                      precision: str = "fp32", channels_last: bool = False) -> dict[str, Any]:
+                      precision: str = "fp32", channels_last: bool = False,
+                      backend: str | None = None) -> dict[str, Any]:
     """The options of ``estimator`` out of the user-facing ones (those left unset are dropped)."""
     if estimator == "dis":
         options: dict[str, Any] = {"preset": preset or "medium"}
     elif estimator == "neuflow":
         options = {"weights": str(weights) if weights else None, "device": device, "precision": precision,
-                   "channels_last": channels_last or None}
+                   "channels_last": channels_last or None, "backend": backend}
     else:
         options = {}
     return {k: v for k, v in options.items() if v is not None}

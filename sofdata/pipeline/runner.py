@@ -177,7 +177,7 @@ def _flow(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dic
                                      weights=opts.get("weights"), device=opts.get("device", "auto"),
                                      precision=opts.get("precision", "fp32"), size_hw=parse_hw(opts.get("size")),
                                      stride=opts.get("stride", 1), batch=opts.get("batch"), gap=opts.get("gap"),
-                                     gap_seconds=opts.get("gap_seconds"))
+                                     gap_seconds=opts.get("gap_seconds"), encoding=opts.get("encoding", "fixed16"))
     report = run_flow(run.store, config, name=opts.get("name"))
     if report.errors:
         raise SofdataError("; ".join(report.errors[:3]))

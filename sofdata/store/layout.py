@@ -12,7 +12,8 @@ A store is a Zarr v3 hierarchy in a local directory ``NAME.zarr``::
           heldout_actions (T,A)   float32 actions withheld from training (evaluation only)
           states/<key>  (T,D)     float32 low-dimensional observations
           flow/<version>/         a committed flow product; attrs["sofdata"] = lineage
-            flow        (T',h,w,2) float16 pixels at (h,w); channel 0 = x
+            flow        (T',h,w,2) float32 pixels at (h,w), channel 0 = x: stored as int16 round(x*64)
+                                  (FixedScaleOffset filter, "fixed16") or, in older versions, as float16
             index       (T',2)     int32   (frame a, frame b) of each flow field
           skills/<version>/       a committed skill product; attrs["sofdata"] = lineage
             codes       (S,n)     int16   FSQ indices
@@ -38,6 +39,7 @@ chunks of one shard or resize one array).
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
@@ -86,6 +88,18 @@ NUMERIC_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle=BloscShuffle.shuffle)
 # zstd-1 + byteshuffle on all three counts: MetaWorld 64 px: encode 3.2x and
 # decode 2.1x faster, 2% smaller; moving texture 128 px: 2.5x / 2.0x, 9% smaller.
 FLOW_CODEC = BloscCodec(cname="lz4", clevel=1, shuffle=BloscShuffle.bitshuffle)
+# Fixed-point flow ("fixed16", the default of new flow versions): float32 arrays whose chunks hold
+# round(flow * FLOW_FIXED_SCALE) as int16 (numcodecs' FixedScaleOffset filter, decoded back to float32
+# by any zarr reader with numcodecs), so the storage error is at most 1/(2*scale) = 0.0078 px within
+# +-FLOW_FIXED_LIMIT px. On int16 DIS flow at 128x160 (8-pair chunks, one core) lz4-5 + byte shuffle gave
+# 12.4 KB per pair, encode 0.071 / decode 0.029 ms per pair; zstd-1 was smaller (5.4 KB) but 2.2x slower
+# to encode and 3.2x slower to decode, and float16 with FLOW_CODEC took 43.7 KB.
+FLOW_FIXED_SCALE = 64
+FLOW_FIXED_LIMIT = 32767 / FLOW_FIXED_SCALE
+FLOW_FIXED_CODEC = BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle)
+# zarr warns on every open of such an array that numcodecs filters are not in the v3 spec: known, documented
+# (readers need zarr-python >= 3.1.3 with numcodecs, or any reader of the numcodecs.fixedscaleoffset codec).
+warnings.filterwarnings("ignore", message="Numcodecs codecs are not in the Zarr version 3 specification")
 
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
 _UNSAFE_CHARS = re.compile(r"[^A-Za-z0-9._-]+")
