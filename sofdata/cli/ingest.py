@@ -29,14 +29,17 @@ app = typer.Typer(
 
 PathsArg = Annotated[list[Path], typer.Argument(help="Files or folders (searched recursively).")]
 ResizeOpt = Annotated[str | None, typer.Option("--resize", help="Resize frames to HxW, e.g. 128x128.")]
+FrameCodecOpt = Annotated[str, typer.Option(
+    "--frame-codec", help="How frames are stored: source (keep the source's JPEG/PNG bytes; JPEG q95 for lossy "
+    "video; raw otherwise), raw (lossless Blosc), png (lossless), jpeg[:QUALITY] (lossy, default 95).")]
 
 
 def run_ingest(
     source: str, paths: list[Path], store: Path, source_options: dict[str, Any], *,
     resize: str | None, overwrite: bool, dry_run: bool,
-    workers: int | None = None, scheduler: str | None = None,
+    workers: int | None = None, scheduler: str | None = None, frame_codec: str = "source",
 ) -> IngestReport:
-    options = IngestOptions(resize_hw=parse_hw(resize), overwrite=overwrite)
+    options = IngestOptions(resize_hw=parse_hw(resize), overwrite=overwrite, frame_codec=frame_codec)
     with progress() as bar:
         units_task = bar.add_task("files", total=None)
         frames_task = bar.add_task("frames", total=None)
@@ -80,6 +83,7 @@ def libero_cmd(
     camera: Annotated[str | None, typer.Option(help="obs/<camera> image key (default agentview_rgb).")] = None,
     fps: Annotated[float | None, typer.Option(help="Frame rate of the demos (default 20).")] = None,
     resize: ResizeOpt = None,
+    frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
@@ -90,7 +94,7 @@ def libero_cmd(
     Language comes from problem_info or the file name; images stored upside down
     (macros_image_convention = opengl) are flipped upright and the flip is recorded.
     """
-    run_ingest("libero", paths, store, {"camera": camera, "fps": fps}, resize=resize,
+    run_ingest("libero", paths, store, {"camera": camera, "fps": fps}, resize=resize, frame_codec=frame_codec,
                overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
 
 
@@ -102,13 +106,14 @@ def video_cmd(
     language: Annotated[str, typer.Option(help="Instruction stored with every video.")] = "",
     fps: Annotated[float | None, typer.Option(help="Resample to this frame rate.")] = None,
     resize: ResizeOpt = None,
+    frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
 ) -> None:
     """Plain videos (mp4, avi, webm, mkv, mov) or folders of them: one episode per file."""
-    run_ingest("video", paths, store, {"language": language, "fps": fps}, resize=resize,
+    run_ingest("video", paths, store, {"language": language, "fps": fps}, resize=resize, frame_codec=frame_codec,
                overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
 
 
@@ -123,6 +128,7 @@ def metaworld_cmd(
     seed: Annotated[int, typer.Option(help="Seed of the MT1 goals and the resets.")] = 0,
     labeled: Annotated[int, typer.Option(help="Episodes per task kept action-labeled (the paper's D_act).")] = 0,
     keep_failures: Annotated[bool, typer.Option("--keep-failures", help="Also keep unsuccessful episodes.")] = False,
+    frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
@@ -135,7 +141,8 @@ def metaworld_cmd(
     """
     opts = {"tasks": [t for t in tasks.split(",") if t] or None, "episodes": episodes, "camera": camera,
             "size": size, "seed": seed, "labeled": labeled, "keep_failures": keep_failures}
-    run_ingest("metaworld", [], store, opts, resize=None, overwrite=overwrite, dry_run=dry_run,
+    run_ingest("metaworld", [], store, opts, resize=None, frame_codec=frame_codec, overwrite=overwrite,
+               dry_run=dry_run,
                workers=workers, scheduler=scheduler)
 
 
@@ -149,10 +156,10 @@ GapOpt = Annotated[float | None, typer.Option("--split-gap-s", help="Start a new
 
 
 def _recording_cmd(kind: str, paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
-                   overwrite, dry_run, workers, scheduler) -> None:
+                   overwrite, dry_run, workers, scheduler, frame_codec) -> None:
     opts = {"image_topic": image_topic, "action_topic": action_topic, "language": language, "fps": fps,
             "split_gap_s": split_gap_s}
-    run_ingest(kind, paths, store, opts, resize=resize, overwrite=overwrite, dry_run=dry_run,
+    run_ingest(kind, paths, store, opts, resize=resize, frame_codec=frame_codec, overwrite=overwrite, dry_run=dry_run,
                workers=workers, scheduler=scheduler)
 
 
@@ -161,6 +168,7 @@ def _recording_cmd(kind: str, paths, store, image_topic, action_topic, language,
 def rosbag_cmd(
     paths: PathsArg, store: StoreOpt, image_topic: ImageTopicOpt = None, action_topic: ActionTopicOpt = None,
     language: LanguageOpt = "", fps: FpsOpt = None, split_gap_s: GapOpt = None, resize: ResizeOpt = None,
+    frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
 ) -> None:
@@ -170,7 +178,7 @@ def rosbag_cmd(
     (else the log time; which one is recorded). Corrupt frames are skipped, recorded and reported.
     """
     _recording_cmd("rosbag", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
-                   overwrite, dry_run, workers, scheduler)
+                   overwrite, dry_run, workers, scheduler, frame_codec)
 
 
 @app.command("mcap")
@@ -178,12 +186,13 @@ def rosbag_cmd(
 def mcap_cmd(
     paths: PathsArg, store: StoreOpt, image_topic: ImageTopicOpt = None, action_topic: ActionTopicOpt = None,
     language: LanguageOpt = "", fps: FpsOpt = None, split_gap_s: GapOpt = None, resize: ResizeOpt = None,
+    frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
 ) -> None:
     """MCAP files (mcap library): ROS 2 CDR channels and Foxglove CompressedImage / RawImage (JSON, protobuf)."""
     _recording_cmd("mcap", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
-                   overwrite, dry_run, workers, scheduler)
+                   overwrite, dry_run, workers, scheduler, frame_codec)
 
 
 @app.command("bridge")
@@ -194,6 +203,7 @@ def bridge_cmd(
     camera: Annotated[str, typer.Option(help="Camera folder / key: images0..images3.")] = "images0",
     fps: Annotated[float | None, typer.Option(help="Frame rate when obs_dict has no time stamps (default 5).")] = None,
     resize: ResizeOpt = None,
+    frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
@@ -203,7 +213,7 @@ def bridge_cmd(
 
     Pickles are read with a restricted unpickler (numpy arrays and builtin containers only).
     """
-    run_ingest("bridge", paths, store, {"camera": camera, "fps": fps}, resize=resize, overwrite=overwrite,
+    run_ingest("bridge", paths, store, {"camera": camera, "fps": fps}, resize=resize, frame_codec=frame_codec, overwrite=overwrite,
                dry_run=dry_run, workers=workers, scheduler=scheduler)
 
 
@@ -214,6 +224,7 @@ def lerobot_cmd(
     store: StoreOpt,
     camera: Annotated[str | None, typer.Option(help="Video feature, e.g. observation.images.top.")] = None,
     resize: ResizeOpt = None,
+    frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
@@ -222,5 +233,5 @@ def lerobot_cmd(
     """LeRobot datasets: parquet rows + mp4 frames decoded by timestamp; tasks become language.
 
     The unit of work is one dataset folder: --workers spreads several datasets over processes."""
-    run_ingest("lerobot", paths, store, {"camera": camera}, resize=resize, overwrite=overwrite, dry_run=dry_run,
+    run_ingest("lerobot", paths, store, {"camera": camera}, resize=resize, frame_codec=frame_codec, overwrite=overwrite, dry_run=dry_run,
                workers=workers, scheduler=scheduler)

@@ -27,11 +27,11 @@ def inspect(store: StoreArg, as_json: JsonOpt = False) -> None:
         out.print_json(json.dumps(summary, default=str))
         return
     table = Table(title=f"{st.root}  (schema v{summary['schema_version']}, {_size(st.disk_bytes())})")
-    for col in ("episode", "frames", "HxW", "fps", "actions", "language", "flow", "skills"):
+    for col in ("episode", "frames", "HxW", "stored as", "fps", "actions", "language", "flow", "skills"):
         table.add_column(col, overflow="fold")
     for ep in summary["episodes"]:
         table.add_row(
-            ep["id"], str(ep["num_frames"]), f"{ep['height']}x{ep['width']}",
+            ep["id"], str(ep["num_frames"]), f"{ep['height']}x{ep['width']}", ep.get("frame_codec", "raw"),
             f"{ep['fps']:.1f}" if ep["fps"] else "-", "yes" if ep["has_actions"] else "-",
             ep["language"][:40], ",".join(ep["flows"]) or "-", ",".join(ep["skills"]) or "-",
         )

@@ -43,6 +43,9 @@ class EpisodeRecord:
     # Per-episode fingerprint where a unit's episodes can change independently
     # (a simulator job); None means the unit's fingerprint.
     fingerprint: str | None = None
+    # Frames decoded from lossy video (mp4, webm): the ``source`` frame codec stores them as high-quality
+    # JPEG rather than raw, so the store stays near the source's size.
+    lossy_source: bool = False
     # Problems a reader handled by its policy (e.g. a corrupt frame skipped): printed as warnings.
     warnings: list[str] = field(default_factory=list)
     # Called with the (T,) frame timestamps after all chunks were consumed, to attach

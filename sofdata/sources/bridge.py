@@ -21,6 +21,7 @@ import numpy as np
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, file_unit, register
 from sofdata.sources.safe_pickle import safe_load
+from sofdata.store.frame_codec import EncodedFrames
 from sofdata.store.lineage import file_fingerprint
 
 BRIDGE_FPS = 5.0  # WidowX teleoperation control rate
@@ -125,13 +126,16 @@ class BridgeSource:
 
         def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
             for s in range(0, n, 32):
-                block = []
+                block, encoded = [], []
                 for t in range(s, min(n, s + 32)):
-                    img = cv2.imread(str(images[t]), cv2.IMREAD_COLOR)
+                    data = images[t].read_bytes()
+                    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
                     if img is None:
                         raise SourceError(f"{images[t]}: corrupt image (frame {t})")
                     block.append(img[..., ::-1])
-                yield np.ascontiguousarray(np.stack(block)), stamps[s : s + len(block)]
+                    encoded.append(data)
+                # The JPEG/PNG bytes travel with the frames: the store keeps them as they are (--frame-codec source).
+                yield EncodedFrames.wrap(np.ascontiguousarray(np.stack(block)), encoded), stamps[s : s + len(block)]
 
         language = read_language(traj)
         return EpisodeRecord(key="", chunks=chunks(), language=language, task=language, fps=self.fps,

@@ -72,6 +72,14 @@ def is_image_type(msgtype: str) -> bool:
                  "foxglove.CompressedImage", "foxglove/RawImage", "foxglove/CompressedImage")
 
 
+def ros_compressed_bytes(msgtype: str, msg) -> bytes | None:
+    """The JPEG/PNG bytes of a ``CompressedImage`` message (kept as they are by the store), else None."""
+    if msgtype.replace("/msg/", "/") != "sensor_msgs/CompressedImage":
+        return None
+    data = msg.data
+    return data.tobytes() if isinstance(data, np.ndarray) else bytes(data)
+
+
 def ros_message_to_rgb(msgtype: str, msg) -> np.ndarray:
     """A deserialized ROS (1 or 2) image message -> RGB."""
     t = msgtype.replace("/msg/", "/")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +18,7 @@ from sofdata.errors import SofdataError, SourceError
 from sofdata.frames import resize_frames
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Source, Unit, get_source
 from sofdata.store import Store, open_store
+from sofdata.store.frame_codec import VIDEO_FALLBACK, parse_frame_codec
 from sofdata.store.lineage import config_hash
 
 log = logging.getLogger(__name__)
@@ -27,8 +28,10 @@ log = logging.getLogger(__name__)
 class IngestOptions:
     resize_hw: tuple[int, int] | None = None
     overwrite: bool = False
+    frame_codec: str = "source"  # raw | png | jpeg[:Q] | source (see sofdata.store.frame_codec)
 
     def __post_init__(self) -> None:
+        parse_frame_codec(self.frame_codec)
         if self.resize_hw is not None and (min(self.resize_hw) < 8 or max(self.resize_hw) > 4096):
             raise SofdataError(f"--resize {self.resize_hw}: height and width must be in 8..4096")
 
@@ -113,7 +116,8 @@ def _write_record(
         "transform": transform,
         "extra": record.extra,
     }
-    with store.episode_writer(eid, meta) as writer:
+    fallback = VIDEO_FALLBACK if record.lossy_source else None
+    with store.episode_writer(eid, meta, frame_codec=options.frame_codec, lossy_fallback=fallback) as writer:
         for frames, timestamps in record.chunks:
             frames = resize_frames(frames, options.resize_hw)
             writer.append_frames(frames, timestamps)
@@ -163,7 +167,7 @@ def ingest_unit(
                     result.skipped.append(eid)
                     continue
                 log.info("%s changed since it was ingested: re-ingesting %s", unit.path, eid)
-                item_options = IngestOptions(options.resize_hw, overwrite=True)
+                item_options = replace(options, overwrite=True)
             else:
                 item_options = options
             try:
@@ -188,7 +192,8 @@ def record_unit(store: Store, result: UnitResult, options: IngestOptions) -> Non
             "path": result.unit.path,
             "fingerprint": result.fingerprint,
             "episodes": sorted(result.written + result.skipped),
-            "options": config_hash({"resize": options.resize_hw}),
+            "options": config_hash({"resize": options.resize_hw}
+                                   | ({"frame_codec": options.frame_codec} if options.frame_codec != "source" else {})),
         },
     )
 

@@ -118,7 +118,7 @@ class LeRobotSource:
         if "observation.state" in table:
             states["observation.state"] = np.asarray([table["observation.state"][i] for i in rows], np.float32)
         return EpisodeRecord.from_arrays(key, frames, ts - ts[0], language=task, task=task, fps=fps, camera=cam,
-                                         actions=actions, states=states, extra=extra)
+                                         actions=actions, states=states, extra=extra, lossy_source=True)
 
     def _read_v2(self, root: Path, info: dict, cam: str, fps: float) -> Iterator[EpisodeRecord | EpisodeFailure]:
         chunk_size = int(info.get("chunks_size", 1000))

@@ -19,7 +19,13 @@ import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeRecord, Unit, expand_paths, file_unit, register
-from sofdata.sources.images import compressed_to_rgb, is_image_type, raw_to_rgb, ros_message_to_rgb
+from sofdata.sources.images import (
+    compressed_to_rgb,
+    is_image_type,
+    raw_to_rgb,
+    ros_compressed_bytes,
+    ros_message_to_rgb,
+)
 from sofdata.sources.recording import ActionSample, ImageMessage, recording_records
 from sofdata.sources.rosbag import action_vector, stamp_seconds
 from sofdata.store.lineage import file_fingerprint
@@ -143,8 +149,13 @@ class McapSource:
                 def decode(msg=msg, name=name) -> np.ndarray:
                     return self._to_rgb(name, msg)
 
+                def encoded(msg=msg, name=name) -> bytes | None:
+                    if name.startswith("foxglove"):
+                        return _bytes(_field(msg, "data")) if name.endswith("CompressedImage") else None
+                    return ros_compressed_bytes(name, msg)
+
                 yield ImageMessage(stamp if stamp is not None else message.log_time * 1e-9,
-                                   "header" if stamp is not None else "log", index, decode)
+                                   "header" if stamp is not None else "log", index, decode, encoded)
                 index += 1
         except SourceError:
             raise

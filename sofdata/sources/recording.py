@@ -21,6 +21,7 @@ import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeRecord
+from sofdata.store.frame_codec import EncodedFrames
 
 CHUNK = 32
 
@@ -31,6 +32,8 @@ class ImageMessage:
     time_source: str  # "header" or "log"
     index: int  # message index in the topic, for error messages
     decode: Callable[[], np.ndarray]  # -> (H,W,3) uint8 RGB
+    # The message's JPEG/PNG bytes when it is a compressed image (kept as they are by the store), else None.
+    encoded: Callable[[], bytes | None] | None = None
 
 
 @dataclass
@@ -108,6 +111,7 @@ def recording_records(
 
 def _chunks(messages: Iterator[ImageMessage], record: EpisodeRecord) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     frames: list[np.ndarray] = []
+    encoded: list[bytes | None] = []
     stamps: list[float] = []
     skipped: list[int] = []
     t0 = None
@@ -125,16 +129,25 @@ def _chunks(messages: Iterator[ImageMessage], record: EpisodeRecord) -> Iterator
         t0 = msg.t if t0 is None else t0
         sources.add(msg.time_source)
         frames.append(img)
+        encoded.append(msg.encoded() if msg.encoded is not None else None)
         stamps.append(msg.t - t0)
         decoded += 1
         if len(frames) == CHUNK:
-            yield np.stack(frames), np.array(stamps)
-            frames, stamps = [], []
+            yield _with_bytes(frames, encoded), np.array(stamps)
+            frames, encoded, stamps = [], [], []
     if frames:
-        yield np.stack(frames), np.array(stamps)
+        yield _with_bytes(frames, encoded), np.array(stamps)
     if decoded == 0:
         raise SourceError("no decodable image in this recording" + (f" ({len(skipped)} corrupt)" if skipped else ""))
     record.extra.update({"start_time_s": t0, "time_source": "/".join(sorted(sources)), "skipped_frames": skipped})
+
+
+def _with_bytes(frames: list[np.ndarray], encoded: list[bytes | None]) -> np.ndarray:
+    """Stacked frames, carrying their compressed bytes when every frame of the chunk has them."""
+    stacked = np.stack(frames)
+    if all(e is not None for e in encoded):
+        return EncodedFrames.wrap(stacked, encoded)  # type: ignore[arg-type]
+    return stacked
 
 
 def _action_finisher(load: Callable[[], list[ActionSample]]):

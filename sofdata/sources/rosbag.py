@@ -11,7 +11,7 @@ import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeRecord, Unit, file_unit, register
-from sofdata.sources.images import is_image_type, ros_message_to_rgb
+from sofdata.sources.images import is_image_type, ros_compressed_bytes, ros_message_to_rgb
 from sofdata.sources.recording import ActionSample, ImageMessage, recording_records
 from sofdata.store.lineage import file_fingerprint
 
@@ -130,8 +130,11 @@ class RosbagSource:
                 def decode(msg=msg, msgtype=conn.msgtype) -> np.ndarray:
                     return ros_message_to_rgb(msgtype, msg)
 
+                def encoded(msg=msg, msgtype=conn.msgtype) -> bytes | None:
+                    return ros_compressed_bytes(msgtype, msg)
+
                 yield ImageMessage(stamp if stamp is not None else log_ns * 1e-9,
-                                   "header" if stamp is not None else "log", index, decode)
+                                   "header" if stamp is not None else "log", index, decode, encoded)
                 index += 1
         except SourceError:
             raise

@@ -14,6 +14,8 @@ from sofdata.store.lineage import file_fingerprint
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".webm", ".mkv", ".mov", ".m4v")
 CHUNK = 32
+# Video codecs that reproduce frames exactly: their frames are stored losslessly by default.
+LOSSLESS_CODECS = {"ffv1", "huffyuv", "ffvhuff", "png", "rawvideo", "utvideo", "magicyuv", "qtrle", "apng"}
 
 
 class VideoSource:
@@ -51,6 +53,7 @@ class VideoSource:
             fps=self.fps or native_fps,
             task=self.language,
             extra={"native_fps": native_fps, "codec": stream.codec_context.name},
+            lossy_source=stream.codec_context.name not in LOSSLESS_CODECS,
         )
 
     def _chunks(self, container, stream, path: Path) -> Iterator[tuple[np.ndarray, np.ndarray]]:

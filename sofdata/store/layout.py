@@ -6,7 +6,12 @@ A store is a Zarr v3 hierarchy in a local directory ``NAME.zarr``::
       zarr.json                         root group; attrs["sofdata"] = StoreMeta (schema_version, ...)
       episodes/
         <episode_id>/                   one group per COMMITTED episode; attrs["sofdata"] = EpisodeMeta
-          frames        (T,H,W,3) uint8   RGB, true image orientation
+          frames        (T,H,W,3) uint8   RGB, true image orientation. meta frame_codec says how:
+                                          raw: Blosc-zstd, 16-frame chunks (the only kind in schema 1);
+                                          png | jpeg:Q | source: one-frame chunks, each chunk file
+                                          (frames/c/<t>/0/0/0) one JPEG/PNG file, codec "sofdata.image"
+                                          (``source``: the source's own bytes). See frame_codec.py for
+                                          reading them with plain zarr or any image library.
           timestamps    (T,)      float64 seconds from the episode start
           actions       (T,A)     float32 only for action-labeled episodes
           heldout_actions (T,A)   float32 actions withheld from training (evaluation only)
@@ -42,8 +47,14 @@ from pathlib import Path
 
 from zarr.codecs import BloscCodec, BloscShuffle
 
-SCHEMA_VERSION = 1
-"""Bumped on any change a reader of the previous version would misread."""
+SCHEMA_VERSION = 2
+"""Bumped on any change a reader of the previous version would misread.
+
+2: frames may be image-coded (episode meta ``frame_codec`` != raw; see ``frame_codec``).
+   Version-1 stores open unchanged (their episodes have no ``frame_codec``: raw); the first
+   image-coded episode written into one raises its schema_version to 2.
+"""
+READABLE_SCHEMA_VERSIONS = (1, 2)
 
 META_KEY = "sofdata"
 EPISODES = "episodes"

@@ -17,6 +17,7 @@ import zarr
 
 from sofdata.errors import ProductError, StoreError
 from sofdata.store import layout
+from sofdata.store.frame_codec import FrameCodec, read_frames
 from sofdata.store.writer import (
     EpisodeWriter,
     ProductWriter,
@@ -75,14 +76,21 @@ class Episode:
     def _array(self, name: str) -> zarr.Array:
         return zarr.open_array(str(self.path / name), mode="r")
 
+    @property
+    def frame_codec(self) -> str:
+        """How the frames are stored: raw (Blosc array; stores before schema 2), png, jpeg:Q or source."""
+        return str(self.meta.get("frame_codec", "raw"))
+
     def frames(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """(T,H,W,3) uint8 RGB frames in true orientation (or the slice ``start:stop``)."""
-        return self._array(layout.FRAMES)[start:stop]
+        if self.frame_codec == "raw":
+            return self._array(layout.FRAMES)[start:stop]
+        lo, hi, _ = slice(start, stop).indices(self.num_frames)
+        return read_frames(self.path / layout.FRAMES, (self.height, self.width), lo, max(lo, hi))
 
     def iter_frames(self, batch: int = layout.FRAME_CHUNK_T) -> Iterator[np.ndarray]:
-        arr = self._array(layout.FRAMES)
-        for s in range(0, arr.shape[0], batch):
-            yield arr[s : s + batch]
+        for s in range(0, self.num_frames, batch):
+            yield self.frames(s, s + batch)
 
     def timestamps(self) -> np.ndarray:
         return self._array(layout.TIMESTAMPS)[:]
@@ -175,8 +183,26 @@ class Store:
         return len(self.episode_ids())
 
     # writing ----------------------------------------------------------
-    def episode_writer(self, episode_id: str, meta: dict[str, Any]) -> EpisodeWriter:
-        return EpisodeWriter(self, episode_id, meta)
+    def episode_writer(self, episode_id: str, meta: dict[str, Any], *, frame_codec: str | FrameCodec = "source",
+                       lossy_fallback: str | None = None) -> EpisodeWriter:
+        """``frame_codec``: raw | png | jpeg[:Q] | source (the source's JPEG/PNG bytes where it has them,
+        else ``lossy_fallback`` for frames decoded from lossy video, else raw); see ``frame_codec``."""
+        return EpisodeWriter(self, episode_id, meta, frame_codec=frame_codec, lossy_fallback=lossy_fallback)
+
+    def require_schema(self, version: int) -> None:
+        """Raise the store's schema_version to ``version`` before writing what older readers would misread.
+
+        Episodes written under an older version stay valid (they lack ``frame_codec``: raw frames).
+        """
+        current = int(self.meta.get("schema_version") or 1)
+        if current >= version:
+            return
+        group = zarr.open_group(str(self.root), mode="a")
+        meta = {**dict(group.attrs.get(layout.META_KEY) or self.meta), "schema_version": version,
+                "upgraded_from": current}
+        group.attrs[layout.META_KEY] = meta
+        self.meta = meta
+        log.info("%s: store schema_version %d -> %d", self.root, current, version)
 
     def product_writer(self, episode_id: str, kind: str, version: str) -> ProductWriter:
         return ProductWriter(self, episode_id, kind, version)
@@ -261,6 +287,7 @@ class Store:
                     "width": ep.width,
                     "fps": ep.fps,
                     "has_actions": ep.has_actions,
+                    "frame_codec": ep.frame_codec,
                     "flows": ep.product_names(layout.FLOW),
                     "skills": ep.product_names(layout.SKILLS),
                 }
@@ -283,10 +310,12 @@ def _check_meta(root: Path, meta: dict[str, Any] | None) -> dict[str, Any]:
     if meta is None:
         raise StoreError(f"{root} is not a sofdata store (no sofdata metadata in zarr.json)")
     version = meta.get("schema_version")
-    if version != layout.SCHEMA_VERSION:
+    if version not in layout.READABLE_SCHEMA_VERSIONS:
+        newer = isinstance(version, int) and version > layout.SCHEMA_VERSION
         raise StoreError(
-            f"{root} has store schema_version {version!r}; this sofdata reads version "
-            f"{layout.SCHEMA_VERSION}. Upgrade sofdata or re-create the store."
+            f"{root} has store schema_version {version!r}; this sofdata reads versions "
+            f"{', '.join(map(str, layout.READABLE_SCHEMA_VERSIONS))}. "
+            + ("Upgrade sofdata to read it." if newer else "Re-create the store.")
         )
     return meta
 

@@ -21,6 +21,18 @@ import zarr
 
 from sofdata.errors import StoreError
 from sofdata.store import layout
+from sofdata.store.frame_codec import (
+    RAW,
+    SOURCE,
+    FrameCodec,
+    ImageCodec,
+    chunk_path,
+    decode_image,
+    encode_image,
+    image_format,
+    parse_frame_codec,
+    source_bytes,
+)
 
 if TYPE_CHECKING:
     from sofdata.store.store import Store
@@ -182,6 +194,82 @@ class _StagedGroup:
             self.abort()
 
 
+class ImageFrameWriter:
+    """Writes an episode's frames as one JPEG/PNG file per frame (see ``frame_codec``).
+
+    The mode is decided by the first chunk: ``raw`` (or ``source`` with neither source bytes
+    nor a lossy fallback) leaves the frames to the Blosc array (``append`` returns False);
+    otherwise every frame becomes one chunk file: the source's bytes where ``source`` and
+    they are there, else encoded with the requested codec (``source``: PNG, lossless).
+    """
+
+    def __init__(self, array_dir: Path, codec: FrameCodec, lossy_fallback: str | None) -> None:
+        self.dir, self.codec = array_dir, codec
+        self.fallback = parse_frame_codec(lossy_fallback) if lossy_fallback else None
+        self.mode: str | None = None  # "raw" or "image" once decided
+        self.encode_with = codec
+        self.rows = 0
+        self.formats: dict[str, int] = {}
+        self.applied = str(codec)
+
+    def _decide(self, frames: np.ndarray, encoded: list[bytes] | None) -> None:
+        if self.codec.is_image:
+            self.mode = "image"
+        elif self.codec.name == SOURCE and encoded is not None and _same_as_decoded(encoded[0], frames[0]):
+            self.mode, self.encode_with = "image", FrameCodec("png")
+        elif self.codec.name == SOURCE and self.fallback is not None:
+            self.mode, self.encode_with, self.applied = "image", self.fallback, str(self.fallback)
+        else:
+            self.mode, self.applied = "raw", RAW
+
+    def append(self, frames: np.ndarray) -> bool:
+        """Write ``frames`` as image files; False when this episode's frames go to the raw array."""
+        encoded = source_bytes(frames) if self.codec.name == SOURCE else None
+        if self.mode is None:
+            self._decide(frames, encoded)
+        if self.mode == "raw":
+            return False
+        keep = self.mode == "image" and self.applied == SOURCE
+        for i in range(len(frames)):
+            data = encoded[i] if keep and encoded is not None else None
+            fmt = image_format(data) if data is not None else None
+            if fmt is None:
+                data = encode_image(np.asarray(frames[i]), self.encode_with)
+                fmt = self.encode_with.name
+            path = chunk_path(self.dir, self.rows)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data)
+            self.formats[fmt] = self.formats.get(fmt, 0) + 1
+            self.rows += 1
+        return True
+
+    def finish(self, group: zarr.Group, shape: tuple[int, int, int]) -> dict[str, Any]:
+        """Write the array's zarr.json over the chunk files; returns the episode metadata entries."""
+        if self.mode != "image":
+            return {"frame_codec": RAW}
+        t, h, w = shape
+        main = max(self.formats, key=self.formats.get) if self.formats else "png"
+        quality = self.encode_with.quality
+        group.create_array(layout.FRAMES, shape=(t, h, w, 3), dtype=np.uint8, chunks=(1, h, w, 3),
+                           serializer=ImageCodec(format=main, quality=quality), compressors=None, fill_value=0,
+                           attributes={layout.META_KEY: {"frame_codec": self.applied, "formats": self.formats}})
+        return {"frame_codec": self.applied, "frame_formats": dict(self.formats)}
+
+
+def _same_as_decoded(data: bytes, frame: np.ndarray) -> bool:
+    """Do the source bytes decode, as the store decodes them, to exactly the frame the reader produced?
+
+    Checked on an episode's first frame: it catches decoders that disagree (EXIF rotation, grey or
+    16-bit images), in which case the episode is stored re-encoded instead.
+    """
+    if image_format(data) is None:
+        return False
+    try:
+        return bool(np.array_equal(decode_image(data), frame))
+    except StoreError:
+        return False
+
+
 class EpisodeWriter(_StagedGroup):
     """Streams one episode into staging; ``commit`` makes it visible atomically.
 
@@ -189,19 +277,22 @@ class EpisodeWriter(_StagedGroup):
     ``commit``) discards everything written.
     """
 
-    def __init__(self, store: "Store", episode_id: str, meta: dict[str, Any]) -> None:
+    def __init__(self, store: "Store", episode_id: str, meta: dict[str, Any], *,
+                 frame_codec: str | FrameCodec = SOURCE, lossy_fallback: str | None = None) -> None:
         if not layout.is_valid_id(episode_id):
             raise StoreError(f"invalid episode id {episode_id!r}: use letters, digits, '.', '_', '-'")
+        codec = parse_frame_codec(frame_codec)
         super().__init__(store, episode_id)
         self.episode_id = episode_id
         self.meta = dict(meta)
         self._frames = self._buffer(layout.FRAMES, layout.FRAME_CHUNK_T, layout.IMAGE_CODEC)
+        self._images = ImageFrameWriter(self.path / layout.FRAMES, codec, lossy_fallback)
         self._timestamps: list[np.ndarray] = []
         self._shape: tuple[int, int] | None = None
 
     @property
     def num_frames(self) -> int:
-        return self._frames.rows
+        return self._frames.rows + self._images.rows
 
     @property
     def timestamps(self) -> np.ndarray:
@@ -209,7 +300,7 @@ class EpisodeWriter(_StagedGroup):
 
     def append_frames(self, frames: np.ndarray, timestamps: np.ndarray) -> None:
         """Add (t,H,W,3) uint8 RGB frames and their (t,) timestamps in seconds."""
-        frames = np.asarray(frames)
+        frames = np.asanyarray(frames)  # keeps EncodedFrames (the source bytes)
         if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
             raise StoreError(
                 f"episode {self.episode_id}: frames must be (t,H,W,3) uint8 RGB, "
@@ -221,7 +312,8 @@ class EpisodeWriter(_StagedGroup):
                 f"episode {self.episode_id}: {len(frames)} frames but {len(timestamps)} timestamps"
             )
         if len(frames):
-            self._frames.append(frames)
+            if not self._images.append(frames):
+                self._frames.append(np.asarray(frames))
             self._timestamps.append(timestamps)
             self._shape = frames.shape[1:3]
 
@@ -263,6 +355,9 @@ class EpisodeWriter(_StagedGroup):
                 raise StoreError(f"episode {self.episode_id}: {t} frames but {n} {name} rows")
         self._write_whole(layout.TIMESTAMPS, timestamps, 4096)
         h, w = self._shape  # type: ignore[misc]
+        frame_meta = self._images.finish(self.group, (t, int(h), int(w)))
+        if frame_meta.get("frame_codec", RAW) != RAW:
+            self.store.require_schema(layout.SCHEMA_VERSION)
         meta = {
             "language": "",
             "fps": None,
@@ -274,6 +369,7 @@ class EpisodeWriter(_StagedGroup):
             "task": "",
             "extra": {},
             **self.meta,
+            **frame_meta,
             "id": self.episode_id,
             "num_frames": t,
             "height": int(h),
