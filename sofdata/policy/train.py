@@ -17,6 +17,7 @@ from sofdata.policy.bc import BCConfig, BCPolicyNet
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig
 from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
 from sofdata.runs import load_checkpoint, resolve_device, write_report
+from sofdata.skills.sampler import LoaderConfig, prefetching, stream_actions, stream_tokens
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.trainer import LoopConfig, train_loop
@@ -103,8 +104,9 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
     languages = [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
     train_ids, val_ids = split_episodes(eps, 0.1, seed)
     by_id = {e.id: e for e in eps}
-    train = load_tokens([by_id[i] for i in train_ids], version, record["flow"], cfg.image_size, tasks)
-    val = load_tokens([by_id[i] for i in (val_ids or train_ids)], version, record["flow"], cfg.image_size, tasks)
+    load = stream_tokens if LoaderConfig.from_env().streaming else load_tokens
+    train = load([by_id[i] for i in train_ids], version, record["flow"], cfg.image_size, tasks)
+    val = load([by_id[i] for i in (val_ids or train_ids)], version, record["flow"], cfg.image_size, tasks)
     dev = resolve_device(device)
     torch.manual_seed(seed)
     model = SkillGPT(cfg, tasks, languages)
@@ -114,6 +116,9 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
         images, task_ids, tokens = train.batch(rows, dev)
         nll, acc = token_nll(net(images, task_ids, tokens), tokens)  # through forward: DDP syncs gradients
         return nll, {"nll": nll.item(), "token_acc": acc.item()}
+
+    loss = prefetching(loss, train, lambda rows: train.batch(rows, torch.device("cpu")),
+                       num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
 
     def evaluate(m):
         nll, acc = m.nll(*val.batch(vrows, dev))
@@ -179,8 +184,9 @@ def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_s
     With a single episode, validation uses the training episode."""
     train_ids, val_ids = split_episodes(eps, 0.2, seed)
     by_id = {e.id: e for e in eps}
-    train = load_actions([by_id[i] for i in train_ids], flow, resolution, image_size, tasks)
-    val = load_actions([by_id[i] for i in (val_ids or train_ids)], flow, resolution, image_size, tasks)
+    load = stream_actions if LoaderConfig.from_env().streaming else load_actions
+    train = load([by_id[i] for i in train_ids], flow, resolution, image_size, tasks)
+    val = load([by_id[i] for i in (val_ids or train_ids)], flow, resolution, image_size, tasks)
     return train, val, train_ids, val_ids
 
 
@@ -228,6 +234,9 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         flow_t, frame, act, mask = f2a_batch(train, rows, cfg.horizon, dev)
         value = masked_mse(net(flow_t, frame), act, mask)
         return value, {"mse": value.item()}
+
+    loss = prefetching(loss, train, lambda rows: f2a_batch(train, rows, cfg.horizon, torch.device("cpu")),
+                       num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
 
     def evaluate(m):
         flow_t, frame, act, mask = f2a_batch(val, vrows, cfg.horizon, dev)
@@ -283,6 +292,9 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
         img, tid, act, mask = bc_batch(train, rows, cfg.chunk, dev)
         value = masked_mse(net(img, tid), act, mask)
         return value, {"mse": value.item()}
+
+    loss = prefetching(loss, train, lambda rows: bc_batch(train, rows, cfg.chunk, torch.device("cpu")),
+                       num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
 
     def evaluate(m):
         img, tid, act, mask = bc_batch(val, vrows, cfg.chunk, dev)

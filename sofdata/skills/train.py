@@ -14,7 +14,8 @@ from sofdata.errors import ConfigError
 from sofdata.parallel.ddp import is_main_process
 from sofdata.runs import resolve_device, write_report
 from sofdata.skills.model import SkillTokenizer, TokenizerConfig
-from sofdata.skills.segments import SegmentData, load_segments, split_episodes
+from sofdata.skills.sampler import prefetching, training_segments
+from sofdata.skills.segments import SegmentData, split_episodes
 from sofdata.store import open_store
 from sofdata.trainer import LoopConfig, perplexity, train_loop
 
@@ -84,7 +85,7 @@ def train_tokenizer(
     store = open_store(store_path)
     flow_version = store.resolve_product("flow", flow)
     dev = resolve_device(device)
-    data = load_segments(store, flow_version, cfg.resolution, cfg.image_size)
+    data = training_segments(store, flow_version, cfg.resolution, cfg.image_size)  # streamed unless SOFDATA_LOADER=memory
     eps = store.episodes(data.episode_ids)
     train_ids, val_ids = split_episodes(eps, val_fraction, seed)
     train, val = data.subset(set(train_ids)), data.subset(set(val_ids or train_ids))
@@ -107,6 +108,9 @@ def train_tokenizer(
         recon, _ = net(flow_t, images)
         value = masked_l1(recon, flow_t, valid.float())
         return value, {"l1_px": value.item() * cfg.flow_scale}
+
+    loss = prefetching(loss, train, lambda rows: train.batch(rows, cfg.horizon), num_samples=len(train),
+                       batch=cfg.batch, seed=seed, steps=steps)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     lineage = {"store": str(store.root), "flow": flow_version,

@@ -1,0 +1,430 @@
+"""Training data streamed from the store: an index of samples, a bounded chunk cache, prefetching.
+
+The in-memory loaders (``segments.load_segments``, ``policy.train.load_tokens`` /
+``load_actions``) read every flow field and frame of the store before the first
+step. The streaming ones here build the same sample index table from the
+store's small arrays only (flow ``index``, skill ``codes``/``starts``, actions),
+and give the batch functions lazy per-episode views in place of the arrays:
+
+- ``LazyFlow``: an episode's flow at the working resolution, read from the store
+  in chunks of ``FLOW_CHUNK_T`` steps (resized like ``resize_flow``, per field);
+- ``LazyFrames``: an episode's frames at the working size, read one frame at a
+  time (one JPEG decode for an image-coded store).
+
+Both go through one ``ChunkCache``: an LRU bounded in bytes, shared by the train
+and validation views. Indexing a view gives exactly the values the in-memory
+arrays hold, so a seed draws the same rows (the loop's ``step_rng``) and the
+same samples, and training ends with the same weights.
+
+``Prefetcher`` predicts the rows of the next steps (the same ``step_rng`` the
+loop uses, sharded like ``ddp.shard`` under torchrun, so each rank reads only its
+own share of the index) and warms the cache for them in worker threads while the
+current step trains.
+
+``LoaderConfig`` (``SOFDATA_LOADER=stream|memory``, ``SOFDATA_CACHE_MB``,
+``SOFDATA_LOADER_WORKERS``) picks the loader; streaming is the default.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import weakref
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sofdata.errors import ConfigError, ProductError
+from sofdata.frames import resize_frames
+from sofdata.runs import step_rng
+from sofdata.skills.segments import SegmentData, load_segments, resize_flow
+from sofdata.store import Episode, Store
+from sofdata.store.layout import FLOW_CHUNK_T, FRAME_CHUNK_T
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoaderConfig:
+    """How training stages read the store: ``stream`` (bounded cache) or ``memory`` (load everything)."""
+
+    mode: str = "stream"
+    cache_mb: float = 512.0
+    workers: int = 2
+    depth: int = 3  # steps prefetched ahead
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("stream", "memory"):
+            raise ConfigError(f"loader {self.mode!r}: expected stream or memory")
+        if self.cache_mb <= 0 or self.workers < 0 or self.depth < 0:
+            raise ConfigError("loader cache_mb must be > 0, workers and depth >= 0")
+
+    @property
+    def streaming(self) -> bool:
+        return self.mode == "stream"
+
+    @classmethod
+    def from_env(cls) -> LoaderConfig:
+        try:
+            return cls(mode=os.environ.get("SOFDATA_LOADER", "stream"),
+                       cache_mb=float(os.environ.get("SOFDATA_CACHE_MB", "512")),
+                       workers=int(os.environ.get("SOFDATA_LOADER_WORKERS", "2")))
+        except ValueError as err:
+            raise ConfigError(f"SOFDATA_CACHE_MB / SOFDATA_LOADER_WORKERS: {err}") from err
+
+
+def _nbytes(value: Any) -> int:
+    if isinstance(value, np.ndarray):
+        return int(value.nbytes)
+    if isinstance(value, (tuple, list)):
+        return sum(_nbytes(v) for v in value)
+    return 64
+
+
+class ChunkCache:
+    """Thread-safe LRU of decoded chunks, bounded by ``budget_bytes`` (at least one entry is kept)."""
+
+    def __init__(self, budget_bytes: int) -> None:
+        self.budget = int(budget_bytes)
+        self._items: OrderedDict[Hashable, tuple[Any, int]] = OrderedDict()
+        self._lock = threading.Lock()
+        self.bytes = self.peak_bytes = 0
+        self.hits = self.misses = 0
+
+    def get(self, key: Hashable, load: Callable[[], Any]) -> Any:
+        with self._lock:
+            item = self._items.get(key)
+            if item is not None:
+                self._items.move_to_end(key)
+                self.hits += 1
+                return item[0]
+            self.misses += 1
+        value = load()  # outside the lock: loads run in parallel
+        size = _nbytes(value)
+        with self._lock:
+            if key not in self._items:
+                self._items[key] = (value, size)
+                self.bytes += size
+                while self.bytes > self.budget and len(self._items) > 1:
+                    _, (_, freed) = self._items.popitem(last=False)
+                    self.bytes -= freed
+                self.peak_bytes = max(self.peak_bytes, self.bytes)
+        return value
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def stats(self) -> dict[str, float]:
+        total = self.hits + self.misses
+        return {"cache_mb": self.bytes / 2**20, "cache_peak_mb": self.peak_bytes / 2**20,
+                "cache_budget_mb": self.budget / 2**20, "hit_rate": self.hits / total if total else 0.0}
+
+
+class StoreReader:
+    """Reads flow chunks and single frames of a store's episodes through one cache."""
+
+    def __init__(self, store: Store, flow_version: str | None, cache: ChunkCache) -> None:
+        self.store, self.flow_version, self.cache = store, flow_version, cache
+        self.root = str(store.root)
+        self._episodes: dict[str, Episode] = {}
+
+    def episode(self, eid: str) -> Episode:
+        ep = self._episodes.get(eid)
+        if ep is None:
+            ep = self._episodes[eid] = self.store.episode(eid)
+        return ep
+
+    def flow_chunk(self, eid: str, chunk: int, resolution: int) -> np.ndarray:
+        def load() -> np.ndarray:
+            lo = chunk * FLOW_CHUNK_T
+            flow = resize_flow(self.episode(eid).flow(self.flow_version, lo, lo + FLOW_CHUNK_T), resolution)
+            flow.setflags(write=False)
+            return flow
+
+        return self.cache.get(("flow", self.root, self.flow_version, eid, chunk, resolution), load)
+
+    def frame(self, eid: str, t: int, size: int | tuple[int, int] | None) -> np.ndarray:
+        """Frame ``t`` at ``size``, cached by storage chunk: one frame of an image-coded episode
+        (one JPEG decode), ``FRAME_CHUNK_T`` frames of a raw one (one Blosc chunk)."""
+        ep = self.episode(eid)
+        per = 1 if ep.frame_codec != "raw" else FRAME_CHUNK_T
+        chunk = t // per
+
+        def load() -> np.ndarray:
+            block = np.array(resize_frames(ep.frames(chunk * per, (chunk + 1) * per), size))
+            block.setflags(write=False)  # shared by every batch that hits the cache
+            return block
+
+        return self.cache.get(("frames", self.root, eid, chunk, size), load)[t - chunk * per]
+
+
+class LazyFlow:
+    """(T',R,R,2) float32 flow of one episode at the working resolution, read on indexing."""
+
+    def __init__(self, reader: StoreReader, eid: str, length: int, resolution: int) -> None:
+        self.reader, self.eid, self.length, self.resolution = reader, eid, int(length), int(resolution)
+
+    def __len__(self) -> int:
+        return self.length
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        return (self.length, self.resolution, self.resolution, 2)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape))
+
+    ndim = 4
+    dtype = np.dtype(np.float32)
+
+    def __getitem__(self, idx: Any) -> np.ndarray:
+        if isinstance(idx, slice):
+            idx = np.arange(*idx.indices(self.length))
+        scalar = np.ndim(idx) == 0
+        flat = np.asarray(idx, dtype=np.int64).reshape(-1)
+        flat = np.where(flat < 0, flat + self.length, flat)
+        if flat.size and (flat.min() < 0 or flat.max() >= self.length):
+            raise IndexError(f"flow index out of range for {self.eid} (length {self.length})")
+        out = np.empty((len(flat), self.resolution, self.resolution, 2), np.float32)
+        chunks = {c: self.reader.flow_chunk(self.eid, int(c), self.resolution) for c in np.unique(flat // FLOW_CHUNK_T)}
+        for j, i in enumerate(flat):
+            out[j] = chunks[i // FLOW_CHUNK_T][i % FLOW_CHUNK_T]
+        if scalar:
+            return out[0]
+        return out.reshape(*np.shape(idx), self.resolution, self.resolution, 2)
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        """The whole episode (bypasses the cache: one pass over the episode, nothing kept)."""
+        ep = self.reader.episode(self.eid)
+        flow = resize_flow(ep.flow(self.reader.flow_version), self.resolution)
+        return flow if dtype is None else flow.astype(dtype)
+
+    def reshape(self, *shape: Any) -> np.ndarray:
+        return np.asarray(self).reshape(*shape)
+
+
+class LazyFrames:
+    """Frames of one episode at the working size; ``index`` maps positions to frame numbers."""
+
+    def __init__(self, reader: StoreReader, eid: str, size: int | None, index: np.ndarray | None = None,
+                 length: int | None = None) -> None:
+        self.reader, self.eid, self.size_hw = reader, eid, size
+        self.index = None if index is None else np.asarray(index, dtype=np.int64)
+        self.length = len(self.index) if self.index is not None else int(length or 0)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, i: Any) -> np.ndarray:
+        if np.ndim(i) != 0:
+            return np.stack([self[j] for j in np.asarray(i).reshape(-1)])
+        i = int(i)
+        if i < 0:
+            i += self.length
+        if not 0 <= i < self.length:
+            raise IndexError(f"frame {i} out of range for {self.eid} (length {self.length})")
+        t = int(self.index[i]) if self.index is not None else i
+        return self.reader.frame(self.eid, t, self.size_hw)
+
+
+_CACHES: weakref.WeakValueDictionary[tuple[str, int], ChunkCache] = weakref.WeakValueDictionary()
+
+
+def shared_cache(store: Store, loader: LoaderConfig) -> ChunkCache:
+    """One cache per store and budget while any reader uses it: a stage's train and
+    validation data share the budget; it is freed with them."""
+    budget = int(loader.cache_mb * 2**20)
+    key = (str(store.root), budget)
+    cache = _CACHES.get(key)
+    if cache is None:
+        cache = ChunkCache(budget)
+        _CACHES[key] = cache
+    return cache
+
+
+def _reader(store: Store, flow_version: str | None, cache: ChunkCache | None, loader: LoaderConfig) -> StoreReader:
+    return StoreReader(store, flow_version, cache if cache is not None else shared_cache(store, loader))
+
+
+def stream_segments(store: Store, flow_version: str, resolution: int, image_size: int, *,
+                    episodes: list[str] | None = None, cache: ChunkCache | None = None,
+                    loader: LoaderConfig | None = None) -> SegmentData:
+    """``load_segments`` without loading: the same index table, lazy flows and start frames."""
+    loader = loader or LoaderConfig.from_env()
+    eps = [ep for ep in store.episodes(episodes) if ep.has_product("flow", flow_version)]
+    if not eps:
+        raise ProductError(f"no episode of {store.root} has flow version {flow_version!r}; run `sofdata flow` first")
+    reader = _reader(store, flow_version, cache, loader)
+    ids, tasks, langs, flows, images, samples = [], [], [], [], [], []
+    for pos, ep in enumerate(eps):
+        reader._episodes[ep.id] = ep
+        index = ep.flow_index(flow_version)
+        ids.append(ep.id)
+        tasks.append(ep.task or ep.language)
+        langs.append(ep.language)
+        flows.append(LazyFlow(reader, ep.id, len(index), resolution))
+        images.append(LazyFrames(reader, ep.id, image_size, index[:, 0]))
+        samples.append(np.stack([np.full(len(index), pos), np.arange(len(index))], 1))
+    data = SegmentData(ids, tasks, langs, flows, images, np.concatenate(samples).astype(np.int64))
+    data.reader = reader  # type: ignore[attr-defined]
+    return data
+
+
+def training_segments(store: Store, flow_version: str, resolution: int, image_size: int,
+                      loader: LoaderConfig | None = None) -> SegmentData:
+    """The tokenizer's data: streamed (default) or loaded, by ``loader`` / the environment."""
+    loader = loader or LoaderConfig.from_env()
+    if loader.streaming:
+        return stream_segments(store, flow_version, resolution, image_size, loader=loader)
+    return load_segments(store, flow_version, resolution, image_size)
+
+
+def stream_tokens(eps: list[Episode], version: str, flow: str, image_size: int, tasks: list[str],
+                  cache: ChunkCache | None = None, loader: LoaderConfig | None = None):
+    """``policy.train.load_tokens`` without loading frames (codes are small and stay in memory)."""
+    from sofdata.policy.train import TokenData
+
+    loader = loader or LoaderConfig.from_env()
+    if not eps:
+        return TokenData(tasks, [], [], [], np.zeros((0, 2), np.int64))
+    reader = _reader(eps[0].store, flow, cache, loader)
+    images, codes, tids, samples = [], [], [], []
+    for pos, ep in enumerate(eps):
+        reader._episodes[ep.id] = ep
+        c, starts = ep.skills(version)
+        images.append(LazyFrames(reader, ep.id, image_size, ep.flow_index(flow)[starts, 0]))
+        codes.append(c)
+        tids.append(tasks.index(ep.task or ep.language))
+        samples.append(np.stack([np.full(len(c), pos), np.arange(len(c))], 1))
+    data = TokenData(tasks, images, codes, tids, np.concatenate(samples))
+    data.reader = reader  # type: ignore[attr-defined]
+    return data
+
+
+def stream_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
+                   cache: ChunkCache | None = None, loader: LoaderConfig | None = None):
+    """``policy.train.load_actions`` without loading flow or frames (actions stay in memory)."""
+    from sofdata.policy.train import ActionData
+
+    loader = loader or LoaderConfig.from_env()
+    if not eps:
+        return ActionData([], [], [], [], [], np.zeros((0, 2), np.int64))
+    reader = _reader(eps[0].store, flow, cache, loader)
+    flows, frames, actions, index, tids, samples = [], [], [], [], [], []
+    for pos, ep in enumerate(eps):
+        reader._episodes[ep.id] = ep
+        if flow is not None:
+            idx = ep.flow_index(flow)
+            if np.any(idx[:, 1] - idx[:, 0] != 1):
+                raise ConfigError(f"flow {flow!r} has a frame stride > 1: Flow2Action needs consecutive-frame flow")
+            flows.append(LazyFlow(reader, ep.id, len(idx), resolution))
+            index.append(idx)
+            n = len(idx)
+        else:
+            n = len(ep.actions())
+        frames.append(LazyFrames(reader, ep.id, image_size, length=ep.num_frames))
+        actions.append(ep.actions())
+        tids.append(tasks.index(ep.task or ep.language) if tasks else 0)
+        samples.append(np.stack([np.full(n, pos), np.arange(n)], 1))
+    data = ActionData(flows, frames, actions, index, tids, np.concatenate(samples))
+    data.reader = reader  # type: ignore[attr-defined]
+    return data
+
+
+def _world() -> tuple[int, int]:
+    """(rank, size) as ``ddp.setup`` will see them (torchrun's environment)."""
+    size = int(os.environ.get("WORLD_SIZE", "1"))
+    if "RANK" not in os.environ or size < 2:
+        return 0, 1
+    return int(os.environ["RANK"]), size
+
+
+class Prefetcher:
+    """Warms the cache for the next ``depth`` steps' rows while the current step trains.
+
+    ``touch(rows)`` reads what a batch of ``rows`` needs (usually: builds and drops the batch).
+    The rows of step s are the loop's own (``step_rng(seed, s)``, this rank's shard), so the
+    prefetch never changes what is trained on: a wrong guess only costs time.
+    """
+
+    def __init__(self, touch: Callable[[np.ndarray], Any], *, num_samples: int, batch: int, seed: int,
+                 steps: int, workers: int = 2, depth: int = 3) -> None:
+        self.touch, self.n, self.batch, self.seed, self.steps = touch, num_samples, batch, seed, steps
+        self.depth = depth if workers > 0 else 0
+        self.rank, self.size = _world()
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sofdata-prefetch") if workers else None
+        self.futures: dict[int, Future] = {}
+        self.next_step: int | None = None
+        if self.pool is not None:  # idle threads go when the training stage drops its loss function
+            weakref.finalize(self, self.pool.shutdown, False, cancel_futures=True)
+
+    def rows(self, step: int) -> np.ndarray:
+        rows = step_rng(self.seed, step).integers(0, self.n, self.batch)
+        return rows[self.rank :: self.size] if self.size > 1 else rows
+
+    def _find(self, rows: np.ndarray) -> int | None:
+        for s in range(self.steps):
+            if np.array_equal(self.rows(s), rows):
+                return s
+        return None
+
+    def observe(self, rows: np.ndarray) -> None:
+        """Called with each step's rows before its batch is built."""
+        if self.pool is None or self.depth == 0:
+            return
+        if self.next_step is not None and self.next_step < self.steps and np.array_equal(self.rows(self.next_step), rows):
+            step = self.next_step
+        else:
+            found = self._find(rows)  # first call (or a resumed run): where in the schedule are we?
+            if found is None:
+                return
+            step = found
+        pending = self.futures.pop(step, None)
+        if pending is not None:
+            pending.result()  # this step's reads are under way: let them finish rather than repeat them
+        for s in [s for s in self.futures if s < step]:
+            self.futures.pop(s)
+        self.next_step = step + 1
+        for s in range(step + 1, min(step + 1 + self.depth, self.steps)):
+            if s not in self.futures:
+                self.futures[s] = self.pool.submit(self.touch, self.rows(s))
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+
+    def wrap(self, loss: Callable[[Any, np.ndarray], Any]) -> Callable[[Any, np.ndarray], Any]:
+        def wrapped(net: Any, rows: np.ndarray) -> Any:
+            self.observe(rows)
+            return loss(net, rows)
+
+        return wrapped
+
+
+def is_streamed(data: Any) -> bool:
+    """Does ``data`` (SegmentData, TokenData, ActionData) hold lazy views into the store?"""
+    for name in ("flows", "images", "frames"):
+        items = getattr(data, name, None)
+        if items and isinstance(items[0], (LazyFlow, LazyFrames)):
+            return True
+    return False
+
+
+def prefetching(loss: Callable[[Any, np.ndarray], Any], data: Any, touch: Callable[[np.ndarray], Any], *,
+                num_samples: int, batch: int, seed: int, steps: int,
+                loader: LoaderConfig | None = None) -> Callable[[Any, np.ndarray], Any]:
+    """``loss`` with prefetching in front when ``data`` is streamed; unchanged for in-memory data."""
+    loader = loader or LoaderConfig.from_env()
+    if not is_streamed(data) or not loader.workers:
+        return loss
+    fetch = Prefetcher(touch, num_samples=num_samples, batch=batch, seed=seed, steps=steps,
+                       workers=loader.workers, depth=loader.depth)
+    data.prefetcher = fetch
+    return fetch.wrap(loss)
