@@ -156,7 +156,8 @@ def _ingest(run: PipelineRun, _opts: dict[str, Any], _state: dict[str, Any]) -> 
     for src in run.spec["sources"]:
         report = ingest(src["kind"], [Path(p) for p in src.get("paths", [])], run.store,
                         source_options=src.get("options", {}),
-                        options=IngestOptions(resize_hw=parse_hw(src.get("resize"))))
+                        options=IngestOptions(resize_hw=parse_hw(src.get("resize")),
+                                              frame_codec=src.get("frame_codec", "source")))
         written += len(report.written)
         skipped += len(report.skipped)
         errors += report.errors

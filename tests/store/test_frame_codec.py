@@ -168,3 +168,22 @@ def test_kill_midway_then_rerun_is_bit_identical(tmp_path, codec):
         assert full[eid] == snap
     subprocess.run([*cmd, str(killed)], check=True, capture_output=True)
     assert _snapshot(killed) == full
+
+
+@pytest.mark.parametrize("kind", ["mcap", "rosbag"])
+def test_ros_compressed_image_bytes_kept(tmp_path, cli, kind):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from ros_fixtures import write_mcap_ros2
+
+    f = tmp_path / "ros2.mcap"
+    write_mcap_ros2(f, [100.0 + 0.1 * i for i in range(6)])
+    with open(f, "rb") as fh:
+        sent = [bytes(m.data) for *_, m in make_reader(fh, decoder_factories=[DecoderFactory()])
+                .iter_decoded_messages(topics=["/compressed"], log_time_order=True)]
+    cli("ingest", kind, f, "--store", tmp_path / "s.zarr", "--image-topic", "/compressed")
+    (ep,) = sofdata.open_store(tmp_path / "s.zarr").episodes()
+    assert ep.frame_codec == "source" and ep.num_frames == len(sent)
+    assert [chunk_path(ep.path / "frames", i).read_bytes() for i in range(len(sent))] == sent
+    cli("ingest", kind, f, "--store", tmp_path / "raw.zarr", "--image-topic", "/raw")
+    assert sofdata.open_store(tmp_path / "raw.zarr").episodes()[0].frame_codec == "raw"  # raw Image: lossless
