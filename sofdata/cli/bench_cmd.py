@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -101,3 +102,54 @@ def bench_scale_cmd(
               f"without the estimator) {r.io_ceiling:.2f}x")
     if r.steal is not None:
         out.print(f"CPU time taken by the hypervisor (steal) during the run: {r.steal:.1%}")
+
+
+@app.command("store")
+@handle_errors
+def bench_store_cmd(
+    cache_mb: Annotated[float, typer.Option(help="Memory budget: the training loader's cache.")] = 100.0,
+    ratio: Annotated[float, typer.Option(help="Source JPEG bytes generated, as a multiple of the budget.")] = 20.0,
+    frames: Annotated[int, typer.Option(help="Frames per trajectory (480x640 JPEG).")] = 40,
+    quality: Annotated[int, typer.Option(help="JPEG quality of the synthetic source.")] = 90,
+    flow_size: Annotated[str, typer.Option(help="Flow working size HxW.")] = "128x160",
+    steps: Annotated[int, typer.Option(help="Tokenizer steps on the big store.")] = 200,
+    small_episodes: Annotated[int, typer.Option(help="Trajectories in the small store.")] = 8,
+    small_steps: Annotated[int, typer.Option(help="Tokenizer steps per timing on the small store.")] = 75,
+    small_repeats: Annotated[int, typer.Option(help="Interleaved in-memory/streamed timings (best kept).")] = 1,
+    read_frames: Annotated[int, typer.Option(help="Random frame reads timed.")] = 300,
+    workdir: Annotated[Path | None, typer.Option(help="Where to build the data (default: a temp folder).")] = None,
+    keep: Annotated[bool, typer.Option("--keep", help="Keep the generated data and stores.")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """BridgeData-like JPEG trajectories >= RATIO x the memory budget: ingest, DIS flow, streamed tokenizer
+    training; store vs source bytes, peak RSS per stage, steps/s streamed vs in memory, random reads."""
+    from sofdata.bench.store_bench import bench_store
+
+    r = bench_store(cache_mb=cache_mb, ratio=ratio, frames_per_traj=frames, quality=quality,
+                    flow_size=parse_hw(flow_size) or (128, 160), steps=steps, small_episodes=small_episodes,
+                    small_steps=small_steps, small_repeats=small_repeats, read_frames=read_frames, workdir=workdir, keep=keep,
+                    on_progress=None if as_json else out.print)
+    d = r.as_dict()
+    if as_json:
+        out.print_json(json.dumps(d, default=float))
+        return
+    mb = 2**20
+    out.print(f"dataset: {r.trajectories} trajectories, {r.frames} frames 480x640, source JPEG "
+              f"{r.source_bytes / mb:.0f} MB = {d['dataset_over_budget']:.1f}x the {cache_mb:.0f} MB budget "
+              f"(decoded {r.decoded_bytes / mb:.0f} MB)")
+    out.print(f"store: frames {r.frame_store_bytes / mb:.0f} MB = {d['store_frames_over_source']:.3f}x source; "
+              f"flow {r.flow_size} {d['flow_bytes_per_pair'] / 1024:.1f} KiB/pair; whole store "
+              f"{r.store_bytes / mb:.0f} MB = {d['store_over_source']:.3f}x source")
+    out.print(f"small store ({r.small_frames} frames): raw (lossless Blosc) codec "
+              f"{d['raw_store_over_source_small']:.2f}x source, source codec "
+              f"{r.small_source_store_bytes / max(1, r.small_source_bytes):.3f}x")
+    for name, fig in r.stages.items():
+        peak = f"{fig.peak_rss_mb:.0f} MB" if fig.peak_rss_mb is not None else "n/a"
+        out.print(f"  {name:13s} {fig.seconds:7.1f} s   peak RSS {peak} (at start {fig.rss_start_mb or 0:.0f} MB)")
+    out.print(f"tokenizer, big store, streamed: {r.train_stream_steps_per_s:.2f} steps/s ({r.train_steps} steps)")
+    out.print(f"tokenizer, small store: streamed {r.small_train.get('stream', 0):.2f} steps/s, in memory "
+              f"{r.small_train.get('memory', 0):.2f} steps/s, ratio {d.get('train_stream_over_memory', 0):.3f}")
+    out.print(f"random frame reads, one core ({r.read_frames} frames): bare cv2.imdecode "
+              f"{r.reads['bare_imdecode']:.0f}/s, store (source) {r.reads['store_source']:.0f}/s "
+              f"({d['read_source_over_bare']:.3f}x), store (raw) {r.reads['store_raw']:.0f}/s "
+              f"({d['read_raw_over_bare']:.3f}x)")
