@@ -13,8 +13,8 @@ from sofdata.cli.inspect_cmd import inspect
 from sofdata.cli.pipeline_cmd import demo_cmd, run_cmd, status_cmd
 from sofdata.cli.policy_cmd import train_bc_cmd, train_flow2action_cmd, train_policy_cmd
 from sofdata.cli.skills_cmd import skills_app, tokenize_cmd, train_tokenizer_cmd
-from sofdata.cli.view_cmd import view
 from sofdata.cli.verify_cmd import verify
+from sofdata.cli.view_cmd import view
 
 app = typer.Typer(
     name="sofdata",

@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 from sofdata.errors import ConfigError, ProductError
-from sofdata.store.frames import resize_frames, take_padded
 from sofdata.skills.segments import resize_flow
 from sofdata.store import Episode, Store, open_store
+from sofdata.store.frames import resize_frames, take_padded
 
 log = logging.getLogger(__name__)
 

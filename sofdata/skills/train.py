@@ -10,7 +10,8 @@ import numpy as np
 import torch
 
 from sofdata.skills.model import SkillTokenizer, TokenizerConfig
-from sofdata.skills.segments import SegmentData, load_segments, split_episodes
+from sofdata.skills.sampler import prefetching, training_segments
+from sofdata.skills.segments import SegmentData, split_episodes
 from sofdata.store import open_store
 from sofdata.train.runs import has_checkpoint, load_checkpoint, resolve_device
 from sofdata.train.stage import check_fresh, loop_config, run_training_stage
@@ -99,7 +100,7 @@ def train_tokenizer(
     store = open_store(store_path)
     flow_version = store.resolve_product("flow", flow)
     dev = resolve_device(device)
-    data = load_segments(store, flow_version, cfg.resolution, cfg.image_size)
+    data = training_segments(store, flow_version, cfg.resolution, cfg.image_size)  # streamed unless SOFDATA_LOADER=memory
     eps = store.episodes(data.episode_ids)
     train_ids, val_ids = split_episodes(eps, val_fraction, seed)
     train, val = data.subset(set(train_ids)), data.subset(set(val_ids or train_ids))
@@ -124,6 +125,8 @@ def train_tokenizer(
         value = weighted_l1(recon, flow_t, valid.float(), cfg)
         return value, {"l1_px": masked_l1(recon.detach(), flow_t, valid.float()).item() * cfg.flow_scale}
 
+    loss = prefetching(loss, train, lambda rows: train.batch(rows, cfg.horizon), num_samples=len(train),
+                       batch=cfg.batch, seed=seed, steps=steps)
     lineage = {"store": str(store.root), "flow": flow_version,
                "flow_record": store.product_version("flow", flow_version).record,
                "train_episodes": train_ids, "val_episodes": val_ids}

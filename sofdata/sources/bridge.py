@@ -28,6 +28,7 @@ from sofdata.sources.base import (
 )
 from sofdata.sources.images import check_policy, decode_image_bytes, decode_with_policy
 from sofdata.sources.safe_pickle import safe_load
+from sofdata.store.frame_codec import EncodedFrames
 from sofdata.store.layout import sanitize_id
 
 BRIDGE_FPS = 5.0  # WidowX teleoperation control rate
@@ -153,16 +154,20 @@ class BridgeSource(FileSource):
 
         def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
             for s in range(0, n, 32):
-                block, kept = [], []
+                block, kept, encoded = [], [], []
                 for t in range(s, min(n, s + 32)):
                     f = images[t]
-                    img = decode_with_policy(lambda f=f: decode_image_bytes(f.read_bytes(), f.name), f"{f} (frame {t})",
-                                             self.on_corrupt_frame, t, skipped, warnings)
+                    data = f.read_bytes()
+                    img = decode_with_policy(lambda data=data, f=f: decode_image_bytes(data, f.name),
+                                             f"{f} (frame {t})", self.on_corrupt_frame, t, skipped, warnings)
                     if img is not None:
                         block.append(img)
                         kept.append(t)
+                        encoded.append(data)
                 if block:
-                    yield np.ascontiguousarray(np.stack(block)), stamps[kept]
+                    # The JPEG/PNG bytes travel with the frames: the store keeps them as they are
+                    # (--frame-codec source).
+                    yield EncodedFrames.wrap(np.ascontiguousarray(np.stack(block)), encoded), stamps[kept]
             if len(skipped) == n:
                 raise SourceError(f"{cam}: no decodable image ({n} corrupt)")
 

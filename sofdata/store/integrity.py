@@ -212,7 +212,11 @@ def check_array(array_dir: Path, record: dict[str, Any] | None, label: str) -> A
         out.problems.append(f"{label}: {meta.num_chunks} chunks in the metadata, {record.get('chunks')} when committed")
     if record is None:
         out.unchecked.append(f"{label}: no chunk record (committed before records), missing chunks read as zeros")
-    if not meta.checksummed:
+    if layout.IMAGE_CODEC_NAME in meta.codecs:
+        # image-coded frames: each chunk file is a whole JPEG/PNG (so plain image readers can open it),
+        # with no checksum of ours; decoding it is the check
+        pass
+    elif not meta.checksummed:
         out.unchecked.append(f"{label}: no checksums (committed before crc32c), chunks decoded instead")
     decoded = None
     for key in meta.chunk_keys():

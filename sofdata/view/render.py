@@ -163,8 +163,8 @@ class StoreRenderer:
         path = record.get("tokenizer")
         if path and Path(path).exists():
             try:
-                from sofdata.train.runs import checkpoint_hash
                 from sofdata.skills.train import load_tokenizer
+                from sofdata.train.runs import checkpoint_hash
 
                 if checkpoint_hash(Path(path)) == record.get("tokenizer_sha256"):
                     model = load_tokenizer(Path(path), "cpu")[0]

@@ -7,7 +7,12 @@ import pytest
 
 import sofdata
 from sofdata.flow.base import load_estimator
-from sofdata.policy.offline_eval import estimator_noise_floor, flow_signal, motion_masks, signal_figures
+from sofdata.policy.offline_eval import (
+    estimator_noise_floor,
+    flow_signal,
+    motion_masks,
+    signal_figures,
+)
 
 SIZE = 32
 

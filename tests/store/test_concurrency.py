@@ -14,8 +14,8 @@ import pytest
 from fixtures import write_libero
 
 import sofdata
-from sofdata.sources.base import get_source
 from sofdata.ingest.stage import IngestOptions, ingest_unit
+from sofdata.sources.base import get_source
 from sofdata.store.writers import other_writers, writing
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -1,0 +1,68 @@
+"""The policy stages' data streamed from the store (``policy.train``'s in-memory loaders, lazily).
+
+Skill tokens and actions are small and stay in memory; frames and flow are read on demand through the
+shared byte-bounded cache of ``skills.sampler`` (see there), so nothing loads the whole store.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sofdata.errors import ConfigError
+from sofdata.skills.sampler import ChunkCache, LazyFlow, LazyFrames, LoaderConfig, _reader
+from sofdata.store import Episode
+
+
+def stream_tokens(eps: list[Episode], version: str, flow: str, image_size: int, tasks: list[str],
+                  cache: ChunkCache | None = None, loader: LoaderConfig | None = None):
+    """``policy.train.load_tokens`` without loading frames (codes are small and stay in memory)."""
+    from sofdata.policy.train import (
+        TokenData,  # the data classes live beside the loaders they mirror
+    )
+
+    loader = loader or LoaderConfig.from_env()
+    if not eps:
+        return TokenData(tasks, [], [], [], np.zeros((0, 2), np.int64))
+    reader = _reader(eps[0].store, flow, cache, loader)
+    images, codes, tids, samples = [], [], [], []
+    for pos, ep in enumerate(eps):
+        reader._episodes[ep.id] = ep
+        c, starts = ep.skills(version)
+        images.append(LazyFrames(reader, ep.id, image_size, ep.flow_index(flow)[starts, 0]))
+        codes.append(c)
+        tids.append(tasks.index(ep.task or ep.language))
+        samples.append(np.stack([np.full(len(c), pos), np.arange(len(c))], 1))
+    data = TokenData(tasks, images, codes, tids, np.concatenate(samples))
+    data.reader = reader  # type: ignore[attr-defined]
+    return data
+
+
+def stream_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
+                   cache: ChunkCache | None = None, loader: LoaderConfig | None = None):
+    """``policy.train.load_actions`` without loading flow or frames (actions stay in memory)."""
+    from sofdata.policy.train import ActionData
+
+    loader = loader or LoaderConfig.from_env()
+    if not eps:
+        return ActionData([], [], [], [], [], np.zeros((0, 2), np.int64))
+    reader = _reader(eps[0].store, flow, cache, loader)
+    flows, frames, actions, index, tids, samples = [], [], [], [], [], []
+    for pos, ep in enumerate(eps):
+        reader._episodes[ep.id] = ep
+        if flow is not None:
+            idx = ep.flow_index(flow)
+            if len(idx) > 1 and np.any(np.diff(idx[:, 0]) != 1):
+                raise ConfigError(f"flow {flow!r} has a stride > 1: Flow2Action needs a flow field starting at every "
+                                  "frame (a --gap is fine)")
+            flows.append(LazyFlow(reader, ep.id, len(idx), resolution))
+            index.append(idx)
+            n = len(idx)
+        else:
+            n = len(ep.actions())
+        frames.append(LazyFrames(reader, ep.id, image_size, length=ep.num_frames))
+        actions.append(ep.actions())
+        tids.append(tasks.index(ep.task or ep.language) if tasks else 0)
+        samples.append(np.stack([np.full(n, pos), np.arange(n)], 1))
+    data = ActionData(flows, frames, actions, index, tids, np.concatenate(samples))
+    data.reader = reader  # type: ignore[attr-defined]
+    return data
