@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import typer
 
-from sofdata.cli import bench_cmd, export_cmd
+from sofdata.cli import bench_cmd, common, export_cmd
 from sofdata.cli import ingest as ingest_cli
-from sofdata.cli.common import setup_logging
+from sofdata.cli.common import ErrorMappingGroup, setup_logging
 from sofdata.cli.evaluate_cmd import evaluate
 from sofdata.cli.flow_cmd import flow, viz_app
 from sofdata.cli.inspect_cmd import inspect
@@ -21,6 +23,7 @@ app = typer.Typer(
     "train-flow2action -> evaluate. Every stage is incremental: rerunning does only missing work.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    cls=ErrorMappingGroup,
 )
 app.add_typer(ingest_cli.app, name="ingest")
 app.command("inspect")(inspect)
@@ -41,7 +44,10 @@ app.command("demo")(demo_cmd)
 
 
 @app.callback()
-def _root() -> None:
+def _root(
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks and debug logs (also SOFDATA_DEBUG=1).")] = False,
+) -> None:
+    common.DEBUG = debug
     setup_logging()
 
 

@@ -19,12 +19,12 @@ app = typer.Typer(help="Measure throughput: flow estimators and stage, MetaWorld
 def bench_flow_cmd(
     estimator: Annotated[str, typer.Option(help="dis | farneback | neuflow.")] = "dis",
     size: Annotated[str, typer.Option(help="Frame size HxW.")] = "128x128",
-    batch: Annotated[int, typer.Option(help="Pairs per estimator call.")] = 8,
+    batch: Annotated[int, typer.Option(help="Pairs per estimator call.", min=1, max=4096)] = 8,
     preset: Annotated[str | None, typer.Option(help="dis preset.")] = None,
     weights: Annotated[str | None, typer.Option(help="neuflow weights file.")] = None,
     device: Annotated[str, typer.Option(help="neuflow device.")] = "auto",
     precision: Annotated[str, typer.Option(help="neuflow precision fp32 | fp16 | bf16.")] = "fp32",
-    seconds: Annotated[float, typer.Option(help="Target duration of each measurement.")] = 5.0,
+    seconds: Annotated[float, typer.Option(help="Target duration of each measurement.", min=0.01, max=3600.0)] = 5.0,
     as_json: JsonOpt = False,
 ) -> None:
     """(a) bare estimator pairs/s on in-memory frames, (b) full stage store-to-store pairs/s, their ratio."""
@@ -49,8 +49,8 @@ def bench_flow_cmd(
 @handle_errors
 def bench_metaworld_cmd(
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks.")] = "door-open,drawer-open",
-    episodes: Annotated[int, typer.Option(help="Episodes per task.")] = 5,
-    size: Annotated[int, typer.Option(help="Frame size.")] = 128,
+    episodes: Annotated[int, typer.Option(help="Episodes per task.", min=1, max=10000)] = 5,
+    size: Annotated[int, typer.Option(help="Frame size.", min=16, max=4096)] = 128,
 ) -> None:
     """Episodes/s and frames/s of the MetaWorld source (simulate, render, store), one process."""
     from sofdata.bench.metaworld_bench import bench_metaworld
@@ -65,11 +65,11 @@ def bench_metaworld_cmd(
 @app.command("scale")
 @handle_errors
 def bench_scale_cmd(
-    workers: Annotated[int, typer.Option(help="Dask worker processes.")] = 2,
-    episodes: Annotated[int, typer.Option(help="Episodes in the benchmark store (64 frames each).")] = 48,
-    size: Annotated[int, typer.Option(help="Frame size.")] = 128,
+    workers: Annotated[int, typer.Option(help="Dask worker processes.", min=1, max=1024)] = 2,
+    episodes: Annotated[int, typer.Option(help="Episodes in the benchmark store (64 frames each).", min=1, max=100000)] = 48,
+    size: Annotated[int, typer.Option(help="Frame size.", min=16, max=4096)] = 128,
     preset: Annotated[str, typer.Option(help="dis preset.")] = "medium",
-    repeats: Annotated[int, typer.Option(help="Interleaved repeats of each mode; medians are compared.")] = 3,
+    repeats: Annotated[int, typer.Option(help="Interleaved repeats of each mode; medians are compared.", min=1, max=100)] = 3,
     as_json: JsonOpt = False,
 ) -> None:
     """The dis flow stage on one store: in-process with one thread, in-process (default threads) and on a

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
+import click
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -20,8 +21,9 @@ from rich.progress import (
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
+from typer.core import TyperGroup
 
-from sofdata.errors import SofdataError
+from sofdata.errors import SofdataError, reason
 
 console = Console(stderr=True, soft_wrap=True)
 out = Console(soft_wrap=True)
@@ -34,7 +36,7 @@ SkillsVersionOpt = Annotated[
     str | None, typer.Option("--skills", help="Skill version (optional when the store holds one).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON.")]
 WorkersOpt = Annotated[
-    int | None, typer.Option("--workers", help="Run on a local Dask cluster with N worker processes.")
+    int | None, typer.Option("--workers", help="Run on a local Dask cluster with N worker processes.", min=1, max=1024)
 ]
 SchedulerOpt = Annotated[
     str | None,
@@ -45,29 +47,61 @@ DeviceOpt = Annotated[str, typer.Option("--device", help="auto, cpu, cuda or cud
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+DEBUG = False  # the global --debug flag (sofdata --debug COMMAND ...), set by the root callback
+
+
 def debug_enabled() -> bool:
-    return os.environ.get("SOFDATA_DEBUG", "") not in ("", "0")
+    return DEBUG or os.environ.get("SOFDATA_DEBUG", "") not in ("", "0")
+
+
+def report_error(err: BaseException) -> int:
+    """The one CLI error mapper: ``err`` as one ``ERROR:`` line; returns the exit code (130 for an
+    interrupt, else 1). Sofdata's own errors print their message, any other error its type and first
+    line (``sofdata.errors.reason``). Callers re-raise instead when ``debug_enabled()``."""
+    if isinstance(err, KeyboardInterrupt):
+        console.print("[yellow]interrupted: finished work is kept, rerun to resume[/]")
+        return 130
+    console.print(f"[bold red]ERROR:[/] {escape(reason(err))}", highlight=False, soft_wrap=True)
+    if not isinstance(err, SofdataError):
+        console.print("(rerun with --debug for the traceback)", style="dim", highlight=False)
+    return 1
+
+
+def _passes(err: BaseException) -> bool:
+    """Click's own control flow (exit codes, usage errors, aborts) is never remapped."""
+    return isinstance(err, typer.Exit | click.exceptions.ClickException | click.exceptions.Abort | SystemExit)
 
 
 def handle_errors(fn: F) -> F:
-    """Map SofdataError (and a few common library errors) to one line and exit code 1."""
+    """Any error of a command -> one line (``report_error``) and exit 1; the traceback only with --debug."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
-        except typer.Exit:
-            raise
-        except (SofdataError, FileNotFoundError, PermissionError) as err:
-            if debug_enabled():
+        except BaseException as err:
+            if _passes(err) or (debug_enabled() and not isinstance(err, KeyboardInterrupt)):
                 raise
-            console.print(f"[bold red]ERROR:[/] {escape(str(err))}", highlight=False, soft_wrap=True)
-            raise typer.Exit(1) from None
-        except KeyboardInterrupt:
-            console.print("[yellow]interrupted: finished work is kept, rerun to resume[/]")
-            raise typer.Exit(130) from None
+            if not isinstance(err, Exception | KeyboardInterrupt):
+                raise
+            raise typer.Exit(report_error(err)) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+class ErrorMappingGroup(TyperGroup):
+    """The root command group: whatever a command (or its option parsing/callbacks) lets through,
+    including commands without ``handle_errors``, goes through the same mapper."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except BaseException as err:
+            if _passes(err) or (debug_enabled() and not isinstance(err, KeyboardInterrupt)):
+                raise
+            if not isinstance(err, Exception | KeyboardInterrupt):
+                raise
+            raise typer.Exit(report_error(err)) from None
 
 
 def setup_logging() -> None:

@@ -78,7 +78,7 @@ def libero_cmd(
     paths: PathsArg,
     store: StoreOpt,
     camera: Annotated[str | None, typer.Option(help="obs/<camera> image key (default agentview_rgb).")] = None,
-    fps: Annotated[float | None, typer.Option(help="Frame rate of the demos (default 20).")] = None,
+    fps: Annotated[float | None, typer.Option(help="Frame rate of the demos (default 20).", min=0.001, max=10000.0)] = None,
     resize: ResizeOpt = None,
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
@@ -100,7 +100,7 @@ def video_cmd(
     paths: PathsArg,
     store: StoreOpt,
     language: Annotated[str, typer.Option(help="Instruction stored with every video.")] = "",
-    fps: Annotated[float | None, typer.Option(help="Resample to this frame rate.")] = None,
+    fps: Annotated[float | None, typer.Option(help="Resample to this frame rate.", min=0.001, max=10000.0)] = None,
     resize: ResizeOpt = None,
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
@@ -117,11 +117,11 @@ def video_cmd(
 def metaworld_cmd(
     store: StoreOpt,
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9 MT9 tasks).")] = "",
-    episodes: Annotated[int, typer.Option(help="Successful episodes per task.")] = 10,
+    episodes: Annotated[int, typer.Option(help="Successful episodes per task.", min=1, max=100000)] = 10,
     camera: Annotated[str, typer.Option(help="corner, corner2-4, topview, behindGripper, gripperPOV.")] = "corner",
-    size: Annotated[int, typer.Option(help="Square frame size in pixels.")] = 128,
-    seed: Annotated[int, typer.Option(help="Seed of the MT1 goals and the resets.")] = 0,
-    labeled: Annotated[int, typer.Option(help="Episodes per task kept action-labeled (the paper's D_act).")] = 0,
+    size: Annotated[int, typer.Option(help="Square frame size in pixels.", min=16, max=4096)] = 128,
+    seed: Annotated[int, typer.Option(help="Seed of the MT1 goals and the resets.", min=0)] = 0,
+    labeled: Annotated[int, typer.Option(help="Episodes per task kept action-labeled (the paper's D_act).", min=0)] = 0,
     keep_failures: Annotated[bool, typer.Option("--keep-failures", help="Also keep unsuccessful episodes.")] = False,
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
@@ -144,8 +144,8 @@ ImageTopicOpt = Annotated[str | None, typer.Option(help="Image topic; without it
 ActionTopicOpt = Annotated[str | None, typer.Option(help="Twist / JointState / Float32MultiArray topic, "
                                                          "aligned to frames by nearest timestamp.")]
 LanguageOpt = Annotated[str, typer.Option(help="Instruction stored with every episode.")]
-FpsOpt = Annotated[float | None, typer.Option(help="Resample frames to this rate (first frame at or after each tick).")]
-GapOpt = Annotated[float | None, typer.Option("--split-gap-s", help="Start a new episode where frames are more than S seconds apart.")]
+FpsOpt = Annotated[float | None, typer.Option(help="Resample frames to this rate (first frame at or after each tick).", min=0.001, max=10000.0)]
+GapOpt = Annotated[float | None, typer.Option("--split-gap-s", help="Start a new episode where frames are more than S seconds apart.", min=0.0)]
 
 
 def _recording_cmd(kind: str, paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
@@ -192,7 +192,7 @@ def bridge_cmd(
     paths: Annotated[list[Path], typer.Argument(help="BridgeData V2 raw roots / trajectory folders, or out.npy files.")],
     store: StoreOpt,
     camera: Annotated[str, typer.Option(help="Camera folder / key: images0..images3.")] = "images0",
-    fps: Annotated[float | None, typer.Option(help="Frame rate when obs_dict has no time stamps (default 5).")] = None,
+    fps: Annotated[float | None, typer.Option(help="Frame rate when obs_dict has no time stamps (default 5).", min=0.001, max=10000.0)] = None,
     resize: ResizeOpt = None,
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,

@@ -15,10 +15,19 @@ from sofdata.cli.common import (
     console,
     handle_errors,
 )
-from sofdata.cli.skills_cmd import PrecisionOpt, PresetOpt, ResumeOpt, StepsOpt, log_printer
+from sofdata.cli.skills_cmd import (
+    CkptEveryOpt,
+    CkptMinutesOpt,
+    PrecisionOpt,
+    PresetOpt,
+    ResumeOpt,
+    StepsOpt,
+    cadence,
+    log_printer,
+)
 
 OutOpt = Annotated[Path, typer.Option(help="Run directory (checkpoint, metrics.csv, curves.png, report.json).")]
-SeedOpt = Annotated[int, typer.Option(help="Seed of init, split and batches.")]
+SeedOpt = Annotated[int, typer.Option(help="Seed of init, split and batches.", min=0)]
 
 
 @handle_errors
@@ -28,6 +37,7 @@ def train_policy_cmd(
     preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
     task_embedding: Annotated[str, typer.Option(help="learned | text (offline sentence embedding, extra 'text').")] = "learned",
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
+    checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train the skill policy (paper stage 2): frame + task -> skill tokens, NLL on action-free videos."""
     from sofdata.policy.skill_gpt import policy_preset
@@ -36,7 +46,7 @@ def train_policy_cmd(
     cfg = policy_preset(preset, task_embedding=task_embedding)
     skills = choose_product(store, "skills", skills)
     run = train_policy(store, out, cfg, skills=skills, steps=steps, seed=seed, device=device, resume=resume,
-                       precision=precision, on_log=log_printer(["train_nll", "val_nll", "train_token_acc", "val_token_acc"]))
+                       precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_nll", "val_nll", "train_token_acc", "val_token_acc"]))
     r = run.report
     console.print(f"policy trained: {r['steps']} steps in {r['seconds']:.0f} s; val NLL {r.get('val_nll', 0):.3f}, "
                   f"token accuracy {r.get('val_token_acc', 0):.1%} -> {out}")
@@ -49,6 +59,7 @@ def train_flow2action_cmd(
     tokenizer: Annotated[Path | None, typer.Option(help="Tokenizer run: match its resolution, horizon, flow scale.")] = None,
     preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
+    checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
     from sofdata.policy.flow2action import f2a_preset
@@ -56,6 +67,7 @@ def train_flow2action_cmd(
 
     run = train_flow2action(store, out, f2a_preset(preset), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision,
+                            checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))
     r = run.report
     console.print(f"flow2action trained on {r['labeled_episodes']} labeled episodes: val MSE {r.get('val_mse', 0):.4f} "
@@ -66,11 +78,12 @@ def train_flow2action_cmd(
 def train_bc_cmd(
     store: StoreOpt, out: OutOpt, preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
+    checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train the BC baseline on the action-labeled episodes: frame + task -> action chunk."""
     from sofdata.policy.bc import bc_preset
     from sofdata.policy.train import train_bc
 
     run = train_bc(store, out, bc_preset(preset), steps=steps, seed=seed, device=device, resume=resume,
-                   precision=precision, on_log=log_printer(["train_mse", "val_mse"]))
+                   precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_mse", "val_mse"]))
     console.print(f"bc trained: val MSE {run.report.get('val_mse', 0):.4f} -> {out}")

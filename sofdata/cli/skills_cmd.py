@@ -21,10 +21,21 @@ from sofdata.cli.common import (
 )
 
 PresetOpt = Annotated[str, typer.Option(help="paper | cpu | tiny (minutes on 2 CPU cores).")]
-StepsOpt = Annotated[int, typer.Option(help="Optimizer steps.")]
-EpochsOpt = Annotated[float | None, typer.Option(help="Train for E passes over the samples instead of --steps.")]
+StepsOpt = Annotated[int, typer.Option(help="Optimizer steps.", min=1, max=100_000_000)]
+EpochsOpt = Annotated[float | None, typer.Option(help="Train for E passes over the samples instead of --steps.", min=0.001)]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")]
+CkptEveryOpt = Annotated[int | None, typer.Option(
+    "--checkpoint-every", help="Checkpoint every N steps (default: about 10 per run).", min=1)]
+CkptMinutesOpt = Annotated[float, typer.Option(
+    "--checkpoint-minutes", help="Also checkpoint when this many minutes passed since the last one.",
+    min=0.001, max=10000.0)]
 PrecisionOpt = Annotated[str, typer.Option(help="fp32 | bf16 (autocast; 1.5-2x faster on recent CPUs).")]
+
+
+def cadence(every: int | None, minutes: float):
+    from sofdata.train.trainer import Cadence
+
+    return Cadence(steps=every, minutes=minutes)
 
 
 def log_printer(names: list[str]):
@@ -46,12 +57,14 @@ def train_tokenizer_cmd(
     preset: PresetOpt = "paper",
     steps: StepsOpt = 1000,
     epochs: EpochsOpt = None,
-    resolution: Annotated[int | None, typer.Option(help="Flow working resolution RxR (preset default).")] = None,
-    horizon: Annotated[int | None, typer.Option(help="Skill block size H (flow steps per segment).")] = None,
-    seed: Annotated[int, typer.Option(help="Seed of init, split and batches.")] = 0,
+    resolution: Annotated[int | None, typer.Option(help="Flow working resolution RxR (preset default).", min=8, max=1024)] = None,
+    horizon: Annotated[int | None, typer.Option(help="Skill block size H (flow steps per segment).", min=1, max=1024)] = None,
+    seed: Annotated[int, typer.Option(help="Seed of init, split and batches.", min=0)] = 0,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "fp32",
     resume: ResumeOpt = False,
+    checkpoint_every: CkptEveryOpt = None,
+    checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train the FSQ skill autoencoder (paper stage 1) on flow segments of a store."""
     from sofdata.skills.model import preset as make_preset
@@ -61,7 +74,7 @@ def train_tokenizer_cmd(
     cfg = make_preset(preset, **overrides)
     flow = choose_product(store, "flow", flow)
     run = train_tokenizer(store, out, cfg, flow=flow, steps=steps, epochs=epochs, seed=seed, device=device,
-                          resume=resume, precision=precision,
+                          resume=resume, precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                           on_log=log_printer(["train_l1_px", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px",
                                               "val_code_usage", "val_perplexity"]))
     r = run.report
@@ -75,7 +88,7 @@ def train_tokenizer_cmd(
 def tokenize_cmd(
     store: StoreOpt,
     tokenizer: Annotated[Path, typer.Option(help="train-tokenizer run directory.")],
-    stride: Annotated[int, typer.Option(help="A segment starts every s flow steps.")] = 1,
+    stride: Annotated[int, typer.Option(help="A segment starts every s flow steps.", min=1, max=10000)] = 1,
     name: Annotated[str | None, typer.Option(help="Skill version name (default fsq-<checkpoint hash>).")] = None,
     device: DeviceOpt = "auto",
     overwrite: OverwriteOpt = False,
@@ -113,7 +126,7 @@ def report_cmd(
     store: StoreOpt,
     out: Annotated[Path, typer.Option(help="Folder for codebook_usage.png, gallery.png, skills_report.json.")],
     skills: SkillsVersionOpt = None,
-    groups: Annotated[int, typer.Option(help="K-means groups.")] = 16,
+    groups: Annotated[int, typer.Option(help="K-means groups.", min=1, max=4096)] = 16,
 ) -> None:
     """Codebook usage histogram, K-means over code embeddings, and a gallery of decoded flow plans."""
     from sofdata.skills.report import skills_report

@@ -11,6 +11,7 @@ from the store's lineage.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -19,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sofdata.errors import ConfigError
+from sofdata.errors import ConfigError, isolate
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.store.frames import take_padded
@@ -40,15 +41,22 @@ def _features(with_frames: bool, with_flow: bool, horizon: int, res: int):
     return hf.Features(feats)
 
 
+_FAILED: dict[str, list[str]] = {}  # export token -> one line per episode left out (filled by _rows)
+
+
 def _rows(store_root: str, ids: list[str], skills: str, index_flow: str, flow: str | None, with_frames: bool,
-          horizon: int, res: int) -> Iterator[dict[str, Any]]:
+          horizon: int, res: int, token: str = "") -> Iterator[dict[str, Any]]:
     store = open_store(store_root)
-    for ep in store.episodes(ids):
-        codes, starts = ep.skills(skills)
-        index = ep.flow_index(index_flow)  # flow step -> frame of the skill version's flow
-        flows = resize_flow(ep.flow(flow), res).astype(np.float16) if flow else None
-        actions = ep.actions()
-        frames = ep.frames() if with_frames else None
+    for eid in ids:
+        with isolate(_FAILED.setdefault(token, []), f"episode {eid}") as guard:  # a damaged episode is left out
+            ep = store.episode(eid)
+            codes, starts = ep.skills(skills)
+            index = ep.flow_index(index_flow)  # flow step -> frame of the skill version's flow
+            flows = resize_flow(ep.flow(flow), res).astype(np.float16) if flow else None
+            actions = ep.actions()
+            frames = ep.frames() if with_frames else None
+        if guard.error is not None:
+            continue
         for c, s in zip(codes, starts):
             row: dict[str, Any] = {"episode_id": ep.id, "start": int(s), "language": ep.language, "task": ep.task,
                                    "codes": c.astype(np.int16).tolist(), "has_actions": actions is not None,
@@ -94,7 +102,9 @@ def dataset_card(store, skills: str, flow: str | None, counts: dict[str, int], r
 
 
 def export_hf(store_path: Any, out_dir: Path, *, skills: str | None = None, flow: str | None = None,
-              with_frames: bool = False, flow_size: int = 32, seed: int = 0, val_fraction: float = 0.1) -> dict[str, int]:
+              with_frames: bool = False, flow_size: int = 32, seed: int = 0, val_fraction: float = 0.1,
+              errors: list[str] | None = None) -> dict[str, int]:
+    """Rows per split; an episode that cannot be read is left out with one line in ``errors``."""
     import datasets as hf
 
     store = open_store(store_path)
@@ -109,6 +119,7 @@ def export_hf(store_path: Any, out_dir: Path, *, skills: str | None = None, flow
     out_dir = Path(out_dir)
     feats = _features(with_frames, flow is not None, int(rec["horizon"]), flow_size)
     splits, counts = {}, {}
+    token = f"{os.getpid()}-{id(splits)}"
     with tempfile.TemporaryDirectory(prefix="sofdata-hf-") as cache:
         for name, ids in (("train", train), ("validation", val)):
             if not ids:
@@ -117,13 +128,15 @@ def export_hf(store_path: Any, out_dir: Path, *, skills: str | None = None, flow
                 _rows, features=feats, cache_dir=cache, keep_in_memory=False,
                 gen_kwargs={"store_root": str(store.root), "ids": ids, "skills": version,
                             "index_flow": rec["flow"], "flow": flow, "with_frames": with_frames,
-                            "horizon": int(rec["horizon"]), "res": flow_size},
+                            "horizon": int(rec["horizon"]), "res": flow_size, "token": token},
             )
             splits[name] = ds
             counts[name] = len(ds)
         tmp_out = out_dir.with_name(out_dir.name + ".partial")
         shutil.rmtree(tmp_out, ignore_errors=True)
         hf.DatasetDict(splits).save_to_disk(str(tmp_out))
+    if errors is not None:
+        errors.extend(_FAILED.pop(token, []))
     (tmp_out / "README.md").write_text(dataset_card(store, version, flow, counts, flow_size, with_frames))
     shutil.rmtree(out_dir, ignore_errors=True)
     tmp_out.rename(out_dir)

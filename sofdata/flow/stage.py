@@ -20,7 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sofdata.errors import ConfigError, ProductError, SofdataError
+from sofdata.errors import ConfigError, ProductError, is_item_error, reason
 from sofdata.flow.base import (
     Estimator,
     estimator_options,
@@ -275,9 +275,9 @@ def _run_flow_parallel(store: Store, episodes: list[Episode], version: str, conf
             on_episode(eid, None)
 
     def failed(eid: str, exc: Exception) -> None:
-        if not isinstance(exc, (SofdataError, ValueError, OSError)):
+        if not is_item_error(exc):
             raise exc
-        err = f"episode {eid}: {exc}"
+        err = f"episode {eid}: {reason(exc)}"
         report.errors.append(err)
         if on_episode:
             on_episode(eid, err)
@@ -299,15 +299,17 @@ def run_flow(
     store = open_store(store_path)
     est = estimator or load_estimator(config.estimator, **config.options)
     record = est.record()
-    eps = store.episodes(episodes)
+    unreadable: list[str] = []
+    eps = store.episodes(episodes, errors=unreadable)
     version = name or config.default_name(record)
     todo = [ep for ep in eps if overwrite or not is_done(ep, version, config)]
-    report = FlowReport(version, skipped=[ep.id for ep in eps if ep not in todo])
+    report = FlowReport(version, skipped=[ep.id for ep in eps if ep not in todo], errors=unreadable)
     if on_plan:
         on_plan(version, todo, eps)
     if dry_run:
         report.computed = [ep.id for ep in todo]
         return report
+    existed = any(v.name == version for v in store.product_versions(FLOW))
     version = prepare_version(store, config, record, name, overwrite)
     store.clean_staging()
     start = time.perf_counter()
@@ -318,6 +320,8 @@ def run_flow(
         if todo:
             fit_batch(est, config, todo[0])
         report.pairs += run_episodes(todo, lambda ep: compute_episode_flow(store, ep, version, config, est, on_pairs),
-                                     report, (ProductError, ConfigError, ValueError, OSError), on_episode)
+                                     report, on_episode)
     report.seconds = time.perf_counter() - start
+    if not existed and not report.computed and not report.skipped:
+        store.unregister_product(FLOW, version)  # a run that committed nothing registers no version
     return report

@@ -15,7 +15,8 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from sofdata.errors import SofdataError, SourceError
+from sofdata.errors import SofdataError, SourceError, StoreError, isolate
+from sofdata.errors import reason as _reason
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Source, Unit, get_source
 from sofdata.store import Store, is_store, open_store
 from sofdata.store.frames import parse_hw, resize_frames  # noqa: F401  (parse_hw: re-exported)
@@ -122,12 +123,15 @@ def ingest_unit(
 ) -> UnitResult:
     """Ingest one unit; never raises for bad input (errors are collected, one line each)."""
     result = UnitResult(unit)
-    try:
+    with isolate(result.errors, unit.path) as guard:
         result.fingerprint = source.fingerprint(unit)
-    except (OSError, SofdataError) as err:
-        result.errors.append(f"{unit.path}: {_reason(err)}")
+    if guard.error is not None:
         return result
-    record = store.source_record(unit.key)
+    try:
+        record = store.source_record(unit.key)
+    except StoreError as err:  # only a cache of what was ingested: read the unit again
+        result.warnings.append(f"{err}; {unit.path} is read again")
+        record = None
     if (
         not options.overwrite
         and record is not None
@@ -137,7 +141,7 @@ def ingest_unit(
         result.unit_skipped = True
         result.skipped.extend(record.get("episodes", []))
         return result
-    try:
+    with isolate(result.errors, unit.path):  # the reader itself failed: the episodes before it are kept
         for item in source.read(unit):
             if isinstance(item, EpisodeFailure):
                 result.errors.append(f"{unit.path} [{item.key}]: {item.reason}")
@@ -152,14 +156,11 @@ def ingest_unit(
                 item_options = IngestOptions(options.resize_hw, overwrite=True)
             else:
                 item_options = options
-            try:
+            with isolate(result.errors, f"{unit.path} [{item.key}]") as guard:
                 result.frames += _write_record(store, unit, result.fingerprint, item, item_options, on_frames)
+            if guard.error is None:
                 result.written.append(eid)
                 result.warnings += [f"{unit.path} [{eid}]: {w}" for w in item.warnings]
-            except (SofdataError, OSError, ValueError) as err:
-                result.errors.append(f"{unit.path} [{item.key}]: {_reason(err)}")
-    except (SofdataError, OSError, ValueError, KeyError, EOFError) as err:
-        result.errors.append(f"{unit.path}: {_reason(err)}")
     return result
 
 
@@ -177,11 +178,6 @@ def record_unit(store: Store, result: UnitResult, options: IngestOptions) -> Non
             "options": config_hash({"resize": options.resize_hw}),
         },
     )
-
-
-def _reason(err: BaseException) -> str:
-    text = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-    return text
 
 
 def ingest_task(store_root: str, source_name: str, source_options: dict, options: IngestOptions,
@@ -203,8 +199,11 @@ def _ingest_parallel(store: Store, source_name: str, source_options: dict[str, A
         if on_unit:
             on_unit(res)
 
-    def failed(_unit: Unit, err: Exception) -> None:  # a worker-side crash of the task itself
-        raise SofdataError(f"ingest task failed on the cluster: {err}") from err
+    def failed(unit: Unit, err: Exception) -> None:  # a worker-side crash of the task itself: that unit fails
+        res = UnitResult(unit, errors=[f"{unit.path}: ingest task failed on the cluster: {_reason(err)}"])
+        report.units.append(res)
+        if on_unit:
+            on_unit(res)
 
     run_units(store, units, partial(ingest_task, str(store.root), source_name, source_options, options),
               key=lambda u: f"ingest-{u.key}", commit=commit, on_error=failed, workers=workers, scheduler=scheduler)
@@ -238,11 +237,9 @@ def ingest(
         store = open_store(store_path) if is_store(store_path) else None
         for unit in units:
             res = UnitResult(unit)
-            rec = store.source_record(unit.key) if store else None
-            try:
+            with isolate(res.errors, unit.path):
+                rec = store.source_record(unit.key) if store else None
                 res.unit_skipped = rec is not None and rec.get("fingerprint") == source.fingerprint(unit)
-            except OSError as err:
-                res.errors.append(f"{unit.path}: {_reason(err)}")
             report.units.append(res)
         return report
     store = open_store(store_path, create=True)

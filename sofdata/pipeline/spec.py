@@ -46,17 +46,23 @@ def apply_override(doc: dict[str, Any], assignment: str) -> None:
     if parts[0] in STAGES and parts[0] != "ingest":
         parts = ["stages", *parts]  # `--set flow.estimator=dis` is short for stages.flow.estimator
     node: Any = doc
-    for i, part in enumerate(parts[:-1]):
-        nxt = parts[i + 1]
+    for i, part in enumerate(parts):
+        where = ".".join(parts[:i]) or "the pipeline"
         if isinstance(node, list):
-            node = node[int(part)]
+            if not part.lstrip("-").isdigit() or not -len(node) <= int(part) < len(node):
+                raise ConfigError(f"--set {assignment!r}: {where} is a list of {len(node)} item(s); "
+                                  f"{part!r} is not an index of it")
+            key: Any = int(part)
+        elif isinstance(node, dict):
+            key = part
         else:
-            node = node.setdefault(part, [] if nxt.isdigit() else {})
-    last = parts[-1]
-    if isinstance(node, list):
-        node[int(last)] = value
-    else:
-        node[last] = value
+            raise ConfigError(f"--set {assignment!r}: {where} is a value ({node!r}), not a mapping or list")
+        if i == len(parts) - 1:
+            node[key] = value
+        elif isinstance(node, dict):
+            node = node.setdefault(key, [] if parts[i + 1].isdigit() else {})
+        else:
+            node = node[key]
 
 
 def resolve(path_or_name: str | Path) -> Path:

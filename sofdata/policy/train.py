@@ -16,8 +16,9 @@ from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.store.frames import resize_frames, take_padded
-from sofdata.train.runs import load_checkpoint, resolve_device
+from sofdata.train.runs import load_checkpoint, resolve_device, restore_weights
 from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
+from sofdata.train.trainer import Cadence
 
 # --- skill policy ---------------------------------------------------------------------------
 
@@ -50,7 +51,8 @@ def load_tokens(eps: list[Episode], version: str, flow: str, image_size: int, ta
 
 def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: str | None = None, steps: int = 1000,
                  seed: int = 0, device: str = "auto", resume: bool = False, precision: str = "fp32",
-                 on_log: LogFn | None = None, stop_after: int | None = None) -> RunResult:
+                 on_log: LogFn | None = None, stop_after: int | None = None,
+                 checkpoint: Cadence | None = None) -> RunResult:
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume)
     store = open_store(store_path)
@@ -84,7 +86,7 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
                "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
     return run_training_stage(
         "policy", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
-        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,
+        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint, stop_after=stop_after,
         plot_groups=[("NLL", ["train_nll", "val_nll"]),
                      ("token accuracy", ["train_token_acc", "val_token_acc"])])
 
@@ -92,7 +94,7 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
 def load_policy(run_dir: Path, device: str = "cpu") -> tuple[SkillGPT, dict[str, Any]]:
     ckpt = load_checkpoint(run_dir, "policy")
     model = SkillGPT(PolicyConfig(**ckpt["config"]), ckpt["data"]["tasks"], ckpt["data"]["languages"])
-    model.load_state_dict(ckpt["model"])
+    restore_weights(model, ckpt["model"], Path(run_dir))
     return model.to(resolve_device(device)).eval(), ckpt
 
 
@@ -166,7 +168,8 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
 
 def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *, flow: str | None = None,
                       tokenizer: Path | None = None, steps: int = 1000, seed: int = 0, device: str = "auto",
-                      resume: bool = False, precision: str = "fp32", on_log: LogFn | None = None) -> RunResult:
+                      resume: bool = False, precision: str = "fp32", on_log: LogFn | None = None,
+                      checkpoint: Cadence | None = None) -> RunResult:
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume)
     store = open_store(store_path)
@@ -202,7 +205,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
                "train_episodes": train_ids, "val_episodes": val_ids}
     return run_training_stage(
         "flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
-        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
+        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint,
         plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])],
         report_extra={"labeled_episodes": len(eps)})
 
@@ -210,7 +213,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
 def load_flow2action(run_dir: Path, device: str = "cpu") -> tuple[Flow2Action, dict[str, Any]]:
     ckpt = load_checkpoint(run_dir, "flow2action")
     model = Flow2Action(Flow2ActionConfig(**ckpt["config"]))
-    model.load_state_dict(ckpt["model"])
+    restore_weights(model, ckpt["model"], Path(run_dir))
     return model.to(resolve_device(device)).eval(), ckpt
 
 
@@ -228,7 +231,7 @@ def bc_batch(data: ActionData, rows: np.ndarray, chunk: int, device: torch.devic
 
 def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000, seed: int = 0,
              device: str = "auto", resume: bool = False, precision: str = "fp32",
-             on_log: LogFn | None = None) -> RunResult:
+             on_log: LogFn | None = None, checkpoint: Cadence | None = None) -> RunResult:
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume)
     store = open_store(store_path)
@@ -255,12 +258,12 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
                "train_episodes": train_ids, "val_episodes": val_ids}
     return run_training_stage(
         "bc", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
-        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
+        seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint,
         plot_groups=[("action MSE", ["train_mse", "val_mse"])])
 
 
 def load_bc(run_dir: Path, device: str = "cpu") -> tuple[BCPolicyNet, dict[str, Any]]:
     ckpt = load_checkpoint(run_dir, "bc")
     model = BCPolicyNet(BCConfig(**ckpt["config"]), ckpt["data"]["tasks"], ckpt["data"]["languages"])
-    model.load_state_dict(ckpt["model"])
+    restore_weights(model, ckpt["model"], Path(run_dir))
     return model.to(resolve_device(device)).eval(), ckpt

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sofdata.errors import ConfigError, ProductError
+from sofdata.errors import ConfigError
 from sofdata.skills.model import SkillTokenizer
 from sofdata.skills.segments import resize_flow
 from sofdata.skills.train import load_tokenizer
@@ -88,14 +88,16 @@ def run_tokenize(
     version = name or default_version(sha, stride)
     identity = {"tokenizer_sha256": sha, "flow": flow_version, "stride": stride}
     chash = config_hash(identity)
-    eps = [ep for ep in store.episodes(episodes) if ep.has_product(FLOW, flow_version)]
+    unreadable: list[str] = []
+    eps = [ep for ep in store.episodes(episodes, errors=unreadable) if ep.has_product(FLOW, flow_version)]
     todo = [ep for ep in eps if overwrite or not is_current(ep, SKILLS, version, chash)]
-    report = TokenizeReport(version, skipped=[e.id for e in eps if e not in todo])
+    report = TokenizeReport(version, skipped=[e.id for e in eps if e not in todo], errors=unreadable)
     if on_plan:
         on_plan(version, len(todo), len(eps))
     if dry_run:
         report.computed = [e.id for e in todo]
         return report
+    existed = any(v.name == version for v in store.product_versions(SKILLS))
     store.register_product(SKILLS, version, {
         **identity, "config_hash": chash, "tokenizer": str(Path(tokenizer_dir).resolve()),
         "tokenizer_config": ckpt["config"], "num_tokens": model.cfg.num_tokens,
@@ -115,6 +117,8 @@ def run_tokenize(
                       "code_version": code_version()}, overwrite=True)
         return len(codes)
 
-    report.segments += run_episodes(todo, encode, report, (ProductError, OSError, ValueError), on_episode)
+    report.segments += run_episodes(todo, encode, report, on_episode)
     report.seconds = time.perf_counter() - t0
+    if not existed and not report.computed and not report.skipped:
+        store.unregister_product(SKILLS, version)  # a run that committed nothing registers no version
     return report

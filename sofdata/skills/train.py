@@ -12,9 +12,10 @@ import torch
 from sofdata.skills.model import SkillTokenizer, TokenizerConfig
 from sofdata.skills.segments import SegmentData, load_segments, split_episodes
 from sofdata.store import open_store
-from sofdata.train.runs import has_checkpoint, load_checkpoint, resolve_device
+from sofdata.errors import ConfigError
+from sofdata.train.runs import has_checkpoint, load_checkpoint, resolve_device, restore_weights
 from sofdata.train.stage import check_fresh, loop_config, run_training_stage
-from sofdata.train.trainer import perplexity
+from sofdata.train.trainer import Cadence, perplexity
 
 VAL_SEGMENTS = 1024
 
@@ -70,17 +71,27 @@ def evaluate_tokenizer(model: SkillTokenizer, data: SegmentData, rows: np.ndarra
     return out
 
 
+def check_horizon(store: Any, flow_version: str, horizon: int) -> None:
+    """Refuse, before loading anything, a skill block longer than every episode's flow."""
+    lengths = [len(ep.flow_index(flow_version)) for ep in store.episodes() if ep.has_product("flow", flow_version)]
+    if lengths and horizon > max(lengths):
+        raise ConfigError(f"--horizon {horizon} is longer than every episode's flow (the longest has {max(lengths)} "
+                          f"flow steps in {flow_version!r}); choose --horizon <= {max(lengths)}")
+
+
 def train_tokenizer(
     store_path: Any, out_dir: Path, cfg: TokenizerConfig, *, flow: str | None = None, steps: int = 1000,
     epochs: float | None = None, seed: int = 0, device: str = "auto", resume: bool = False,
     val_fraction: float = 0.1, precision: str = "fp32", eval_every: int | None = None,
     on_log: Callable[[dict[str, Any]], None] | None = None, stop_after: int | None = None,
+    checkpoint: Cadence | None = None,
 ) -> TokenizerRun:
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume, "a tokenizer run")
     store = open_store(store_path)
     flow_version = store.resolve_product("flow", flow)
     dev = resolve_device(device)
+    check_horizon(store, flow_version, cfg.horizon)
     data = load_segments(store, flow_version, cfg.resolution, cfg.image_size)
     eps = store.episodes(data.episode_ids)
     train_ids, val_ids = split_episodes(eps, val_fraction, seed)
@@ -109,7 +120,8 @@ def train_tokenizer(
     run = run_training_stage(
         "tokenizer", out_dir, cfg, model, loss, lambda m: evaluate_tokenizer(m, val, vrows, dev), len(train), lineage,
         steps=steps, seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,
-        loop=loop_config(cfg, steps, seed, precision, eval_every=eval_every, grad_clip=cfg.grad_clip),
+        loop=loop_config(cfg, steps, seed, precision, eval_every=eval_every, grad_clip=cfg.grad_clip,
+                         checkpoint=checkpoint),
         extra_state={"config": cfg.to_dict(), "data": lineage, "seed": seed}, samples_key="train_segments",
         report_extra={"val_segments": int(len(vrows)), "vocab_size": cfg.vocab_size},
         report_tail=lambda res: {"flow": flow_version, "resumed_from": res.resumed_from},
@@ -124,5 +136,5 @@ def load_tokenizer(run_dir: Path, device: str = "cpu") -> tuple[SkillTokenizer, 
     """A trained tokenizer in eval mode and its checkpoint metadata (config, data lineage)."""
     ckpt = load_checkpoint(run_dir, "tokenizer")
     model = SkillTokenizer(TokenizerConfig.from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["model"])
+    restore_weights(model, ckpt["model"], Path(run_dir))
     return model.to(resolve_device(device)).eval(), ckpt

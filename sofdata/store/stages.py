@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
+from sofdata.errors import isolate
 from sofdata.store import Episode
 
 
@@ -18,19 +19,16 @@ class StageReport:
 
 
 def run_episodes(todo: Iterable[Episode], work: Callable[[Episode], int], report: StageReport,
-                 catch: tuple[type[BaseException], ...],
                  on_episode: Callable[[str, str | None], None] | None = None) -> int:
-    """``work`` each episode in turn; an error in ``catch`` becomes a one-line report entry and the rest
-    go on. Returns the summed counts of the episodes that succeeded."""
+    """``work`` each episode in turn; any error of one episode (see ``sofdata.errors.isolate``) becomes a
+    one-line report entry and the rest go on. Returns the summed counts of the episodes that succeeded."""
     total = 0
     for ep in todo:
-        try:
+        with isolate(report.errors, f"episode {ep.id}") as guard:
             total += work(ep)
-        except catch as err:
-            msg = f"episode {ep.id}: {err}"
-            report.errors.append(msg)
+        if guard.error is not None:
             if on_episode:
-                on_episode(ep.id, msg)
+                on_episode(ep.id, guard.error)
             continue
         report.computed.append(ep.id)
         if on_episode:

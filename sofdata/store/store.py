@@ -34,9 +34,17 @@ def _read_attrs(group_dir: Path) -> dict[str, Any] | None:
         doc = json.loads(meta_file.read_text())
     except FileNotFoundError:
         return None
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise StoreError(f"{meta_file}: corrupt metadata ({err})") from err
-    return doc.get("attributes", {}).get(layout.META_KEY)
+    except OSError as err:
+        raise StoreError(f"{meta_file}: unreadable metadata ({err})") from err
+    attrs = doc.get("attributes") if isinstance(doc, dict) else None
+    meta = attrs.get(layout.META_KEY) if isinstance(attrs, dict) else None
+    if meta is None and not (isinstance(doc, dict) and isinstance(attrs, dict | None)):
+        raise StoreError(f"{meta_file}: corrupt metadata (not a zarr group document)")
+    if meta is not None and not isinstance(meta, dict):
+        raise StoreError(f"{meta_file}: corrupt metadata ({layout.META_KEY!r} is not a mapping)")
+    return meta
 
 
 @dataclass(frozen=True)
@@ -152,10 +160,18 @@ class Store:
         base = self.root / layout.EPISODES
         return sorted(p.name for p in base.iterdir() if layout.is_group(p))
 
-    def episodes(self, ids: list[str] | None = None) -> list[Episode]:
+    def episodes(self, ids: list[str] | None = None, *, errors: list[str] | None = None) -> list[Episode]:
+        """The committed episodes (all, or ``ids``). With an ``errors`` list, an episode whose metadata
+        cannot be read is left out with one line there instead of failing the listing."""
         out = []
         for eid in ids if ids is not None else self.episode_ids():
-            meta = _read_attrs(layout.episode_dir(self.root, eid))
+            try:
+                meta = _read_attrs(layout.episode_dir(self.root, eid))
+            except StoreError as err:
+                if errors is None:
+                    raise
+                errors.append(f"episode {eid}: {err}")
+                continue
             if meta is None:
                 if ids is not None:
                     raise StoreError(f"no episode {eid!r} in {self.root}")
@@ -194,10 +210,16 @@ class Store:
         return self.root / layout.SOURCES / f"{key}.json"
 
     def source_record(self, key: str) -> dict[str, Any] | None:
+        path = self._source_file(key)
         try:
-            return json.loads(self._source_file(key).read_text())
+            record = json.loads(path.read_text())
         except FileNotFoundError:
             return None
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise StoreError(f"{path}: corrupt source record ({err})") from err
+        if not isinstance(record, dict):
+            raise StoreError(f"{path}: corrupt source record (not a JSON object)")
+        return record
 
     def write_source_record(self, key: str, record: dict[str, Any]) -> None:
         write_json_atomic(self._source_file(key), {**record, "written_at": time.time()})
@@ -227,6 +249,11 @@ class Store:
         path = layout.product_record_dir(self.root, kind, name)
         group = zarr.open_group(str(path), mode="a")
         group.attrs[layout.META_KEY] = {**record, "name": name, "kind": kind}
+
+    def unregister_product(self, kind: str, name: str) -> None:
+        """Forget a version's store-level record (a run that committed nothing for it)."""
+        if layout.is_valid_id(name):
+            shutil.rmtree(layout.product_record_dir(self.root, kind, name), ignore_errors=True)
 
     def resolve_product(self, kind: str, name: str | None) -> str:
         """The version to use: ``name`` if given, else the only one; ambiguity is an error."""
@@ -336,6 +363,8 @@ def create_store(path: str | Path, *, exist_ok: bool = True) -> Store:
 def open_store(path: str | Path, *, create: bool = False) -> Store:
     """Open an existing store (``create=True`` makes it when missing)."""
     root = Path(path).expanduser().resolve()
+    if root.exists() and not root.is_dir():
+        raise StoreError(f"{root} is a file, not a store directory (NAME.zarr)")
     if not layout.is_group(root):
         if create:
             return create_store(root)

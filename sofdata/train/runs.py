@@ -69,6 +69,28 @@ def load_checkpoint(run_dir: Path, kind: str) -> dict[str, Any]:
     return ckpt
 
 
+def restore_weights(model: torch.nn.Module, state: Any, path: Path) -> None:
+    """``model.load_state_dict(state)``, or one ConfigError naming the checkpoint and the first mismatch
+    (a missing or extra tensor, a wrong shape) instead of torch's multi-line report."""
+    if not isinstance(state, dict):
+        raise ConfigError(f"{path}: checkpoint holds no weights (model is {type(state).__name__})")
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    extra = sorted(set(state) - set(own))
+    bad = [k for k in own if k in state and (not isinstance(state[k], torch.Tensor) or state[k].shape != own[k].shape)]
+    if missing or extra or bad:
+        what = (f"tensor {bad[0]!r} has shape {tuple(getattr(state[bad[0]], 'shape', ()))}, the model expects "
+                f"{tuple(own[bad[0]].shape)}" if bad else
+                f"tensor {missing[0]!r} is missing" if missing else f"unexpected tensor {extra[0]!r}")
+        n = len(missing) + len(extra) + len(bad)
+        raise ConfigError(f"{path}: weights do not fit the model its config describes: {what}"
+                          + (f" (and {n - 1} more)" if n > 1 else ""))
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        raise ConfigError(f"{path}: weights do not fit the model: {str(err).strip().splitlines()[-1]}") from err
+
+
 def checkpoint_hash(run_dir: Path) -> str:
     run_dir = Path(run_dir)
     return sha256_file(run_dir if run_dir.suffix == ".pt" else run_dir / CHECKPOINT)

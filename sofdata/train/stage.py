@@ -14,7 +14,7 @@ import torch
 from sofdata.errors import ConfigError
 from sofdata.train.ddp import is_main_process
 from sofdata.train.runs import has_checkpoint, write_report
-from sofdata.train.trainer import LoopConfig, LoopResult, train_loop
+from sofdata.train.trainer import Cadence, DataState, LoopConfig, LoopResult, train_loop
 
 LogFn = Callable[[dict[str, Any]], None]
 
@@ -32,12 +32,16 @@ def check_fresh(out_dir: Path, resume: bool, what: str = "a run") -> None:
 
 
 def loop_config(cfg: Any, steps: int, seed: int, precision: str, *, eval_every: int | None = None,
-                grad_clip: float | None = None) -> LoopConfig:
-    """The loop settings a model config implies: its batch and optimiser, eval ~4x and a checkpoint ~10x a run."""
-    extra = {} if grad_clip is None else {"grad_clip": grad_clip}
+                grad_clip: float | None = None, checkpoint: Cadence | None = None) -> LoopConfig:
+    """The loop settings a model config implies: its batch and optimiser, eval ~4x and a checkpoint ~10x a run
+    (and at least every 10 minutes), unless ``checkpoint`` says otherwise."""
+    extra: dict[str, Any] = {} if grad_clip is None else {"grad_clip": grad_clip}
+    checkpoint = checkpoint or Cadence()
+    if checkpoint.minutes is not None:
+        extra["ckpt_seconds"] = checkpoint.minutes * 60.0
     return LoopConfig(steps=steps, batch=cfg.batch, lr=cfg.lr, weight_decay=cfg.weight_decay, seed=seed,
                       precision=precision, eval_every=eval_every or max(1, min(250, steps // 4)),
-                      ckpt_every=max(50, steps // 10), **extra)
+                      ckpt_every=checkpoint.steps or max(50, steps // 10), **extra)
 
 
 def run_training_stage(
@@ -45,7 +49,8 @@ def run_training_stage(
     seed: int, precision: str, device: torch.device, resume: bool, on_log: LogFn | None, plot_groups: list,
     report_extra: dict | None = None, stop_after: int | None = None, loop: LoopConfig | None = None,
     extra_state: dict | None = None, samples_key: str = "train_samples",
-    report_tail: Callable[[LoopResult], dict] | None = None,
+    report_tail: Callable[[LoopResult], dict] | None = None, checkpoint: Cadence | None = None,
+    data: DataState | None = None,
 ) -> RunResult:
     """config.json, the loop, report.json: ``{steps, seconds, <samples_key>, **report_extra, **val metrics,
     **report_tail(loop result)}``."""
@@ -53,7 +58,8 @@ def run_training_stage(
     if is_main_process():
         (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
     res = train_loop(kind=kind, model=model, loss=loss, evaluate=evaluate, num_samples=num_samples,
-                     loop=loop or loop_config(cfg, steps, seed, precision), run_dir=out_dir, device=device,
+                     loop=loop or loop_config(cfg, steps, seed, precision, checkpoint=checkpoint),
+                     run_dir=out_dir, device=device, data=data,
                      resume=resume, extra_state=extra_state or {"config": cfg.to_dict(), "data": lineage},
                      on_log=on_log, stop_after=stop_after, plot_groups=plot_groups)
     report = {"steps": res.step, "seconds": res.seconds, samples_key: num_samples, **(report_extra or {}),

@@ -3,19 +3,23 @@
 A stage supplies its model, a ``loss(model, rows) -> (loss, metrics)`` over
 sample rows, and an ``evaluate(model) -> metrics`` on its validation set; the
 loop owns optimisation, logging, checkpoints and resume. Batches are drawn
-from a per-step RNG and the torch RNG state is checkpointed, so a resumed run
-ends with exactly the weights of an uninterrupted one.
+from a per-step RNG (or from the stage's own ``data`` iterator, whose
+``state_dict()`` is checkpointed), and the torch, numpy and Python RNG states
+are checkpointed, so a resumed run ends with exactly the weights of an
+uninterrupted one. Checkpoints are written every ``ckpt_every`` steps and at
+least every ``ckpt_seconds`` of wall time (default 10 minutes), and at the end.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -25,6 +29,7 @@ from sofdata.errors import ConfigError
 from sofdata.train import ddp
 from sofdata.train.runs import (
     MetricLog,
+    restore_weights,
     cosine_lr,
     has_checkpoint,
     load_checkpoint,
@@ -38,6 +43,69 @@ log = logging.getLogger(__name__)
 LossFn = Callable[[nn.Module, np.ndarray], tuple[torch.Tensor, dict[str, float]]]
 EvalFn = Callable[[nn.Module], dict[str, float]]
 
+CKPT_SECONDS = 600.0  # a checkpoint at least every 10 minutes of training
+
+
+@runtime_checkable
+class DataState(Protocol):
+    """A stage's data iterator/sampler whose position survives a resume: the trainer saves its
+    ``state_dict()`` in every checkpoint and gives it back with ``load_state_dict`` on resume. If it
+    is also an iterator, the trainer draws each step's sample rows from it (``next(data)``)."""
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+def rng_state() -> dict[str, Any]:
+    """torch (CPU and CUDA), numpy-global and Python ``random`` states, as checkpointable data."""
+    np_state = np.random.get_state(legacy=False)
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"bit_generator": np_state["bit_generator"],
+                  "key": torch.from_numpy(np.asarray(np_state["state"]["key"]).astype(np.int64)),
+                  "pos": int(np_state["state"]["pos"]), "has_gauss": int(np_state["has_gauss"]),
+                  "gauss": float(np_state["gauss"])},
+        "python": _plain(random.getstate()),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state({"bit_generator": n["bit_generator"],
+                         "state": {"key": n["key"].numpy().astype(np.uint32), "pos": n["pos"]},
+                         "has_gauss": n["has_gauss"], "gauss": n["gauss"]})
+    random.setstate(_tuples(state["python"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _plain(x: Any) -> Any:
+    return [_plain(v) for v in x] if isinstance(x, tuple | list) else x
+
+
+def _tuples(x: Any) -> Any:
+    return tuple(_tuples(v) for v in x) if isinstance(x, list) else x
+
+
+@dataclass(frozen=True)
+class Cadence:
+    """When to checkpoint: every ``steps`` optimizer steps (None: the stage's default, ~10 per run) and
+    at least every ``minutes`` of wall time (None: ``CKPT_SECONDS``)."""
+
+    steps: int | None = None
+    minutes: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.steps is not None and self.steps < 1:
+            raise ConfigError(f"--checkpoint-every must be >= 1 step, got {self.steps}")
+        if self.minutes is not None and not self.minutes > 0:
+            raise ConfigError(f"--checkpoint-minutes must be > 0, got {self.minutes}")
+
 
 @dataclass
 class LoopConfig:
@@ -50,11 +118,18 @@ class LoopConfig:
     log_every: int = 25
     eval_every: int = 100
     ckpt_every: int = 200
+    ckpt_seconds: float = CKPT_SECONDS  # also checkpoint when this much wall time passed since the last one
     precision: str = "fp32"  # or bf16 (autocast)
 
     def __post_init__(self) -> None:
         if self.steps < 1:
             raise ConfigError(f"--steps must be >= 1, got {self.steps}")
+        if self.batch < 1:
+            raise ConfigError(f"batch must be >= 1, got {self.batch}")
+        if self.ckpt_every < 1:
+            raise ConfigError(f"--checkpoint-every must be >= 1 step, got {self.ckpt_every}")
+        if not self.ckpt_seconds > 0:
+            raise ConfigError(f"--checkpoint-minutes must be > 0, got {self.ckpt_seconds / 60:g}")
         if self.precision not in ("fp32", "bf16"):
             raise ConfigError(f"--precision {self.precision!r}: expected fp32 or bf16")
 
@@ -72,8 +147,11 @@ def train_loop(
     run_dir: Path, device: torch.device, extra_state: dict[str, Any], resume: bool = False,
     plot_groups: list[tuple[str, list[str]]] | None = None,
     on_log: Callable[[dict[str, Any]], None] | None = None, stop_after: int | None = None,
+    data: DataState | None = None,
 ) -> LoopResult:
-    """Train ``model`` for ``loop.steps`` steps; ``stop_after`` ends early (used to test resume)."""
+    """Train ``model`` for ``loop.steps`` steps; ``stop_after`` ends early (used to test resume).
+    ``data``: the stage's resumable sample iterator (see ``DataState``); without one, step ``s`` draws
+    ``step_rng(seed, s)`` rows, which needs no state."""
     if num_samples == 0:
         raise ConfigError(f"{kind}: no training samples")
     world = ddp.setup(device)
@@ -85,22 +163,34 @@ def train_loop(
     start, resumed_from = 0, None
     if resume and has_checkpoint(run_dir):
         ckpt = load_checkpoint(run_dir, kind)
-        model.load_state_dict(ckpt["model"])
+        restore_weights(model, ckpt["model"], run_dir)
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
-        torch.set_rng_state(ckpt["torch_rng"])
+        if "rng" in ckpt:
+            set_rng_state(ckpt["rng"])
+        else:  # checkpoints written before the full RNG state was kept
+            torch.set_rng_state(ckpt["torch_rng"])
+        if data is not None and ckpt.get("data_state") is not None:
+            data.load_state_dict(ckpt["data_state"])
         start = resumed_from = int(ckpt["step"])
         log.info("resuming %s from step %d", run_dir, start)
     net = ddp.wrap(model, world, device)
     metrics = MetricLog(run_dir, resume_step=start if resumed_from is not None else None) if world.is_main else None
 
+    last_save = time.monotonic()
+
     def checkpoint(step: int) -> None:
+        nonlocal last_save
         if world.is_main:
             save_checkpoint(run_dir, {
                 "kind": kind, "model": ddp.unwrap(net).state_dict(), "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(), "torch_rng": torch.get_rng_state(), "step": step,
+                "scheduler": sched.state_dict(), "torch_rng": torch.get_rng_state(), "rng": rng_state(),
+                "data_state": data.state_dict() if data is not None else None, "step": step,
                 "loop": loop.__dict__, **extra_state,
             })
+        last_save = time.monotonic()
+
+    draw: Iterator[np.ndarray] | None = data if isinstance(data, Iterator) else None
 
     t0 = time.perf_counter()
     running: dict[str, list[float]] = {}
@@ -109,7 +199,7 @@ def train_loop(
     end = min(loop.steps, stop_after) if stop_after else loop.steps
     for step in range(start, end):
         net.train()
-        rows = step_rng(loop.seed, step).integers(0, num_samples, loop.batch)
+        rows = next(draw) if draw is not None else step_rng(loop.seed, step).integers(0, num_samples, loop.batch)
         with autocast:
             value, parts = loss(net, ddp.shard(rows, world))
         opt.zero_grad(set_to_none=True)
@@ -135,7 +225,8 @@ def train_loop(
             metrics.log(row)
             if on_log:
                 on_log(row)
-        if done % loop.ckpt_every == 0 or done == end:
+        due = time.monotonic() - last_save >= loop.ckpt_seconds  # only rank 0 writes: no collective here
+        if done % loop.ckpt_every == 0 or done == end or due:
             checkpoint(done)
     if world.is_main and plot_groups:
         plot_curves(metrics, plot_groups, run_dir / "curves.png")
