@@ -9,7 +9,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
-import click
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -24,6 +23,17 @@ from rich.progress import (
 from typer.core import TyperGroup
 
 from sofdata.errors import SofdataError, reason
+
+# Recent typer vendors click: its usage errors derive from typer.TyperException, not click's classes.
+_CLICK_FLOW: tuple[type[BaseException], ...] = (typer.Exit, typer.Abort, SystemExit,
+                                                 getattr(typer, "TyperException", typer.Exit))
+try:  # older typer: click's own exceptions
+    from click.exceptions import Abort as _ClickAbort
+    from click.exceptions import ClickException as _ClickException
+
+    _CLICK_FLOW += (_ClickException, _ClickAbort)
+except ImportError:  # pragma: no cover
+    pass
 
 console = Console(stderr=True, soft_wrap=True)
 out = Console(soft_wrap=True)
@@ -69,7 +79,7 @@ def report_error(err: BaseException) -> int:
 
 def _passes(err: BaseException) -> bool:
     """Click's own control flow (exit codes, usage errors, aborts) is never remapped."""
-    return isinstance(err, typer.Exit | click.exceptions.ClickException | click.exceptions.Abort | SystemExit)
+    return isinstance(err, _CLICK_FLOW)
 
 
 def handle_errors(fn: F) -> F:
@@ -93,7 +103,7 @@ class ErrorMappingGroup(TyperGroup):
     """The root command group: whatever a command (or its option parsing/callbacks) lets through,
     including commands without ``handle_errors``, goes through the same mapper."""
 
-    def invoke(self, ctx: click.Context) -> Any:
+    def invoke(self, ctx: typer.Context) -> Any:
         try:
             return super().invoke(ctx)
         except BaseException as err:

@@ -306,6 +306,8 @@ def run_flow(
     report = FlowReport(version, skipped=[ep.id for ep in eps if ep not in todo], errors=unreadable)
     if on_plan:
         on_plan(version, todo, eps)
+    for msg in unreadable if on_episode else []:  # episodes whose metadata cannot be read: one line each
+        on_episode(msg.split(":", 1)[0].removeprefix("episode "), msg)
     if dry_run:
         report.computed = [ep.id for ep in todo]
         return report

@@ -82,7 +82,9 @@ def load_pipeline(path_or_name: str | Path, overrides: list[str] | None = None) 
     try:
         doc = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML ({err})") from err
+        raise ConfigError(f"{path}: not valid YAML ({' '.join(str(err).split())})") from err
+    except (UnicodeDecodeError, OSError) as err:
+        raise ConfigError(f"{path}: cannot be read as a YAML text file ({err})") from err
     doc = copy.deepcopy(doc) if isinstance(doc, dict) else doc
     if not isinstance(doc, dict):
         raise ConfigError(f"{path}: a pipeline file must be a mapping")

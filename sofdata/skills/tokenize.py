@@ -94,6 +94,8 @@ def run_tokenize(
     report = TokenizeReport(version, skipped=[e.id for e in eps if e not in todo], errors=unreadable)
     if on_plan:
         on_plan(version, len(todo), len(eps))
+    for msg in unreadable if on_episode else []:  # episodes whose metadata cannot be read: one line each
+        on_episode(msg.split(":", 1)[0].removeprefix("episode "), msg)
     if dry_run:
         report.computed = [e.id for e in todo]
         return report

@@ -72,6 +72,8 @@ def load_checkpoint(run_dir: Path, kind: str) -> dict[str, Any]:
 def restore_weights(model: torch.nn.Module, state: Any, path: Path) -> None:
     """``model.load_state_dict(state)``, or one ConfigError naming the checkpoint and the first mismatch
     (a missing or extra tensor, a wrong shape) instead of torch's multi-line report."""
+    path = Path(path)
+    path = path if path.suffix == ".pt" else path / CHECKPOINT
     if not isinstance(state, dict):
         raise ConfigError(f"{path}: checkpoint holds no weights (model is {type(state).__name__})")
     own = model.state_dict()
