@@ -8,6 +8,7 @@ The same for the store: a mutated chunk or zarr.json of one episode, then `flow`
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 from collections import Counter
@@ -21,7 +22,8 @@ from hypothesis import strategies as st
 
 import sofdata
 
-FUZZ = settings(max_examples=8, deadline=None, derandomize=True,
+# SOFDATA_FUZZ_EXAMPLES=200 for a longer corpus; the default keeps the suite fast.
+FUZZ = settings(max_examples=int(os.environ.get("SOFDATA_FUZZ_EXAMPLES", "8")), deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 TALLY: Counter = Counter()  # (reader, outcome) -> count; printed at the end with -s
 

@@ -74,7 +74,7 @@ def _env() -> dict[str, str]:
 def _ckpt_step(out: Path) -> int | None:
     try:
         return int(torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=True)["step"])
-    except Exception:  # not there yet, or being replaced right now
+    except Exception:  # noqa: BLE001 (not there yet, or being replaced right now)
         return None
 
 
@@ -102,7 +102,7 @@ def _run_killed(stage: str, base: Path, out: Path, kills: int) -> int:
             assert proc.returncode == 0, proc.stderr.read().decode()[-2000:]
             break
         proc.stderr.close()
-    done = subprocess.run(_cmd(stage, base, out, resume=True), env=_env(), capture_output=True, text=True,
+    done = subprocess.run(_cmd(stage, base, out, resume=True), env=_env(), capture_output=True, text=True, check=False,
                           timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     return hit
@@ -118,7 +118,7 @@ STAGES = ["train-tokenizer", "train-policy", "train-flow2action", "train-bc"]
 def _check(world: Path, stage: str, kills: int) -> int:
     full = world / f"{stage}-full"
     if not (full / "checkpoint.pt").exists():
-        done = subprocess.run(_cmd(stage, world, full, resume=False), env=_env(), capture_output=True,
+        done = subprocess.run(_cmd(stage, world, full, resume=False), env=_env(), capture_output=True, check=False,
                               text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-2000:]
     out = world / f"{stage}-killed{kills}"
@@ -156,7 +156,7 @@ def test_wall_time_checkpoint(tmp_path):
         time.sleep(0.02)
         return net(data[torch.as_tensor(rows)]).pow(2).mean(), {}
 
-    import sofdata.train.trainer as trainer
+    from sofdata.train import trainer
 
     real = trainer.save_checkpoint
 

@@ -29,11 +29,11 @@ from sofdata.errors import ConfigError
 from sofdata.train import ddp
 from sofdata.train.runs import (
     MetricLog,
-    restore_weights,
     cosine_lr,
     has_checkpoint,
     load_checkpoint,
     plot_curves,
+    restore_weights,
     save_checkpoint,
     step_rng,
 )
