@@ -221,3 +221,26 @@ def test_isolate_is_item_level_only():
         raise MemoryError
     assert len(errors) == 3
     assert np.all([len(e.splitlines()) == 1 for e in errors])
+
+
+def test_export_leaves_out_a_damaged_episode_with_one_line(tmp_path, cli, runner):
+    pytest.importorskip("datasets")
+    from sofdata.cli.app import app
+
+    store = frames_store(tmp_path / "s.zarr", episodes=3, t=10)
+    cli("flow", "--store", store, "--estimator", "dis", "--preset", "ultrafast")
+    cli("train-tokenizer", "--store", store, "--out", tmp_path / "tok", "--preset", "tiny", "--horizon", "4",
+        "--steps", "2")
+    cli("tokenize", "--store", store, "--tokenizer", tmp_path / "tok")
+    chunks = sorted(p for p in (store / "episodes" / "ep0").rglob("*") if p.is_file() and "frames" in p.parts
+                    and p.name != "zarr.json")
+    assert chunks
+    chunks[0].write_bytes(chunks[0].read_bytes()[:7])  # a truncated frames chunk
+    r = runner.invoke(app, ["export", "hf", "--store", str(store), "--out", str(tmp_path / "hf"), "--with-frames"])
+    assert r.exit_code == 1, r.output
+    _one_line(r, "episode ep0")
+    import datasets
+
+    ds = datasets.load_from_disk(str(tmp_path / "hf"))
+    ids = {e for split in ds.values() for e in split["episode_id"]}
+    assert ids == {"ep1", "ep2"}
