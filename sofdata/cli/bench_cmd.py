@@ -24,15 +24,15 @@ def _load(x: float | None) -> str:
 def bench_flow_cmd(
     estimator: Annotated[str, typer.Option(help="dis | farneback | neuflow.")] = "dis",
     size: Annotated[str, typer.Option(help="Frame size HxW.")] = "128x128",
-    batch: Annotated[int, typer.Option(help="Pairs per estimator call.")] = 32,
+    batch: Annotated[int, typer.Option(help="Pairs per estimator call.", min=1, max=4096)] = 32,
     preset: Annotated[str | None, typer.Option(help="dis preset.")] = None,
     weights: Annotated[str | None, typer.Option(help="neuflow weights file.")] = None,
     device: Annotated[str, typer.Option(help="neuflow device.")] = "auto",
     precision: Annotated[str, typer.Option(help="neuflow precision fp32 | fp16 | bf16.")] = "fp32",
     backend: Annotated[str | None, typer.Option(help="neuflow backend: torch | onnxruntime.")] = None,
     flow_encoding: Annotated[str, typer.Option(help="fixed16 | float16.")] = "fixed16",
-    seconds: Annotated[float, typer.Option(help="Target duration of each stage run.")] = 5.0,
-    repeats: Annotated[int, typer.Option(help="Interleaved rounds; medians are printed.")] = 3,
+    seconds: Annotated[float, typer.Option(help="Target duration of each stage run.", min=0.01, max=3600.0)] = 5.0,
+    repeats: Annotated[int, typer.Option(help="Interleaved rounds; medians are printed.", min=1, max=100)] = 3,
     as_json: JsonOpt = False,
 ) -> None:
     """Bare estimator (one thread and all threads; batched model on a GPU), store work alone (read +
@@ -70,9 +70,9 @@ def bench_flow_cmd(
 def bench_neuflow_cpu_cmd(
     weights: Annotated[str, typer.Option(help="NeuFlow v2 weights file.")],
     size: Annotated[str, typer.Option(help="Frame size HxW.")] = "128x128",
-    batch: Annotated[int, typer.Option(help="Pairs per call.")] = 1,
-    threads: Annotated[int | None, typer.Option(help="CPU threads for both (default: torch's).")] = None,
-    repeats: Annotated[int, typer.Option(help="Interleaved repeats; medians are compared.")] = 7,
+    batch: Annotated[int, typer.Option(help="Pairs per call.", min=1, max=4096)] = 1,
+    threads: Annotated[int | None, typer.Option(help="CPU threads for both (default: torch's).", min=1, max=1024)] = None,
+    repeats: Annotated[int, typer.Option(help="Interleaved repeats; medians are compared.", min=1, max=100)] = 7,
     as_json: JsonOpt = False,
 ) -> None:
     """NeuFlow on the CPU: eager torch vs ONNX Runtime (same weights, same frames), and their difference."""
@@ -95,8 +95,8 @@ def bench_neuflow_cpu_cmd(
 @handle_errors
 def bench_metaworld_cmd(
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks.")] = "door-open,drawer-open",
-    episodes: Annotated[int, typer.Option(help="Episodes per task.")] = 5,
-    size: Annotated[int, typer.Option(help="Frame size.")] = 128,
+    episodes: Annotated[int, typer.Option(help="Episodes per task.", min=1, max=10000)] = 5,
+    size: Annotated[int, typer.Option(help="Frame size.", min=16, max=4096)] = 128,
 ) -> None:
     """Episodes/s and frames/s of the MetaWorld source (simulate, render, store), one process."""
     from sofdata.bench.metaworld_bench import bench_metaworld
@@ -111,11 +111,11 @@ def bench_metaworld_cmd(
 @app.command("scale")
 @handle_errors
 def bench_scale_cmd(
-    workers: Annotated[int, typer.Option(help="Dask worker processes.")] = 2,
-    episodes: Annotated[int, typer.Option(help="Episodes in the benchmark store (64 frames each).")] = 48,
-    size: Annotated[int, typer.Option(help="Frame size.")] = 128,
+    workers: Annotated[int, typer.Option(help="Dask worker processes.", min=1, max=1024)] = 2,
+    episodes: Annotated[int, typer.Option(help="Episodes in the benchmark store (64 frames each).", min=1, max=100000)] = 48,
+    size: Annotated[int, typer.Option(help="Frame size.", min=16, max=4096)] = 128,
     preset: Annotated[str, typer.Option(help="dis preset.")] = "medium",
-    repeats: Annotated[int, typer.Option(help="Interleaved repeats of each mode; medians are compared.")] = 3,
+    repeats: Annotated[int, typer.Option(help="Interleaved repeats of each mode; medians are compared.", min=1, max=100)] = 3,
     as_json: JsonOpt = False,
 ) -> None:
     """The dis flow stage on one store: in-process with one thread, in-process (default threads) and on a
@@ -179,16 +179,16 @@ def bench_verify_cmd(
 @app.command("store")
 @handle_errors
 def bench_store_cmd(
-    cache_mb: Annotated[float, typer.Option(help="Memory budget: the training loader's cache.")] = 100.0,
-    ratio: Annotated[float, typer.Option(help="Source JPEG bytes generated, as a multiple of the budget.")] = 20.0,
-    frames: Annotated[int, typer.Option(help="Frames per trajectory (480x640 JPEG).")] = 40,
-    quality: Annotated[int, typer.Option(help="JPEG quality of the synthetic source.")] = 90,
+    cache_mb: Annotated[float, typer.Option(help="Memory budget: the training loader's cache.", min=1.0)] = 100.0,
+    ratio: Annotated[float, typer.Option(help="Source JPEG bytes generated, as a multiple of the budget.", min=0.01)] = 20.0,
+    frames: Annotated[int, typer.Option(help="Frames per trajectory (480x640 JPEG).", min=2, max=10000)] = 40,
+    quality: Annotated[int, typer.Option(help="JPEG quality of the synthetic source.", min=1, max=100)] = 90,
     flow_size: Annotated[str, typer.Option(help="Flow working size HxW.")] = "128x160",
-    steps: Annotated[int, typer.Option(help="Tokenizer steps on the big store.")] = 200,
-    small_episodes: Annotated[int, typer.Option(help="Trajectories in the small store.")] = 8,
-    small_steps: Annotated[int, typer.Option(help="Tokenizer steps per timing on the small store.")] = 75,
-    small_repeats: Annotated[int, typer.Option(help="Interleaved in-memory/streamed timings (best kept).")] = 1,
-    read_frames: Annotated[int, typer.Option(help="Random frame reads timed.")] = 300,
+    steps: Annotated[int, typer.Option(help="Tokenizer steps on the big store.", min=1)] = 200,
+    small_episodes: Annotated[int, typer.Option(help="Trajectories in the small store.", min=2)] = 8,
+    small_steps: Annotated[int, typer.Option(help="Tokenizer steps per timing on the small store.", min=1)] = 75,
+    small_repeats: Annotated[int, typer.Option(help="Interleaved in-memory/streamed timings (best kept).", min=1, max=100)] = 1,
+    read_frames: Annotated[int, typer.Option(help="Random frame reads timed.", min=1)] = 300,
     workdir: Annotated[Path | None, typer.Option(help="Where to build the data (default: a temp folder).")] = None,
     keep: Annotated[bool, typer.Option("--keep", help="Keep the generated data and stores.")] = False,
     as_json: JsonOpt = False,

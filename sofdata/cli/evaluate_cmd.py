@@ -32,24 +32,24 @@ def evaluate(
     env: Annotated[str, typer.Option(help="Benchmark environment (metaworld).")] = "metaworld",
     policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc; repeat to compare rows.")] = ["scripted"],  # noqa: B006
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9).")] = "",
-    episodes: Annotated[int, typer.Option(help="Seeded rollouts per task.")] = 25,
+    episodes: Annotated[int, typer.Option(help="Seeded rollouts per task.", min=1, max=100000)] = 25,
     tokenizer: Annotated[Path | None, typer.Option(help="sof: train-tokenizer run dir.")] = None,
     policy_run: Annotated[Path | None, typer.Option(help="sof: train-policy run dir.")] = None,
     flow2action: Annotated[Path | None, typer.Option(help="sof: train-flow2action run dir.")] = None,
     bc_run: Annotated[Path | None, typer.Option(help="bc: train-bc run dir.")] = None,
-    execute_steps: Annotated[int | None, typer.Option(help="Actions executed per plan before replanning.")] = None,
+    execute_steps: Annotated[int | None, typer.Option(help="Actions executed per plan before replanning.", min=1, max=10000)] = None,
     decoding: Annotated[str, typer.Option(help="sof: greedy | topk (the paper's \"beam 5\") | beam.")] = "greedy",
     camera: Annotated[str, typer.Option(help="Camera (must match training data).")] = "corner",
-    size: Annotated[int, typer.Option(help="Image size (must match training data).")] = 128,
-    max_steps: Annotated[int, typer.Option(help="Step limit per rollout.")] = 500,
-    videos: Annotated[int, typer.Option(help="Rollout videos saved per task.")] = 1,
+    size: Annotated[int, typer.Option(help="Image size (must match training data).", min=16, max=1024)] = 128,
+    max_steps: Annotated[int, typer.Option(help="Step limit per rollout.", min=1, max=1000000)] = 500,
+    videos: Annotated[int, typer.Option(help="Rollout videos saved per task.", min=0, max=1000)] = 1,
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for results.json, results.md, videos.")] = Path("eval"),
     device: DeviceOpt = "auto",
     offline: Annotated[bool, typer.Option(
         "--offline", help="No rollouts: decompose the SOF chain on the store's held-out labeled episodes "
         "(Flow2Action fed store flow, tokenizer reconstruction, policy tokens; BC; flow signal figures).")] = False,
     store: Annotated[Path | None, typer.Option("--store", "-s", help="--offline: the store.")] = None,
-    every: Annotated[int, typer.Option(help="--offline: a segment every N steps.")] = 8,
+    every: Annotated[int, typer.Option(help="--offline: a segment every N steps.", min=1, max=10000)] = 8,
 ) -> None:
     """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table."""
     if offline:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from sofdata.cli.common import SkillsVersionOpt, StoreOpt, choose_product, console, handle_errors
+from sofdata.cli.common import SkillsVersionOpt, StoreOpt, choose_product, console, handle_errors, print_errors
 
 app = typer.Typer(help="Share datasets (Hugging Face datasets, LeRobot v3.0).", no_args_is_help=True)
 
@@ -19,14 +19,20 @@ def export_hf_cmd(
     out: Annotated[Path, typer.Option(help="Output folder (datasets.load_from_disk reads it).")],
     skills: SkillsVersionOpt = None,
     flow: Annotated[str | None, typer.Option(help="Also export this flow version's segments.")] = None,
-    flow_size: Annotated[int, typer.Option(help="Resolution RxR of exported flow segments.")] = 32,
+    flow_size: Annotated[int, typer.Option(help="Resolution RxR of exported flow segments.", min=4, max=1024)] = 32,
     with_frames: Annotated[bool, typer.Option("--with-frames", help="Include each segment's first frame.")] = False,
 ) -> None:
     """One row per skill segment (codes, language, task; optionally frame, flow, actions), with a dataset card."""
     from sofdata.export.hf import export_hf
 
-    counts = export_hf(store, out, skills=choose_product(store, "skills", skills), flow=flow, with_frames=with_frames, flow_size=flow_size)
-    console.print(f"exported {', '.join(f'{k}: {v} rows' for k, v in counts.items())} -> {out}")
+    errors: list[str] = []
+    counts = export_hf(store, out, skills=choose_product(store, "skills", skills), flow=flow, with_frames=with_frames,
+                       flow_size=flow_size, errors=errors)
+    print_errors(errors)
+    console.print(f"exported {', '.join(f'{k}: {v} rows' for k, v in counts.items())} -> {out}"
+                  + (f", [red]{len(errors)} episode(s) left out[/]" if errors else ""))
+    if errors:
+        raise typer.Exit(1)
 
 
 @app.command("lerobot")
@@ -36,11 +42,11 @@ def export_lerobot_cmd(
     out: Annotated[Path, typer.Option(help="Dataset folder (LeRobot v3.0); rerunning appends new episodes.")],
     flow: Annotated[str | None, typer.Option(help="Add this flow version (colour video + raw field).")] = None,
     skills: Annotated[str | None, typer.Option(help="Add this skill version (per-frame token ids).")] = None,
-    fps: Annotated[float | None, typer.Option(help="Dataset rate; episodes off its grid are resampled.")] = None,
+    fps: Annotated[float | None, typer.Option(help="Dataset rate; episodes off its grid are resampled.", min=0.001, max=10000.0)] = None,
     episodes: Annotated[list[str] | None, typer.Option("--episodes", help="Only these episode ids (repeat or comma-separate).")] = None,
-    flow_size: Annotated[int | None, typer.Option(help="Resolution RxR of the raw flow feature (default 32).")] = None,
+    flow_size: Annotated[int | None, typer.Option(help="Resolution RxR of the raw flow feature (default 32).", min=4, max=1024)] = None,
     codec: Annotated[str | None, typer.Option(help="Video codec: h264 (default) or av1 (SVT-AV1).")] = None,
-    file_size_mb: Annotated[float, typer.Option(help="Start new data/video files past this size.")] = 100.0,
+    file_size_mb: Annotated[float, typer.Option(help="Start new data/video files past this size.", min=0.01)] = 100.0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete an earlier export at --out first.")] = False,
 ) -> None:
     """A LeRobot v3.0 dataset: frames as mp4, actions, states, tasks; optionally flow and skill tokens."""

@@ -36,11 +36,13 @@ def flow(
     backend: Annotated[str | None, typer.Option(help="neuflow: torch (eager, the reference) | onnxruntime (CPU, "
                                                      "same weights exported to ONNX; pip install 'sofdata[onnx]').")] = None,
     size: Annotated[str | None, typer.Option(help="Resize frames to HxW before estimation.")] = None,
-    stride: Annotated[int, typer.Option(help="Flow between frames t and t+k, every k frames.")] = 1,
+    stride: Annotated[int, typer.Option(help="Flow between frames t and t+k, every k frames.", min=1, max=10000)] = 1,
     gap: Annotated[int | None, typer.Option(help="Frames between the two frames of a pair (default: the stride); "
-                                            "--gap k --stride 1: a flow per frame spanning k frames.")] = None,
-    gap_seconds: Annotated[float | None, typer.Option(help="The gap as a time: round(s * fps) frames per episode.")] = None,
-    batch: Annotated[int | None, typer.Option(help="Pairs per estimator call.")] = None,
+                                            "--gap k --stride 1: a flow per frame spanning k frames.",
+                                            min=1, max=10000)] = None,
+    gap_seconds: Annotated[float | None, typer.Option(help="The gap as a time: round(s * fps) frames per episode.",
+                                                      min=0.0001, max=3600.0)] = None,
+    batch: Annotated[int | None, typer.Option(help="Pairs per estimator call.", min=1, max=4096)] = None,
     flow_encoding: Annotated[str, typer.Option(help="fixed16 (int16, 1/64 px steps, <= 0.0078 px off, +-512 px) "
                                                     "| float16 (the encoding of earlier versions).")] = "fixed16",
     name: Annotated[str | None, typer.Option(help="Version name (default from estimator and parameters).")] = None,

@@ -13,7 +13,7 @@ from sofdata.cli.common import StoreArg, console, handle_errors, print_warnings
 @handle_errors
 def view(
     store: StoreArg,
-    port: Annotated[int, typer.Option(help="Serve on http://127.0.0.1:PORT (0 picks a free port).")] = 8765,
+    port: Annotated[int, typer.Option(help="Serve on http://127.0.0.1:PORT (0 picks a free port).", min=0, max=65535)] = 8765,
     out: Annotated[Path | None, typer.Option(help="Write the viewer as static files here instead of serving.")] = None,
     episodes: Annotated[list[str] | None, typer.Option("--episodes", help="Only these episode ids (repeat or comma-separate).")] = None,
 ) -> None:

@@ -177,17 +177,21 @@ class Store:
         base = self.root / layout.EPISODES
         return sorted(p.name for p in base.iterdir() if layout.is_group(p))
 
-    def episodes(self, ids: list[str] | None = None) -> list[Episode]:
-        """The committed episodes (or those of ``ids``). Listing all, an episode whose metadata is damaged is
-        left out with one warning naming it (`sofdata verify` reports it); asked for by id, it is an error."""
+    def episodes(self, ids: list[str] | None = None, *, errors: list[str] | None = None) -> list[Episode]:
+        """The committed episodes (or those of ``ids``). An episode whose metadata is damaged is left out
+        with one line in ``errors`` when that list is given; else, listing all, with one warning naming it
+        (`sofdata verify` reports it); asked for by id without ``errors``, it is an error."""
         out = []
         for eid in ids if ids is not None else self.episode_ids():
             try:
                 meta = _read_attrs(layout.episode_dir(self.root, eid))
-            except DamagedDataError as err:
-                if ids is not None:
+            except StoreError as err:
+                if errors is not None:
+                    errors.append(f"episode {eid}: {err}")
+                elif ids is not None or not isinstance(err, DamagedDataError):
                     raise
-                log.warning("episode %s left out: %s (run `sofdata verify %s`)", eid, err, self.root)
+                else:
+                    log.warning("episode %s left out: %s (run `sofdata verify %s`)", eid, err, self.root)
                 continue
             if meta is None:
                 if ids is not None:
@@ -238,19 +242,17 @@ class Store:
         return self.root / layout.SOURCES / f"{key}.json"
 
     def source_record(self, key: str) -> dict[str, Any] | None:
-        """The record of a fully ingested source, None if absent; a damaged record counts as absent (the
-        source is then read again) and is said once."""
+        """The record of a fully ingested source, None if absent; StoreError (one line) if damaged: the
+        ingest stage then says so and reads the source again."""
         path = self._source_file(key)
         try:
             record = read_json(path)
         except FileNotFoundError:
             return None
-        except DamagedDataError as err:
-            log.warning("%s: ignored, the source is read again", err)
-            return None
+        except DamagedDataError as err:  # the caller says so and reads the source again
+            raise StoreError(f"{path}: corrupt source record ({str(err).split(': ', 1)[-1]})") from err
         if not isinstance(record, dict):
-            log.warning("%s: ignored (not a source record), the source is read again", path)
-            return None
+            raise StoreError(f"{path}: corrupt source record (not a JSON object)")
         return record
 
     def source_records(self) -> dict[str, dict[str, Any] | None]:
@@ -307,6 +309,11 @@ class Store:
             (path / "zarr.json").unlink()  # a damaged record is replaced by this one
         group = zarr.open_group(str(path), mode="a")
         group.attrs[layout.META_KEY] = {**record, "name": name, "kind": kind}
+
+    def unregister_product(self, kind: str, name: str) -> None:
+        """Forget a version's store-level record (a run that committed nothing for it)."""
+        if layout.is_valid_id(name):
+            shutil.rmtree(layout.product_record_dir(self.root, kind, name), ignore_errors=True)
 
     def resolve_product(self, kind: str, name: str | None) -> str:
         """The version to use: ``name`` if given, else the only one; ambiguity is an error."""

@@ -131,6 +131,7 @@ def test_a_failing_episode_leaves_nothing_and_the_rest_goes_on(tmp_path, monkeyp
 
 
 def test_a_fatal_error_stops_the_run_and_cleans_staging(tmp_path):
+    """Fatal errors (errors.FATAL: interrupts, MemoryError) end the run; any other error fails one episode."""
     store = _store(tmp_path)
 
     class Broken:
@@ -142,13 +143,13 @@ def test_a_fatal_error_stops_the_run_and_cleans_staging(tmp_path):
         def __call__(self, a, b):
             self.calls += 1
             if self.calls == 5:
-                raise RuntimeError("estimator crashed")
+                raise MemoryError("estimator crashed")
             return np.zeros((*a.shape[:3], 2), np.float32)
 
         def record(self):
             return {"name": "dis", "version": "t", "params": {}, "weights_sha256": None}
 
-    with pytest.raises(RuntimeError, match="estimator crashed"):
+    with pytest.raises(MemoryError, match="estimator crashed"):
         run_flow(store.root, FlowConfig("dis", batch=4), name="v", estimator=Broken())
     assert _no_staging_left(store)
     for ep in sofdata.open_store(store.root).episodes():  # whatever was committed is complete
