@@ -245,6 +245,11 @@ def test_damaged_store_episode_fails_alone(store_template, runner, how, pick):
         (version,) = [v.name for v in store.product_versions("flow")]
         for eid in ("ep1", "ep2"):
             assert store.episode(eid).has_product("flow", version), out
+        if result.exit_code == 0:  # flow read nothing damaged: what verify finds is outside the frames
+            from sofdata.store.verify import verify_store
+
+            damage = [r for d in verify_store(root).damaged for r in d.reasons]
+            assert not any("frames" in r for r in damage), damage
         TALLY[("store", "one-line error" if result.exit_code == 1 else "accepted")] += 1
     finally:
         shutil.rmtree(work, ignore_errors=True)
