@@ -81,7 +81,7 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
     doc["stages"]["train-flow2action"].pop("inputs", None)
     base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
     for stage, key, value in (("flow", "gap", 5), ("flow", "gap_seconds", 0.3), ("train-tokenizer", "moving_weight", 3.5),
-                              ("train-flow2action", "inputs", "recon")):
+                              ("train-flow2action", "inputs", "recon"), ("train-flow2action", "inputs", "policy")):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value
@@ -130,3 +130,41 @@ def test_flow2action_trained_on_tokenizer_reconstructions(tmp_path, cli):
     r = cli("train-flow2action", "--store", store.root, "--out", tmp_path / "f2b", "--preset", "tiny", "--steps", "2",
             "--inputs", "recon", ok=False)
     assert r.exit_code != 0 and "needs --tokenizer" in r.output
+
+
+def test_flow2action_trained_on_policy_plans(tmp_path, cli):
+    """inputs=policy: the plans are the skill policy's greedy tokens decoded by the tokenizer, as in closed loop."""
+    from sofdata.policy.recon_plans import attach_policy_plans, policy_segments
+    from sofdata.policy.train import labeled_episodes, load_flow2action, load_policy, split_actions
+    from sofdata.skills.tokenize import decode_plan
+    from sofdata.skills.train import load_tokenizer
+
+    store = _store(tmp_path / "s.zarr")
+    cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "fast")
+    cli("train-tokenizer", "--store", store.root, "--out", tmp_path / "tok", "--preset", "tiny", "--steps", "2",
+        "--horizon", "8")
+    cli("tokenize", "--store", store.root, "--tokenizer", tmp_path / "tok")
+    cli("train-policy", "--store", store.root, "--out", tmp_path / "pol", "--preset", "tiny", "--steps", "2")
+    cli("train-flow2action", "--store", store.root, "--out", tmp_path / "f2a", "--tokenizer", tmp_path / "tok",
+        "--policy-run", tmp_path / "pol", "--preset", "tiny", "--steps", "2", "--inputs", "policy")
+    _, ckpt = load_flow2action(tmp_path / "f2a")
+    assert ckpt["config"]["inputs"] == "policy" and ckpt["data"]["policy"] == str(tmp_path / "pol")
+    # the plans are exactly the closed loop's: greedy tokens for the segment's first frame, decoded
+    tok, _ = load_tokenizer(tmp_path / "tok", "cpu")
+    pol, _ = load_policy(tmp_path / "pol", "cpu")
+    ep = store.episodes()[0]
+    frames = ep.frames()[:3]
+    plans = policy_segments(tok, pol, frames, "roll")
+    img = torch.from_numpy(np.ascontiguousarray(
+        sofdata.store.frames.resize_frames(frames, pol.cfg.image_size).transpose(0, 3, 1, 2))).float()
+    tokens = pol.generate(img, pol.task.index(["roll"] * 3), mode="greedy")
+    assert plans.shape == (3, 8, tok.cfg.resolution, tok.cfg.resolution, 2)
+    np.testing.assert_allclose(plans, decode_plan(tok, tokens.numpy(), frames).astype(np.float16), atol=1e-3)
+    version = ckpt["data"]["flow"]
+    eps = labeled_episodes(store, version)
+    train, _, train_ids, _ = split_actions(eps, version, 16, 16, [], 0)
+    attach_policy_plans(tmp_path / "tok", tmp_path / "pol", train, [e for i in train_ids for e in eps if e.id == i])
+    assert [len(p) for p in train.plans] == [len(f) for f in train.flows]
+    r = cli("train-flow2action", "--store", store.root, "--out", tmp_path / "f2b", "--tokenizer", tmp_path / "tok",
+            "--preset", "tiny", "--steps", "2", "--inputs", "policy", ok=False)
+    assert r.exit_code != 0 and "--policy-run" in r.output

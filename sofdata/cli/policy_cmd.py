@@ -51,14 +51,16 @@ def train_flow2action_cmd(
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     inputs: Annotated[str | None, typer.Option(help="flow: train on the store's flow; recon: on the tokenizer's "
                                                "reconstruction of it, what closed loop reads (default: recon with "
-                                               "--tokenizer, else flow).")] = None,
+                                               "--tokenizer, else flow); policy: on the plans decoded from "
+                                               "--policy-run's greedy tokens.")] = None,
+    policy_run: Annotated[Path | None, typer.Option(help="Skill policy run (for --inputs policy).")] = None,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
     run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow')), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
-                            device=device, resume=resume, precision=precision,
+                            device=device, resume=resume, precision=precision, policy_run=policy_run,
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))
     r = run.report
     console.print(f"flow2action trained on {r['labeled_episodes']} labeled episodes: val MSE {r.get('val_mse', 0):.4f} "

@@ -226,7 +226,8 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], _state: dict[str,
     overrides = {"inputs": opts.get("inputs", "recon")}  # measured (issue 15): recon beats flow in closed loop
     res = train_flow2action(run.store, _fresh_dir(run.run_dir("flow2action")),
                             f2a_preset(opts.get("preset", "paper"), **overrides),
-                            tokenizer=run.run_dir("tokenizer"), **_training_common(opts))
+                            tokenizer=run.run_dir("tokenizer"), **_training_common(opts),
+                            policy_run=run.run_dir("policy") if overrides["inputs"] == "policy" else None)
     return {k: res.report.get(k) for k in ("steps", "val_mse", "val_zero_mse", "val_mae", "labeled_episodes", "seconds")}
 
 

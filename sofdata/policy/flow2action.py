@@ -28,7 +28,8 @@ class Flow2ActionConfig:
     stages: int = 4
     use_frame: bool = True
     # What the plans it is trained on are: "flow" (the store's flow) or "recon" (that flow passed through
-    # the tokenizer, encode + decode: the kind of plan it reads in closed loop).
+    # the tokenizer, encode + decode: the kind of plan it reads in closed loop) or "policy" (the plan decoded
+    # from the skill policy's greedy tokens for the segment's first frame: exactly what closed loop reads).
     inputs: str = "flow"
     lr: float = 1e-4
     weight_decay: float = 1e-4

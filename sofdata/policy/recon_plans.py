@@ -48,3 +48,34 @@ def attach_reconstructions(tokenizer: Path, data: "ActionData", episodes: list, 
     for ep, flow, index in zip(episodes, data.flows, data.starts):
         plans.append(reconstruct_segments(model, flow, ep.frames()[index[:, 0]], np.arange(len(flow))))
     data.plans = plans
+
+
+@torch.no_grad()
+def policy_segments(tokenizer_model, policy_model, first_frames: np.ndarray, task: str,
+                    decoding: str = "greedy", batch: int = 128) -> np.ndarray:
+    """(S,H,R,R,2) float16 plans decoded from the skill policy's tokens for ``first_frames`` (S,h,w,3): exactly
+    what the closed loop feeds Flow2Action (frame -> policy tokens -> tokenizer decoder)."""
+    from sofdata.skills.tokenize import decode_plan
+
+    dev = next(policy_model.parameters()).device
+    cfg = tokenizer_model.cfg
+    out = np.empty((len(first_frames), cfg.horizon, cfg.resolution, cfg.resolution, 2), np.float16)
+    images = resize_frames(first_frames, policy_model.cfg.image_size).transpose(0, 3, 1, 2)
+    for s in range(0, len(first_frames), batch):
+        img = torch.from_numpy(np.ascontiguousarray(images[s : s + batch])).float().to(dev)
+        tid = policy_model.task.index([task] * len(img)).to(dev)
+        tokens = policy_model.generate(img, tid, mode=decoding)
+        out[s : s + batch] = decode_plan(tokenizer_model, tokens.cpu().numpy(), first_frames[s : s + batch], dev)
+    return out
+
+
+def attach_policy_plans(tokenizer: Path, policy_run: Path, data: "ActionData", episodes: list,
+                        device: str = "cpu") -> None:
+    """Fill ``data.plans`` with the plans the skill policy proposes (greedy tokens, decoded) at every flow step."""
+    from sofdata.policy.train import load_policy
+    from sofdata.skills.train import load_tokenizer
+
+    model, _ = load_tokenizer(tokenizer, device)
+    policy, _ = load_policy(policy_run, device)
+    data.plans = [policy_segments(model, policy, ep.frames()[index[:, 0]], ep.task or ep.language)
+                  for ep, index in zip(episodes, data.starts)]

@@ -168,7 +168,8 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
 
 def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *, flow: str | None = None,
                       tokenizer: Path | None = None, steps: int = 1000, seed: int = 0, device: str = "auto",
-                      resume: bool = False, precision: str = "fp32", on_log: LogFn | None = None) -> RunResult:
+                      resume: bool = False, precision: str = "fp32", on_log: LogFn | None = None,
+                      policy_run: Path | None = None) -> RunResult:
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume)
     store = open_store(store_path)
@@ -181,8 +182,17 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     eps = labeled_episodes(store, version)
     train, val, train_ids, val_ids = split_actions(eps, version, cfg.resolution, cfg.resolution, [], seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
-    if cfg.inputs not in ("flow", "recon"):
-        raise ConfigError(f"Flow2Action inputs {cfg.inputs!r}: expected flow or recon")
+    if cfg.inputs not in ("flow", "recon", "policy"):
+        raise ConfigError(f"Flow2Action inputs {cfg.inputs!r}: expected flow, recon or policy")
+    if cfg.inputs == "policy":
+        if tokenizer is None or policy_run is None:
+            raise ConfigError("Flow2Action inputs 'policy' needs --tokenizer and --policy-run (the plans are the "
+                              "policy's decoded tokens)")
+        from sofdata.policy.recon_plans import attach_policy_plans
+
+        by_id = {e.id: e for e in eps}
+        attach_policy_plans(tokenizer, policy_run, train, [by_id[i] for i in train_ids], device)
+        attach_policy_plans(tokenizer, policy_run, val, [by_id[i] for i in (val_ids or train_ids)], device)
     if cfg.inputs == "recon":
         if tokenizer is None:
             raise ConfigError("Flow2Action inputs 'recon' needs --tokenizer (the plans are its reconstructions)")
@@ -211,6 +221,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         return {"mse": masked_mse(pred, act, mask).item(), "mae": mae.item(), "zero_mse": zero.item()}
 
     lineage = {"store": str(store.root), "flow": version, "tokenizer": str(tokenizer) if tokenizer else None,
+               **({"policy": str(policy_run)} if cfg.inputs == "policy" else {}),
                "train_episodes": train_ids, "val_episodes": val_ids}
     return run_training_stage(
         "flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
