@@ -81,7 +81,8 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
     doc["stages"]["train-flow2action"].pop("inputs", None)
     base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
     for stage, key, value in (("flow", "gap", 5), ("flow", "gap_seconds", 0.3), ("train-tokenizer", "moving_weight", 3.5),
-                              ("train-flow2action", "inputs", "recon"), ("train-flow2action", "inputs", "policy")):
+                              ("train-flow2action", "inputs", "recon"), ("train-flow2action", "inputs", "policy"),
+                              ("train-flow2action", "frame_size", 32)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value
@@ -168,3 +169,22 @@ def test_flow2action_trained_on_policy_plans(tmp_path, cli):
     r = cli("train-flow2action", "--store", store.root, "--out", tmp_path / "f2b", "--tokenizer", tmp_path / "tok",
             "--preset", "tiny", "--steps", "2", "--inputs", "policy", ok=False)
     assert r.exit_code != 0 and "--policy-run" in r.output
+
+
+def test_flow2action_frame_size(tmp_path, cli):
+    """frame_size: the plan is upsampled to a larger frame; training, checkpoint and the model's input agree."""
+    from sofdata.policy.flow2action import Flow2Action, f2a_preset
+    from sofdata.policy.train import load_flow2action
+
+    model = Flow2Action(f2a_preset("tiny", horizon=4, resolution=8, frame_size=32))
+    assert model.image_size == 32 and Flow2Action(f2a_preset("tiny", horizon=4, resolution=8)).image_size == 8
+    out = model(torch.zeros(2, 4, 8, 8, 2), torch.zeros(2, 3, 32, 32))
+    assert out.shape == (2, 4, 4)
+    store = _store(tmp_path / "s.zarr")
+    cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "fast")
+    cli("train-tokenizer", "--store", store.root, "--out", tmp_path / "tok", "--preset", "tiny", "--steps", "2",
+        "--horizon", "8")
+    cli("train-flow2action", "--store", store.root, "--out", tmp_path / "f2a", "--tokenizer", tmp_path / "tok",
+        "--preset", "tiny", "--steps", "2", "--frame-size", "32")
+    net, ckpt = load_flow2action(tmp_path / "f2a")
+    assert ckpt["config"]["frame_size"] == 32 and net.image_size == 32 and net.cfg.resolution < 32

@@ -54,12 +54,14 @@ def train_flow2action_cmd(
                                                "--tokenizer, else flow); policy: on the plans decoded from "
                                                "--policy-run's greedy tokens.")] = None,
     policy_run: Annotated[Path | None, typer.Option(help="Skill policy run (for --inputs policy).")] = None,
+    frame_size: Annotated[int, typer.Option(help="Side of the frame Flow2Action sees (0: the flow resolution; "
+                                            "larger: the plan is upsampled to it).")] = 0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
-    run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow')), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
+    run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow'), frame_size=frame_size), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision, policy_run=policy_run,
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))
     r = run.report

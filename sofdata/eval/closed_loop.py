@@ -51,7 +51,7 @@ class SOFPolicy:
     @torch.no_grad()
     def __call__(self, obs: Observation) -> np.ndarray:
         _, plan = self.plan(obs.image, obs.task)
-        r = self.f2a.cfg.resolution
+        r = self.f2a.image_size
         frame = resize_frames(obs.image[None], r).transpose(0, 3, 1, 2)
         actions = self.f2a(torch.from_numpy(plan[None]).to(self.device),
                            torch.from_numpy(np.ascontiguousarray(frame)).to(self.device))[0]

@@ -223,7 +223,8 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], _state: dict[str,
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
-    overrides = {"inputs": opts.get("inputs", "recon")}  # measured (issue 15): recon beats flow in closed loop
+    overrides = {"inputs": opts.get("inputs", "recon"),  # measured (issue 15): recon beats flow in closed loop
+                 "frame_size": opts.get("frame_size", 0)}
     res = train_flow2action(run.store, _fresh_dir(run.run_dir("flow2action")),
                             f2a_preset(opts.get("preset", "paper"), **overrides),
                             tokenizer=run.run_dir("tokenizer"), **_training_common(opts),

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sofdata.policy.vision import ResNet
@@ -31,6 +32,9 @@ class Flow2ActionConfig:
     # the tokenizer, encode + decode: the kind of plan it reads in closed loop) or "policy" (the plan decoded
     # from the skill policy's greedy tokens for the segment's first frame: exactly what closed loop reads).
     inputs: str = "flow"
+    # Side of the frame it sees (0: the flow resolution). Larger: the plan is upsampled (bilinear) to it and
+    # fused with the sharper frame, as BC sees its image at its own size.
+    frame_size: int = 0
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128
@@ -57,9 +61,16 @@ class Flow2Action(nn.Module):
         self.head = nn.Sequential(nn.Linear(self.backbone.out_channels, 256), nn.ReLU(),
                                   nn.Linear(256, cfg.horizon * cfg.action_dim))
 
+    @property
+    def image_size(self) -> int:
+        """Side of the frame ``forward`` takes."""
+        return self.cfg.frame_size or self.cfg.resolution
+
     def forward(self, flow: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
         b = flow.shape[0]
         x = (flow / self.cfg.flow_scale).permute(0, 1, 4, 2, 3).reshape(b, -1, *flow.shape[2:4])
+        if self.image_size != x.shape[-1]:
+            x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False)
         if self.cfg.use_frame:
             x = torch.cat([x, frame.float() / 127.5 - 1.0], 1)
         return torch.tanh(self.head(self.backbone(x))).view(b, self.cfg.horizon, self.cfg.action_dim)

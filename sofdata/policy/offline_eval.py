@@ -282,7 +282,7 @@ def decompose(
         index = ep.flow_index(version)
         frames = ep.frames()
         actions = ep.actions().astype(np.float32)
-        f2a_frames = resize_frames(frames, fc.resolution)
+        f2a_frames = resize_frames(frames, f2a.image_size)
         tok_frames = resize_frames(frames, tc.image_size)
         starts = np.arange(0, len(flow), every)
         for s0 in range(0, len(starts), batch):

@@ -180,7 +180,8 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         flow = flow or tok["data"]["flow"]
     version = store.resolve_product("flow", flow)
     eps = labeled_episodes(store, version)
-    train, val, train_ids, val_ids = split_actions(eps, version, cfg.resolution, cfg.resolution, [], seed)
+    train, val, train_ids, val_ids = split_actions(eps, version, cfg.resolution, cfg.frame_size or cfg.resolution,
+                                                   [], seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
     if cfg.inputs not in ("flow", "recon", "policy"):
         raise ConfigError(f"Flow2Action inputs {cfg.inputs!r}: expected flow, recon or policy")
