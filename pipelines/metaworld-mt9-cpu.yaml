@@ -16,6 +16,10 @@ sources:
 # Measured on the demo data (issue 15, 20 rollouts/task): Flow2Action trained on the tokenizer's
 # reconstructions (inputs: recon) and greedy skill decoding took SOF from 0.47 to 0.75-0.80 (BC 0.85);
 # flow over frames 0.1 s apart (flow.gap_seconds: 0.1) raised the flow signal but not the success rate.
+# Also measured on the demo data (F2A 1200 steps, 3 F2A seeds x 60 rollouts unless noted), none beat the
+# defaults (SOF 0.84 +- 0.03, BC 0.86 +- 0.03): execute_steps 4 (SOF 0.83, BC 0.87), beam decoding (0.78,
+# 1 seed), gap-8 flow with F2A 1200 (0.68, 1 seed), train-flow2action inputs: policy (0.81), frame_size: 32
+# (0.80, 2 seeds).
 stages:
   flow: {estimator: dis, preset: medium}
   train-tokenizer: {preset: tiny, steps: 1500}
