@@ -257,7 +257,7 @@ def decompose(
     f2a, f2a_ckpt = load_flow2action(flow2action, device)
     dev = next(tok.parameters()).device
     pol = load_policy(policy_run, device)[0] if policy_run else None
-    bc = load_bc(bc_run, device)[0] if bc_run else None
+    bc, bc_ckpt = load_bc(bc_run, device) if bc_run else (None, None)
     version = tok_ckpt["data"]["flow"]
     tc, fc = tok.cfg, f2a.cfg
     if (fc.horizon, fc.resolution) != (tc.horizon, tc.resolution):
@@ -320,15 +320,21 @@ def decompose(
                 accs["bc"].add_actions(pred, act[:, :k], aval[:, :k], execute_steps)
             accs["zero"].add_actions(np.zeros_like(act), act, aval, execute_steps)
             accs["zero"].add_flow(np.zeros_like(seg), seg, valid, floor)
+    # BC's own split is seeded by its seed: episodes held out here may be ones it was trained on
+    bc_seen = sorted(set(bc_ckpt["data"].get("train_episodes") or []) & {ep.id for ep in eps}) if bc is not None else []
+    if bc_seen:
+        log.warning("BC was trained on %d of the %d held-out episodes (%s): its row is optimistic; train BC with "
+                    "Flow2Action's seed for a clean comparison", len(bc_seen), len(eps), ", ".join(bc_seen))
     names = {"flow": "(a) Flow2Action on store flow", "recon": "(b) Flow2Action on tokenizer reconstruction",
              **{f"policy-{d}": f"(c) Flow2Action on policy tokens ({d})" for d in decodings},
-             "f2a-zero": "(d) Flow2Action on zero flow (its frame input only)", "bc": "BC",
+             "f2a-zero": "(d) Flow2Action on zero flow (its frame input only)",
+             "bc": f"BC (trained on {len(bc_seen)} of these episodes)" if bc_seen else "BC",
              "zero": "zero action / zero flow"}
     rows = [accs[k].row(names[k]) for k in accs if accs[k].samples and (k != "bc" or bc is not None)]
     notes = {"flow_version": version, "noise_floor_px_working_res": floor,
              "token_accuracy": {d: (hit / tot if tot else None) for d, (hit, tot) in token_hits.items()} if pol else {},
              "tokenizer": str(tokenizer), "flow2action": str(flow2action), "policy": str(policy_run) if policy_run else None,
-             "bc": str(bc_run) if bc_run else None}
+             "bc": str(bc_run) if bc_run else None, "bc_trained_on_held_out": bc_seen}
     return Decomposition([ep.id for ep in eps], execute_steps, h, rows, notes, sig)
 
 

@@ -115,6 +115,15 @@ def test_offline_decomposition_cli_end_to_end(tmp_path, cli):
     sig = doc["signal"]["resolutions"]
     assert len(sig) == 2 and all(f["moving_fraction"] > 0 for f in sig.values())
     assert "(a) Flow2Action on store flow" in (out / "offline.md").read_text() and "moving px" in r.output
+    assert doc["notes"]["bc_trained_on_held_out"] == []  # same seed, same split
+    # held-out episodes BC was trained on are named in its row
+    from sofdata.policy.offline_eval import decompose
+
+    bc_train = json.loads((runs / "bc" / "config.json").read_text())["data"]["train_episodes"]
+    res = decompose(store, tokenizer=runs / "tok", policy_run=None, flow2action=runs / "f2a", bc_run=runs / "bc",
+                    episodes=bc_train[:1], every=4, signal=False)
+    assert [r.link for r in res.rows if r.link.startswith("BC")] == ["BC (trained on 1 of these episodes)"]
+    assert res.notes["bc_trained_on_held_out"] == bc_train[:1]
 
 
 def test_flow_signal_of_a_store_version(tmp_path, cli):
