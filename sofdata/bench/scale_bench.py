@@ -24,13 +24,12 @@ import os
 import statistics
 import tempfile
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 
-from sofdata.bench.flow_bench import texture_store
+from sofdata.bench.flow_bench import opencv_threads, texture_store
 from sofdata.flow.stage import FlowConfig, run_flow
 
 
@@ -147,20 +146,6 @@ def _bare_io_rate(size: int, batches: int = 40) -> float:
     return batches / (time.perf_counter() - t0)
 
 
-@contextmanager
-def _opencv_threads(n: int | None):
-    """One core means OpenCV's own thread pool too (DIS parallelises inside each call)."""
-    if n is None:
-        yield
-        return
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(n)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(before)
-
-
 def bench_scale(workers: int = 2, episodes: int = 48, frames: int = 64, size: int = 128,
                 preset: str = "medium", repeats: int = 3) -> ScaleBenchResult:
     from sofdata.parallel.dask_runner import dask_client
@@ -188,7 +173,7 @@ def bench_scale(workers: int = 2, episodes: int = 48, frames: int = 64, size: in
                 result.io_all.append(sum(client.run(_bare_io_rate, size).values()))
                 for mode, cfg in configs.items():
                     scheduler = client.scheduler.address if mode == "cluster" else None
-                    with _opencv_threads(1 if mode == "one_core" else None):
+                    with opencv_threads(1 if mode == "one_core" else None):
                         t0 = time.perf_counter()
                         rep = run_flow(store.root, cfg, name=f"{mode}-{r}", scheduler=scheduler)
                         result.times[mode].append(time.perf_counter() - t0)

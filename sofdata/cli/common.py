@@ -7,7 +7,7 @@ import logging
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, NoReturn, TypeVar
 
 import typer
 from rich.console import Console
@@ -82,6 +82,16 @@ def _passes(err: BaseException) -> bool:
     return isinstance(err, _CLICK_FLOW)
 
 
+def _exit_or_raise(err: BaseException) -> NoReturn:
+    """The one mapping of a command's error: re-raised where it must pass (Typer's own exits, --debug,
+    interpreter exits), else one line (``report_error``) and its exit code."""
+    if _passes(err) or (debug_enabled() and not isinstance(err, KeyboardInterrupt)):
+        raise err
+    if not isinstance(err, Exception | KeyboardInterrupt):
+        raise err
+    raise typer.Exit(report_error(err)) from None
+
+
 def handle_errors(fn: F) -> F:
     """Any error of a command -> one line (``report_error``) and exit 1; the traceback only with --debug."""
 
@@ -90,11 +100,7 @@ def handle_errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except BaseException as err:
-            if _passes(err) or (debug_enabled() and not isinstance(err, KeyboardInterrupt)):
-                raise
-            if not isinstance(err, Exception | KeyboardInterrupt):
-                raise
-            raise typer.Exit(report_error(err)) from None
+            _exit_or_raise(err)
 
     return wrapper  # type: ignore[return-value]
 
@@ -107,11 +113,7 @@ class ErrorMappingGroup(TyperGroup):
         try:
             return super().invoke(ctx)
         except BaseException as err:
-            if _passes(err) or (debug_enabled() and not isinstance(err, KeyboardInterrupt)):
-                raise
-            if not isinstance(err, Exception | KeyboardInterrupt):
-                raise
-            raise typer.Exit(report_error(err)) from None
+            _exit_or_raise(err)
 
 
 def setup_logging() -> None:

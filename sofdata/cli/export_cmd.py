@@ -7,7 +7,14 @@ from typing import Annotated
 
 import typer
 
-from sofdata.cli.common import SkillsVersionOpt, StoreOpt, choose_product, console, handle_errors, print_errors
+from sofdata.cli.common import (
+    SkillsVersionOpt,
+    StoreOpt,
+    choose_product,
+    console,
+    handle_errors,
+    print_errors,
+)
 
 app = typer.Typer(help="Share datasets (Hugging Face datasets, LeRobot v3.0).", no_args_is_help=True)
 

@@ -9,11 +9,11 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from sofdata.errors import ConfigError
 from sofdata.skills.model import SkillTokenizer, TokenizerConfig
 from sofdata.skills.sampler import prefetching, training_segments
 from sofdata.skills.segments import SegmentData, split_episodes
 from sofdata.store import open_store
-from sofdata.errors import ConfigError
 from sofdata.train.runs import has_checkpoint, load_checkpoint, resolve_device, restore_weights
 from sofdata.train.stage import check_fresh, loop_config, run_training_stage
 from sofdata.train.trainer import Cadence, perplexity
