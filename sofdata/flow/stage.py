@@ -699,6 +699,7 @@ def run_flow(
         if workers or scheduler:
             _run_flow_parallel(store, todo, version, config, report, workers=workers, scheduler=scheduler,
                                on_episode=on_episode)
+            store.clean_staging()  # a worker that died mid-episode left its staging; its episode was redone
         else:
             if todo:
                 fit_batch(est, config, todo[0])

@@ -17,4 +17,4 @@ for k, v in sorted(run.model.state_dict().items()):
     h.update(v.detach().cpu().numpy().tobytes())
 with open(os.path.join(out, f"rank{os.environ['RANK']}.sha"), "w") as f:
     f.write(h.hexdigest())
-print("world", torch.distributed.get_world_size() if torch.distributed.is_initialized() else 1)
+print(f"world {torch.distributed.get_world_size() if torch.distributed.is_initialized() else 1}", flush=True)  # one write: ranks share the pipe
