@@ -1,10 +1,12 @@
 # The paper's MT9 split at a CPU-feasible scale (about 45 minutes on 2 cores):
 # per task 30 episodes of which 10 action-labeled, 64x64 frames, small presets,
-# 25 seeded evaluation rollouts per task for SOF and BC.
+# 25 seeded evaluation rollouts per task for SOF and BC, 3 training seeds for the skill policy,
+# Flow2Action and BC (one shared tokenizer); eval/results.md has mean +- SE over seeds beside the paper.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
 runs: runs/metaworld-mt9-cpu
+seeds: [0, 1, 2]
 sources:
   - kind: metaworld
     options:

@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from sofdata.errors import ConfigError
+from sofdata.errors import ConfigError, SofdataError
 from sofdata.pipeline.spec import BUILTIN_DIR, apply_override, load_pipeline, validate
 
 
@@ -134,3 +134,84 @@ def test_written_metadata_matches_schemas(tmp_path, cli):
     jsonschema.validate(ep.product_lineage("skills", st.resolve_product("skills", None)), load_schema("skills-lineage"))
     for rec in (tmp_path / "s.zarr" / "sources").glob("*.json"):
         jsonschema.validate(json.loads(rec.read_text()), load_schema("source-record"))
+
+
+def test_seed_aggregate_mean_and_standard_error(tmp_path):
+    from sofdata.eval.seeds import aggregate, to_markdown
+
+    files = []
+    for seed, (a, b) in enumerate([(0.6, 1.0), (0.8, 0.8), (1.0, 0.6)]):
+        rows = [{"method": "sof", "overall": (a + b) / 2,
+                 "tasks": {"door-open": {"success_rate": a}, "handle-press": {"success_rate": b}}}]
+        files.append(tmp_path / f"r{seed}.json")
+        files[-1].write_text(json.dumps(rows))
+    (res,) = aggregate(files, [0, 1, 2])
+    assert res.task("door-open") == pytest.approx((0.8, 0.2 / 3**0.5))  # sample std 0.2 over 3 seeds
+    assert res.overall == pytest.approx((0.8, 0.0))
+    md = to_markdown([res])
+    assert "| sof (3 seeds) | 0.80 ± 0.12 | 0.80 ± 0.12 | **0.80 ± 0.00** |" in md
+    assert "| sof (paper) | 0.98 ± 0.03 | 0.69 ± 0.06 | — (other tasks) |" in md
+    files[2].write_text(json.dumps([{"method": "sof", "overall": 1.0, "tasks": {"door-open": {"success_rate": 1}}}]))
+    with pytest.raises(SofdataError, match="handle-press missing"):
+        aggregate(files, [0, 1, 2])
+
+
+@pytest.mark.slow
+def test_pipeline_seeds_train_evaluate_and_add_a_seed_incrementally(tmp_path, cli):
+    pytest.importorskip("metaworld")
+    sets = ["sources.0.options.tasks=[handle-press]", "sources.0.options.episodes=3", "sources.0.options.labeled=2",
+            "train-tokenizer.steps=5", "train-policy.steps=3", "train-flow2action.steps=3", "train-bc.steps=3",
+            "evaluate.episodes=1", "evaluate.max_steps=10", "evaluate.videos=0", "evaluate.offline=false",
+            f"store={tmp_path / 's.zarr'}", f"runs={tmp_path / 'runs'}"]
+
+    def run(seeds: str):
+        args = ["run", "demo", "--set", f"seeds={seeds}"]
+        for s in sets:
+            args += ["--set", s]
+        return cli(*args)
+
+    r = run("[0, 1]")
+    runs = tmp_path / "runs"
+    for stage in ("policy", "flow2action", "bc"):
+        assert sorted(p.name for p in (runs / stage).iterdir()) == ["seed-0", "seed-1"]
+    ckpt = runs / "policy" / "seed-0" / "checkpoint.pt"
+    first = {s: json.loads((runs / "eval" / f"seed-{s}" / "results.json").read_text()) for s in (0, 1)}
+    combined = json.loads((runs / "eval" / "results.json").read_text())
+    sof = next(m for m in combined if m["method"] == "sof")
+    assert sof["seeds"] == [0, 1]
+    assert sof["per_seed_overall"] == [next(m for m in first[s] if m["method"] == "sof")["overall"] for s in (0, 1)]
+    assert "| sof (2 seeds) |" in (runs / "eval" / "results.md").read_text() and "| bc (paper) |" in r.output
+    mtime = ckpt.stat().st_mtime_ns
+    r = run("[0, 1, 2]")  # a third seed: seeds 0 and 1 are kept, only seed 2 trains and evaluates
+    for stage in ("train-policy", "train-flow2action", "train-bc", "evaluate"):
+        assert f"[{stage}] seed 0: up to date, skipped" in r.output and f"[{stage}] seed 2\n" in r.output
+    assert "[train-tokenizer] up to date" in r.output
+    assert ckpt.stat().st_mtime_ns == mtime
+    sof = next(m for m in json.loads((runs / "eval" / "results.json").read_text()) if m["method"] == "sof")
+    assert sof["seeds"] == [0, 1, 2] and len(sof["tasks"]["handle-press"]["per_seed"]) == 3
+    r = run("[0, 1, 2]")
+    assert "running" not in r.output
+
+
+def test_seeded_training_stages_resume_per_seed(tmp_path, cli):
+    pipe = _tiny_pipeline(tmp_path)
+    spec = yaml.safe_load(pipe.read_text())
+    spec["seeds"] = [3, 5]
+    spec["stages"]["train-policy"] = {"preset": "tiny", "steps": 2}
+    spec["stages"]["train-bc"] = {"preset": "tiny", "steps": 2}
+    pipe.write_text(yaml.safe_dump(spec))
+    cli("run", pipe)
+    runs = tmp_path / "runs"
+    assert sorted(p.name for p in (runs / "bc").iterdir()) == ["seed-3", "seed-5"]
+    state = json.loads((runs / "pipeline-state.json").read_text())
+    assert sorted(state["train-policy"]["seeds_done"]) == ["3", "5"]
+    assert set(state["train-bc"]["summary"]["seeds"]) == {"3", "5"}
+    kept = (runs / "bc" / "seed-3" / "checkpoint.pt").stat().st_mtime_ns
+    r = cli("run", pipe, "--set", "seeds=[3, 5, 7]")
+    assert "[train-bc] seed 3: up to date, skipped" in r.output and "[train-bc] seed 7\n" in r.output
+    assert "[tokenize] up to date" in r.output
+    assert (runs / "bc" / "seed-3" / "checkpoint.pt").stat().st_mtime_ns == kept
+    r = cli("run", pipe, "--set", "seeds=[3, 5, 7]", "--set", "train-bc.steps=3")  # a changed option: every seed
+    assert "[train-bc] seed 3\n" in r.output and "[train-policy] up to date, skipped" in r.output
+    with pytest.raises(ConfigError, match="seeds"):
+        load_pipeline(pipe, ["seeds=[1, 1]"])

@@ -49,8 +49,9 @@ def write_report(out: Path, run: PipelineRun, state: dict[str, Any], seconds: fl
     write_episode_viz(ep.frames(), ep.flow(flow_version), ep.flow_index(flow_version), pics / "flow.png")
     skills = skills_report(run.store, pics / "skills", skills=state["tokenize"]["summary"]["version"],
                            tokenizer=run.run_dir("tokenizer"), groups=8)
+    first = run.seeds[0] if run.seeds else None
     for name in ("tokenizer", "policy", "flow2action", "bc"):
-        src = run.run_dir(name) / "curves.png"
+        src = run.run_dir(name, None if name == "tokenizer" else first) / "curves.png"
         if src.exists():
             shutil.copy(src, pics / f"curves-{name}.png")
     results_md = (run.run_dir("eval") / "results.md").read_text() if (run.run_dir("eval") / "results.md").exists() else ""

@@ -25,6 +25,8 @@ from sofdata.store.writer import write_json_atomic
 from sofdata.train.runs import has_checkpoint
 
 STATE_FILE = "pipeline-state.json"
+# Stages that run once per training seed when the pipeline lists ``seeds`` (the tokenizer is shared).
+SEEDED = ("train-policy", "train-flow2action", "train-bc", "evaluate")
 Say = Callable[[str], None]
 
 
@@ -42,6 +44,12 @@ class PipelineRun:
         self.store = Path(spec["store"])
         self.runs = Path(spec["runs"])
         self.say = say
+        self._chain: dict[str, str] | None = None
+
+    @property
+    def seeds(self) -> list[int] | None:
+        """The pipeline's training seeds, or None for one run per stage (with the stage's ``seed`` option)."""
+        return self.spec.get("seeds")
 
     # state --------------------------------------------------------------
     @property
@@ -78,14 +86,29 @@ class PipelineRun:
                     prints.append((unit.key, "unreadable"))
         return config_hash({"sources": self.spec["sources"], "prints": sorted(prints), "store": str(self.store)})
 
-    def fingerprints(self) -> dict[str, str]:
+    def chain_fingerprints(self) -> dict[str, str]:
+        """Each stage's hash of its options, the code and everything upstream, without the seed list."""
         out, upstream = {}, self.ingest_fingerprint()
         out["ingest"] = upstream
         for stage in self.stages()[1:]:
             upstream = config_hash({"stage": stage, "options": self.options(stage), "upstream": upstream,
                                     "code": code_version()})
             out[stage] = upstream
+        self._chain = out
         return out
+
+    def fingerprints(self) -> dict[str, str]:
+        out = dict(self.chain_fingerprints())
+        if self.seeds is not None:
+            for stage in SEEDED:
+                if stage in out:
+                    out[stage] = config_hash({"unseeded": out[stage], "seeds": self.seeds})
+        return out
+
+    def seed_fingerprint(self, stage: str, seed: int) -> str:
+        """What one seed's run of a seeded stage depends on: adding a seed leaves the others' runs valid."""
+        chain = self._chain if self._chain is not None else self.chain_fingerprints()
+        return config_hash({"unseeded": chain[stage], "seed": seed})
 
     def status(self) -> list[StageStatus]:
         state, prints = self.load_state(), self.fingerprints()
@@ -123,23 +146,59 @@ class PipelineRun:
                 self.say(f"[{stage}] up to date, skipped")
             else:
                 self.say(f"[{stage}] running")
+                if forced:  # --from reruns the stage whole, every seed included
+                    state.get(stage, {}).pop("seeds_done", None)
                 t0 = time.time()
                 try:
                     summary = STAGE_FUNCS[stage](self, self.options(stage), state)
                 except SofdataError as err:
-                    state[stage] = {"status": "failed", "error": str(err), "finished_at": time.time()}
+                    state[stage] = {"status": "failed", "error": str(err), "finished_at": time.time(),
+                                    **_seeds_done(state, stage)}
                     self.save_state(state)
                     raise SofdataError(f"stage {stage!r} failed: {err} (fix it and rerun: done stages are kept)") from err
                 state[stage] = {"status": "done", "fingerprint": prints[stage], "finished_at": time.time(),
-                                "seconds": round(time.time() - t0, 1), "summary": summary}
+                                "seconds": round(time.time() - t0, 1), "summary": summary,
+                                **_seeds_done(state, stage)}
                 self.save_state(state)
                 self.say(f"[{stage}] done in {time.time() - t0:.0f} s")
             if stage == until:
                 break
         return state
 
-    def run_dir(self, name: str) -> Path:
-        return self.runs / name
+    def run_dir(self, name: str, seed: int | None = None) -> Path:
+        """``runs/<name>``; with a seed (pipelines that list ``seeds``) ``runs/<name>/seed-<k>``."""
+        return self.runs / name if seed is None else self.runs / name / f"seed-{seed}"
+
+    def per_seed(self, stage: str, name: str, state: dict[str, Any], work: Callable[[Path, int | None], dict[str, Any]],
+                 done: Callable[[Path], bool] = has_checkpoint) -> dict[str, Any]:
+        """Run ``work(run_dir, seed)`` once per seed, skipping seeds whose run is complete and current.
+
+        Without ``seeds`` this is one call with seed None into ``runs/<name>``. With seeds, every finished
+        seed is recorded in the state at once (``seeds_done``), so a crash or a new seed redoes only what
+        is missing."""
+        if self.seeds is None:
+            return work(self.run_dir(name), None)
+        record = state.setdefault(stage, {})
+        finished: dict[str, Any] = dict(record.get("seeds_done", {}))
+        summaries: dict[str, Any] = {}
+        for seed in self.seeds:
+            fingerprint, out = self.seed_fingerprint(stage, seed), self.run_dir(name, seed)
+            prior = finished.get(str(seed), {})
+            if prior.get("fingerprint") == fingerprint and done(out):
+                self.say(f"[{stage}] seed {seed}: up to date, skipped")
+                summaries[str(seed)] = prior.get("summary", {})
+                continue
+            self.say(f"[{stage}] seed {seed}")
+            summaries[str(seed)] = work(out, seed)
+            finished[str(seed)] = {"fingerprint": fingerprint, "summary": summaries[str(seed)]}
+            record["seeds_done"] = finished
+            self.save_state(state)
+        return {"seeds": summaries}
+
+
+def _seeds_done(state: dict[str, Any], stage: str) -> dict[str, Any]:
+    done = state.get(stage, {}).get("seeds_done")
+    return {"seeds_done": done} if done else {}
 
 
 def _fresh_dir(path: Path) -> Path:
@@ -186,9 +245,9 @@ def _flow(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dic
             "pairs_per_s": round(report.pairs / report.seconds, 1) if report.seconds else None}
 
 
-def _training_common(opts: dict[str, Any]) -> dict[str, Any]:
-    return {"steps": opts.get("steps", 1000), "seed": opts.get("seed", 0), "device": opts.get("device", "auto"),
-            "precision": opts.get("precision", "fp32")}
+def _training_common(opts: dict[str, Any], seed: int | None = None) -> dict[str, Any]:
+    return {"steps": opts.get("steps", 1000), "seed": opts.get("seed", 0) if seed is None else seed,
+            "device": opts.get("device", "auto"), "precision": opts.get("precision", "fp32")}
 
 
 def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
@@ -215,34 +274,44 @@ def _train_policy(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any])
     from sofdata.policy.skill_gpt import policy_preset
     from sofdata.policy.train import train_policy
 
-    res = train_policy(run.store, _fresh_dir(run.run_dir("policy")), policy_preset(opts.get("preset", "paper")),
-                       skills=state.get("tokenize", {}).get("summary", {}).get("version"), **_training_common(opts))
-    return {k: res.report.get(k) for k in ("steps", "val_nll", "val_token_acc", "seconds")}
+    def work(out: Path, seed: int | None) -> dict[str, Any]:
+        res = train_policy(run.store, _fresh_dir(out), policy_preset(opts.get("preset", "paper")),
+                           skills=state.get("tokenize", {}).get("summary", {}).get("version"),
+                           **_training_common(opts, seed))
+        return {k: res.report.get(k) for k in ("steps", "val_nll", "val_token_acc", "seconds")}
+
+    return run.per_seed("train-policy", "policy", state, work)
 
 
-def _train_flow2action(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
+def _train_flow2action(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
     overrides = {"inputs": opts.get("inputs", "recon"),  # measured (issue 15): recon beats flow in closed loop
                  "frame_size": opts.get("frame_size", 0)}
-    res = train_flow2action(run.store, _fresh_dir(run.run_dir("flow2action")),
-                            f2a_preset(opts.get("preset", "paper"), **overrides),
-                            tokenizer=run.run_dir("tokenizer"), **_training_common(opts),
-                            policy_run=run.run_dir("policy") if overrides["inputs"] == "policy" else None)
-    return {k: res.report.get(k) for k in ("steps", "val_mse", "val_zero_mse", "val_mae", "labeled_episodes", "seconds")}
+
+    def work(out: Path, seed: int | None) -> dict[str, Any]:
+        res = train_flow2action(run.store, _fresh_dir(out), f2a_preset(opts.get("preset", "paper"), **overrides),
+                                tokenizer=run.run_dir("tokenizer"), **_training_common(opts, seed),
+                                policy_run=run.run_dir("policy", seed) if overrides["inputs"] == "policy" else None)
+        return {k: res.report.get(k) for k in ("steps", "val_mse", "val_zero_mse", "val_mae", "labeled_episodes",
+                                               "seconds")}
+
+    return run.per_seed("train-flow2action", "flow2action", state, work)
 
 
-def _train_bc(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
+def _train_bc(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
     from sofdata.policy.bc import bc_preset
     from sofdata.policy.train import train_bc
 
-    res = train_bc(run.store, _fresh_dir(run.run_dir("bc")), bc_preset(opts.get("preset", "paper")),
-                   **_training_common(opts))
-    return {k: res.report.get(k) for k in ("steps", "val_mse", "seconds")}
+    def work(out: Path, seed: int | None) -> dict[str, Any]:
+        res = train_bc(run.store, _fresh_dir(out), bc_preset(opts.get("preset", "paper")), **_training_common(opts, seed))
+        return {k: res.report.get(k) for k in ("steps", "val_mse", "seconds")}
+
+    return run.per_seed("train-bc", "bc", state, work)
 
 
-def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
+def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
     from sofdata.eval.bench import to_markdown
     from sofdata.eval.evaluate import evaluate
     from sofdata.sim.metaworld_env import PAPER_TASKS
@@ -252,26 +321,42 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
                     for t in src.get("options", {}).get("tasks", PAPER_TASKS)]
     tasks = opts.get("tasks") or list(dict.fromkeys(source_tasks)) or list(PAPER_TASKS)
     episodes = opts.get("episodes", 25)
-    ev = evaluate(opts.get("policies", ["sof", "bc"]), run.run_dir("eval"), tasks=tasks, episodes=episodes,
-                  tokenizer=run.run_dir("tokenizer"), policy_run=run.run_dir("policy"),
-                  flow2action=run.run_dir("flow2action"), bc_run=run.run_dir("bc"), device="auto",
-                  execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "greedy"),
-                  camera=opts.get("camera", "corner"), size=opts.get("size", 128),
-                  max_steps=opts.get("max_steps", 500), videos=opts.get("videos", 1),
-                  on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x {episodes} rollouts"))
-    run.say(to_markdown(ev.results))
-    summary: dict[str, Any] = {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in ev.results}
-    if opts.get("offline", True) and has_checkpoint(run.run_dir("flow2action")):
+
+    def work(out: Path, seed: int | None) -> dict[str, Any]:
+        ev = evaluate(opts.get("policies", ["sof", "bc"]), out if seed is None else _fresh_dir(out), tasks=tasks,
+                      episodes=episodes, tokenizer=run.run_dir("tokenizer"), policy_run=run.run_dir("policy", seed),
+                      flow2action=run.run_dir("flow2action", seed), bc_run=run.run_dir("bc", seed), device="auto",
+                      execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "greedy"),
+                      camera=opts.get("camera", "corner"), size=opts.get("size", 128),
+                      max_steps=opts.get("max_steps", 500), videos=opts.get("videos", 1),
+                      on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x {episodes} rollouts"))
+        run.say(to_markdown(ev.results))
+        return {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in ev.results}
+
+    summary = run.per_seed("evaluate", "eval", state, work, done=lambda d: (d / "results.json").is_file())
+    if run.seeds is not None:
+        from sofdata.eval.seeds import to_markdown as seeds_markdown
+        from sofdata.eval.seeds import write_aggregate
+
+        combined = write_aggregate([run.run_dir("eval", k) for k in run.seeds], run.run_dir("eval"), run.seeds)
+        run.say(seeds_markdown(combined))
+        for res in combined:
+            mean, se = res.overall
+            summary[res.method] = {"overall": mean, "overall_se": se, "per_seed": res.per_seed_overall}
+    first = run.seeds[0] if run.seeds else None  # the decomposition is of the first seed's runs
+    if opts.get("offline", True) and has_checkpoint(run.run_dir("flow2action", first)):
         from sofdata.policy.offline_eval import decompose, write_decomposition
 
-        policy_run, bc_run = run.run_dir("policy"), run.run_dir("bc")
-        dec = decompose(run.store, tokenizer=run.run_dir("tokenizer"), flow2action=run.run_dir("flow2action"),
+        policy_run, bc_run = run.run_dir("policy", first), run.run_dir("bc", first)
+        dec = decompose(run.store, tokenizer=run.run_dir("tokenizer"), flow2action=run.run_dir("flow2action", first),
                         policy_run=policy_run if has_checkpoint(policy_run) else None,
                         bc_run=bc_run if has_checkpoint(bc_run) else None,
                         execute_steps=opts.get("execute_steps") or 8)
         write_decomposition(dec, run.run_dir("eval"))
         run.say(dec.to_markdown())
         summary["offline"] = {r.link: r.exec_mse for r in dec.rows}
+        if first is not None:
+            summary["offline_seed"] = first
     return summary
 
 
