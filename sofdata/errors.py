@@ -82,7 +82,9 @@ class isolate:
         import logging
 
         logging.getLogger("sofdata").debug("%s failed", self.label, exc_info=(exc_type, exc, tb))
-        self.error = f"{self.label}: {reason(exc)}"
+        why = reason(exc)
+        # A message that already names the item ("episode e1: ...") is not prefixed twice.
+        self.error = why if why.startswith(f"{self.label}:") else f"{self.label}: {why}"
         if self.errors is not None:
             self.errors.append(self.error)
         return True

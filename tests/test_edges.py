@@ -221,6 +221,13 @@ def test_isolate_is_item_level_only():
         raise MemoryError
     assert len(errors) == 3
     assert np.all([len(e.splitlines()) == 1 for e in errors])
+    from sofdata.errors import StoreError
+
+    with isolate(errors, "episode e1"):  # a message that names the item already is not prefixed twice
+        raise StoreError("episode e1: no frames")
+    with isolate(errors, "episode e1"):
+        raise StoreError("episode e10: no frames")
+    assert errors[3:] == ["episode e1: no frames", "episode e1: episode e10: no frames"]
 
 
 def test_export_leaves_out_a_damaged_episode_with_one_line(tmp_path, cli, runner):
