@@ -91,7 +91,9 @@ class StoreBenchResult:
     small_source_store_bytes: int = 0
     small_raw_store_bytes: int = 0
     small_train: dict[str, float] = field(default_factory=dict)  # mode -> steps/s
-    reads: dict[str, float] = field(default_factory=dict)  # kind -> frames/s on one core
+    reads: dict[str, float] = field(default_factory=dict)  # kind -> frames/s on one core (summed wall time)
+    reads_median: dict[str, float] = field(default_factory=dict)  # 1 / median wall time per frame
+    reads_cpu: dict[str, float] = field(default_factory=dict)  # frames per CPU second of the reading thread
     read_frames: int = 0
 
     @property
@@ -105,9 +107,10 @@ class StoreBenchResult:
         d["store_over_source"] = round(self.store_bytes / max(1, self.source_bytes), 4)
         d["flow_bytes_per_pair"] = round(self.flow_store_bytes / max(1, self.flow_pairs), 1)
         d["raw_store_over_source_small"] = round(self.small_raw_store_bytes / max(1, self.small_source_bytes), 3)
-        if self.reads.get("bare_imdecode"):
-            d["read_source_over_bare"] = round(self.reads["store_source"] / self.reads["bare_imdecode"], 3)
-            d["read_raw_over_bare"] = round(self.reads["store_raw"] / self.reads["bare_imdecode"], 3)
+        for suffix, reads in (("", self.reads), ("_median", self.reads_median), ("_cpu", self.reads_cpu)):
+            if reads.get("bare_imdecode"):
+                d[f"read_source_over_bare{suffix}"] = round(reads["store_source"] / reads["bare_imdecode"], 3)
+                d[f"read_raw_over_bare{suffix}"] = round(reads["store_raw"] / reads["bare_imdecode"], 3)
         if self.small_train.get("memory"):
             d["train_stream_over_memory"] = round(self.small_train["stream"] / self.small_train["memory"], 3)
         return d
@@ -210,9 +213,17 @@ def _one_core() -> Iterator[None]:
             os.sched_setaffinity(0, affinity)
 
 
-def random_reads(source_store: Path, raw_store: Path, frames: int, seed: int = 0) -> dict[str, float]:
+def random_reads(source_store: Path, raw_store: Path, frames: int, seed: int = 0) -> dict[str, dict[str, float]]:
     """Frames/s of random single-frame reads on one core: store (source codec), store (raw codec)
-    and bare cv2.imdecode of the same JPEG bytes (held in memory), interleaved frame by frame."""
+    and bare cv2.imdecode of the same JPEG bytes (held in memory), interleaved frame by frame.
+
+    Three figures per kind, all from the same interleaved reads: ``wall`` (frames over the summed
+    wall time), ``median`` (one over the median wall time per frame: a preemption by another
+    process lands in one read and does not move it) and ``cpu`` (frames over the summed CPU time of
+    this thread, user + system, file reads included: the rate on one core that is not shared).
+    On a busy machine ``wall`` is mostly the other processes' time slices landing in one kind or
+    another; ``median`` and ``cpu`` stay put.
+    """
     from sofdata.store import open_store
     from sofdata.store.frame_codec import chunk_path
 
@@ -223,24 +234,32 @@ def random_reads(source_store: Path, raw_store: Path, frames: int, seed: int = 0
     rng = np.random.default_rng(seed)
     picks = [(keys[i], int(rng.integers(0, eps_src[keys[i]].num_frames))) for i in rng.integers(0, len(keys), frames)]
     jpegs = {(k, t): chunk_path(eps_src[k].path / "frames", t).read_bytes() for k, t in picks}
-    spent = {"bare_imdecode": 0.0, "store_source": 0.0, "store_raw": 0.0}
+    kinds = ("bare_imdecode", "store_source", "store_raw")
+    wall: dict[str, list[float]] = {k: [] for k in kinds}
+    cpu = dict.fromkeys(kinds, 0.0)
+    clock, cpu_clock = time.perf_counter, time.thread_time
+
+    def bare(k: str, t: int) -> None:
+        if cv2.imdecode(np.frombuffer(jpegs[(k, t)], np.uint8), cv2.IMREAD_COLOR) is None:
+            raise RuntimeError("bench store: bare cv2.imdecode failed")
+
+    calls = {"bare_imdecode": bare, "store_source": lambda k, t: eps_src[k].frames(t, t + 1),
+             "store_raw": lambda k, t: eps_raw[k].frames(t, t + 1)}
     with _one_core():
         for k, t in picks[: min(20, len(picks))]:  # warm the page cache and the code paths
-            eps_src[k].frames(t, t + 1)
-            eps_raw[k].frames(t, t + 1)
+            for fn in calls.values():
+                fn(k, t)
         for k, t in picks:
-            a = time.perf_counter()
-            img = cv2.imdecode(np.frombuffer(jpegs[(k, t)], np.uint8), cv2.IMREAD_COLOR)
-            b = time.perf_counter()
-            eps_src[k].frames(t, t + 1)
-            c = time.perf_counter()
-            eps_raw[k].frames(t, t + 1)
-            d = time.perf_counter()
-            assert img is not None
-            spent["bare_imdecode"] += b - a
-            spent["store_source"] += c - b
-            spent["store_raw"] += d - c
-    return {k: len(picks) / v for k, v in spent.items()}
+            for kind, fn in calls.items():
+                c0, w0 = cpu_clock(), clock()
+                fn(k, t)
+                w1, c1 = clock(), cpu_clock()
+                wall[kind].append(w1 - w0)
+                cpu[kind] += c1 - c0
+    n = len(picks)
+    return {"wall": {k: n / sum(v) for k, v in wall.items()},
+            "median": {k: 1.0 / float(np.median(v)) for k, v in wall.items()},
+            "cpu": {k: n / max(cpu[k], 1e-9) for k in kinds}}
 
 
 def bench_store(
@@ -315,8 +334,9 @@ def bench_store(
         say(f"small store: {res.small_train}")
 
         res.read_frames = read_frames
-        res.reads = random_reads(small_src, small_raw, read_frames)
-        say(f"random reads, one core: {res.reads}")
+        reads = random_reads(small_src, small_raw, read_frames)
+        res.reads, res.reads_median, res.reads_cpu = reads["wall"], reads["median"], reads["cpu"]
+        say(f"random reads, one core: {reads}")
     finally:
         if not keep:
             shutil.rmtree(base, ignore_errors=True)

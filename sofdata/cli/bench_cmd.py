@@ -221,7 +221,10 @@ def bench_store_cmd(
     out.print(f"tokenizer, big store, streamed: {r.train_stream_steps_per_s:.2f} steps/s ({r.train_steps} steps)")
     out.print(f"tokenizer, small store: streamed {r.small_train.get('stream', 0):.2f} steps/s, in memory "
               f"{r.small_train.get('memory', 0):.2f} steps/s, ratio {d.get('train_stream_over_memory', 0):.3f}")
-    out.print(f"random frame reads, one core ({r.read_frames} frames): bare cv2.imdecode "
-              f"{r.reads['bare_imdecode']:.0f}/s, store (source) {r.reads['store_source']:.0f}/s "
-              f"({d['read_source_over_bare']:.3f}x), store (raw) {r.reads['store_raw']:.0f}/s "
-              f"({d['read_raw_over_bare']:.3f}x)")
+    out.print(f"random frame reads, one core ({r.read_frames} frames, interleaved; frames/s by summed wall time, "
+              f"by median wall time per frame, by CPU time of the reading thread):")
+    for key, label in (("bare_imdecode", "bare cv2.imdecode"), ("store_source", "store (source codec)"),
+                       ("store_raw", "store (raw codec)")):
+        out.print(f"  {label:22s} {r.reads[key]:7.0f} {r.reads_median[key]:7.0f} {r.reads_cpu[key]:7.0f}")
+    out.print(f"  store (source) / bare: {d['read_source_over_bare']:.3f} wall, {d['read_source_over_bare_median']:.3f} "
+              f"median, {d['read_source_over_bare_cpu']:.3f} CPU; store (raw) / bare: {d['read_raw_over_bare']:.3f} wall")

@@ -22,6 +22,7 @@ what makes random frame reads run at the speed of bare JPEG decoding.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -151,23 +152,49 @@ def chunk_path(array_dir: Path, t: int) -> Path:
     return array_dir / "c" / str(t) / "0" / "0" / "0"
 
 
-def read_frames(array_dir: Path, shape: tuple[int, int], start: int, stop: int) -> np.ndarray:
+_tls = threading.local()  # one reusable read buffer per thread (decoding copies out of it)
+
+
+def _read_chunk(path: str) -> np.ndarray:
+    """The bytes of one chunk file, as a view of this thread's reusable buffer (valid until its next read).
+
+    An unbuffered ``readinto`` into memory reused across reads: no Python-level buffering layer (a
+    buffered ``read()`` cost about 80 us per 60 KB chunk here, ``readinto`` about 15 us) and no fresh
+    allocation (with its page faults) per frame.
+    """
+    buf = getattr(_tls, "buf", None)
+    if buf is None:
+        buf = _tls.buf = np.empty(1 << 20, np.uint8)
+    n = 0
+    with open(path, "rb", buffering=0) as f:
+        while True:
+            got = f.readinto(memoryview(buf)[n:])
+            if not got:
+                return buf[:n]
+            n += got
+            if n == len(buf):  # a chunk larger than the buffer: grow it (kept for the next reads)
+                bigger = np.empty(2 * len(buf), np.uint8)
+                bigger[:n] = buf
+                buf = _tls.buf = bigger
+
+
+def read_frames(array_dir: Path | str, shape: tuple[int, int], start: int, stop: int) -> np.ndarray:
     """Frames ``start:stop`` of an image-coded frames array as one (t,H,W,3) RGB array.
 
     One file read and one decode per frame; a single frame is returned without a copy.
     """
-    base = str(array_dir) + "/c/"
+    base = f"{array_dir}/c/"
     out: np.ndarray | None = None
     n = max(0, stop - start)
+    want = (shape[0], shape[1], 3)
     for i, t in enumerate(range(start, stop)):
         try:
-            with open(f"{base}{t}/0/0/0", "rb") as f:
-                data = f.read()
+            data = _read_chunk(f"{base}{t}/0/0/0")
         except FileNotFoundError as err:
             raise DamagedDataError(f"{array_dir}: frame {t} is missing from the store") from err
         img = decode_image(data)
-        if img.shape != (shape[0], shape[1], 3):
-            raise DamagedDataError(f"{array_dir}: frame {t} is {img.shape}, expected {(shape[0], shape[1], 3)}")
+        if img.shape != want:
+            raise DamagedDataError(f"{array_dir}: frame {t} is {img.shape}, expected {want}")
         if n == 1:
             return img[None]
         if out is None:

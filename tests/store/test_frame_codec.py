@@ -211,3 +211,27 @@ def test_verify_checks_image_coded_frames_and_reads_fail_on_damage(tmp_path, cli
         ep.frames(2, 3)
     with pytest.raises(DamagedDataError):
         ep.frames(4, 5)
+
+
+def test_chunk_reads_larger_than_the_read_buffer_and_across_threads(tmp_path):
+    """A PNG chunk above the 1 MiB reusable read buffer grows it (exact frame back), and threads each read
+    through their own buffer (frames read concurrently equal the ones read alone)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from sofdata.store.frame_codec import FrameCodec, encode_image, read_frames
+
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 256, (3, 600, 700, 3), dtype=np.uint8)  # noise: PNG of ~1.2 MB each
+    arr = tmp_path / "frames"
+    sizes = []
+    for t, f in enumerate(frames):
+        chunk_path(arr, t).parent.mkdir(parents=True)
+        data = encode_image(f, FrameCodec("png"))
+        chunk_path(arr, t).write_bytes(data)
+        sizes.append(len(data))
+    assert min(sizes) > 1 << 20
+    np.testing.assert_array_equal(read_frames(arr, (600, 700), 0, 3), frames)
+    with ThreadPoolExecutor(3) as pool:
+        got = list(pool.map(lambda t: read_frames(str(arr), (600, 700), t, t + 1)[0], [0, 1, 2] * 4))
+    for i, g in enumerate(got):
+        np.testing.assert_array_equal(g, frames[i % 3])
