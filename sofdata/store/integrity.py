@@ -129,6 +129,7 @@ class CheckedArray:
         self._array, self._path, self._label = array, path, label
         self._absent = set(record.get("absent", [])) if record else None
         self._chunks = tuple(array.chunks)
+        self._direct: _DirectRows | None | bool = False  # False: not looked at yet
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._array, name)
@@ -156,12 +157,87 @@ class CheckedArray:
                 if key not in self._absent and not (self._path / key).is_file():
                     raise DamagedDataError(f"{self._label}: chunk {key} is missing (run `sofdata verify --repair`)")
         try:
+            rows = _row_slice(selection, self._array.shape)
+            if rows is not None:
+                if self._direct is False:
+                    self._direct = _DirectRows.of(self._array, self._path)
+                if self._direct is not None:
+                    return self._direct.read(rows.start, rows.stop)
             return self._array[selection]
         except DamagedDataError:
             raise
         except Exception as err:  # noqa: BLE001 - checksum mismatch, blosc/zstd errors, short files
             raise DamagedDataError(f"{self._label}: a chunk is corrupt ({type(err).__name__}: {_one_line(err)}; "
                                    "run `sofdata verify --repair`)") from None
+
+
+def _row_slice(selection: Any, shape: tuple[int, ...]) -> range | None:
+    """``selection`` as a range of rows of axis 0 when it is ``[a:b]`` (step 1, whole other axes), else None."""
+    if isinstance(selection, tuple):
+        if len(selection) != 1:
+            return None
+        selection = selection[0]
+    if not shape or not isinstance(selection, slice) or selection.step not in (None, 1):
+        return None
+    lo, hi, _ = selection.indices(shape[0])
+    return range(lo, max(lo, hi))
+
+
+class _DirectRows:
+    """Reads rows of an array chunked along axis 0 only, whose codecs are the bytes serializer and
+    bytes-to-bytes codecs (Blosc, crc32c): each chunk file read in one call and decoded by the array's
+    own codec objects in this thread, into one output array: zarr's values (its codecs; a chunk file
+    that is absent reads as the fill value, as in zarr), without its asynchronous pipeline, which cost
+    several times the decoding on the 16-frame chunks of a 128 px episode."""
+
+    def __init__(self, array: Any, path: Path) -> None:
+        from zarr.core.array_spec import ArrayConfig
+        from zarr.core.buffer import default_buffer_prototype
+
+        self.dir, self.meta = path, array.metadata
+        self.codecs = tuple(self.meta.codecs)
+        self.shape = tuple(self.meta.shape)
+        self.chunk_t = int(self.meta.chunk_grid.chunk_shape[0])
+        self.dtype = self.meta.dtype.to_native_dtype()
+        self.spec = self.meta.get_chunk_spec((0,) * len(self.shape), ArrayConfig(order="C", write_empty_chunks=True),
+                                             default_buffer_prototype())
+        self.fill = self.spec.fill_value
+        self.tail = (0,) * (len(self.shape) - 1)
+
+    @classmethod
+    def of(cls, array: Any, path: Path) -> "_DirectRows | None":
+        try:
+            from zarr.abc.codec import BytesBytesCodec
+            from zarr.codecs import BytesCodec
+            from zarr.core.chunk_grids import RegularChunkGrid
+            from zarr.core.metadata.v3 import ArrayV3Metadata
+
+            meta = array.metadata
+            codecs = tuple(meta.codecs)
+            ok = (isinstance(meta, ArrayV3Metadata) and isinstance(meta.chunk_grid, RegularChunkGrid)
+                  and bool(codecs) and isinstance(codecs[0], BytesCodec)
+                  and all(isinstance(c, BytesBytesCodec) for c in codecs[1:])
+                  and tuple(meta.chunk_grid.chunk_shape[1:]) == tuple(meta.shape[1:]))
+            return cls(array, path) if ok else None
+        except Exception:  # noqa: BLE001 - anything unusual is read by zarr itself
+            return None
+
+    def read(self, lo: int, hi: int) -> np.ndarray:
+        out = np.empty((hi - lo, *self.shape[1:]), self.dtype)
+        ct, buffer = self.chunk_t, self.spec.prototype.buffer
+        for c in range(lo // ct, -(-hi // ct)):
+            a, b = max(lo, c * ct), min(hi, (c + 1) * ct)
+            try:
+                with open(self.dir / self.meta.encode_chunk_key((c, *self.tail)), "rb", buffering=0) as f:
+                    data: Any = buffer.from_bytes(f.readall())
+            except FileNotFoundError:
+                out[a - lo : b - lo] = self.fill
+                continue
+            for codec in reversed(self.codecs[1:]):
+                data = codec._decode_sync(data, self.spec)
+            chunk = self.codecs[0]._decode_sync(data, self.spec).as_numpy_array()
+            out[a - lo : b - lo] = chunk[a - c * ct : b - c * ct]
+        return out
 
 
 def open_checked(array_dir: Path, label: str, record: dict[str, Any] | None) -> CheckedArray:

@@ -63,6 +63,7 @@ class Episode:
         self.id = episode_id
         self.meta = meta
         self._frames_dir: str | None = None
+        self._raw_frames: CheckedArray | None = None
 
     def __repr__(self) -> str:
         return f"Episode({self.id!r}, frames={self.num_frames}, {self.height}x{self.width})"
@@ -94,7 +95,9 @@ class Episode:
     def frames(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """(T,H,W,3) uint8 RGB frames in true orientation (or the slice ``start:stop``)."""
         if self.frame_codec == "raw":
-            return self._array(layout.FRAMES)[start:stop]
+            if self._raw_frames is None:  # opened once per Episode (metadata parsing cost about 1 ms a read)
+                self._raw_frames = self._array(layout.FRAMES)
+            return self._raw_frames[start:stop]
         lo, hi, _ = slice(start, stop).indices(self.num_frames)
         if self._frames_dir is None:  # the path arithmetic cost about 50 us per read, as much as the file read
             self._frames_dir = str(self.path / layout.FRAMES)

@@ -148,16 +148,43 @@ class _ArrayBuffer:
             self.pending, self.pending_rows = [], 0
 
 
+def _group_doc(attributes: dict[str, Any]) -> bytes:
+    """A zarr v3 group's zarr.json with ``attributes``, as zarr writes it (its own metadata class)."""
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.group import GroupMetadata
+
+    return GroupMetadata(attributes=attributes).to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+
+
 class _StagedGroup:
-    """A zarr group under .staging that is moved into place by ``_commit``."""
+    """A zarr group under .staging that is moved into place by ``_commit``.
+
+    ``direct``: the group's zarr.json (at creation and with the attributes at commit) and the arrays of
+    ``_write_whole`` are written as files, the bytes zarr would write, without zarr's asynchronous
+    store calls (a few ms per episode, as much as the flow chunks of a short 128 px episode); the group
+    is opened through zarr only when something needs it.
+    """
+
+    direct = False
 
     def __init__(self, root: Path, name: str) -> None:
         self.root = Path(root)  # the store's root folder
         self.path = self.root / layout.STAGING / _staging_name(name)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.group = zarr.open_group(str(self.path), mode="w")
+        self._group: zarr.Group | None = None
+        if self.direct:
+            self.path.mkdir()
+            (self.path / "zarr.json").write_bytes(_group_doc({}))
+        else:
+            self._group = zarr.open_group(str(self.path), mode="w")
         self._buffers: dict[str, _ArrayBuffer] = {}
         self._done = False
+
+    @property
+    def group(self) -> zarr.Group:
+        if self._group is None:
+            self._group = zarr.open_group(str(self.path), mode="r+")
+        return self._group
 
     def _buffer(self, name: str, chunk_t: int, codec: Any) -> _ArrayBuffer:
         if name not in self._buffers:
@@ -167,6 +194,14 @@ class _StagedGroup:
     def _write_whole(self, name: str, data: np.ndarray, chunk_t: int) -> None:
         data = np.ascontiguousarray(data)
         chunks = (max(1, min(chunk_t, len(data))), *data.shape[1:]) if data.ndim else ()
+        if data.size and data.dtype.kind in "iuf" and data.dtype.byteorder in "=<|":
+            metadata, doc = _array_metadata(data.shape, data.dtype.str, chunks[0], "numeric")
+            array_dir = self.path / name
+            array_dir.mkdir(parents=True, exist_ok=True)
+            (array_dir / "zarr.json").write_bytes(doc)
+            if _DirectChunks(array_dir, metadata).write(0, data):
+                return
+            shutil.rmtree(array_dir)
         arr = self.group.create_array(
             name, shape=data.shape, dtype=data.dtype, chunks=chunks or None,
             compressors=layout.checksummed(layout.NUMERIC_CODEC),
@@ -183,7 +218,10 @@ class _StagedGroup:
             buf.flush()
         # which chunks were written, so that a reader can tell a lost chunk from a fill-value one
         attrs = {**attrs, layout.INTEGRITY_KEY: chunk_record(self.path)}
-        self.group.attrs[layout.META_KEY] = attrs
+        if self.direct:
+            (self.path / "zarr.json").write_bytes(_group_doc({layout.META_KEY: attrs}))
+        else:
+            self.group.attrs[layout.META_KEY] = attrs
         self._done = True
         return _move_into_place(self.path, final, self.root, overwrite)
 
@@ -385,20 +423,80 @@ class EpisodeWriter(_StagedGroup):
 
 
 @functools.lru_cache(maxsize=64)
-def _fixed_point_metadata(shape: tuple[int, ...], chunk_t: int, scale: int) -> bytes:
-    """zarr.json of a float32 array stored as int16 through FixedScaleOffset, as zarr itself writes it."""
+def _array_metadata(shape: tuple[int, ...], dtype: str, chunk_t: int, compressor: str,
+                    fixed_scale: int | None = None) -> tuple[Any, bytes]:
+    """(metadata, zarr.json bytes) of a chunked array as ``zarr.create_array`` makes it (built once per
+    shape in memory: creating it in the store through zarr cost about 1.5 ms per episode).
+
+    ``fixed_scale``: the metadata of the float32 array stored as int16 through FixedScaleOffset
+    (only its zarr.json is used: the chunks are written by the int16 array's codecs, see ``create``).
+    """
     from zarr.codecs.numcodecs import FixedScaleOffset
     from zarr.core.buffer import default_buffer_prototype
 
+    codec = {"flow": layout.FLOW_CODEC, "flow_fixed": layout.FLOW_FIXED_CODEC, "numeric": layout.NUMERIC_CODEC}
+    extra: dict[str, Any] = {}
+    if fixed_scale is not None:
+        dtype = "float32"
+        extra["filters"] = [FixedScaleOffset(offset=0, scale=fixed_scale, dtype="<f4", astype="<i2")]
     array = zarr.create_array(
-        store=zarr.storage.MemoryStore(), shape=shape, dtype="float32", chunks=(chunk_t, *shape[1:]),
-        filters=[FixedScaleOffset(offset=0, scale=scale, dtype="<f4", astype="<i2")],
-        compressors=layout.checksummed(layout.FLOW_FIXED_CODEC), fill_value=0)
-    return array.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+        store=zarr.storage.MemoryStore(), shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]),
+        compressors=layout.checksummed(codec[compressor]), fill_value=0, **extra)
+    return array.metadata, array.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+
+
+class _DirectChunks:
+    """Writes whole chunks of a zarr v3 array (regular grid, chunked along the first axis only, bytes
+    serializer then bytes-to-bytes codecs) into its folder, each encoded by the array's own codec objects
+    in this thread: the same files zarr writes, byte for byte, without its asynchronous pipeline (an event
+    loop thread and a thread hop per codec and per file: about 1.5 ms of a 2 ms write of 4 flow chunks).
+    """
+
+    def __init__(self, array_dir: Path, metadata: Any) -> None:
+        from zarr.abc.codec import BytesBytesCodec
+        from zarr.codecs import BytesCodec
+        from zarr.core.array_spec import ArrayConfig
+        from zarr.core.buffer import default_buffer_prototype
+
+        self.dir, self.metadata = array_dir, metadata
+        codecs = tuple(metadata.codecs)
+        chunks = tuple(metadata.chunk_grid.chunk_shape)
+        self.supported = (bool(codecs) and isinstance(codecs[0], BytesCodec)
+                          and all(isinstance(c, BytesBytesCodec) for c in codecs[1:])
+                          and chunks[1:] == tuple(metadata.shape[1:]))
+        self.codecs, self.chunk_t, self.shape = codecs, chunks[0], tuple(metadata.shape)
+        self.dtype = metadata.dtype.to_native_dtype()
+        self.spec = metadata.get_chunk_spec((0,) * len(chunks), ArrayConfig(order="C", write_empty_chunks=True),
+                                            default_buffer_prototype())
+        self.tail = (0,) * (len(chunks) - 1)
+
+    def write(self, start: int, rows: np.ndarray) -> bool:
+        """Rows ``start:start+len(rows)`` when they are whole chunks (or end the array); False otherwise."""
+        stop = start + len(rows)
+        if (not self.supported or start % self.chunk_t or stop > self.shape[0]
+                or (stop % self.chunk_t and stop != self.shape[0]) or rows.shape[1:] != self.shape[1:]):
+            return False
+        rows = np.ascontiguousarray(rows, dtype=self.dtype)
+        nd = self.spec.prototype.nd_buffer
+        for lo in range(0, len(rows), self.chunk_t):
+            block = rows[lo: lo + self.chunk_t]
+            if len(block) < self.chunk_t:  # the array's last chunk: stored whole, padded with the fill value
+                full = np.full((self.chunk_t, *block.shape[1:]), self.spec.fill_value, self.dtype)
+                full[: len(block)] = block
+                block = full
+            data = self.codecs[0]._encode_sync(nd.from_ndarray_like(block), self.spec)
+            for codec in self.codecs[1:]:
+                data = codec._encode_sync(data, self.spec)
+            path = self.dir / self.metadata.encode_chunk_key(((start + lo) // self.chunk_t, *self.tail))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data.to_bytes())
+        return True
 
 
 class ProductWriter(_StagedGroup):
     """Writes one product (a flow or skill version) of one episode, committed atomically."""
+
+    direct = True
 
     def __init__(self, root: Path, episode_id: str, kind: str, version: str) -> None:
         if kind not in layout.PRODUCT_KINDS:
@@ -408,6 +506,7 @@ class ProductWriter(_StagedGroup):
         super().__init__(root, f"{episode_id}.{kind}.{version}")
         self.episode_id, self.kind, self.version = episode_id, kind, version
         self._created: dict[str, zarr.Array] = {}
+        self._direct: dict[str, _DirectChunks] = {}
         self._final_meta: dict[str, bytes] = {}
 
     def append(self, name: str, rows: np.ndarray, chunk_t: int = layout.FLOW_CHUNK_T) -> None:
@@ -426,19 +525,30 @@ class ProductWriter(_StagedGroup):
         path cost 2-3x the CPU of the rounding done by the caller in one vectorised pass.
         """
         # Every chunk is stored, even all-zero ones: zarr's "is this chunk empty?" test compares
-        # each chunk byte by byte before writing (2% of a DIS flow run) and flow is rarely all zero.
-        # That setting lives only on this array object (it is not in the metadata), so it is kept.
-        compressor = layout.FLOW_CODEC
+        # each chunk byte by byte before writing (2% of a DIS flow run) and flow is rarely all zero;
+        # the direct writes below store every chunk too.
+        compressor = "flow"
         if fixed_scale is not None:
-            dtype, compressor = "int16", layout.FLOW_FIXED_CODEC
-            self._final_meta[name] = _fixed_point_metadata(tuple(shape), chunk_t, fixed_scale)
-        self._created[name] = self.group.create_array(
-            name, shape=shape, dtype=dtype, chunks=(chunk_t, *shape[1:]),
-            compressors=layout.checksummed(compressor),
-            config={"write_empty_chunks": True})
+            dtype, compressor = "int16", "flow_fixed"
+            self._final_meta[name] = _array_metadata(tuple(shape), "float32", chunk_t, compressor, fixed_scale)[1]
+        metadata, doc = _array_metadata(tuple(shape), dtype, chunk_t, compressor)
+        array_dir = self.path / name
+        array_dir.mkdir(parents=True, exist_ok=True)
+        (array_dir / "zarr.json").write_bytes(doc)
+        self._direct[name] = _DirectChunks(array_dir, metadata)
+
+    def _zarr_array(self, name: str) -> zarr.Array:
+        """The array opened through zarr (writes that are not whole chunks), storing every chunk."""
+        if name not in self._created:
+            self._created[name] = zarr.open_array(str(self.path / name), mode="r+",
+                                                  config={"write_empty_chunks": True})
+        return self._created[name]
 
     def write_rows(self, name: str, start: int, rows: np.ndarray) -> None:
-        array = self._created[name] if name in self._created else self.group[name]
+        direct = self._direct.get(name)
+        if direct is not None and direct.write(start, rows):
+            return
+        array = self._zarr_array(name) if direct is not None else self.group[name]
         array[start : start + len(rows)] = rows
 
     def write(self, name: str, data: np.ndarray) -> None:

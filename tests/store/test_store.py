@@ -112,3 +112,109 @@ def test_parallel_writers_distinct_episodes(tmp_path):
     assert reopened.episode_ids() == sorted(ids)
     for ep in reopened.episodes():
         assert int(ep.frames().sum()) == sums[ep.id]
+
+
+@pytest.mark.parametrize("fixed", [True, False])
+@pytest.mark.parametrize("rows", [63, 64, 5])
+def test_product_chunks_written_directly_equal_zarrs_own(tmp_path, fixed, rows):
+    """ProductWriter writes whole chunks with the array's codecs itself: every file (chunks, zarr.json)
+    equals what zarr writes for the same array and data, whole-chunk writes and others alike."""
+    import zarr
+
+    from sofdata.store.integrity import open_checked
+
+    store = sofdata.create_store(tmp_path / "s.zarr")
+    with store.episode_writer("e0", {"source": "t"}) as w:
+        w.append_frames(np.zeros((2, 8, 8, 3), np.uint8), np.arange(2.0))
+        w.commit()
+    rng = np.random.default_rng(rows)
+    dtype = "int16" if fixed else "float16"
+    data = (rng.normal(size=(rows, 6, 10, 2)) * 300).astype(dtype)
+    pw = store.product_writer("e0", "flow", "v")
+    pw.create("flow", data.shape, dtype, fixed_scale=layout.FLOW_FIXED_SCALE if fixed else None)
+    assert pw._direct["flow"].supported
+    pw.write_rows("flow", 0, data[:16])  # whole chunks: written directly
+    pw.write_rows("flow", 16, data[16:19])  # not whole chunks: through zarr
+    pw.write_rows("flow", 19, data[19:24])  # completes the chunk through zarr
+    if rows > 24:
+        pw.write_rows("flow", 24, data[24:])  # whole chunks to the end, the last one short: directly
+    staged = pw.path
+    pw._final_meta.clear()  # compare the int16 array as written (its float32 zarr.json is zarr-made)
+    ref = zarr.create_array(str(tmp_path / "ref"), shape=data.shape, dtype=dtype,
+                            chunks=(layout.FLOW_CHUNK_T, *data.shape[1:]), fill_value=0,
+                            compressors=layout.checksummed(layout.FLOW_FIXED_CODEC if fixed else layout.FLOW_CODEC),
+                            config={"write_empty_chunks": True})
+    ref[:] = data
+    got = {p.relative_to(staged / "flow"): p.read_bytes() for p in (staged / "flow").rglob("*") if p.is_file()}
+    want = {p.relative_to(tmp_path / "ref"): p.read_bytes() for p in (tmp_path / "ref").rglob("*") if p.is_file()}
+    assert got.keys() == want.keys() and got == want
+    np.testing.assert_array_equal(open_checked(staged / "flow", "flow", None)[:], data)
+    pw.abort()
+
+
+@pytest.mark.parametrize("rows", [63, 1, 5000])
+def test_whole_arrays_and_group_metadata_written_directly_equal_zarrs_own(tmp_path, rows):
+    """Arrays written whole (flow index, timestamps, actions) and the committed group's zarr.json with its
+    attributes: the files equal what zarr writes itself."""
+    import zarr
+
+    store = sofdata.create_store(tmp_path / "s.zarr")
+    with store.episode_writer("e0", {"source": "t"}) as w:
+        w.append_frames(np.zeros((2, 8, 8, 3), np.uint8), np.arange(2.0))
+        w.commit()
+    rng = np.random.default_rng(rows)
+    arrays = {"index": np.stack([np.arange(rows), np.arange(rows) + 1], 1).astype(np.int32),
+              "times": rng.normal(size=rows), "acts": rng.normal(size=(rows, 7)).astype(np.float32)}
+    pw = store.product_writer("e0", "flow", "v")
+    for name, data in arrays.items():
+        pw.write(name, data)
+    attrs = {"kind": "flow", "x": [1.5, None, "é"], "nested": {"a": 1}}
+    assert pw.commit(attrs)
+    final = layout.product_dir(store.root, "e0", "flow", "v")
+    ref = zarr.open_group(str(tmp_path / "ref"), mode="w")
+    for name, data in arrays.items():
+        ref.create_array(name, shape=data.shape, dtype=data.dtype, chunks=(min(4096, rows), *data.shape[1:]),
+                         compressors=layout.checksummed(layout.NUMERIC_CODEC))[...] = data
+
+    def files(root):
+        return {p.relative_to(root): p.read_bytes() for p in root.rglob("*") if p.is_file() and p.parent != root}
+
+    assert files(final) == files(tmp_path / "ref")
+    doc = json.loads((final / "zarr.json").read_text())
+    ref.attrs[layout.META_KEY] = doc["attributes"][layout.META_KEY]
+    assert (final / "zarr.json").read_bytes() == (tmp_path / "ref" / "zarr.json").read_bytes()
+    assert doc["attributes"][layout.META_KEY]["x"] == attrs["x"]
+    store.register_product("flow", "v", {})
+    ep = sofdata.open_store(store.root).episode("e0")
+    np.testing.assert_array_equal(ep._product_array("flow", "v", "index")[:], arrays["index"])
+    assert ep.product_lineage("flow", "v")["nested"] == {"a": 1}
+
+
+def test_direct_row_reads_equal_zarr_and_catch_damage(tmp_path):
+    """Row slices of Blosc+crc32c arrays are decoded by the array's codecs without zarr's pipeline: the
+    values equal zarr's for every slice; a lost chunk and a corrupt one are DamagedDataError."""
+    import zarr
+
+    from sofdata.errors import DamagedDataError
+
+    store = sofdata.create_store(tmp_path / "s.zarr")
+    frames = np.random.default_rng(0).integers(0, 256, (37, 12, 10, 3), dtype=np.uint8)
+    with store.episode_writer("e0", {"source": "t"}, frame_codec="raw") as w:
+        w.append_frames(frames, np.arange(37.0))
+        w.commit()
+    ep = sofdata.open_store(store.root).episode("e0")
+    plain = zarr.open_array(str(ep.path / "frames"), mode="r")
+    for lo, hi in [(0, 37), (3, 5), (15, 17), (16, 32), (36, 37), (5, 5), (30, 99), (-4, None)]:
+        np.testing.assert_array_equal(ep.frames(lo, hi), plain[lo:hi])
+    assert ep._raw_frames._direct is not None  # the direct path was taken
+    np.testing.assert_array_equal(ep.timestamps(), np.arange(37.0))
+    (ep.path / "frames" / "c" / "1" / "0" / "0" / "0").unlink()
+    with pytest.raises(DamagedDataError, match="missing"):
+        ep.frames(10, 20)
+    np.testing.assert_array_equal(ep.frames(0, 16), frames[:16])
+    chunk = ep.path / "frames" / "c" / "2" / "0" / "0" / "0"
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    with pytest.raises(DamagedDataError, match="corrupt"):
+        ep.frames(33, 35)
