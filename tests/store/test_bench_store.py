@@ -12,7 +12,7 @@ def test_bench_store_tiny_runs_every_stage_and_reports_reads_three_ways(cli, tmp
                          "--workdir", tmp_path / "w", "--json").output)
     assert doc["source_bytes"] >= 2**20 and doc["dataset_over_budget"] >= 1.0
     assert doc["frames"] == doc["trajectories"] * 12
-    assert doc["store_frames_over_source"] == 1.0  # the source codec keeps the JPEG files as they are
+    assert 1.0 <= doc["store_frames_over_source"] <= 1.01  # the JPEG files as they are, plus zarr.json
     assert doc["flow_pairs"] == doc["frames"] - doc["trajectories"]
     assert set(doc["stages"]) == {"generate", "ingest", "flow", "train_stream"}
     assert all(s["seconds"] > 0 for s in doc["stages"].values())
