@@ -70,7 +70,12 @@ def local_worker_config():
     adaptive mmap threshold, so each large numpy temporary is a fresh mmap and page faults;
     that is right for week-long workers, not for a run-long one (measured: a DIS flow
     episode took ~10% longer in such a worker than in-process). The statistical profiler
-    (a sample every 10 ms) is off too. Clusters given with ``--scheduler`` keep their own settings.
+    (a sample every 10 ms) is off too, and the monitoring cadences are slower: the event-loop
+    tick (20 ms, only for "event loop blocked" warnings), the system monitor (0.5 s, dashboard
+    figures) and the nannies' memory monitor (0.1 s; the memory limit then acts within 1 s).
+    Measured with 2 workers on 2 cores, an idle cluster took 5% of a core in this process
+    (scheduler, nannies) and 5% in the workers; 1% each with these. Clusters given with
+    ``--scheduler`` keep their own settings.
     """
     import dask
     import distributed  # noqa: F401  (registers the distributed config)
@@ -78,7 +83,10 @@ def local_worker_config():
     environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
     environ.pop("MALLOC_TRIM_THRESHOLD_", None)
     return dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
-                            "distributed.worker.profile.enabled": False})
+                            "distributed.worker.profile.enabled": False,
+                            "distributed.admin.tick.interval": "1s",
+                            "distributed.admin.system-monitor.interval": "5s",
+                            "distributed.worker.memory.monitor-interval": "1s"})
 
 
 def dashboard_line(client) -> str:
