@@ -205,7 +205,7 @@ class _DirectRows:
         self.tail = (0,) * (len(self.shape) - 1)
 
     @classmethod
-    def of(cls, array: Any, path: Path) -> "_DirectRows | None":
+    def of(cls, array: Any, path: Path) -> _DirectRows | None:
         try:
             from zarr.abc.codec import BytesBytesCodec
             from zarr.codecs import BytesCodec
