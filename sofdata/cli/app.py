@@ -8,6 +8,7 @@ import typer
 
 from sofdata.cli import bench_cmd, common, export_cmd
 from sofdata.cli import ingest as ingest_cli
+from sofdata.cli.ablation_cmd import train_idm_cmd, train_pixel_tokenizer_cmd, train_skill2action_cmd
 from sofdata.cli.common import ErrorMappingGroup, setup_logging
 from sofdata.cli.evaluate_cmd import evaluate
 from sofdata.cli.flow_cmd import flow, viz_app
@@ -37,6 +38,9 @@ app.add_typer(skills_app, name="skills")
 app.command("train-policy")(train_policy_cmd)
 app.command("train-flow2action")(train_flow2action_cmd)
 app.command("train-bc")(train_bc_cmd)
+app.command("train-pixel-tokenizer")(train_pixel_tokenizer_cmd)
+app.command("train-skill2action")(train_skill2action_cmd)
+app.command("train-idm")(train_idm_cmd)
 app.add_typer(viz_app, name="viz")
 app.command("view")(view)
 app.command("evaluate")(evaluate)

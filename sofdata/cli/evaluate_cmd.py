@@ -30,13 +30,15 @@ def print_table(results) -> None:
 @handle_errors
 def evaluate(
     env: Annotated[str, typer.Option(help="Benchmark environment (metaworld).")] = "metaworld",
-    policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc; repeat to compare rows.")] = ["scripted"],  # noqa: B006
+    policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc | s2a | pixels; repeat to compare rows.")] = ["scripted"],  # noqa: B006
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9).")] = "",
     episodes: Annotated[int, typer.Option(help="Seeded rollouts per task.", min=1, max=100000)] = 25,
     tokenizer: Annotated[Path | None, typer.Option(help="sof: train-tokenizer run dir.")] = None,
     policy_run: Annotated[Path | None, typer.Option(help="sof: train-policy run dir.")] = None,
     flow2action: Annotated[Path | None, typer.Option(help="sof: train-flow2action run dir.")] = None,
     bc_run: Annotated[Path | None, typer.Option(help="bc: train-bc run dir.")] = None,
+    skill2action: Annotated[Path | None, typer.Option(help="s2a: train-skill2action run dir.")] = None,
+    idm: Annotated[Path | None, typer.Option(help="pixels: train-idm run dir (--tokenizer: a pixel tokenizer).")] = None,
     execute_steps: Annotated[int | None, typer.Option(help="Actions executed per plan before replanning.", min=1, max=10000)] = None,
     decoding: Annotated[str, typer.Option(help="sof: greedy | topk (the paper's \"beam 5\") | beam.")] = "greedy",
     camera: Annotated[str, typer.Option(help="Camera (must match training data).")] = "corner",
@@ -65,7 +67,7 @@ def evaluate(
     ev = run_evaluation(policy, out_dir, tasks=[t for t in tasks.split(",") if t], episodes=episodes,
                         tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action, bc_run=bc_run,
                         device=device, execute_steps=execute_steps, decoding=decoding, camera=camera, size=size,
-                        max_steps=max_steps, videos=videos, on_policy=on_policy)
+                        max_steps=max_steps, videos=videos, on_policy=on_policy, skill2action=skill2action, idm=idm)
     print_table(ev.results)
     console.print(f"wrote {ev.json_path} and {ev.markdown_path}")
 

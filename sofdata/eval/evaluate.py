@@ -12,11 +12,12 @@ from pathlib import Path
 from sofdata.errors import ConfigError
 from sofdata.eval.bench import EvalResult, evaluate_policy, write_results
 
-POLICIES = ("scripted", "random", "sof", "bc")
+POLICIES = ("scripted", "random", "sof", "bc", "s2a", "pixels")
 
 
 def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,
-                 bc_run: Path | None, device: str, execute_steps: int | None, decoding: str):
+                 bc_run: Path | None, device: str, execute_steps: int | None, decoding: str,
+                 skill2action: Path | None = None, idm: Path | None = None):
     from sofdata.eval.bench import RandomPolicy, ScriptedPolicy
 
     if kind == "scripted":
@@ -36,6 +37,20 @@ def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, 
         from sofdata.eval.closed_loop import BCPolicy
 
         return BCPolicy.from_run(bc_run, device=device, execute_steps=execute_steps)
+    if kind == "s2a":  # the paper's ablation: skill tokens straight to actions
+        if not (policy_run and skill2action):
+            raise ConfigError("--policy s2a needs --policy-run RUN and --skill2action RUN")
+        from sofdata.eval.ablation_policies import Skill2ActionPolicy
+
+        return Skill2ActionPolicy.from_runs(policy_run, skill2action, device=device, execute_steps=execute_steps,
+                                            decoding=decoding)
+    if kind == "pixels":  # the paper's ablation: skills of next-frame pixels + an inverse-dynamics model
+        if not (tokenizer and policy_run and idm):
+            raise ConfigError("--policy pixels needs --tokenizer RUN (a pixel tokenizer), --policy-run RUN and --idm RUN")
+        from sofdata.eval.ablation_policies import PixelSkillPolicy
+
+        return PixelSkillPolicy.from_runs(tokenizer, policy_run, idm, device=device, execute_steps=execute_steps,
+                                          decoding=decoding)
     raise ConfigError(f"--policy {kind!r}: expected one of {', '.join(POLICIES)}")
 
 
@@ -52,6 +67,7 @@ def evaluate(
     bc_run: Path | None = None, device: str = "auto", execute_steps: int | None = None, decoding: str = "topk",
     camera: str = "corner", size: int = 128, max_steps: int = 500, videos: int = 1,
     on_policy: Callable[[str, list[str]], None] | None = None,
+    skill2action: Path | None = None, idm: Path | None = None,
 ) -> Evaluation:
     """Seeded closed-loop rollouts of each policy on ``tasks`` (default: the paper's 9); writes
     ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``."""
@@ -62,7 +78,8 @@ def evaluate(
     results = []
     for kind in policies:
         policy = build_policy(kind, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action,
-                              bc_run=bc_run, device=device, execute_steps=execute_steps, decoding=decoding)
+                              bc_run=bc_run, device=device, execute_steps=execute_steps, decoding=decoding,
+                              skill2action=skill2action, idm=idm)
         if on_policy:
             on_policy(kind, task_list)
         results.append(evaluate_policy(policy, task_list, episodes=episodes, method=kind, camera=camera, size=size,

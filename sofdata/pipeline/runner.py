@@ -136,6 +136,10 @@ class PipelineRun:
                 self.say(f"[{stage}] done in {time.time() - t0:.0f} s")
             if stage == until:
                 break
+        if until is None and self.spec.get("ablations"):  # the paper's ablations: one variant run each, one table
+            from sofdata.pipeline.ablations import run_ablations
+
+            run_ablations(self)
         return state
 
     def run_dir(self, name: str) -> Path:
@@ -195,10 +199,23 @@ def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, An
     from sofdata.skills.model import preset
     from sofdata.skills.train import train_tokenizer
 
+    if opts.get("target", "flow") == "pixels":  # the pixel ablation: skills of next-frame pixels
+        return _train_pixel_tokenizer(run, opts, state)
     overrides = {k: opts[k] for k in ("resolution", "horizon", "moving_weight") if k in opts}
     res = train_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")), preset(opts.get("preset", "paper"), **overrides),
                           flow=state.get("flow", {}).get("summary", {}).get("version"), **_training_common(opts))
     return {k: res.report.get(k) for k in ("steps", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px", "val_code_usage",
+                                           "val_perplexity", "seconds")}
+
+
+def _train_pixel_tokenizer(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
+    from sofdata.skills.model import preset
+    from sofdata.skills.pixels import train_pixel_tokenizer
+
+    overrides = {k: opts[k] for k in ("resolution", "horizon") if k in opts}
+    res = train_pixel_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")),
+                                preset(opts.get("preset", "paper"), **overrides), **_training_common(opts))
+    return {k: res.report.get(k) for k in ("steps", "target", "val_l1", "val_copy_l1", "val_code_usage",
                                            "val_perplexity", "seconds")}
 
 
@@ -242,6 +259,27 @@ def _train_bc(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
     return {k: res.report.get(k) for k in ("steps", "val_mse", "seconds")}
 
 
+def _train_skill2action(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
+    from sofdata.policy.skill2action import s2a_preset, train_skill2action
+
+    cfg = s2a_preset(opts.get("preset", "paper"), head=opts.get("head", "transformer"),
+                     inputs=opts.get("inputs", "tokens"))
+    res = train_skill2action(run.store, _fresh_dir(run.run_dir("skill2action")), cfg,
+                             skills=state.get("tokenize", {}).get("summary", {}).get("version"),
+                             policy_run=run.run_dir("policy") if cfg.inputs == "policy" else None,
+                             **_training_common(opts))
+    return {k: res.report.get(k) for k in ("steps", "val_mse", "val_zero_mse", "val_mae", "labeled_episodes", "seconds")}
+
+
+def _train_idm(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
+    from sofdata.policy.idm import idm_preset, train_idm
+
+    res = train_idm(run.store, _fresh_dir(run.run_dir("idm")),
+                    idm_preset(opts.get("preset", "paper"), inputs=opts.get("inputs", "recon")),
+                    tokenizer=run.run_dir("tokenizer"), **_training_common(opts))
+    return {k: res.report.get(k) for k in ("steps", "val_mse", "val_zero_mse", "val_mae", "labeled_episodes", "seconds")}
+
+
 def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
     from sofdata.eval.bench import to_markdown
     from sofdata.eval.evaluate import evaluate
@@ -258,6 +296,7 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
                   execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "greedy"),
                   camera=opts.get("camera", "corner"), size=opts.get("size", 128),
                   max_steps=opts.get("max_steps", 500), videos=opts.get("videos", 1),
+                  skill2action=run.run_dir("skill2action"), idm=run.run_dir("idm"),
                   on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x {episodes} rollouts"))
     run.say(to_markdown(ev.results))
     summary: dict[str, Any] = {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in ev.results}
@@ -278,5 +317,5 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
 STAGE_FUNCS: dict[str, Callable[[PipelineRun, dict[str, Any], dict[str, Any]], dict[str, Any]]] = {
     "ingest": _ingest, "flow": _flow, "train-tokenizer": _train_tokenizer, "tokenize": _tokenize,
     "train-policy": _train_policy, "train-flow2action": _train_flow2action, "train-bc": _train_bc,
-    "evaluate": _evaluate,
+    "train-skill2action": _train_skill2action, "train-idm": _train_idm, "evaluate": _evaluate,
 }

@@ -12,7 +12,8 @@ import yaml
 from sofdata.errors import ConfigError
 from sofdata.store.schemas import load_schema
 
-STAGES = ("ingest", "flow", "train-tokenizer", "tokenize", "train-policy", "train-flow2action", "train-bc", "evaluate")
+STAGES = ("ingest", "flow", "train-tokenizer", "tokenize", "train-policy", "train-flow2action", "train-bc",
+          "train-skill2action", "train-idm", "evaluate")  # skill2action, idm: the paper's ablations
 BUILTIN_DIR = Path(__file__).resolve().parents[1] / "pipelines"  # sofdata/pipelines links to the top-level pipelines/
 
 
@@ -93,4 +94,8 @@ def load_pipeline(path_or_name: str | Path, overrides: list[str] | None = None) 
     validate(doc, str(path))
     doc.setdefault("runs", f"runs/{doc['name']}")
     doc["_path"] = str(path)
+    if doc.get("ablations"):  # every variant is checked now, not after the base pipeline has run for an hour
+        from sofdata.pipeline.ablations import variant_specs
+
+        variant_specs(doc)
     return doc

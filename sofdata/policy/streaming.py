@@ -28,7 +28,7 @@ def stream_tokens(eps: list[Episode], version: str, flow: str, image_size: int, 
     for pos, ep in enumerate(eps):
         reader._episodes[ep.id] = ep
         c, starts = ep.skills(version)
-        images.append(LazyFrames(reader, ep.id, image_size, ep.flow_index(flow)[starts, 0]))
+        images.append(LazyFrames(reader, ep.id, image_size, starts if flow is None else ep.flow_index(flow)[starts, 0]))
         codes.append(c)
         tids.append(tasks.index(ep.task or ep.language))
         samples.append(np.stack([np.full(len(c), pos), np.arange(len(c))], 1))

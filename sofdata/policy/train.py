@@ -43,7 +43,7 @@ def load_tokens(eps: list[Episode], version: str, flow: str, image_size: int, ta
     images, codes, tids, samples = [], [], [], []
     for pos, ep in enumerate(eps):
         c, starts = ep.skills(version)
-        frame_idx = ep.flow_index(flow)[starts, 0]
+        frame_idx = starts if flow is None else ep.flow_index(flow)[starts, 0]  # pixel skills start at frames
         images.append(resize_frames(ep.frames(), image_size)[frame_idx])
         codes.append(c)
         tids.append(tasks.index(ep.task or ep.language))

@@ -121,10 +121,10 @@ class FlowFrameEncoder(nn.Module):
     and the codebook collapses to a single code.
     """
 
-    def __init__(self, resolution: int, width: int, dim: int) -> None:
+    def __init__(self, resolution: int, width: int, dim: int, channels: int = 2) -> None:
         super().__init__()
         self.convs = nn.Sequential(
-            nn.Conv2d(2, width, 3, 2, 1, bias=False), nn.GELU(),
+            nn.Conv2d(channels, width, 3, 2, 1, bias=False), nn.GELU(),
             nn.Conv2d(width, width, 3, 2, 1, bias=False), nn.GELU(),
             nn.Conv2d(width, width, 3, 2, 1, bias=False), nn.GELU(),
         )
@@ -140,14 +140,14 @@ class FlowFrameEncoder(nn.Module):
 class FlowFrameDecoder(nn.Module):
     """(N,dim) -> (N,2,R,R): linear to an R/8 grid, then three x2 transposed convs."""
 
-    def __init__(self, resolution: int, width: int, dim: int) -> None:
+    def __init__(self, resolution: int, width: int, dim: int, channels: int = 2) -> None:
         super().__init__()
         self.width, self.side = width, resolution // 8
         self.proj = nn.Linear(dim, width * self.side**2)
         self.deconvs = nn.Sequential(
             nn.GELU(), nn.ConvTranspose2d(width, width, 4, 2, 1),
             nn.GELU(), nn.ConvTranspose2d(width, width, 4, 2, 1),
-            nn.GELU(), nn.ConvTranspose2d(width, 2, 4, 2, 1),
+            nn.GELU(), nn.ConvTranspose2d(width, channels, 4, 2, 1),
         )
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
@@ -240,7 +240,7 @@ class SkillTokenizer(nn.Module):
         h = self.decoder(q.expand(b, -1, -1), memory, tgt_mask=causal_mask(self.cfg.horizon, codes.device),
                          tgt_is_causal=True)
         r = self.cfg.resolution
-        return self.frame_decoder(h.flatten(0, 1)).view(b, self.cfg.horizon, 2, r, r)
+        return self.frame_decoder(h.flatten(0, 1)).view(b, self.cfg.horizon, -1, r, r)
 
     def decode_indices(self, indices: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
         return self.decode(self.codes_from_indices(indices), image)

@@ -80,6 +80,12 @@ def run_tokenize(
 ) -> TokenizeReport:
     if stride < 1:
         raise ConfigError(f"--stride must be >= 1, got {stride}")
+    from sofdata.skills.pixels import is_pixel_tokenizer, run_tokenize_pixels
+
+    if is_pixel_tokenizer(tokenizer_dir):  # the pixel ablation: tokens of next-frame pixels, no flow
+        return run_tokenize_pixels(store_path, tokenizer_dir, stride=stride, name=name, device=device,
+                                   episodes=episodes, overwrite=overwrite, dry_run=dry_run, on_plan=on_plan,
+                                   on_episode=on_episode)
     store: Store = open_store(store_path)
     model, ckpt = load_tokenizer(tokenizer_dir, device)
     dev = next(model.parameters()).device
