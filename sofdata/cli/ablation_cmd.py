@@ -7,7 +7,14 @@ from typing import Annotated
 
 import typer
 
-from sofdata.cli.common import DeviceOpt, SkillsVersionOpt, StoreOpt, choose_product, console, handle_errors
+from sofdata.cli.common import (
+    DeviceOpt,
+    SkillsVersionOpt,
+    StoreOpt,
+    choose_product,
+    console,
+    handle_errors,
+)
 from sofdata.cli.policy_cmd import OutOpt, SeedOpt
 from sofdata.cli.skills_cmd import (
     CkptEveryOpt,

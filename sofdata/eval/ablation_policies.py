@@ -49,7 +49,7 @@ class Skill2ActionPolicy(_TokenPlanner):
 
     @classmethod
     def from_runs(cls, policy_run: Path, skill2action: Path, *, device: str = "cpu", execute_steps: int | None = None,
-                  decoding: str = "greedy") -> "Skill2ActionPolicy":
+                  decoding: str = "greedy") -> Skill2ActionPolicy:
         pol, _ = load_policy(policy_run, device)
         s2a, _ = load_skill2action(skill2action, device)
         return cls(pol, s2a, execute_steps or 8, decoding)
@@ -70,7 +70,7 @@ class PixelSkillPolicy(_TokenPlanner):
 
     @classmethod
     def from_runs(cls, tokenizer: Path, policy_run: Path, idm: Path, *, device: str = "cpu",
-                  execute_steps: int | None = None, decoding: str = "greedy") -> "PixelSkillPolicy":
+                  execute_steps: int | None = None, decoding: str = "greedy") -> PixelSkillPolicy:
         tok, _ = load_pixel_tokenizer(tokenizer, device)
         pol, _ = load_policy(policy_run, device)
         net, _ = load_idm(idm, device)

@@ -142,7 +142,7 @@ def _owner(run_dir_name: str) -> str | None:
     """The stage that writes a run folder (``policy``, ``policy-seed1``, ``policy/1`` -> train-policy)."""
     head = run_dir_name.split("/")[0]
     for prefix in sorted(RUN_DIR_STAGE, key=len, reverse=True):
-        if head == prefix or head.startswith(prefix + "-") or head.startswith(prefix + "_"):
+        if head == prefix or head.startswith((prefix + "-", prefix + "_")):
             return RUN_DIR_STAGE[prefix]
     return None
 
@@ -221,7 +221,7 @@ def to_markdown(rows: list[AblationRow], title: str) -> str:
     header = ["variant", "policy", *tasks, "overall", "vs SOF", "paper", "own stages (s)"]
     lines = [f"# {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
-        fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+        fmt = lambda v: "-" if v is None else f"{v:.2f}"
         overall = "failed" if r.error else ("-" if r.overall is None else f"{r.overall:.2f} ± {r.overall_stderr or 0:.2f}")
         delta = "" if sof is None or r.overall is None else f"{r.overall - sof:+.2f}"
         lines.append("| " + " | ".join([r.variant, r.policy, *(fmt(r.tasks.get(t)) for t in tasks), overall, delta,

@@ -99,7 +99,7 @@ class PairData:
                 a.append(self.frames[e][s] if k == 0 else self.plans[e][s][k - 1])
                 b.append(self.plans[e][s][k])
             act.append(self.actions[e][s + k])
-        to = lambda x: torch.from_numpy(np.stack(x)).to(device)  # noqa: E731
+        to = lambda x: torch.from_numpy(np.stack(x)).to(device)
         return to(a).permute(0, 3, 1, 2), to(b).permute(0, 3, 1, 2), to(act).float()
 
 

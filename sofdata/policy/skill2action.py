@@ -117,7 +117,7 @@ class TokenActionData:
     samples: np.ndarray  # (N,2): (episode position, segment)
 
     def batch(self, rows: np.ndarray, device: torch.device):
-        pick = lambda xs: torch.from_numpy(np.stack([xs[e][s] for e, s in self.samples[rows]])).to(device)  # noqa: E731
+        pick = lambda xs: torch.from_numpy(np.stack([xs[e][s] for e, s in self.samples[rows]])).to(device)
         return pick(self.codes).long(), pick(self.frames).permute(0, 3, 1, 2), pick(self.actions).float(), \
             pick(self.masks).float()
 

@@ -147,7 +147,7 @@ def train_pixel_tokenizer(
         steps=steps, seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
         loop=loop_config(cfg, steps, seed, precision, grad_clip=cfg.grad_clip, checkpoint=checkpoint),
         extra_state={"config": cfg.to_dict(), "data": lineage, "seed": seed}, samples_key="train_segments",
-        report_extra={"val_segments": int(len(vrows)), "vocab_size": cfg.vocab_size, "target": TARGET},
+        report_extra={"val_segments": len(vrows), "vocab_size": cfg.vocab_size, "target": TARGET},
         plot_groups=[("L1 (8-bit levels at working resolution)", ["train_l1", "val_l1", "val_copy_l1"]),
                      ("codebook", ["val_code_usage"]), ("perplexity", ["val_perplexity"])],
     )
@@ -164,7 +164,7 @@ def is_pixel_tokenizer(run_dir: Path) -> bool:
         return False
     try:
         return torch.load(path, map_location="cpu", weights_only=True).get("kind") == KIND
-    except Exception:  # not readable: the caller's own loader reports it
+    except Exception:  # noqa: BLE001 -- not readable: the caller's own loader reports it
         return False
 
 

@@ -15,7 +15,12 @@ from sofdata.pipeline.spec import BUILTIN_DIR, load_pipeline, validate
 from sofdata.policy.idm import IDMConfig, InverseDynamics, idm_preset, train_idm
 from sofdata.policy.skill2action import Skill2Action, s2a_preset
 from sofdata.skills.model import preset
-from sofdata.skills.pixels import PixelSkillTokenizer, decode_frames, load_pixel_tokenizer, reconstruct_frames
+from sofdata.skills.pixels import (
+    PixelSkillTokenizer,
+    decode_frames,
+    load_pixel_tokenizer,
+    reconstruct_frames,
+)
 
 
 def _square_store(root, episodes=6, t=24, size=32, seed=0):
