@@ -69,6 +69,11 @@ def status_cmd(
 
         run = PipelineRun(load_pipeline(target, overrides))
         rows = [{"stage": s.stage, "state": s.state, "ran_at": s.ran_at, "summary": s.summary} for s in run.status()]
+        if run.spec.get("ablations"):  # each variant's stages, as NAME/STAGE
+            from sofdata.pipeline.ablations import ablation_status
+
+            rows += [{"stage": s.stage, "state": s.state, "ran_at": s.ran_at, "summary": s.summary}
+                     for s in ablation_status(run)]
         title = f"pipeline {run.spec['name']} (store {run.store})"
     if as_json:
         out.print_json(json.dumps(rows, default=str))

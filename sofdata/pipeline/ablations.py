@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from sofdata.errors import ConfigError, SofdataError
-from sofdata.pipeline.runner import PipelineRun, Say
+from sofdata.pipeline.runner import PipelineRun, Say, StageStatus
 from sofdata.pipeline.spec import apply_override, validate
 from sofdata.store.writer import write_json_atomic
 
@@ -180,6 +180,30 @@ class AblationRun(PipelineRun):
                 del state[stage]
         self.save_state(state)
         return [s for s in self.stages() if s in self.shared]
+
+
+def ablation_status(base: PipelineRun) -> list[StageStatus]:
+    """Every variant's stages (``NAME/STAGE``): done (its own or shared with the pipeline), stale or missing."""
+    base_state, base_prints = base.load_state(), base.fingerprints()
+    out = []
+    for abl, doc in variant_specs(base.spec):
+        run = AblationRun(doc, base, abl["policy"], base_prints["ingest"])
+        prints, state = run.fingerprints(), run.load_state()
+        for stage in run.stages():
+            rec = base_state.get(stage) or {}
+            if (stage != "evaluate" and rec.get("status") == "done"
+                    and rec.get("fingerprint") == base_prints.get(stage) == prints[stage]):
+                out.append(StageStatus(f"{abl['name']}/{stage}", "done", rec.get("finished_at"),
+                                       {"shared": "with the pipeline"}))
+                continue
+            rec = state.get(stage) or {}
+            if rec.get("shared_from") or rec.get("status") != "done":
+                s = "missing"
+            else:
+                s = "done" if rec.get("fingerprint") == prints[stage] else "stale"
+            out.append(StageStatus(f"{abl['name']}/{stage}", s, rec.get("finished_at") if s != "missing" else None,
+                                   rec.get("summary", {}) if s != "missing" else {}))
+    return out
 
 
 @dataclass

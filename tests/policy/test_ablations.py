@@ -274,6 +274,13 @@ def test_paper_ablations_expand_for_the_pipeline(tmp_path):
         assert v["stages"]["evaluate"]["policies"] == [a["policy"]] and v["store"] == spec["store"]
         assert v["runs"] == str(tmp_path / "runs" / "ablations" / a["name"])
         assert v["stages"]["train-bc"] == doc["stages"]["train-bc"]  # BC is untouched
+    from sofdata.pipeline.ablations import ablation_status
+
+    status = {s.stage: s.state for s in ablation_status(PipelineRun(spec))}
+    assert set(status.values()) == {"missing"} and "pixels/train-idm" in status and "pixels/flow" not in status
+    assert [k for k in status if k.startswith("s2a-fc/")] == [
+        f"s2a-fc/{s}" for s in ("ingest", "flow", "train-tokenizer", "tokenize", "train-policy", "train-skill2action",
+                                "evaluate")]
     doc["ablations"] = [{"name": "a", "policy": "sof"}, {"name": "a", "policy": "bc"}]
     with pytest.raises(ConfigError, match="used twice: a"):
         load_pipeline(_write(tmp_path, doc))
@@ -313,5 +320,8 @@ def test_ablation_table_through_the_pipeline(tmp_path, cli):
     assert len(flows) == 4  # dis-fast (the pipeline's), dis-medium, dis-ultrafast, farneback
     md = (tmp_path / "runs" / "ablations.md").read_text()
     assert "| s2a-fc | s2a |" in md and "0.15 (Flow2Action 0.49)" in md and "ablation table:" in r.output
+    status = {row["stage"]: row for row in json.loads(cli("status", pipe, "--json").output)}
+    assert status["s2a-fc/train-policy"]["summary"] == {"shared": "with the pipeline"}
+    assert {row["state"] for row in status.values()} == {"done"} and "pixels/train-idm" in status
     r = cli("run", pipe)
     assert "running" not in r.output and r.output.count("up to date, skipped") >= 8
