@@ -33,6 +33,8 @@ def train_pixel_tokenizer_cmd(
     store: StoreOpt, out: OutOpt, preset: PresetOpt = "paper", steps: StepsOpt = 1000,
     resolution: Annotated[int | None, typer.Option(help="Frame working resolution RxR (preset default).", min=8, max=1024)] = None,
     horizon: Annotated[int | None, typer.Option(help="Skill block size H (future frames per segment).", min=1, max=1024)] = None,
+    pixel_input: Annotated[str, typer.Option(help="What the encoder reads: frames (the future frames) | delta "
+                                             "(the future frames minus the first).")] = "frames",
     seed: SeedOpt = 0, device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
@@ -42,6 +44,7 @@ def train_pixel_tokenizer_cmd(
 
     cfg = make_preset(preset, **{k: v for k, v in {"resolution": resolution, "horizon": horizon}.items() if v})
     run = train_pixel_tokenizer(store, out, cfg, steps=steps, seed=seed, device=device, resume=resume,
+                                encoder_input=pixel_input,
                                 precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                                 on_log=log_printer(["train_l1", "val_l1", "val_copy_l1", "val_code_usage"]))
     r = run.report

@@ -214,7 +214,8 @@ def _train_pixel_tokenizer(run: PipelineRun, opts: dict[str, Any], _state: dict[
 
     overrides = {k: opts[k] for k in ("resolution", "horizon") if k in opts}
     res = train_pixel_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")),
-                                preset(opts.get("preset", "paper"), **overrides), **_training_common(opts))
+                                preset(opts.get("preset", "paper"), **overrides),
+                                encoder_input=opts.get("pixel_input", "frames"), **_training_common(opts))
     return {k: res.report.get(k) for k in ("steps", "target", "val_l1", "val_copy_l1", "val_code_usage",
                                            "val_perplexity", "seconds")}
 

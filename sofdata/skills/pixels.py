@@ -26,7 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from sofdata.errors import DamagedDataError, ProductError
+from sofdata.errors import ConfigError, DamagedDataError, ProductError
 from sofdata.skills.model import FlowFrameDecoder, FlowFrameEncoder, SkillTokenizer, TokenizerConfig
 from sofdata.skills.segments import SegmentData, split_episodes
 from sofdata.skills.tokenize import TokenizeReport
@@ -48,13 +48,41 @@ TARGET = "pixels"
 LEVELS = 127.5  # [-1, 1] <-> 8-bit levels
 
 
-class PixelSkillTokenizer(SkillTokenizer):
-    """``SkillTokenizer`` over RGB frames: segment (B,H,3,R,R) in [-1, 1] + first frame -> tokens -> frames."""
+ENCODER_INPUTS = ("frames", "delta")
 
-    def __init__(self, cfg: TokenizerConfig) -> None:
+
+class PixelSkillTokenizer(SkillTokenizer):
+    """``SkillTokenizer`` over RGB frames: segment (B,H,3,R,R) in [-1, 1] + first frame -> tokens -> frames.
+
+    The decoder's target is always the future frames. What the encoder reads: ``frames`` (default, the
+    paper's wording), the future frames themselves; or ``delta``, the future frames minus the first frame
+    (it sees both frames, as a latent-action encoder does: LAPA). Measured on the demo data (3 MetaWorld tasks, tiny preset,
+    500 steps): with ``frames`` the codebook collapsed to one code (0.1% of the codes used on validation,
+    perplexity 1.0): consecutive frames are nearly the same image, and so are their encodings.
+    """
+
+    def __init__(self, cfg: TokenizerConfig, encoder_input: str = "frames") -> None:
         super().__init__(cfg)
+        if encoder_input not in ENCODER_INPUTS:
+            raise ConfigError(f"pixel encoder input {encoder_input!r}: expected one of {', '.join(ENCODER_INPUTS)}")
+        self.encoder_input = encoder_input
         self.frame_encoder = FlowFrameEncoder(cfg.resolution, cfg.conv_width, cfg.enc_dim, channels=3)
         self.frame_decoder = FlowFrameDecoder(cfg.resolution, cfg.conv_width, cfg.dec_dim, channels=3)
+
+    def encoder_in(self, frames: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        """What the encoder reads of a segment (B,H,3,R,R) with first frame ``image`` (B,3,S,S) uint8-range."""
+        if self.encoder_input == "frames":
+            return frames
+        r = self.cfg.resolution
+        first = F.interpolate(image.float() / LEVELS - 1.0, size=(r, r), mode="area")
+        return frames - first[:, None]
+
+    def encode_segment(self, frames: torch.Tensor, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.encode(self.encoder_in(frames, image))
+
+    def forward(self, frames: torch.Tensor, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        codes, indices = self.encode_segment(frames, image)
+        return self.decode(codes, image), indices
 
 
 def to_unit(frames: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -120,7 +148,7 @@ def evaluate_pixel_tokenizer(model: PixelSkillTokenizer, data: SegmentData, rows
 
 def train_pixel_tokenizer(
     store_path: Any, out_dir: Path, cfg: TokenizerConfig, *, steps: int = 1000, seed: int = 0, device: str = "auto",
-    resume: bool = False, val_fraction: float = 0.1, precision: str = "fp32",
+    resume: bool = False, val_fraction: float = 0.1, precision: str = "fp32", encoder_input: str = "frames",
     on_log: Callable[[dict[str, Any]], None] | None = None, checkpoint: Cadence | None = None,
 ) -> TokenizerRun:
     """Fit the FSQ autoencoder on next-frame pixel segments of every episode of a store (no flow needed)."""
@@ -132,7 +160,7 @@ def train_pixel_tokenizer(
     train_ids, val_ids = split_episodes(store.episodes(data.episode_ids), val_fraction, seed)
     train, val = data.subset(set(train_ids)), data.subset(set(val_ids or train_ids))
     torch.manual_seed(seed)
-    model = PixelSkillTokenizer(cfg)
+    model = PixelSkillTokenizer(cfg, encoder_input)
     vrows = val_rows(val, seed)
 
     def loss(net, rows):
@@ -141,13 +169,14 @@ def train_pixel_tokenizer(
         value = masked_l1(recon, target, valid.float())
         return value, {"l1": value.item() * LEVELS}
 
-    lineage = {"store": str(store.root), "target": TARGET, "train_episodes": train_ids, "val_episodes": val_ids}
+    lineage = {"store": str(store.root), "target": TARGET, "encoder_input": encoder_input, "train_episodes": train_ids, "val_episodes": val_ids}
     run = run_training_stage(
         KIND, out_dir, cfg, model, loss, lambda m: evaluate_pixel_tokenizer(m, val, vrows, dev), len(train), lineage,
         steps=steps, seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log,
         loop=loop_config(cfg, steps, seed, precision, grad_clip=cfg.grad_clip, checkpoint=checkpoint),
         extra_state={"config": cfg.to_dict(), "data": lineage, "seed": seed}, samples_key="train_segments",
-        report_extra={"val_segments": len(vrows), "vocab_size": cfg.vocab_size, "target": TARGET},
+        report_extra={"val_segments": len(vrows), "vocab_size": cfg.vocab_size, "target": TARGET,
+                      "encoder_input": encoder_input},
         plot_groups=[("L1 (8-bit levels at working resolution)", ["train_l1", "val_l1", "val_copy_l1"]),
                      ("codebook", ["val_code_usage"]), ("perplexity", ["val_perplexity"])],
     )
@@ -170,7 +199,7 @@ def is_pixel_tokenizer(run_dir: Path) -> bool:
 
 def load_pixel_tokenizer(run_dir: Path, device: str = "cpu") -> tuple[PixelSkillTokenizer, dict[str, Any]]:
     ckpt = load_checkpoint(run_dir, KIND)
-    model = PixelSkillTokenizer(TokenizerConfig.from_dict(ckpt["config"]))
+    model = PixelSkillTokenizer(TokenizerConfig.from_dict(ckpt["config"]), ckpt["data"].get("encoder_input", "frames"))
     restore_weights(model, ckpt["model"], Path(run_dir))
     return model.to(resolve_device(device)).eval(), ckpt
 
@@ -213,11 +242,14 @@ def encode_frames(model: PixelSkillTokenizer, ep: Episode, stride: int, device: 
     cfg = model.cfg
     frames = ep.frames()
     small = resize_frames(frames, cfg.resolution)[1:]
+    cond = resize_frames(frames, cfg.image_size)
     starts = np.arange(0, len(small), stride, dtype=np.int32)
     codes = []
     for s in range(0, len(starts), batch):
-        seg = np.stack([take_padded(small, int(t), cfg.horizon)[0] for t in starts[s : s + batch]])
-        _, idx = model.encode(to_unit(np.ascontiguousarray(seg.transpose(0, 1, 4, 2, 3))).to(device))
+        chunk = starts[s : s + batch]
+        seg = np.stack([take_padded(small, int(t), cfg.horizon)[0] for t in chunk])
+        img = torch.from_numpy(np.ascontiguousarray(cond[chunk].transpose(0, 3, 1, 2))).float().to(device)
+        _, idx = model.encode_segment(to_unit(np.ascontiguousarray(seg.transpose(0, 1, 4, 2, 3))).to(device), img)
         codes.append(idx.cpu().numpy().astype(np.int16))
     return (np.concatenate(codes) if codes else np.zeros((0, cfg.num_tokens), np.int16)), starts
 

@@ -49,10 +49,11 @@ def _square_store(root, episodes=6, t=24, size=32, seed=0):
 # --- models -------------------------------------------------------------------------------------------
 
 
-def test_pixel_tokenizer_shapes_and_first_frame_conditioning():
+@pytest.mark.parametrize("encoder_input", ["frames", "delta"])
+def test_pixel_tokenizer_shapes_and_first_frame_conditioning(encoder_input):
     torch.manual_seed(0)
     cfg = preset("tiny", horizon=8)
-    model = PixelSkillTokenizer(cfg).eval()
+    model = PixelSkillTokenizer(cfg, encoder_input).eval()
     frames = torch.rand(2, 8, 3, cfg.resolution, cfg.resolution) * 2 - 1
     image = torch.rand(2, 3, cfg.image_size, cfg.image_size) * 255
     recon, idx = model(frames, image)
@@ -61,6 +62,14 @@ def test_pixel_tokenizer_shapes_and_first_frame_conditioning():
     assert not torch.allclose(other, recon)  # the decoder reads the first frame
     plan = decode_frames(model, idx.numpy(), np.zeros((2, 48, 48, 3), np.uint8))
     assert plan.shape == (2, 8, cfg.resolution, cfg.resolution, 3) and plan.dtype == np.uint8
+    # what the encoder reads: the frames themselves, or their change from the first frame
+    still = image.new_full(image.shape, 127.5)  # mid-grey first frame: 0 in [-1, 1]
+    torch.testing.assert_close(model.encoder_in(frames, still), frames)
+    same = torch.nn.functional.interpolate(image / 127.5 - 1, size=(16, 16), mode="area")[:, None].expand_as(frames)
+    zero = model.encoder_in(same.contiguous(), image).abs().max().item()
+    assert (zero < 1e-6) == (encoder_input == "delta")
+    with pytest.raises(ConfigError, match="pixel encoder input"):
+        PixelSkillTokenizer(cfg, "flow")
 
 
 def test_idm_reads_consecutive_pairs_of_the_plan():
@@ -91,6 +100,7 @@ def test_skill2action_heads(head):
         s2a_preset("tiny", head="mlp")
 
 
+@pytest.mark.slow
 def test_idm_learns_the_motion_of_the_square(tmp_path):
     """Trained on consecutive frames, the IDM recovers the square's motion (the action) well below the zero guess."""
     store = _square_store(tmp_path / "sq.zarr", episodes=10)
@@ -137,10 +147,11 @@ def _evaluate(cli, out, *args):
 def test_pixel_skills_idm_and_pixels_policy_through_the_cli(mw, cli, tmp_path):
     store, root = mw["store"], tmp_path
     r = cli("train-pixel-tokenizer", "--store", store, "--out", root / "ptok", "--preset", "tiny", "--steps", "3",
-            "--horizon", "8", "--device", "cpu")
+            "--horizon", "8", "--device", "cpu", "--pixel-input", "delta")
     assert "copy-first-frame" in r.output
     report = json.loads((root / "ptok" / "report.json").read_text())
     assert report["target"] == "pixels" and report["val_l1"] > 0 and report["val_copy_l1"] > 0
+    assert report["encoder_input"] == "delta" and load_pixel_tokenizer(root / "ptok")[0].encoder_input == "delta"
     r = cli("tokenize", "--store", store, "--tokenizer", root / "ptok", "--device", "cpu")
     st = sofdata.open_store(store)
     version = next(v.name for v in st.product_versions("skills") if v.name.startswith("px-"))
@@ -211,6 +222,7 @@ def test_new_stage_options_change_the_fingerprint_and_bad_values_are_rejected(tm
     doc["stages"]["train-idm"] = {"preset": "tiny", "steps": 5}
     base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
     for stage, key, value, bad in (("train-tokenizer", "target", "pixels", "depth"),
+                                   ("train-tokenizer", "pixel_input", "delta", "diff"),
                                    ("train-skill2action", "head", "fc", "mlp"),
                                    ("train-skill2action", "inputs", "policy", "flow"),
                                    ("train-skill2action", "steps", 6, 0),
@@ -264,7 +276,10 @@ def test_paper_ablations_expand_for_the_pipeline(tmp_path):
     doc["ablations"] = "paper"
     spec = load_pipeline(_write(tmp_path, doc))
     variants = {a["name"]: (a, v) for a, v in variant_specs(spec)}
-    assert list(variants) == ["pixels", "s2a-fc", "s2a-transformer", "flow-dis-ultrafast", "flow-farneback"]
+    assert list(variants) == ["pixels", "pixels-delta", "s2a-fc", "s2a-transformer", "flow-dis-ultrafast",
+                              "flow-farneback"]
+    assert "pixel_input" not in variants["pixels"][1]["stages"]["train-tokenizer"]  # the paper's: future frames
+    assert variants["pixels-delta"][1]["stages"]["train-tokenizer"]["pixel_input"] == "delta"
     f2a = doc["stages"]["train-flow2action"]
     idm = variants["pixels"][1]["stages"]["train-idm"]
     assert idm["steps"] == f2a["steps"] and idm["preset"] == f2a["preset"]  # Flow2Action's training budget
@@ -302,7 +317,8 @@ def test_ablation_table_through_the_pipeline(tmp_path, cli):
     r = cli("run", pipe)
     table = json.loads((tmp_path / "runs" / "ablations.json").read_text())
     rows = {(row["variant"], row["policy"]): row for row in table["rows"]}
-    assert list(rows) == [("pipeline", "sof"), ("pipeline", "bc"), ("pixels", "pixels"), ("s2a-fc", "s2a"),
+    assert list(rows) == [("pipeline", "sof"), ("pipeline", "bc"), ("pixels", "pixels"), ("pixels-delta", "pixels"),
+                          ("s2a-fc", "s2a"),
                           ("s2a-transformer", "s2a"), ("flow-dis-medium", "sof"), ("flow-dis-ultrafast", "sof"),
                           ("flow-farneback", "sof")]
     for row in rows.values():
