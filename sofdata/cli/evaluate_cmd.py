@@ -29,19 +29,22 @@ def print_table(results) -> None:
 
 @handle_errors
 def evaluate(
-    env: Annotated[str, typer.Option(help="Benchmark environment (metaworld).")] = "metaworld",
+    env: Annotated[str, typer.Option(help="Benchmark environment: metaworld | libero (extra sofdata[libero]).")] = "metaworld",
     policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc; repeat to compare rows.")] = ["scripted"],  # noqa: B006
-    tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9).")] = "",
-    episodes: Annotated[int, typer.Option(help="Seeded rollouts per task.", min=1, max=100000)] = 25,
+    tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9; libero: all of the suite, names as LIBERO spells them).")] = "",
+    episodes: Annotated[int | None, typer.Option(
+        help="Seeded rollouts per task (metaworld default 25; libero: one per init state).", min=1, max=100000)] = None,
     tokenizer: Annotated[Path | None, typer.Option(help="sof: train-tokenizer run dir.")] = None,
     policy_run: Annotated[Path | None, typer.Option(help="sof: train-policy run dir.")] = None,
     flow2action: Annotated[Path | None, typer.Option(help="sof: train-flow2action run dir.")] = None,
     bc_run: Annotated[Path | None, typer.Option(help="bc: train-bc run dir.")] = None,
     execute_steps: Annotated[int | None, typer.Option(help="Actions executed per plan before replanning.", min=1, max=10000)] = None,
     decoding: Annotated[str, typer.Option(help="sof: greedy | topk (the paper's \"beam 5\") | beam.")] = "greedy",
-    camera: Annotated[str, typer.Option(help="Camera (must match training data).")] = "corner",
+    camera: Annotated[str | None, typer.Option(
+        help="Camera (must match training data; default corner, libero agentview).")] = None,
     size: Annotated[int, typer.Option(help="Image size (must match training data).", min=16, max=1024)] = 128,
-    max_steps: Annotated[int, typer.Option(help="Step limit per rollout.", min=1, max=1000000)] = 500,
+    max_steps: Annotated[int | None, typer.Option(
+        help="Step limit per rollout (default 500; libero: the suite's limit).", min=1, max=1000000)] = None,
     videos: Annotated[int, typer.Option(help="Rollout videos saved per task.", min=0, max=1000)] = 1,
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for results.json, results.md, videos.")] = Path("eval"),
     device: DeviceOpt = "auto",
@@ -50,22 +53,32 @@ def evaluate(
         "(Flow2Action fed store flow, tokenizer reconstruction, policy tokens; BC; flow signal figures).")] = False,
     store: Annotated[Path | None, typer.Option("--store", "-s", help="--offline: the store.")] = None,
     every: Annotated[int, typer.Option(help="--offline: a segment every N steps.", min=1, max=10000)] = 8,
+    suite: Annotated[str, typer.Option(help="libero: libero_goal | libero_10 (| libero_spatial, libero_object, libero_90).")] = "libero_goal",
+    init_states: Annotated[int, typer.Option(help="libero: use the suite's first K init states.", min=1, max=50)] = 50,
+    libero_assets: Annotated[Path | None, typer.Option(
+        help="libero: scene assets folder (default $SOFDATA_LIBERO_ASSETS, else the asset wheels).")] = None,
 ) -> None:
     """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table."""
     if offline:
         return _offline(store, tokenizer, policy_run, flow2action, bc_run, out_dir, every, execute_steps, device)
     from sofdata.eval.evaluate import evaluate as run_evaluation
 
-    if env != "metaworld":
-        raise ConfigError(f"--env {env!r}: only metaworld is available")
+    if env not in ("metaworld", "libero"):
+        raise ConfigError(f"--env {env!r}: expected metaworld or libero")
+    libero = env == "libero"
+    if not libero:
+        episodes, max_steps = episodes or 25, max_steps or 500
+    n_label = episodes or f"{init_states} init-state"
 
     def on_policy(kind: str, task_list: list[str]) -> None:
-        console.print(f"evaluating [bold]{kind}[/] on {len(task_list)} task(s) x {episodes} episodes")
+        console.print(f"evaluating [bold]{kind}[/] on {len(task_list)} task(s) x {n_label} episodes")
 
     ev = run_evaluation(policy, out_dir, tasks=[t for t in tasks.split(",") if t], episodes=episodes,
                         tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action, bc_run=bc_run,
-                        device=device, execute_steps=execute_steps, decoding=decoding, camera=camera, size=size,
-                        max_steps=max_steps, videos=videos, on_policy=on_policy)
+                        device=device, execute_steps=execute_steps, decoding=decoding,
+                        camera=camera or ("agentview" if libero else "corner"), size=size,
+                        max_steps=max_steps, videos=videos, on_policy=on_policy, env=env, suite=suite,
+                        init_states=init_states, libero_assets=libero_assets)
     print_table(ev.results)
     console.print(f"wrote {ev.json_path} and {ev.markdown_path}")
 

@@ -52,9 +52,22 @@ def evaluate(
     bc_run: Path | None = None, device: str = "auto", execute_steps: int | None = None, decoding: str = "topk",
     camera: str = "corner", size: int = 128, max_steps: int = 500, videos: int = 1,
     on_policy: Callable[[str, list[str]], None] | None = None,
+    env: str = "metaworld", suite: str = "libero_goal", init_states: int = 50, libero_assets: Path | None = None,
 ) -> Evaluation:
     """Seeded closed-loop rollouts of each policy on ``tasks`` (default: the paper's 9); writes
-    ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``."""
+    ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``.
+
+    ``env="libero"``: rollouts in LIBERO ``suite`` from its first ``init_states`` init states
+    (``episodes`` per task, default one per init state; ``max_steps`` 0 = the suite's limit)."""
+    if env == "libero":
+        return _evaluate_libero(policies, out_dir, suite=suite, tasks=tasks, init_states=init_states,
+                                episodes=episodes, camera=camera, size=size, max_steps=max_steps, videos=videos,
+                                assets=libero_assets, on_policy=on_policy,
+                                build=lambda kind: build_policy(
+                                    kind, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action,
+                                    bc_run=bc_run, device=device, execute_steps=execute_steps, decoding=decoding))
+    if env != "metaworld":
+        raise ConfigError(f"--env {env!r}: expected metaworld or libero")
     from sofdata.sim.metaworld_env import PAPER_TASKS
 
     task_list = list(tasks) if tasks else list(PAPER_TASKS)
@@ -67,5 +80,25 @@ def evaluate(
             on_policy(kind, task_list)
         results.append(evaluate_policy(policy, task_list, episodes=episodes, method=kind, camera=camera, size=size,
                                        max_steps=max_steps, video_dir=out_dir / "videos", videos_per_task=videos))
+    js, md = write_results(results, out_dir)
+    return Evaluation(results, js, md)
+
+
+def _evaluate_libero(policies: Sequence[str], out_dir: Path, *, suite: str, tasks: Sequence[str] | None,
+                     init_states: int, episodes: int | None, camera: str, size: int, max_steps: int | None,
+                     videos: int, assets: Path | None, on_policy, build) -> Evaluation:
+    from sofdata.eval.libero_bench import LiberoRandomPolicy, LiberoScriptedPolicy, evaluate_libero
+    from sofdata.sim.libero_env import resolve_tasks
+
+    names = [t.name for t in resolve_tasks(suite, list(tasks) if tasks else None, assets)]
+    out_dir = Path(out_dir)
+    results = []
+    for kind in policies:
+        policy = {"scripted": LiberoScriptedPolicy, "random": LiberoRandomPolicy}.get(kind, lambda: build(kind))()
+        if on_policy:
+            on_policy(kind, names)
+        results.append(evaluate_libero(policy, suite, names, init_states=init_states, episodes=episodes, method=kind,
+                                       camera=camera, size=size, max_steps=max_steps or None,
+                                       video_dir=out_dir / "videos", videos_per_task=videos, assets=assets))
     js, md = write_results(results, out_dir)
     return Evaluation(results, js, md)

@@ -194,7 +194,7 @@ PLANS: dict[str, Callable[[], list[Phase]]] = {
         "akita_black_bowl_1", _at(_top("wooden_cabinet_1_top_side"), 0, 0, 0.005), grasp=BOWL_GRASP,
         carry_z=1.30),
     "put_the_cream_cheese_in_the_bowl": lambda: pick_place(
-        "cream_cheese_1", lambda c: c.obj("akita_black_bowl_1") + np.array([0, 0, 0.02]), grasp=(0.0, 0.0, 0.01),
+        "cream_cheese_1", lambda c: c.obj("akita_black_bowl_1") + np.array([0, 0, 0.02]), grasp=(0.0, 0.0, -0.002),
         yaw=_box_yaw("cream_cheese_1")),
     "put_the_wine_bottle_on_top_of_the_cabinet": lambda: pick_place(
         "wine_bottle_1", _at(_top("wooden_cabinet_1_top_side"), 0, 0, 0.005), grasp=(0.0, 0.0, 0.12),
