@@ -1,8 +1,11 @@
-# LIBERO-GOAL HDF5 files from a folder you downloaded (one file per task).
+# LIBERO-GOAL HDF5 files from a folder you downloaded (one file per task, the official datasets):
 #   sofdata run libero-goal --set sources.0.paths=[/data/libero_goal]
-# No simulator here: the pipeline stops after training (evaluate needs LIBERO's sim).
+# The evaluate stage runs the trained policies in LIBERO (extra sofdata[libero] and its scene assets,
+# see scripts/setup.sh): the 10 tasks from all 50 init states each (LIBERO's protocol; 7-14 hours on
+# 2 CPU cores). The bench renders the agentview camera as the datasets store it, flipped upright like
+# `ingest libero` does, at the size the frames were resized to here.
 name: libero-goal
-description: SOF stages 1-3 on LIBERO-GOAL demonstrations
+description: SOF vs BC on the LIBERO-GOAL demonstrations, evaluated in LIBERO
 store: data/libero-goal.zarr
 runs: runs/libero-goal
 sources:
@@ -16,3 +19,5 @@ stages:
   tokenize: {stride: 1}
   train-policy: {preset: paper, steps: 1050, precision: bf16}
   train-flow2action: {preset: paper, steps: 1200}
+  train-bc: {preset: paper, steps: 1200}
+  evaluate: {env: libero, suite: libero_goal, policies: [sof, bc], init_states: 50, size: 128, videos: 1, decoding: greedy}

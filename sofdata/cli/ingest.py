@@ -23,7 +23,7 @@ from sofdata.cli.common import (
 from sofdata.ingest.stage import IngestOptions, IngestReport, UnitResult, ingest, parse_hw
 
 app = typer.Typer(
-    help="Read recordings (HDF5, videos, bags, MCAP, BridgeData, MetaWorld) into a store. "
+    help="Read recordings (HDF5, videos, bags, MCAP, BridgeData, MetaWorld, LIBERO) into a store. "
     "Reruns only add what is new; bad files are reported and skipped.",
     no_args_is_help=True,
 )
@@ -146,6 +146,41 @@ def metaworld_cmd(
     run_ingest("metaworld", [], store, opts, resize=None, frame_codec=frame_codec, overwrite=overwrite,
                dry_run=dry_run,
                workers=workers, scheduler=scheduler)
+
+
+@app.command("libero-sim")
+@handle_errors
+def libero_sim_cmd(
+    store: StoreOpt,
+    suite: Annotated[str, typer.Option(help="LIBERO suite (scripted plans exist for libero_goal).")] = "libero_goal",
+    tasks: Annotated[str, typer.Option(help="Comma-separated tasks as LIBERO spells them (default: every scripted one).")] = "",
+    episodes: Annotated[int, typer.Option(help="Successful episodes per task.", min=1, max=100000)] = 10,
+    labeled: Annotated[int, typer.Option(help="Episodes per task kept action-labeled (the paper's D_act).", min=0)] = 0,
+    size: Annotated[int, typer.Option(help="Square agentview frame size in pixels.", min=16, max=1024)] = 128,
+    seed: Annotated[int, typer.Option(help="Seed of the random placements (never the suite's init states).", min=0)] = 0,
+    eye_in_hand: Annotated[bool, typer.Option("--eye-in-hand", help="Also render the wrist camera into the HDF5 files.")] = False,
+    hdf5_dir: Annotated[Path | None, typer.Option(
+        help="Where the LIBERO-layout HDF5 files are written (default: <store name>-hdf5 beside the store).")] = None,
+    libero_assets: Annotated[Path | None, typer.Option(
+        help="LIBERO scene assets folder (default $SOFDATA_LIBERO_ASSETS, else the asset wheels).")] = None,
+    frame_codec: FrameCodecOpt = "source",
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """Scripted LIBERO demonstrations (extra sofdata[libero]), written as LIBERO HDF5 files, then ingested.
+
+    Successful episodes only: simulated state-only first, then rendered from the recorded states. The
+    files go through the same reader as downloaded LIBERO files. Actions of the unlabeled episodes are
+    kept apart, for evaluation only.
+    """
+    hdf5 = hdf5_dir or store.parent / f"{store.name.removesuffix('.zarr')}-hdf5"
+    opts = {"hdf5_dir": str(hdf5), "suite": suite, "tasks": [t for t in tasks.split(",") if t] or None,
+            "episodes": episodes, "labeled": labeled, "size": size, "seed": seed, "eye_in_hand": eye_in_hand,
+            "assets": str(libero_assets) if libero_assets else None}
+    run_ingest("libero-sim", [], store, opts, resize=None, frame_codec=frame_codec, overwrite=overwrite,
+               dry_run=dry_run, workers=workers, scheduler=scheduler)
 
 
 ImageTopicOpt = Annotated[str | None, typer.Option(help="Image topic; without it the image topics are listed "

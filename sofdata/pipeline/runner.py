@@ -247,18 +247,22 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
     from sofdata.eval.evaluate import evaluate
     from sofdata.sim.metaworld_env import PAPER_TASKS
 
-    # Default: the tasks the pipeline's MetaWorld sources were generated for.
-    source_tasks = [t for src in run.spec["sources"] if src["kind"] == "metaworld"
-                    for t in src.get("options", {}).get("tasks", PAPER_TASKS)]
-    tasks = opts.get("tasks") or list(dict.fromkeys(source_tasks)) or list(PAPER_TASKS)
-    episodes = opts.get("episodes", 25)
+    env = opts.get("env", "metaworld")
+    libero = env == "libero"
+    # Default: the tasks the pipeline's MetaWorld (or LIBERO-sim) sources were generated for.
+    source_tasks = [t for src in run.spec["sources"] if src["kind"] == ("libero-sim" if libero else "metaworld")
+                    for t in src.get("options", {}).get("tasks", [] if libero else PAPER_TASKS) or []]
+    tasks = opts.get("tasks") or list(dict.fromkeys(source_tasks)) or (None if libero else list(PAPER_TASKS))
+    episodes = opts.get("episodes", None if libero else 25)
     ev = evaluate(opts.get("policies", ["sof", "bc"]), run.run_dir("eval"), tasks=tasks, episodes=episodes,
                   tokenizer=run.run_dir("tokenizer"), policy_run=run.run_dir("policy"),
                   flow2action=run.run_dir("flow2action"), bc_run=run.run_dir("bc"), device="auto",
                   execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "greedy"),
-                  camera=opts.get("camera", "corner"), size=opts.get("size", 128),
-                  max_steps=opts.get("max_steps", 500), videos=opts.get("videos", 1),
-                  on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x {episodes} rollouts"))
+                  camera=opts.get("camera", "agentview" if libero else "corner"), size=opts.get("size", 128),
+                  max_steps=opts.get("max_steps", None if libero else 500), videos=opts.get("videos", 1),
+                  env=env, suite=opts.get("suite", "libero_goal"), init_states=opts.get("init_states", 50),
+                  on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x "
+                                                     f"{episodes or opts.get('init_states', 50)} rollouts"))
     run.say(to_markdown(ev.results))
     summary: dict[str, Any] = {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in ev.results}
     if opts.get("offline", True) and has_checkpoint(run.run_dir("flow2action")):

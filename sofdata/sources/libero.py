@@ -11,6 +11,7 @@ and record the flip.
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -167,3 +168,57 @@ class LiberoSource(FileSource):
 
 
 register("libero")(LiberoSource)
+
+
+def write_demo_file(path: Path, demos: list[dict], *, language: str, attrs: dict | None = None,
+                    image_convention: str = "opengl") -> Path:
+    """Write a LIBERO-layout HDF5 file (``data/demo_<i>``), atomically (a temporary file, then a rename).
+
+    Each demo is a dict with ``actions`` (T,7), ``states`` (T,S), ``robot_states`` (T,9), ``obs``
+    (a dict of (T,...) arrays: ``agentview_rgb`` (T,H,W,3) uint8 in ``image_convention`` rows,
+    low-dim keys float64) and optional ``model_file``. ``attrs`` go on ``data`` beside LIBERO's own.
+    """
+    path = Path(path)
+    attrs = dict(attrs or {})
+    info = {"language_instruction": language, **attrs.pop("problem_info", {})}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    total = 0
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            for i, demo in enumerate(demos):
+                g = data.create_group(f"demo_{i}")
+                t = len(demo["actions"])
+                g.create_dataset("actions", data=np.asarray(demo["actions"], dtype=np.float64))
+                g.create_dataset("states", data=np.asarray(demo["states"], dtype=np.float64))
+                g.create_dataset("robot_states", data=np.asarray(demo["robot_states"], dtype=np.float64))
+                done = np.zeros(t, dtype=np.uint8)
+                done[-1] = 1
+                g.create_dataset("rewards", data=done.copy())
+                g.create_dataset("dones", data=done)
+                obs = g.create_group("obs")
+                for key, arr in demo["obs"].items():
+                    arr = np.asarray(arr)
+                    if len(arr) != t:
+                        raise ValueError(f"demo {i}: obs/{key} has {len(arr)} rows for {t} actions")
+                    if arr.dtype == np.uint8 and arr.ndim == 4:
+                        obs.create_dataset(key, data=arr, chunks=(1, *arr.shape[1:]), compression="gzip",
+                                           compression_opts=4)
+                    else:
+                        obs.create_dataset(key, data=arr.astype(np.float64))
+                g.attrs["num_samples"] = t
+                g.attrs["init_state"] = np.asarray(demo["states"][0], dtype=np.float64)
+                g.attrs["model_file"] = demo.get("model_file", "")
+                total += t
+            data.attrs["problem_info"] = json.dumps(info)
+            data.attrs["macros_image_convention"] = image_convention
+            data.attrs["num_demos"] = len(demos)
+            data.attrs["total"] = total
+            for key, value in attrs.items():
+                data.attrs[key] = value if isinstance(value, (str, int, float)) else json.dumps(value)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path

@@ -1,0 +1,30 @@
+# LIBERO-GOAL at a CPU-feasible scale, SOF vs BC, on scripted demonstrations made here (extra sofdata[libero]):
+# the 6 LIBERO-GOAL tasks the scripted generator covers, per task 30 successful episodes of which 10
+# action-labeled (the paper: 50 action-free videos + 10 labeled), 64x64 agentview frames, tiny presets;
+# evaluation from the suite's first 10 init states per task (LIBERO's check_success, 300-step limit).
+# The demos are written as LIBERO-layout HDF5 files under hdf5_dir, then read like downloaded ones.
+# Cost on 2 loaded cores: see the issue-19 report (state-only simulation ~4-8 s per episode,
+# rendering ~0.1-0.3 s per 64x64 frame, episodes ~130-240 steps).
+name: libero-goal-cpu
+description: SOF vs BC on 6 scripted LIBERO-GOAL tasks at CPU scale
+store: data/libero-goal-cpu.zarr
+runs: runs/libero-goal-cpu
+sources:
+  - kind: libero-sim
+    options:
+      hdf5_dir: data/libero-goal-cpu-hdf5
+      suite: libero_goal
+      tasks: [put_the_bowl_on_the_plate, put_the_bowl_on_the_stove, put_the_bowl_on_top_of_the_cabinet,
+              put_the_cream_cheese_in_the_bowl, put_the_wine_bottle_on_top_of_the_cabinet,
+              put_the_wine_bottle_on_the_rack]
+      episodes: 30
+      labeled: 10
+      size: 64
+stages:
+  flow: {estimator: dis, preset: medium}
+  train-tokenizer: {preset: tiny, steps: 1500}
+  tokenize: {stride: 1}
+  train-policy: {preset: tiny, steps: 1500}
+  train-flow2action: {preset: tiny, steps: 1500, inputs: recon}
+  train-bc: {preset: tiny, steps: 1500}
+  evaluate: {env: libero, suite: libero_goal, policies: [sof, bc], init_states: 10, size: 64, videos: 1, decoding: greedy}
