@@ -94,7 +94,8 @@ def _evaluate_libero(policies: Sequence[str], out_dir: Path, *, suite: str, task
     out_dir = Path(out_dir)
     results = []
     for kind in policies:
-        policy = {"scripted": LiberoScriptedPolicy, "random": LiberoRandomPolicy}.get(kind, lambda: build(kind))()
+        own = {"scripted": LiberoScriptedPolicy, "random": LiberoRandomPolicy}
+        policy = own[kind]() if kind in own else build(kind)
         if on_policy:
             on_policy(kind, names)
         results.append(evaluate_libero(policy, suite, names, init_states=init_states, episodes=episodes, method=kind,

@@ -101,7 +101,7 @@ def _package_root() -> Path:
     spec = importlib.util.find_spec("libero")
     if spec is None or not spec.submodule_search_locations:
         raise _missing_extra("libero")
-    return Path(list(spec.submodule_search_locations)[0]) / "libero"
+    return Path(next(iter(spec.submodule_search_locations))) / "libero"
 
 
 def write_config(assets: Path) -> Path:
@@ -275,13 +275,13 @@ class LiberoTask:
     def close(self) -> None:
         try:
             self.env.close()
-        except Exception as err:  # robosuite's renderer may already be gone at interpreter exit
+        except Exception as err:  # noqa: BLE001  (robosuite's renderer may be gone at interpreter exit)
             log.debug("closing LIBERO env: %s", err)
 
-    def __enter__(self) -> "LiberoTask":
+    def __enter__(self) -> LiberoTask:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 

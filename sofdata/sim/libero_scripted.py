@@ -44,12 +44,12 @@ class Phase:
     ``grip``; done within ``tol`` metres or after ``steps`` steps (``hold`` phases wait ``steps``)."""
 
     name: str
-    target: Callable[["Ctx"], np.ndarray] | None
+    target: Callable[[Ctx], np.ndarray] | None
     grip: float
     steps: int = 60
     tol: float = 0.01
     hold: bool = False
-    yaw: Callable[["Ctx"], float] | None = None
+    yaw: Callable[[Ctx], float] | None = None
     speed: float = 1.0
 
 
@@ -181,73 +181,11 @@ def _top(obj_site: str) -> Callable[[Ctx], np.ndarray]:
     return lambda c: c.site(obj_site)
 
 
-def push(obj: str, goal: Callable[[Ctx], np.ndarray], *, radius: float, height: float = 0.012,
-         rounds: int = 2) -> list[Phase]:
-    """Push ``obj`` (a flat object of ``radius``) over the table to ``goal`` with the closed gripper, in
-    ``rounds`` strokes (each re-aimed from where the object lies)."""
-    back = radius + 0.03
-
-    def direction(c: Ctx) -> np.ndarray:
-        d = (goal(c) - c.obj(obj))[:2]
-        return d / max(np.linalg.norm(d), 1e-6)
-
-    def behind(c: Ctx, z: float) -> np.ndarray:
-        d = direction(c)
-        p = c.obj(obj)[:2] - d * back
-        return np.array([p[0], p[1], z])
-
-    def stroke_end(c: Ctx) -> np.ndarray:
-        d = direction(c)
-        p = goal(c)[:2] - d * (radius + 0.008)
-        return np.array([p[0], p[1], c.obj(obj)[2] + height])
-
-    phases: list[Phase] = []
-    for r in range(rounds):
-        phases += [
-            Phase(f"above-{r}", lambda c: behind(c, c.obj(obj)[2] + 0.10), CLOSE, steps=80, tol=0.01),
-            Phase(f"down-{r}", lambda c: behind(c, c.obj(obj)[2] + height), CLOSE, steps=50, tol=0.006, speed=0.5),
-            Phase(f"push-{r}", stroke_end, CLOSE, steps=100, tol=0.006, speed=0.4),
-            Phase(f"up-{r}", lambda c: c.eef() + np.array([0.0, 0.0, 0.08]), CLOSE, steps=30, tol=0.02),
-        ]
-    return phases
-
-
-def turn_knob(knob_site: Callable[[Ctx], np.ndarray], *, angle: float = 0.9, dz: float = 0.0) -> list[Phase]:
-    """Grip a knob that turns about the vertical and turn the wrist by ``angle`` (counter-clockwise)."""
-    return [
-        Phase("pre-grasp", _at(knob_site, 0, 0, dz + 0.10), OPEN, steps=80, tol=0.01, yaw=lambda c: 0.0),
-        Phase("descend", _at(knob_site, 0, 0, dz), OPEN, steps=50, tol=0.006, speed=0.5),
-        Phase("close", None, CLOSE, steps=12, hold=True),
-        Phase("turn", None, CLOSE, steps=40, hold=True, yaw=lambda c: angle),
-        Phase("release", None, OPEN, steps=10, hold=True),
-        Phase("retreat", lambda c: c.eef() + np.array([0.0, 0.0, 0.08]), OPEN, steps=30, tol=0.02),
-    ]
-
-
-def _knob(c: Ctx) -> np.ndarray:
-    """Centre of the stove's knob (the body of its hinge joint)."""
-    raw = c.env.raw
-    m = raw.sim.model
-    jid = m.joint_name2id("flat_stove_1_button")
-    return np.asarray(raw.sim.data.body_xpos[m.jnt_bodyid[jid]], dtype=np.float64).copy() + KNOB_OFFSET
-
-
-def _knob_geom(c: Ctx) -> np.ndarray:
-    raw = c.env.raw
-    return np.asarray(raw.sim.data.geom_xpos[raw.sim.model.geom_name2id("flat_stove_1_g19")], dtype=np.float64).copy()
-
-
-KNOB_OFFSET = np.zeros(3)
-
-
 # The Panda's fingers close along world y (at yaw 0): grip the bowl's wall on its -y side, where the
 # wall (5 mm thick) is 4.7-5.2 cm from the bowl's axis, 3-4.5 cm above its foot.
 BOWL_GRASP = (0.0, -0.048, 0.03)
 
 PLANS: dict[str, Callable[[], list[Phase]]] = {
-    "push_the_plate_to_the_front_of_the_stove": lambda: push(
-        "plate_1", _top("main_table_stove_front_region"), radius=0.069),
-    "turn_on_the_stove": lambda: turn_knob(_knob_geom, dz=0.02),
     "put_the_bowl_on_the_plate": lambda: pick_place(
         "akita_black_bowl_1", lambda c: c.obj("plate_1") + np.array([0, 0, 0.01]), grasp=BOWL_GRASP),
     "put_the_bowl_on_the_stove": lambda: pick_place(
