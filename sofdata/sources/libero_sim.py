@@ -36,11 +36,13 @@ TRAIN_SEED_BASE = 0
 class LiberoSimSource:
     name = "libero-sim"
 
-    def __init__(self, hdf5_dir: str | Path, suite: str = "libero_goal", tasks: list[str] | None = None,
+    def __init__(self, hdf5_dir: str | Path | None = None, suite: str = "libero_goal", tasks: list[str] | None = None,
                  episodes: int = 10, labeled: int = 0, size: int = 128, seed: int = 0,
                  eye_in_hand: bool = False, assets: str | Path | None = None) -> None:
         from sofdata.sim.libero_env import SUITES
 
+        if not hdf5_dir:
+            raise ConfigError("libero-sim needs hdf5_dir: the folder its LIBERO-layout HDF5 files are written to")
         if suite not in SUITES:
             raise ConfigError(f"unknown LIBERO suite {suite!r}; expected one of {', '.join(SUITES)}")
         if episodes < 1:
