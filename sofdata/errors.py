@@ -62,6 +62,12 @@ def reason(err: BaseException) -> str:
     return first if len(first) <= MAX_REASON else first[: MAX_REASON - 3] + "..."
 
 
+def item_error(label: str, err: BaseException) -> str:
+    """``"<label>: <reason>"``; a reason that already names the item ("episode e1: ...") is not prefixed twice."""
+    why = reason(err)
+    return why if why.startswith(f"{label}:") else f"{label}: {why}"
+
+
 class isolate:
     """``with isolate(errors, "episode e1"): work()`` -- an item error inside becomes the line
     ``"episode e1: <reason>"`` appended to ``errors`` (and ``self.error``) and is swallowed; fatal
@@ -82,9 +88,7 @@ class isolate:
         import logging
 
         logging.getLogger("sofdata").debug("%s failed", self.label, exc_info=(exc_type, exc, tb))
-        why = reason(exc)
-        # A message that already names the item ("episode e1: ...") is not prefixed twice.
-        self.error = why if why.startswith(f"{self.label}:") else f"{self.label}: {why}"
+        self.error = item_error(self.label, exc)
         if self.errors is not None:
             self.errors.append(self.error)
         return True

@@ -30,7 +30,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sofdata.errors import ConfigError, ProductError, is_item_error, reason
+from sofdata.errors import ConfigError, ProductError, is_item_error, item_error
 from sofdata.flow.base import (
     Estimator,
     estimator_options,
@@ -517,7 +517,7 @@ def run_pipeline(
         if isinstance(result, BaseException) and not is_item_error(result):
             raise result
         if isinstance(result, BaseException):
-            msg = f"episode {job.ep.id}: {reason(result)}"
+            msg = item_error(f"episode {job.ep.id}", result)
             report.errors.append(msg)
         else:
             total += result
@@ -653,7 +653,7 @@ def _run_flow_parallel(store: Store, episodes: list[Episode], version: str, conf
     def failed(eid: str, exc: Exception) -> None:
         if not is_item_error(exc):
             raise exc
-        err = f"episode {eid}: {reason(exc)}"
+        err = item_error(f"episode {eid}", exc)
         report.errors.append(err)
         if on_episode:
             on_episode(eid, err)
