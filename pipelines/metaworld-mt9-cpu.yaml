@@ -1,7 +1,10 @@
-# The paper's MT9 split at a CPU-feasible scale (about 45 minutes on 2 cores):
+# The paper's MT9 split at a CPU-feasible scale (57 minutes of stages on 2 cores, measured with 3 seeds):
 # per task 30 episodes of which 10 action-labeled, 64x64 frames, small presets,
 # 25 seeded evaluation rollouts per task for SOF and BC, 3 training seeds for the skill policy,
 # Flow2Action and BC (one shared tokenizer); eval/results.md has mean +- SE over seeds beside the paper.
+# Measured on 2026-12-16 with this file (issue 15): SOF 0.67 +- 0.02 vs BC 0.73 +- 0.02 over 3 seeds (the paper:
+# 0.69 vs 0.57); the offline decomposition puts the loss in the skill policy's tokens (Flow2Action's action MSE
+# 0.048 on reconstructions, 0.072 on the policy's greedy tokens, BC 0.051).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
