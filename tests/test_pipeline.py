@@ -215,3 +215,33 @@ def test_seeded_training_stages_resume_per_seed(tmp_path, cli):
     assert "[train-bc] seed 3\n" in r.output and "[train-policy] up to date, skipped" in r.output
     with pytest.raises(ConfigError, match="seeds"):
         load_pipeline(pipe, ["seeds=[1, 1]"])
+
+
+def test_a_crash_inside_a_seeded_stage_leaves_it_not_done(tmp_path, cli, monkeypatch):
+    import sofdata.policy.train as policy_train
+    from sofdata.pipeline.runner import PipelineRun
+
+    pipe = _tiny_pipeline(tmp_path)
+    spec = yaml.safe_load(pipe.read_text())
+    spec["seeds"] = [3, 5]
+    spec["stages"]["train-bc"] = {"preset": "tiny", "steps": 2}
+    pipe.write_text(yaml.safe_dump(spec))
+    cli("run", pipe)
+    real = policy_train.train_bc
+
+    def dies_on_seed_5(*args, **kwargs):
+        if kwargs["seed"] == 5:
+            raise RuntimeError("killed mid-run")  # not a SofdataError: the run dies as on a crash
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(policy_train, "train_bc", dies_on_seed_5)
+    changed = load_pipeline(pipe, ["train-bc.steps=3"])
+    with pytest.raises(RuntimeError):
+        PipelineRun(changed).run()
+    state = json.loads((tmp_path / "runs" / "pipeline-state.json").read_text())
+    assert state["train-bc"]["status"] == "running" and list(state["train-bc"]["seeds_done"]) == ["3"]
+    monkeypatch.setattr(policy_train, "train_bc", real)
+    # Back to the options that were done: seed 5's folder was replaced by the crashed run, so it trains again.
+    r = cli("run", pipe)
+    assert "[train-bc] running" in r.output and "[train-bc] seed 5\n" in r.output
+    assert json.loads((tmp_path / "runs" / "pipeline-state.json").read_text())["train-bc"]["status"] == "done"

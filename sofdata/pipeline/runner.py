@@ -148,6 +148,10 @@ class PipelineRun:
                 self.say(f"[{stage}] running")
                 if forced:  # --from reruns the stage whole, every seed included
                     state.get(stage, {}).pop("seeds_done", None)
+                # Until it finishes, the stage is not done, whatever its record said: a crash now (the run
+                # folders are being replaced) must not leave an old "done" with a fingerprint that may match again.
+                state[stage] = {"status": "running", "started_at": time.time(), **_seeds_done(state, stage)}
+                self.save_state(state)
                 t0 = time.time()
                 try:
                     summary = STAGE_FUNCS[stage](self, self.options(stage), state)
@@ -193,6 +197,9 @@ class PipelineRun:
                 summaries[str(seed)] = prior.get("summary", {})
                 continue
             self.say(f"[{stage}] seed {seed}")
+            if finished.pop(str(seed), None) is not None:  # its folder is about to be replaced
+                record["seeds_done"] = finished
+                self.save_state(state)
             summaries[str(seed)] = work(out, seed)
             finished[str(seed)] = {"fingerprint": fingerprint, "summary": summaries[str(seed)]}
             record["seeds_done"] = finished
@@ -371,6 +378,9 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
                     for t in src.get("options", {}).get("tasks", [] if libero else PAPER_TASKS) or []]
     tasks = opts.get("tasks") or list(dict.fromkeys(source_tasks)) or (None if libero else list(PAPER_TASKS))
     episodes = opts.get("episodes", None if libero else 25)
+    assets = opts.get("assets") or next((src.get("options", {}).get("assets") for src in run.spec["sources"]
+                                         if src["kind"] == "libero-sim" and src.get("options", {}).get("assets")), None)
+    libero_assets = Path(assets) if assets else None
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         ev = evaluate(opts.get("policies", ["sof", "bc"]), out if seed is None else _fresh_dir(out), tasks=tasks,
@@ -381,6 +391,7 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
                       max_steps=opts.get("max_steps", None if libero else 500), videos=opts.get("videos", 1),
                       skill2action=run.run_dir("skill2action", seed), idm=run.run_dir("idm", seed),
                       env=env, suite=opts.get("suite", "libero_goal"), init_states=opts.get("init_states", 50),
+                      libero_assets=libero_assets,
                       on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x "
                                                          f"{episodes or opts.get('init_states', 50)} rollouts"))
         run.say(to_markdown(ev.results))

@@ -194,7 +194,7 @@ class _StagedGroup:
     def _write_whole(self, name: str, data: np.ndarray, chunk_t: int) -> None:
         data = np.ascontiguousarray(data)
         chunks = (max(1, min(chunk_t, len(data))), *data.shape[1:]) if data.ndim else ()
-        if data.size and data.dtype.kind in "iuf" and data.dtype.byteorder in "=<|":
+        if data.ndim and data.size and data.dtype.kind in "iuf" and data.dtype.byteorder in "=<|":
             metadata, doc = _array_metadata(data.shape, data.dtype.str, chunks[0], "numeric")
             array_dir = self.path / name
             array_dir.mkdir(parents=True, exist_ok=True)
