@@ -27,7 +27,7 @@ from sofdata.skills.segments import split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.store.frames import resize_frames
 from sofdata.train.presets import from_preset
-from sofdata.train.runs import load_checkpoint, resolve_device, restore_weights
+from sofdata.train.runs import load_trained, resolve_device
 from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
 from sofdata.train.trainer import Cadence
 
@@ -173,7 +173,4 @@ def train_idm(store_path: Any, out_dir: Path, cfg: IDMConfig, *, tokenizer: Path
 
 
 def load_idm(run_dir: Path, device: str = "cpu") -> tuple[InverseDynamics, dict[str, Any]]:
-    ckpt = load_checkpoint(run_dir, KIND)
-    model = InverseDynamics(IDMConfig(**ckpt["config"]))
-    restore_weights(model, ckpt["model"], Path(run_dir))
-    return model.to(resolve_device(device)).eval(), ckpt
+    return load_trained(run_dir, KIND, lambda c: InverseDynamics(IDMConfig(**c["config"])), device)

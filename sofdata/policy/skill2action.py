@@ -25,7 +25,7 @@ from sofdata.skills.segments import split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.store.frames import resize_frames, take_padded
 from sofdata.train.presets import from_preset
-from sofdata.train.runs import load_checkpoint, resolve_device, restore_weights
+from sofdata.train.runs import load_trained, resolve_device
 from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
 from sofdata.train.trainer import Cadence
 
@@ -217,7 +217,4 @@ def train_skill2action(store_path: Any, out_dir: Path, cfg: Skill2ActionConfig, 
 
 
 def load_skill2action(run_dir: Path, device: str = "cpu") -> tuple[Skill2Action, dict[str, Any]]:
-    ckpt = load_checkpoint(run_dir, KIND)
-    model = Skill2Action(Skill2ActionConfig(**ckpt["config"]))
-    restore_weights(model, ckpt["model"], Path(run_dir))
-    return model.to(resolve_device(device)).eval(), ckpt
+    return load_trained(run_dir, KIND, lambda c: Skill2Action(Skill2ActionConfig(**c["config"])), device)

@@ -18,7 +18,7 @@ from sofdata.skills.sampler import LoaderConfig, prefetching
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.store.frames import resize_frames, take_padded
-from sofdata.train.runs import load_checkpoint, resolve_device, restore_weights
+from sofdata.train.runs import load_checkpoint, load_trained, resolve_device
 from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
 from sofdata.train.trainer import Cadence
 
@@ -98,10 +98,8 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
 
 
 def load_policy(run_dir: Path, device: str = "cpu") -> tuple[SkillGPT, dict[str, Any]]:
-    ckpt = load_checkpoint(run_dir, "policy")
-    model = SkillGPT(PolicyConfig(**ckpt["config"]), ckpt["data"]["tasks"], ckpt["data"]["languages"])
-    restore_weights(model, ckpt["model"], Path(run_dir))
-    return model.to(resolve_device(device)).eval(), ckpt
+    return load_trained(run_dir, "policy", lambda c: SkillGPT(PolicyConfig(**c["config"]), c["data"]["tasks"],
+                                                             c["data"]["languages"]), device)
 
 
 # --- Flow2Action and BC: action-labeled episodes --------------------------------------------
@@ -244,10 +242,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
 
 
 def load_flow2action(run_dir: Path, device: str = "cpu") -> tuple[Flow2Action, dict[str, Any]]:
-    ckpt = load_checkpoint(run_dir, "flow2action")
-    model = Flow2Action(Flow2ActionConfig(**ckpt["config"]))
-    restore_weights(model, ckpt["model"], Path(run_dir))
-    return model.to(resolve_device(device)).eval(), ckpt
+    return load_trained(run_dir, "flow2action", lambda c: Flow2Action(Flow2ActionConfig(**c["config"])), device)
 
 
 def bc_batch(data: ActionData, rows: np.ndarray, chunk: int, device: torch.device):
@@ -299,7 +294,5 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
 
 
 def load_bc(run_dir: Path, device: str = "cpu") -> tuple[BCPolicyNet, dict[str, Any]]:
-    ckpt = load_checkpoint(run_dir, "bc")
-    model = BCPolicyNet(BCConfig(**ckpt["config"]), ckpt["data"]["tasks"], ckpt["data"]["languages"])
-    restore_weights(model, ckpt["model"], Path(run_dir))
-    return model.to(resolve_device(device)).eval(), ckpt
+    return load_trained(run_dir, "bc", lambda c: BCPolicyNet(BCConfig(**c["config"]), c["data"]["tasks"],
+                                                             c["data"]["languages"]), device)

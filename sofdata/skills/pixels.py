@@ -37,7 +37,7 @@ from sofdata.store.layout import CODES, SKILLS, STARTS
 from sofdata.store.lineage import code_version, config_hash
 from sofdata.store.stages import run_episodes
 from sofdata.store.writers import writing
-from sofdata.train.runs import checkpoint_hash, load_checkpoint, resolve_device, restore_weights
+from sofdata.train.runs import checkpoint_hash, load_trained, resolve_device
 from sofdata.train.stage import check_fresh, loop_config, run_training_stage
 from sofdata.train.trainer import Cadence, perplexity
 
@@ -198,10 +198,8 @@ def is_pixel_tokenizer(run_dir: Path) -> bool:
 
 
 def load_pixel_tokenizer(run_dir: Path, device: str = "cpu") -> tuple[PixelSkillTokenizer, dict[str, Any]]:
-    ckpt = load_checkpoint(run_dir, KIND)
-    model = PixelSkillTokenizer(TokenizerConfig.from_dict(ckpt["config"]), ckpt["data"].get("encoder_input", "frames"))
-    restore_weights(model, ckpt["model"], Path(run_dir))
-    return model.to(resolve_device(device)).eval(), ckpt
+    return load_trained(run_dir, KIND, lambda c: PixelSkillTokenizer(TokenizerConfig.from_dict(c["config"]),
+                                                                  c["data"].get("encoder_input", "frames")), device)
 
 
 @torch.no_grad()

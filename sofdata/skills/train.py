@@ -14,7 +14,7 @@ from sofdata.skills.model import SkillTokenizer, TokenizerConfig
 from sofdata.skills.sampler import prefetching, training_segments
 from sofdata.skills.segments import SegmentData, split_episodes
 from sofdata.store import open_store
-from sofdata.train.runs import has_checkpoint, load_checkpoint, resolve_device, restore_weights
+from sofdata.train.runs import has_checkpoint, load_checkpoint, load_trained, resolve_device
 from sofdata.train.stage import check_fresh, loop_config, run_training_stage
 from sofdata.train.trainer import Cadence, perplexity
 
@@ -158,7 +158,4 @@ def train_tokenizer(
 
 def load_tokenizer(run_dir: Path, device: str = "cpu") -> tuple[SkillTokenizer, dict[str, Any]]:
     """A trained tokenizer in eval mode and its checkpoint metadata (config, data lineage)."""
-    ckpt = load_checkpoint(run_dir, "tokenizer")
-    model = SkillTokenizer(TokenizerConfig.from_dict(ckpt["config"]))
-    restore_weights(model, ckpt["model"], Path(run_dir))
-    return model.to(resolve_device(device)).eval(), ckpt
+    return load_trained(run_dir, "tokenizer", lambda c: SkillTokenizer(TokenizerConfig.from_dict(c["config"])), device)

@@ -12,7 +12,7 @@ import csv
 import json
 import math
 import os
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +67,16 @@ def load_checkpoint(run_dir: Path, kind: str) -> dict[str, Any]:
         found = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ConfigError(f"{path}: expected a {kind} checkpoint, found {found!r}")
     return ckpt
+
+
+def load_trained(run_dir: Path, kind: str, build: Callable[[dict[str, Any]], torch.nn.Module],
+                 device: str = "cpu") -> tuple[Any, dict[str, Any]]:
+    """A trained ``kind`` model in eval mode on ``device`` and its checkpoint: ``build(ckpt)`` makes the
+    model from the checkpoint's config and data, then its weights are restored (one-line errors)."""
+    ckpt = load_checkpoint(run_dir, kind)
+    model = build(ckpt)
+    restore_weights(model, ckpt["model"], Path(run_dir))
+    return model.to(resolve_device(device)).eval(), ckpt
 
 
 def restore_weights(model: torch.nn.Module, state: Any, path: Path) -> None:
