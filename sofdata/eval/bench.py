@@ -84,6 +84,30 @@ class EvalResult:
         }
 
 
+def run_episode(policy: Callable[[Any], np.ndarray], render: Callable[[], np.ndarray],
+                observe: Callable[[np.ndarray, int], Any], step: Callable[[np.ndarray], bool], limit: int, *,
+                policy_ms: list[float], record: bool = False, success: bool = False) -> tuple[bool, int, list]:
+    """One closed-loop rollout: render, ask the policy for a chunk (timed into ``policy_ms``), execute it
+    until success or ``limit`` steps, replan. Returns (success, steps, frames: empty unless ``record``)."""
+    frames: list[np.ndarray] = []
+    steps = 0
+    while steps < limit and not success:
+        image = render()
+        if record:
+            frames.append(image)
+        t0 = time.perf_counter()
+        chunk = np.atleast_2d(policy(observe(image, steps)))
+        policy_ms.append((time.perf_counter() - t0) * 1000)
+        for action in chunk:
+            success = step(action)
+            steps += 1
+            if success or steps >= limit:
+                break
+    if record:
+        frames.append(render())
+    return bool(success), steps, frames
+
+
 def evaluate_policy(
     policy: Policy, tasks: list[str], *, episodes: int = 25, method: str = "policy", camera: str = "corner",
     size: int = 128, seed: int = 0, max_steps: int = MAX_STEPS, video_dir: Path | None = None,
@@ -97,26 +121,23 @@ def evaluate_policy(
     for task in tasks:
         res = TaskResult(task, [], [])
         with MetaWorldTask(task, seed=seed, camera=camera, size=size, split="test") as env:
+            now: dict[str, np.ndarray] = {}  # the latest low-dim state, for privileged (scripted) policies
+
+            def step_env(action: np.ndarray, env: MetaWorldTask = env, now: dict = now) -> bool:
+                now["state"], done = env.step(action)
+                return done
+
+            def observe(image: np.ndarray, t: int, env: MetaWorldTask = env, now: dict = now) -> Observation:
+                return Observation(image, now["state"], env.task, instruction(env.task), t)
+
             for i in range(episodes):
-                state = env.reset(i, EVAL_SEED_BASE + seed * 100_000 + i)
+                now["state"] = env.reset(i, EVAL_SEED_BASE + seed * 100_000 + i)
                 if hasattr(policy, "reset"):
                     policy.reset(env.task)
                 record = video_dir is not None and i < videos_per_task
-                frames, success, step = [], False, 0
-                while step < max_steps and not success:
-                    image = env.render()
-                    if record:
-                        frames.append(image)
-                    t0 = time.perf_counter()
-                    chunk = np.atleast_2d(policy(Observation(image, state, env.task, instruction(env.task), step)))
-                    res.policy_ms.append((time.perf_counter() - t0) * 1000)
-                    for action in chunk:
-                        state, success = env.step(action)
-                        step += 1
-                        if success or step >= max_steps:
-                            break
+                success, step, frames = run_episode(policy, env.render, observe, step_env, max_steps,
+                                                    policy_ms=res.policy_ms, record=record)
                 if record:
-                    frames.append(env.render())
                     path = Path(video_dir) / f"{method}-{env.task}-{i:02d}.mp4"
                     write_video(path, frames, fps=20)
                     videos.append(str(path))
@@ -188,4 +209,4 @@ def write_results(results: list[EvalResult], out_dir: Path) -> tuple[Path, Path]
 
 
 __all__ = ["EvalResult", "Observation", "RandomPolicy", "ScriptedPolicy", "TaskResult",
-           "evaluate_policy", "results_table", "to_markdown", "write_results"]
+           "evaluate_policy", "results_table", "run_episode", "to_markdown", "write_results"]

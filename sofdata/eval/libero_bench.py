@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from sofdata.eval.bench import EvalResult, Observation, TaskResult
+from sofdata.eval.bench import EvalResult, Observation, TaskResult, run_episode
 
 
 @dataclass
@@ -77,23 +77,13 @@ def evaluate_libero(
                 if hasattr(policy, "reset"):
                     policy.reset(env.language)
                 record = video_dir is not None and i < videos_per_task
-                frames, success, step = [], env.check_success(), 0
-                while step < limit and not success:
-                    image = env.render()
-                    if record:
-                        frames.append(image)
-                    t0 = time.perf_counter()
-                    obs = LiberoObservation(image, env.get_state().astype(np.float32), env.language, env.language,
-                                            step, sim=env)
-                    chunk = np.atleast_2d(policy(obs))
-                    res.policy_ms.append((time.perf_counter() - t0) * 1000)
-                    for action in chunk:
-                        _, success = env.step(action)
-                        step += 1
-                        if success or step >= limit:
-                            break
+                success, step, frames = run_episode(
+                    policy, env.render,
+                    lambda image, t: LiberoObservation(image, env.get_state().astype(np.float32), env.language,
+                                                       env.language, t, sim=env),
+                    lambda action: env.step(action)[1], limit, policy_ms=res.policy_ms, record=record,
+                    success=env.check_success())
                 if record:
-                    frames.append(env.render())
                     path = Path(video_dir) / f"{method}-{info.name}-{i:02d}.mp4"
                     write_video(path, frames, fps=20)
                     videos.append(str(path))
