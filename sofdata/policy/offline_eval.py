@@ -127,7 +127,7 @@ def flow_signal(store_path: Any, version: str | None = None, *, resolutions: lis
         index = ep.flow_index(version)
         rows = np.unique(np.linspace(0, len(index) - 1, min(pairs, len(index))).astype(int))
         flow = ep.flow(version)[rows].astype(np.float32)
-        frames = resize_frames(ep.frames(), flow.shape[1:3])
+        frames = ep.frames(size=flow.shape[1:3])
         flows.append(flow)
         fa.append(frames[index[rows, 0]])
         fb.append(frames[index[rows, 1]])

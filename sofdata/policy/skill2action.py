@@ -138,7 +138,7 @@ def load_token_actions(eps: list[Episode], version: str, record: dict[str, Any],
         c, fidx = c[keep], fidx[keep]
         pairs = [take_padded(acts, int(t), cfg.horizon) for t in fidx]
         codes.append(c.astype(np.int64))
-        frames.append(resize_frames(ep.frames(), cfg.image_size)[fidx])
+        frames.append(ep.frames(size=cfg.image_size)[fidx])
         actions.append(np.stack([a for a, _ in pairs]).astype(np.float32))
         masks.append(np.stack([m for _, m in pairs]))
         samples.append(np.stack([np.full(len(c), pos), np.arange(len(c))], 1))

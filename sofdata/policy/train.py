@@ -17,7 +17,7 @@ from sofdata.policy.streaming import stream_actions, stream_tokens
 from sofdata.skills.sampler import LoaderConfig, prefetching
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
-from sofdata.store.frames import resize_frames, take_padded
+from sofdata.store.frames import take_padded
 from sofdata.train.runs import load_checkpoint, load_trained, resolve_device
 from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
 from sofdata.train.trainer import Cadence
@@ -44,7 +44,7 @@ def load_tokens(eps: list[Episode], version: str, flow: str, image_size: int, ta
     for pos, ep in enumerate(eps):
         c, starts = ep.skills(version)
         frame_idx = starts if flow is None else ep.flow_index(flow)[starts, 0]  # pixel skills start at frames
-        images.append(resize_frames(ep.frames(), image_size)[frame_idx])
+        images.append(ep.frames(size=image_size)[frame_idx])
         codes.append(c)
         tids.append(tasks.index(ep.task or ep.language))
         samples.append(np.stack([np.full(len(c), pos), np.arange(len(c))], 1))
@@ -136,7 +136,7 @@ def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_si
             n = len(idx)
         else:
             n = len(ep.actions())
-        frames.append(resize_frames(ep.frames(), image_size))
+        frames.append(ep.frames(size=image_size))
         actions.append(ep.actions())
         tids.append(tasks.index(ep.task or ep.language) if tasks else 0)
         samples.append(np.stack([np.full(n, pos), np.arange(n)], 1))

@@ -42,7 +42,6 @@ import numpy as np
 from sofdata.errors import ConfigError, ProductError
 from sofdata.skills.segments import SegmentData, load_segments, resize_flow
 from sofdata.store import Episode, Store
-from sofdata.store.frames import resize_frames
 from sofdata.store.layout import FLOW_CHUNK_T, FRAME_CHUNK_T
 from sofdata.train.runs import step_rng
 
@@ -156,7 +155,7 @@ class StoreReader:
         chunk = t // per
 
         def load() -> np.ndarray:
-            block = np.array(resize_frames(ep.frames(chunk * per, (chunk + 1) * per), size))
+            block = np.array(ep.frames(chunk * per, (chunk + 1) * per, size=size))
             block.setflags(write=False)  # shared by every batch that hits the cache
             return block
 

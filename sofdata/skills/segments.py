@@ -17,7 +17,7 @@ import numpy as np
 
 from sofdata.errors import DamagedDataError, ProductError
 from sofdata.store import Episode, Store
-from sofdata.store.frames import resize_frames, take_padded
+from sofdata.store.frames import take_padded
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +110,7 @@ def load_segments(
         try:
             flow = resize_flow(ep.flow(flow_version), resolution)
             index = ep.flow_index(flow_version)
-            frames = resize_frames(ep.frames(), image_size)[index[:, 0]]
+            frames = ep.frames(size=image_size)[index[:, 0]]
         except DamagedDataError as err:  # one line, and train on the others
             log.warning("%s: left out of training", err)
             continue

@@ -47,7 +47,7 @@ def encode_episode(model: SkillTokenizer, ep: Episode, flow_version: str, stride
     cfg = model.cfg
     flow = resize_flow(ep.flow(flow_version), cfg.resolution) / cfg.flow_scale
     index = ep.flow_index(flow_version)
-    images = resize_frames(ep.frames(), cfg.image_size)[index[:, 0]]
+    images = ep.frames(size=cfg.image_size)[index[:, 0]]
     starts = np.arange(0, len(flow), stride, dtype=np.int32)
     codes = []
     for s in range(0, len(starts), batch):

@@ -178,29 +178,76 @@ def _read_chunk(path: str) -> np.ndarray:
                 buf = _tls.buf = bigger
 
 
-def read_frames(array_dir: Path | str, shape: tuple[int, int], start: int, stop: int) -> np.ndarray:
-    """Frames ``start:stop`` of an image-coded frames array as one (t,H,W,3) RGB array.
+def jpeg_reduction(shape: tuple[int, int], size: tuple[int, int] | None) -> int:
+    """The largest JPEG decode reduction (1, 2, 4 or 8) that still leaves at least ``size`` pixels.
+
+    libjpeg scales the image down inside its inverse DCT (``cv2.IMREAD_REDUCED_COLOR_k``, output
+    ceil(H/k) x ceil(W/k)): a 480x640 frame wanted at 32 or 64 px decodes at 60x80 in about 0.4 ms
+    instead of 1.0 ms at full size plus the resize.
+    """
+    if size is None:
+        return 1
+    for k in (8, 4, 2):
+        if -(-shape[0] // k) >= size[0] and -(-shape[1] // k) >= size[1]:
+            return k
+    return 1
+
+
+_REDUCED_FLAG = {2: 16, 4: 32, 8: 64}  # the IMREAD_REDUCED_* bits without their IMREAD_COLOR (BGR) bit
+
+
+def decode_image_at(data: np.ndarray, shape: tuple[int, int], size: tuple[int, int] | None) -> np.ndarray:
+    """A stored frame of ``shape`` (H, W) decoded and resized (INTER_AREA) to ``size`` (h, w), or as it is.
+
+    JPEG data decodes reduced (``jpeg_reduction``) before the resize; PNG decodes in full. Every
+    reader of a frame at a working size goes through here, so the in-memory and the streaming
+    training loaders see identical pixels.
+    """
+    k = jpeg_reduction(shape, size) if len(data) > 2 and data[0] == 0xFF and data[1] == 0xD8 else 1
+    if k == 1:
+        img = decode_image(data)
+        want = (shape[0], shape[1], 3)
+    else:
+        flags = _REDUCED_FLAG[k] | (_IMREAD_RGB if _IMREAD_RGB is not None else 0)
+        img = cv2.imdecode(data, flags)
+        if img is None:
+            raise DamagedDataError(f"corrupt stored frame ({len(data)} bytes)")
+        if _IMREAD_RGB is None:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        want = (-(-shape[0] // k), -(-shape[1] // k), 3)
+    if img.shape != want:
+        raise DamagedDataError(f"frame is {img.shape[:2]} decoded at 1/{k}, expected {want[:2]} "
+                               f"(a {shape[0]}x{shape[1]} frame)")
+    if size is not None and img.shape[:2] != tuple(size):
+        img = cv2.resize(img, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def read_frames(array_dir: Path | str, shape: tuple[int, int], start: int, stop: int,
+                size: tuple[int, int] | None = None) -> np.ndarray:
+    """Frames ``start:stop`` of an image-coded frames array as one (t,H,W,3) RGB array, at ``size`` if given.
 
     One file read and one decode per frame; a single frame is returned without a copy.
     """
     base = f"{array_dir}/c/"
     out: np.ndarray | None = None
     n = max(0, stop - start)
-    want = (shape[0], shape[1], 3)
+    oh, ow = size if size is not None else shape
     for i, t in enumerate(range(start, stop)):
         try:
             data = _read_chunk(f"{base}{t}/0/0/0")
         except FileNotFoundError as err:
             raise DamagedDataError(f"{array_dir}: frame {t} is missing from the store") from err
-        img = decode_image(data)
-        if img.shape != want:
-            raise DamagedDataError(f"{array_dir}: frame {t} is {img.shape}, expected {want}")
+        try:
+            img = decode_image_at(data, shape, size)
+        except DamagedDataError as err:
+            raise DamagedDataError(f"{array_dir}: frame {t}: {err}") from err
         if n == 1:
             return img[None]
         if out is None:
-            out = np.empty((n, shape[0], shape[1], 3), np.uint8)
+            out = np.empty((n, oh, ow, 3), np.uint8)
         out[i] = img
-    return out if out is not None else np.empty((0, shape[0], shape[1], 3), np.uint8)
+    return out if out is not None else np.empty((0, oh, ow, 3), np.uint8)
 
 
 @dataclass(frozen=True)

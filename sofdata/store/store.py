@@ -17,6 +17,7 @@ import zarr
 from sofdata.errors import DamagedDataError, ProductError, StoreError
 from sofdata.store import layout
 from sofdata.store.frame_codec import FrameCodec, read_frames
+from sofdata.store.frames import resize_frames
 from sofdata.store.integrity import CheckedArray, open_checked, read_json
 from sofdata.store.writer import (
     EpisodeWriter,
@@ -92,16 +93,25 @@ class Episode:
         """How the frames are stored: raw (Blosc array; stores before schema 2), png, jpeg:Q or source."""
         return str(self.meta.get("frame_codec", "raw"))
 
-    def frames(self, start: int = 0, stop: int | None = None) -> np.ndarray:
-        """(T,H,W,3) uint8 RGB frames in true orientation (or the slice ``start:stop``)."""
+    def frames(self, start: int = 0, stop: int | None = None, size: int | tuple[int, int] | None = None) -> np.ndarray:
+        """(T,H,W,3) uint8 RGB frames in true orientation (or the slice ``start:stop``).
+
+        ``size`` (h = w, or (h, w)): the frames resized with INTER_AREA, as ``resize_frames`` does;
+        JPEG-coded frames then decode at a reduced scale first (``frame_codec.decode_image_at``),
+        several times faster when the size is a fraction of the camera's. Readers that want frames
+        at a working size pass it here, so every loader sees the same pixels.
+        """
+        hw = None if size is None else ((size, size) if isinstance(size, int) else tuple(size))
+        if hw == (self.height, self.width):
+            hw = None
         if self.frame_codec == "raw":
             if self._raw_frames is None:  # opened once per Episode (metadata parsing cost about 1 ms a read)
                 self._raw_frames = self._array(layout.FRAMES)
-            return self._raw_frames[start:stop]
+            return resize_frames(self._raw_frames[start:stop], hw)
         lo, hi, _ = slice(start, stop).indices(self.num_frames)
         if self._frames_dir is None:  # the path arithmetic cost about 50 us per read, as much as the file read
             self._frames_dir = str(self.path / layout.FRAMES)
-        return read_frames(self._frames_dir, (self.height, self.width), lo, max(lo, hi))
+        return read_frames(self._frames_dir, (self.height, self.width), lo, max(lo, hi), hw)
 
     def iter_frames(self, batch: int = layout.FRAME_CHUNK_T) -> Iterator[np.ndarray]:
         for s in range(0, self.num_frames, batch):

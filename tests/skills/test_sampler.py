@@ -65,8 +65,9 @@ def test_stream_segments_equal_memory_for_a_seed(tmp_path):
         np.testing.assert_array_equal(f_mem.reshape(-1, 2)[::7], f_stream.reshape(-1, 2)[::7])
 
 
-def test_stream_actions_equal_memory_on_an_image_coded_store(tmp_path):
-    store = _labeled_store(tmp_path / "s.zarr")
+@pytest.mark.parametrize("size", [20, 96])  # 96 px frames read at 16 px decode at a quarter scale
+def test_stream_actions_equal_memory_on_an_image_coded_store(tmp_path, size):
+    store = _labeled_store(tmp_path / "s.zarr", size=size)
     eps = store.episodes()
     assert {e.frame_codec for e in eps} == {"jpeg:90"}
     mem = load_actions(eps, "syn", 8, 16, ["task0", "task1"])
