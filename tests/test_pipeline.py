@@ -245,3 +245,22 @@ def test_a_crash_inside_a_seeded_stage_leaves_it_not_done(tmp_path, cli, monkeyp
     r = cli("run", pipe)
     assert "[train-bc] running" in r.output and "[train-bc] seed 5\n" in r.output
     assert json.loads((tmp_path / "runs" / "pipeline-state.json").read_text())["train-bc"]["status"] == "done"
+
+
+def test_workers_change_how_not_what_so_no_stage_goes_stale(tmp_path, cli):
+    from sofdata.errors import ConfigError
+    from sofdata.pipeline.spec import load_pipeline
+
+    pipe = _tiny_pipeline(tmp_path)
+    cli("run", pipe)
+    r = cli("status", pipe, "--json", "--set", "workers=2")
+    assert {row["state"] for row in json.loads(r.output)} == {"done"}
+    from sofdata.pipeline.runner import PipelineRun
+
+    spec = load_pipeline(pipe, ["evaluate.workers=3", "evaluate.episodes=2"])
+    run = PipelineRun(spec)
+    assert run.options("evaluate") == {"episodes": 2} and run.workers == 1
+    r = cli("status", pipe, "--json", "--set", "tokenize.stride=1")
+    assert {row["stage"]: row["state"] for row in json.loads(r.output)}["tokenize"] == "stale"  # the control
+    with pytest.raises(ConfigError, match="workers"):
+        load_pipeline(pipe, ["workers=0"])

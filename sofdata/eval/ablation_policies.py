@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sofdata.eval.bench import Observation
+from sofdata.eval.bench import Observation, task_seed
 from sofdata.policy.idm import load_idm
 from sofdata.policy.skill2action import load_skill2action
 from sofdata.policy.train import load_policy
@@ -24,7 +24,11 @@ class _TokenPlanner:
     def __init__(self, policy, execute_steps: int, decoding: str, seed: int = 0) -> None:
         self.policy, self.execute_steps, self.decoding = policy, execute_steps, decoding
         self.device = next(policy.parameters()).device
+        self.seed = seed
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    def seed_task(self, task: str) -> None:
+        self.generator.manual_seed(self.seed * 1_000_003 + task_seed(task))
 
     def reset(self, task: str) -> None:
         pass

@@ -3,7 +3,9 @@
 A policy is a callable ``policy(obs) -> actions (K,4)``; the bench executes the
 K actions, then asks again (action chunking). ``obs`` carries the upright
 image, the low-dim state (for scripted experts only), the task and its
-instruction. An optional ``policy.reset(task)`` is called before each episode.
+instruction. An optional ``policy.reset(task)`` is called before each episode, and an optional
+``policy.seed_task(task)`` before each task's first one: a policy that samples reseeds there, so a
+task's rollouts do not depend on which tasks ran before it (or in which process: ``evaluate --workers``).
 Evaluation rollouts use MT1's test goals and reset seeds from
 ``EVAL_SEED_BASE`` on, disjoint from every training episode.
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -84,6 +87,11 @@ class EvalResult:
         }
 
 
+def task_seed(task: str) -> int:
+    """A stable per-task number for reseeding sampling policies (``seed_task``)."""
+    return zlib.crc32(task.encode())
+
+
 def run_episode(policy: Callable[[Any], np.ndarray], render: Callable[[], np.ndarray],
                 observe: Callable[[np.ndarray, int], Any], step: Callable[[np.ndarray], bool], limit: int, *,
                 policy_ms: list[float], record: bool = False, success: bool = False) -> tuple[bool, int, list]:
@@ -120,6 +128,8 @@ def evaluate_policy(
     results, videos = [], []
     for task in tasks:
         res = TaskResult(task, [], [])
+        if hasattr(policy, "seed_task"):
+            policy.seed_task(task)
         with MetaWorldTask(task, seed=seed, camera=camera, size=size, split="test") as env:
             now: dict[str, np.ndarray] = {}  # the latest low-dim state, for privileged (scripted) policies
 
@@ -171,7 +181,11 @@ class RandomPolicy:
     """Uniform random actions (the floor, near 0)."""
 
     def __init__(self, seed: int = 0) -> None:
+        self.seed = seed
         self.rng = np.random.default_rng(seed)
+
+    def seed_task(self, task: str) -> None:
+        self.rng = np.random.default_rng([self.seed, task_seed(task)])
 
     def __call__(self, obs: Observation) -> np.ndarray:
         return self.rng.uniform(-1, 1, (1, 4)).astype(np.float32)
@@ -209,4 +223,4 @@ def write_results(results: list[EvalResult], out_dir: Path) -> tuple[Path, Path]
 
 
 __all__ = ["EvalResult", "Observation", "RandomPolicy", "ScriptedPolicy", "TaskResult",
-           "evaluate_policy", "results_table", "run_episode", "to_markdown", "write_results"]
+           "evaluate_policy", "results_table", "run_episode", "task_seed", "to_markdown", "write_results"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sofdata.eval.bench import Observation
+from sofdata.eval.bench import Observation, task_seed
 from sofdata.policy.train import load_bc, load_flow2action, load_policy
 from sofdata.skills.tokenize import decode_plan
 from sofdata.skills.train import load_tokenizer
@@ -25,7 +25,12 @@ class SOFPolicy:
         self.execute_steps = execute_steps
         self.decoding = decoding
         self.device = next(policy.parameters()).device
+        self.seed = seed
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    def seed_task(self, task: str) -> None:
+        """Top-k decoding restarts from a per-task seed (``bench.evaluate_policy``)."""
+        self.generator.manual_seed(self.seed * 1_000_003 + task_seed(task))
 
     @classmethod
     def from_runs(cls, tokenizer: Path, policy_run: Path, flow2action: Path, *, device: str = "cpu",

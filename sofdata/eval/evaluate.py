@@ -62,62 +62,114 @@ class Evaluation:
 
 
 def evaluate(
-    policies: Sequence[str], out_dir: Path, *, tasks: Sequence[str] | None = None, episodes: int = 25,
+    policies: Sequence[str], out_dir: Path, *, tasks: Sequence[str] | None = None, episodes: int | None = 25,
     tokenizer: Path | None = None, policy_run: Path | None = None, flow2action: Path | None = None,
     bc_run: Path | None = None, device: str = "auto", execute_steps: int | None = None, decoding: str = "topk",
-    camera: str = "corner", size: int = 128, max_steps: int = 500, videos: int = 1,
+    camera: str = "corner", size: int = 128, max_steps: int | None = 500, videos: int = 1,
     on_policy: Callable[[str, list[str]], None] | None = None,
     skill2action: Path | None = None, idm: Path | None = None,
     env: str = "metaworld", suite: str = "libero_goal", init_states: int = 50, libero_assets: Path | None = None,
+    workers: int = 1,
 ) -> Evaluation:
     """Seeded closed-loop rollouts of each policy on ``tasks`` (default: the paper's 9); writes
     ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``.
 
     ``env="libero"``: rollouts in LIBERO ``suite`` from its first ``init_states`` init states
-    (``episodes`` per task, default one per init state; ``max_steps`` 0 = the suite's limit)."""
+    (``episodes`` per task, default one per init state; ``max_steps`` 0 = the suite's limit).
+
+    ``workers`` > 1: every (policy, task) is a job for a pool of that many processes (one torch
+    thread each). Rollouts are seeded per task and episode, and sampling policies reseed per task
+    (``bench.evaluate_policy``), so the results equal those of one process; a method's ``seconds``
+    is then the sum of its tasks' seconds.
+    """
+    out_dir = Path(out_dir)
+    runs = {"tokenizer": tokenizer, "policy_run": policy_run, "flow2action": flow2action, "bc_run": bc_run,
+            "device": device, "execute_steps": execute_steps, "decoding": decoding, "skill2action": skill2action,
+            "idm": idm}
     if env == "libero":
-        return _evaluate_libero(policies, out_dir, suite=suite, tasks=tasks, init_states=init_states,
-                                episodes=episodes, camera=camera, size=size, max_steps=max_steps, videos=videos,
-                                assets=libero_assets, on_policy=on_policy,
-                                build=lambda kind: build_policy(
-                                    kind, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action,
-                                    bc_run=bc_run, device=device, execute_steps=execute_steps, decoding=decoding,
-                                    skill2action=skill2action, idm=idm))
-    if env != "metaworld":
+        from sofdata.sim.libero_env import resolve_tasks
+
+        task_list = [t.name for t in resolve_tasks(suite, list(tasks) if tasks else None, libero_assets)]
+        rollout = {"suite": suite, "init_states": init_states, "episodes": episodes, "camera": camera,
+                   "size": size, "max_steps": max_steps or None, "video_dir": out_dir / "videos",
+                   "videos_per_task": videos, "assets": libero_assets}
+    elif env == "metaworld":
+        from sofdata.sim.metaworld_env import PAPER_TASKS
+
+        task_list = list(tasks) if tasks else list(PAPER_TASKS)
+        rollout = {"episodes": episodes or 25, "camera": camera, "size": size, "max_steps": max_steps or 500,
+                   "video_dir": out_dir / "videos", "videos_per_task": videos}
+    else:
         raise ConfigError(f"--env {env!r}: expected metaworld or libero")
-    from sofdata.sim.metaworld_env import PAPER_TASKS
-
-    task_list = list(tasks) if tasks else list(PAPER_TASKS)
-    out_dir = Path(out_dir)
-    results = []
-    for kind in policies:
-        policy = build_policy(kind, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action,
-                              bc_run=bc_run, device=device, execute_steps=execute_steps, decoding=decoding,
-                              skill2action=skill2action, idm=idm)
-        if on_policy:
-            on_policy(kind, task_list)
-        results.append(evaluate_policy(policy, task_list, episodes=episodes, method=kind, camera=camera, size=size,
-                                       max_steps=max_steps, video_dir=out_dir / "videos", videos_per_task=videos))
+    if workers < 1:
+        raise ConfigError(f"--workers {workers}: expected at least 1")
+    if workers > 1:
+        results = _evaluate_in_processes(env, policies, task_list, runs, rollout, workers, on_policy)
+    else:
+        results = []
+        for kind in policies:
+            policy = _build(env, kind, runs)
+            if on_policy:
+                on_policy(kind, task_list)
+            results.append(_merge(kind, [_rollout(env, policy, kind, task, rollout) for task in task_list]))
     js, md = write_results(results, out_dir)
     return Evaluation(results, js, md)
 
 
-def _evaluate_libero(policies: Sequence[str], out_dir: Path, *, suite: str, tasks: Sequence[str] | None,
-                     init_states: int, episodes: int | None, camera: str, size: int, max_steps: int | None,
-                     videos: int, assets: Path | None, on_policy, build) -> Evaluation:
-    from sofdata.eval.libero_bench import LiberoRandomPolicy, LiberoScriptedPolicy, evaluate_libero
-    from sofdata.sim.libero_env import resolve_tasks
+def _build(env: str, kind: str, runs: dict):
+    if env == "libero" and kind in ("scripted", "random"):
+        from sofdata.eval.libero_bench import LiberoRandomPolicy, LiberoScriptedPolicy
 
-    names = [t.name for t in resolve_tasks(suite, list(tasks) if tasks else None, assets)]
-    out_dir = Path(out_dir)
-    results = []
-    for kind in policies:
-        own = {"scripted": LiberoScriptedPolicy, "random": LiberoRandomPolicy}
-        policy = own[kind]() if kind in own else build(kind)
-        if on_policy:
-            on_policy(kind, names)
-        results.append(evaluate_libero(policy, suite, names, init_states=init_states, episodes=episodes, method=kind,
-                                       camera=camera, size=size, max_steps=max_steps or None,
-                                       video_dir=out_dir / "videos", videos_per_task=videos, assets=assets))
-    js, md = write_results(results, out_dir)
-    return Evaluation(results, js, md)
+        return {"scripted": LiberoScriptedPolicy, "random": LiberoRandomPolicy}[kind]()
+    return build_policy(kind, **runs)
+
+
+def _rollout(env: str, policy, kind: str, task: str, rollout: dict) -> EvalResult:
+    """One task's rollouts of one policy."""
+    if env == "libero":
+        from sofdata.eval.libero_bench import evaluate_libero
+
+        opts = dict(rollout)
+        return evaluate_libero(policy, opts.pop("suite"), [task], method=kind, **opts)
+    return evaluate_policy(policy, [task], method=kind, **rollout)
+
+
+def _merge(kind: str, parts: list[EvalResult]) -> EvalResult:
+    return EvalResult(kind, [t for p in parts for t in p.tasks], sum(p.seconds for p in parts),
+                      [v for p in parts for v in p.videos])
+
+
+_WORKER_POLICIES: dict[tuple, object] = {}  # a worker process builds each policy once, for all its tasks
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # the workers share the cores: one thread each (README: OMP_NUM_THREADS)
+
+
+def _worker_rollout(env: str, kind: str, task: str, runs: dict, rollout: dict) -> EvalResult:
+    key = (env, kind, *sorted((k, str(v)) for k, v in runs.items()))
+    policy = _WORKER_POLICIES.get(key)
+    if policy is None:
+        policy = _WORKER_POLICIES[key] = _build(env, kind, runs)
+    return _rollout(env, policy, kind, task, rollout)
+
+
+def _evaluate_in_processes(env: str, policies: Sequence[str], tasks: list[str], runs: dict, rollout: dict,
+                           workers: int, on_policy: Callable[[str, list[str]], None] | None) -> list[EvalResult]:
+    """Every (policy, task) as one job over ``workers`` spawned processes, merged in the sequential order."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    for kind in policies:  # a missing or damaged run fails here, with its one-line error, before any process starts
+        _build(env, kind, runs)
+    with ProcessPoolExecutor(max_workers=min(workers, len(policies) * len(tasks)) or 1,
+                             mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
+        jobs = {}
+        for kind in policies:
+            if on_policy:
+                on_policy(kind, tasks)
+            for task in tasks:
+                jobs[kind, task] = pool.submit(_worker_rollout, env, kind, task, runs, rollout)
+        return [_merge(kind, [jobs[kind, task].result() for task in tasks]) for kind in policies]

@@ -69,6 +69,8 @@ def evaluate_libero(
     results, videos = [], []
     for info in infos:
         res = TaskResult(info.name, [], [])
+        if hasattr(policy, "seed_task"):
+            policy.seed_task(info.language)
         with LiberoTask(suite, info.name, size=size, camera=camera, assets=assets) as env:
             k = max(1, min(init_states, len(env.init_states)))
             limit = max_steps or env.max_steps

@@ -70,7 +70,15 @@ class PipelineRun:
         return [s for s in STAGES if s == "ingest" or s in configured]
 
     def options(self, stage: str) -> dict[str, Any]:
-        return dict(self.spec["stages"].get(stage, {}) or {})
+        """A stage's options as they enter its fingerprint (``workers`` changes how, not what: left out)."""
+        opts = dict(self.spec["stages"].get(stage, {}) or {})
+        opts.pop("workers", None)
+        return opts
+
+    @property
+    def workers(self) -> int:
+        """Processes for ingest and evaluate (the pipeline's ``workers``, default 1)."""
+        return int(self.spec.get("workers", 1))
 
     # fingerprints ----------------------------------------------------------
     def ingest_fingerprint(self) -> str:
@@ -229,7 +237,8 @@ def _ingest(run: PipelineRun, _opts: dict[str, Any], _state: dict[str, Any]) -> 
         report = ingest(src["kind"], [Path(p) for p in src.get("paths", [])], run.store,
                         source_options=src.get("options", {}),
                         options=IngestOptions(resize_hw=parse_hw(src.get("resize")),
-                                              frame_codec=src.get("frame_codec", "source")))
+                                              frame_codec=src.get("frame_codec", "source")),
+                        workers=run.workers if run.workers > 1 else None)
         written += len(report.written)
         skipped += len(report.skipped)
         errors += report.errors
@@ -381,6 +390,7 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
     assets = opts.get("assets") or next((src.get("options", {}).get("assets") for src in run.spec["sources"]
                                          if src["kind"] == "libero-sim" and src.get("options", {}).get("assets")), None)
     libero_assets = Path(assets) if assets else None
+    workers = int((run.spec["stages"].get("evaluate") or {}).get("workers", run.workers))
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         ev = evaluate(opts.get("policies", ["sof", "bc"]), out if seed is None else _fresh_dir(out), tasks=tasks,
@@ -391,7 +401,7 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
                       max_steps=opts.get("max_steps", None if libero else 500), videos=opts.get("videos", 1),
                       skill2action=run.run_dir("skill2action", seed), idm=run.run_dir("idm", seed),
                       env=env, suite=opts.get("suite", "libero_goal"), init_states=opts.get("init_states", 50),
-                      libero_assets=libero_assets,
+                      libero_assets=libero_assets, workers=workers,
                       on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x "
                                                          f"{episodes or opts.get('init_states', 50)} rollouts"))
         run.say(to_markdown(ev.results))

@@ -94,3 +94,32 @@ def _vec(task):
     import pickle
 
     return pickle.loads(task.data)["rand_vec"]
+
+
+def test_evaluate_in_worker_processes_equals_one_process(tmp_path, cli):
+    """--workers splits (policy, task) jobs over processes; the rollouts, results and order stay the same."""
+    args = ["evaluate", "--policy", "random", "--policy", "scripted", "--tasks", "handle-press,door-open",
+            "--episodes", "2", "--size", "64", "--max-steps", "30", "--videos", "0"]
+    cli(*args, "--out", tmp_path / "one")
+    r = cli(*args, "--workers", "2", "--out", tmp_path / "two")
+    assert "random" in r.output
+    one, two = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("one", "two"))
+    assert [m["method"] for m in two] == ["random", "scripted"]
+    for a, b in zip(one, two):
+        assert list(a["tasks"]) == list(b["tasks"]) == ["handle-press", "door-open"]
+        for task in a["tasks"]:
+            assert a["tasks"][task]["successes"] == b["tasks"][task]["successes"]
+            assert a["tasks"][task]["steps"] == b["tasks"][task]["steps"]
+    assert all(m["seconds"] > 0 and m["control_hz"] > 0 for m in two)
+
+
+def test_a_sampling_policy_reseeds_per_task_so_task_order_does_not_matter():
+    from sofdata.eval.bench import RandomPolicy
+
+    a, b = RandomPolicy(), RandomPolicy()
+    a.seed_task("door-open")
+    b(None)  # a draw before: reseeding must not depend on it
+    b.seed_task("door-open")
+    np.testing.assert_array_equal(a(None), b(None))
+    b.seed_task("handle-press")
+    assert not np.array_equal(a(None), b(None))
