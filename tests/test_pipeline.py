@@ -264,3 +264,20 @@ def test_workers_change_how_not_what_so_no_stage_goes_stale(tmp_path, cli):
     assert {row["stage"]: row["state"] for row in json.loads(r.output)}["tokenize"] == "stale"  # the control
     with pytest.raises(ConfigError, match="workers"):
         load_pipeline(pipe, ["workers=0"])
+
+
+def test_schema_presets_are_exactly_the_models_presets():
+    """A preset the schema accepts but the model lacks would fail only when its stage runs, after hours."""
+    from sofdata.pipeline.spec import load_schema
+    from sofdata.policy.bc import BC_PRESETS
+    from sofdata.policy.flow2action import F2A_PRESETS
+    from sofdata.policy.idm import IDM_PRESETS
+    from sofdata.policy.skill2action import S2A_PRESETS
+    from sofdata.policy.skill_gpt import POLICY_PRESETS
+    from sofdata.skills.model import PRESETS
+
+    stages = load_schema("pipeline")["properties"]["stages"]["properties"]
+    code = {"train-tokenizer": PRESETS, "train-policy": POLICY_PRESETS, "train-flow2action": F2A_PRESETS,
+            "train-bc": BC_PRESETS, "train-skill2action": S2A_PRESETS, "train-idm": IDM_PRESETS}
+    for stage, presets in code.items():
+        assert set(stages[stage]["properties"]["preset"]["enum"]) == set(presets), stage

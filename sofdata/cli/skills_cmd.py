@@ -20,7 +20,8 @@ from sofdata.cli.common import (
     progress,
 )
 
-PresetOpt = Annotated[str, typer.Option(help="paper | cpu | tiny (minutes on 2 CPU cores).")]
+TokenizerPresetOpt = Annotated[str, typer.Option(help="paper | cpu | tiny (minutes on 2 CPU cores).")]
+PresetOpt = Annotated[str, typer.Option(help="paper | tiny (minutes on 2 CPU cores).")]
 StepsOpt = Annotated[int, typer.Option(help="Optimizer steps.", min=1, max=100_000_000)]
 EpochsOpt = Annotated[float | None, typer.Option(help="Train for E passes over the samples instead of --steps.", min=0.001)]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")]
@@ -54,7 +55,7 @@ def train_tokenizer_cmd(
     store: StoreOpt,
     out: Annotated[Path, typer.Option(help="Run directory (checkpoint, metrics.csv, curves.png, report.json).")],
     flow: Annotated[str | None, typer.Option(help="Flow version (optional when the store holds one).")] = None,
-    preset: PresetOpt = "paper",
+    preset: TokenizerPresetOpt = "paper",
     steps: StepsOpt = 1000,
     epochs: EpochsOpt = None,
     resolution: Annotated[int | None, typer.Option(help="Flow working resolution RxR (preset default).", min=8, max=1024)] = None,
