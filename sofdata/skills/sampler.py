@@ -131,6 +131,7 @@ class StoreReader:
         self.store, self.flow_version, self.cache = store, flow_version, cache
         self.root = str(store.root)
         self._episodes: dict[str, Episode] = {}
+        self._flow_arrays: dict[str, Any] = {}
 
     def episode(self, eid: str) -> Episode:
         ep = self._episodes.get(eid)
@@ -138,10 +139,18 @@ class StoreReader:
             ep = self._episodes[eid] = self.store.episode(eid)
         return ep
 
+    def flow_array(self, eid: str):
+        """The episode's flow array, opened once (opening it, metadata and lineage, cost as much as reading
+        a chunk); the store is read-only while a training stage runs."""
+        arr = self._flow_arrays.get(eid)
+        if arr is None:
+            arr = self._flow_arrays[eid] = self.episode(eid)._product_array("flow", self.flow_version, "flow")
+        return arr
+
     def flow_chunk(self, eid: str, chunk: int, resolution: int) -> np.ndarray:
         def load() -> np.ndarray:
             lo = chunk * FLOW_CHUNK_T
-            flow = resize_flow(self.episode(eid).flow(self.flow_version, lo, lo + FLOW_CHUNK_T), resolution)
+            flow = resize_flow(self.flow_array(eid)[lo : lo + FLOW_CHUNK_T].astype(np.float32, copy=False), resolution)
             flow.setflags(write=False)
             return flow
 

@@ -183,25 +183,37 @@ def _row_slice(selection: Any, shape: tuple[int, ...]) -> range | None:
     return range(lo, max(lo, hi))
 
 
+_FIXED_SCALE = "numcodecs.fixedscaleoffset"
+
+
 class _DirectRows:
     """Reads rows of an array chunked along axis 0 only, whose codecs are the bytes serializer and
-    bytes-to-bytes codecs (Blosc, crc32c): each chunk file read in one call and decoded by the array's
-    own codec objects in this thread, into one output array: zarr's values (its codecs; a chunk file
+    bytes-to-bytes codecs (Blosc, crc32c), optionally after numcodecs' FixedScaleOffset filter (the
+    fixed16 flow): each chunk file read in one call and decoded by the array's own codec objects in
+    this thread (the filter by numcodecs itself), into one output array: zarr's values (a chunk file
     that is absent reads as the fill value, as in zarr), without its asynchronous pipeline, which cost
-    several times the decoding on the 16-frame chunks of a 128 px episode."""
+    several times the decoding on the 16-frame chunks of a 128 px episode (and, with the array's
+    opening, about a quarter of a streamed training step on a large store)."""
 
     def __init__(self, array: Any, path: Path) -> None:
+        import numcodecs
         from zarr.core.array_spec import ArrayConfig
         from zarr.core.buffer import default_buffer_prototype
 
         self.dir, self.meta = path, array.metadata
-        self.codecs = tuple(self.meta.codecs)
+        codecs = tuple(self.meta.codecs)
+        self.filters = [numcodecs.get_codec({"id": "fixedscaleoffset", **c.codec_config})
+                        for c in codecs if getattr(c, "codec_name", None) == _FIXED_SCALE]
+        self.codecs = codecs[len(self.filters):]
         self.shape = tuple(self.meta.shape)
         self.chunk_t = int(self.meta.chunk_grid.chunk_shape[0])
         self.dtype = self.meta.dtype.to_native_dtype()
-        self.spec = self.meta.get_chunk_spec((0,) * len(self.shape), ArrayConfig(order="C", write_empty_chunks=True),
-                                             default_buffer_prototype())
-        self.fill = self.spec.fill_value
+        spec = self.meta.get_chunk_spec((0,) * len(self.shape), ArrayConfig(order="C", write_empty_chunks=True),
+                                        default_buffer_prototype())
+        self.fill = spec.fill_value
+        for c in codecs[: len(self.filters)]:  # the spec the serializer sees: the filter's stored dtype
+            spec = c.resolve_metadata(spec)
+        self.spec = spec
         self.tail = (0,) * (len(self.shape) - 1)
 
     @classmethod
@@ -214,6 +226,8 @@ class _DirectRows:
 
             meta = array.metadata
             codecs = tuple(meta.codecs)
+            while codecs and getattr(codecs[0], "codec_name", None) == _FIXED_SCALE:
+                codecs = codecs[1:]
             ok = (isinstance(meta, ArrayV3Metadata) and isinstance(meta.chunk_grid, RegularChunkGrid)
                   and bool(codecs) and isinstance(codecs[0], BytesCodec)
                   and all(isinstance(c, BytesBytesCodec) for c in codecs[1:])
@@ -236,6 +250,8 @@ class _DirectRows:
             for codec in reversed(self.codecs[1:]):
                 data = codec._decode_sync(data, self.spec)
             chunk = self.codecs[0]._decode_sync(data, self.spec).as_numpy_array()
+            for f in reversed(self.filters):
+                chunk = f.decode(chunk).reshape(chunk.shape)
             out[a - lo : b - lo] = chunk[a - c * ct : b - c * ct]
         return out
 

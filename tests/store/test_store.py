@@ -218,3 +218,37 @@ def test_direct_row_reads_equal_zarr_and_catch_damage(tmp_path):
     chunk.write_bytes(bytes(data))
     with pytest.raises(DamagedDataError, match="corrupt"):
         ep.frames(33, 35)
+
+
+def test_direct_row_reads_of_fixed_point_flow_equal_zarr(tmp_path):
+    """fixed16 flow (FixedScaleOffset filter before Blosc) is read by the direct path too, value for value."""
+    import zarr
+
+    from sofdata.errors import DamagedDataError
+    from sofdata.store.integrity import open_checked
+
+    store = sofdata.create_store(tmp_path / "s.zarr")
+    with store.episode_writer("e0", {"source": "t"}) as w:
+        w.append_frames(np.zeros((2, 8, 8, 3), np.uint8), np.arange(2.0))
+        w.commit()
+    data = np.round(np.random.default_rng(1).normal(size=(21, 6, 10, 2)) * 300).astype(np.int16)
+    pw = store.product_writer("e0", "flow", "v")
+    pw.create("flow", data.shape, "int16", fixed_scale=layout.FLOW_FIXED_SCALE)
+    pw.write_rows("flow", 0, data)
+    assert pw.commit({"kind": "flow"})
+    path = layout.product_dir(store.root, "e0", "flow", "v") / "flow"
+    arr = open_checked(path, "flow", None)
+    plain = zarr.open_array(str(path), mode="r")
+    assert plain.dtype == np.float32
+    for lo, hi in [(0, 21), (3, 5), (7, 9), (8, 16), (20, 21), (4, 4)]:
+        got = arr[lo:hi]
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, plain[lo:hi])
+    np.testing.assert_allclose(arr[0:21], data / layout.FLOW_FIXED_SCALE, rtol=0, atol=1e-6)
+    assert arr._direct is not None  # the direct path was taken
+    chunk = path / "c" / "1" / "0" / "0" / "0"
+    raw = bytearray(chunk.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(raw))
+    with pytest.raises(DamagedDataError, match="corrupt"):
+        arr[9:10]
