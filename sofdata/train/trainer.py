@@ -27,6 +27,7 @@ from torch import nn
 
 from sofdata.errors import ConfigError
 from sofdata.train import ddp
+from sofdata.train.heap import keep_heap
 from sofdata.train.runs import (
     MetricLog,
     cosine_lr,
@@ -154,6 +155,7 @@ def train_loop(
     ``step_rng(seed, s)`` rows, which needs no state."""
     if num_samples == 0:
         raise ConfigError(f"{kind}: no training samples")
+    keep_heap()
     world = ddp.setup(device)
     torch.manual_seed(loop.seed)
     model.to(device)
