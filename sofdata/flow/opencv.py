@@ -52,7 +52,15 @@ class _ThreadedCV:
             for i in range(len(grey_a)):
                 pair(i)
         else:
-            list(self._pool.map(pair, range(len(grey_a))))
+            # Our pool is the parallelism: OpenCV's own threads inside each call only oversubscribe the
+            # cores (measured on 2 cores, DIS medium: 1075 -> 1219 pairs/s at 128 px, 56 -> 67 at 480x640;
+            # the flow is the same bit for bit with any thread count).
+            before = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+            try:
+                list(self._pool.map(pair, range(len(grey_a))))
+            finally:
+                cv2.setNumThreads(before)
         return out
 
     def __getstate__(self) -> dict[str, Any]:  # picklable for Dask workers

@@ -196,3 +196,22 @@ def test_gpu_batch_probe_runs_where_episodes_are_computed(tmp_path):
     report = run_flow(store.root, FlowConfig("dis"), estimator=est)
     assert report.pairs == 14 and est.probes == [(24, 40)]
     assert est.batches == [3, 3, 1] * 2
+
+
+@pytest.mark.parametrize("name, options", [("dis", {"preset": "medium"}), ("farneback", {})])
+def test_threaded_cpu_estimators_equal_one_thread_and_restore_opencv_threads(name, options):
+    """The pooled estimators run OpenCV single-threaded inside each call (no oversubscription): the flow
+    equals the one-thread estimator's bit for bit, and OpenCV's own thread setting is back afterwards."""
+    from sofdata.bench.flow_bench import moving_texture
+    from sofdata.flow import load_estimator
+
+    frames = moving_texture(6, 48, 64)
+    one = load_estimator(name, threads=1, **options)(frames[:-1], frames[1:])
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(3)
+    try:
+        pooled = load_estimator(name, threads=2, **options)(frames[:-1], frames[1:])
+        assert cv2.getNumThreads() == 3
+    finally:
+        cv2.setNumThreads(before)
+    np.testing.assert_array_equal(pooled, one)
