@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from sofdata.errors import ConfigError
+from sofdata.errors import ConfigError, SofdataError
 from sofdata.eval.bench import EvalResult, evaluate_policy, write_results
 
 POLICIES = ("scripted", "random", "sof", "bc", "s2a", "pixels")
@@ -161,6 +161,7 @@ def _evaluate_in_processes(env: str, policies: Sequence[str], tasks: list[str], 
     """Every (policy, task) as one job over ``workers`` spawned processes, merged in the sequential order."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
     for kind in policies:  # a missing or damaged run fails here, with its one-line error, before any process starts
         _build(env, kind, runs)
@@ -172,4 +173,8 @@ def _evaluate_in_processes(env: str, policies: Sequence[str], tasks: list[str], 
                 on_policy(kind, tasks)
             for task in tasks:
                 jobs[kind, task] = pool.submit(_worker_rollout, env, kind, task, runs, rollout)
-        return [_merge(kind, [jobs[kind, task].result() for task in tasks]) for kind in policies]
+        try:
+            return [_merge(kind, [jobs[kind, task].result() for task in tasks]) for kind in policies]
+        except BrokenProcessPool as err:
+            raise SofdataError(f"evaluate: a rollout process died ({err}); the simulator or renderer may have "
+                               "crashed or run out of memory: rerun with --workers 1 to see its error") from None
