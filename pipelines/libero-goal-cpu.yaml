@@ -4,11 +4,14 @@
 # evaluation from the suite's first 10 init states per task (LIBERO's check_success, 300-step limit).
 # The demos are written as LIBERO-layout HDF5 files under hdf5_dir, then read like downloaded ones.
 # Cost on 2 loaded cores: see the issue-19 report (state-only simulation ~4-8 s per episode,
-# rendering ~0.1-0.3 s per 64x64 frame, episodes ~130-240 steps).
+# rendering ~0.1-0.3 s per 64x64 frame, episodes ~130-240 steps). render: fast drops MuJoCo's mirror
+# reflections in generation and evaluation alike (107 -> 53 ms per 64x64 frame, measured); workers: 2
+# generates two tasks at a time and runs the rollouts in two processes.
 name: libero-goal-cpu
 description: SOF vs BC on 6 scripted LIBERO-GOAL tasks at CPU scale
 store: data/libero-goal-cpu.zarr
 runs: runs/libero-goal-cpu
+workers: 2
 sources:
   - kind: libero-sim
     options:
@@ -20,6 +23,7 @@ sources:
       episodes: 30
       labeled: 10
       size: 64
+      render: fast
 stages:
   flow: {estimator: dis, preset: medium}
   train-tokenizer: {preset: tiny, steps: 1500}

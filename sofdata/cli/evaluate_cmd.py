@@ -59,6 +59,9 @@ def evaluate(
     init_states: Annotated[int, typer.Option(help="libero: use the suite's first K init states.", min=1, max=50)] = 50,
     libero_assets: Annotated[Path | None, typer.Option(
         help="libero: scene assets folder (default $SOFDATA_LIBERO_ASSETS, else the asset wheels).")] = None,
+    libero_render: Annotated[str, typer.Option(
+        help="libero: official | fast (no mirror reflections: half the CPU rendering time; evaluate with the "
+             "quality the training frames were rendered with).")] = "official",
     workers: Annotated[int, typer.Option(
         help="Processes for the rollouts, one (policy, task) per job; same results as 1 (e.g. 2 on 2 cores).",
         min=1, max=256)] = 1,
@@ -84,7 +87,8 @@ def evaluate(
                         camera=camera or ("agentview" if libero else "corner"), size=size,
                         max_steps=max_steps, videos=videos, on_policy=on_policy, env=env, suite=suite,
                         init_states=init_states, libero_assets=libero_assets,
-                        skill2action=skill2action, idm=idm, workers=workers)
+                        skill2action=skill2action, idm=idm, workers=workers,
+                        libero_render=libero_render)
     print_table(ev.results)
     console.print(f"wrote {ev.json_path} and {ev.markdown_path}")
 

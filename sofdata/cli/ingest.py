@@ -163,6 +163,9 @@ def libero_sim_cmd(
         help="Where the LIBERO-layout HDF5 files are written (default: <store name>-hdf5 beside the store).")] = None,
     libero_assets: Annotated[Path | None, typer.Option(
         help="LIBERO scene assets folder (default $SOFDATA_LIBERO_ASSETS, else the asset wheels).")] = None,
+    render: Annotated[str, typer.Option(
+        help="official | fast (no mirror reflections: half the CPU rendering time; evaluate with "
+             "--libero-render fast then).")] = "official",
     frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
@@ -178,7 +181,7 @@ def libero_sim_cmd(
     hdf5 = hdf5_dir or store.parent / f"{store.name.removesuffix('.zarr')}-hdf5"
     opts = {"hdf5_dir": str(hdf5), "suite": suite, "tasks": [t for t in tasks.split(",") if t] or None,
             "episodes": episodes, "labeled": labeled, "size": size, "seed": seed, "eye_in_hand": eye_in_hand,
-            "assets": str(libero_assets) if libero_assets else None}
+            "assets": str(libero_assets) if libero_assets else None, "render": render}
     run_ingest("libero-sim", [], store, opts, resize=None, frame_codec=frame_codec, overwrite=overwrite,
                dry_run=dry_run, workers=workers, scheduler=scheduler)
 

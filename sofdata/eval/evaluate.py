@@ -69,7 +69,7 @@ def evaluate(
     on_policy: Callable[[str, list[str]], None] | None = None,
     skill2action: Path | None = None, idm: Path | None = None,
     env: str = "metaworld", suite: str = "libero_goal", init_states: int = 50, libero_assets: Path | None = None,
-    workers: int = 1,
+    workers: int = 1, libero_render: str = "official",
 ) -> Evaluation:
     """Seeded closed-loop rollouts of each policy on ``tasks`` (default: the paper's 9); writes
     ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``.
@@ -92,7 +92,7 @@ def evaluate(
         task_list = [t.name for t in resolve_tasks(suite, list(tasks) if tasks else None, libero_assets)]
         rollout = {"suite": suite, "init_states": init_states, "episodes": episodes, "camera": camera,
                    "size": size, "max_steps": max_steps or None, "video_dir": out_dir / "videos",
-                   "videos_per_task": videos, "assets": libero_assets}
+                   "videos_per_task": videos, "assets": libero_assets, "render": libero_render}
     elif env == "metaworld":
         from sofdata.sim.metaworld_env import PAPER_TASKS
 

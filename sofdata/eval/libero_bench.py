@@ -57,7 +57,7 @@ def evaluate_libero(
     policy: Any, suite: str, tasks: list[str] | None = None, *, init_states: int = 50, episodes: int | None = None,
     method: str = "policy", camera: str = "agentview", size: int = 128, max_steps: int | None = None,
     video_dir: Path | None = None, videos_per_task: int = 0, assets: str | Path | None = None,
-    on_episode: Callable[[str, int, bool], None] | None = None,
+    on_episode: Callable[[str, int, bool], None] | None = None, render: str = "official",
 ) -> EvalResult:
     """``episodes`` rollouts per task (default: one per init state) over the first ``init_states``
     init states of the suite; returns success rates with standard errors."""
@@ -71,7 +71,7 @@ def evaluate_libero(
         res = TaskResult(info.name, [], [])
         if hasattr(policy, "seed_task"):
             policy.seed_task(info.language)
-        with LiberoTask(suite, info.name, size=size, camera=camera, assets=assets) as env:
+        with LiberoTask(suite, info.name, size=size, camera=camera, assets=assets, quality=render) as env:
             k = max(1, min(init_states, len(env.init_states)))
             limit = max_steps or env.max_steps
             for i in range(episodes or k):

@@ -390,6 +390,9 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
     assets = opts.get("assets") or next((src.get("options", {}).get("assets") for src in run.spec["sources"]
                                          if src["kind"] == "libero-sim" and src.get("options", {}).get("assets")), None)
     libero_assets = Path(assets) if assets else None
+    render = opts.get("render") or next((src.get("options", {}).get("render") for src in run.spec["sources"]
+                                         if src["kind"] == "libero-sim" and src.get("options", {}).get("render")),
+                                        "official")
     workers = int((run.spec["stages"].get("evaluate") or {}).get("workers", run.workers))
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
@@ -401,7 +404,7 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
                       max_steps=opts.get("max_steps", None if libero else 500), videos=opts.get("videos", 1),
                       skill2action=run.run_dir("skill2action", seed), idm=run.run_dir("idm", seed),
                       env=env, suite=opts.get("suite", "libero_goal"), init_states=opts.get("init_states", 50),
-                      libero_assets=libero_assets, workers=workers,
+                      libero_assets=libero_assets, workers=workers, libero_render=render,
                       on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x "
                                                          f"{episodes or opts.get('init_states', 50)} rollouts"))
         run.say(to_markdown(ev.results))

@@ -189,6 +189,13 @@ def resolve_tasks(suite: str, tasks: list[str] | None, assets: str | Path | None
     return out
 
 
+# "official": the renderer as LIBERO's datasets were made (use it for policies trained on official files).
+# "fast": the same scene without mirror reflections (MuJoCo draws a reflective scene twice): half the
+# software-rendering time on CPU (64x64 agentview: 107 -> 53 ms a frame, measured here); pixels on the
+# reflective floor and table change (mean 1.9 of 255), so generate and evaluate with the same quality.
+RENDER_QUALITIES = ("official", "fast")
+
+
 class LiberoTask:
     """One LIBERO task: its environment (OSC_POSE, 20 Hz), init states, success check and cameras.
 
@@ -197,7 +204,9 @@ class LiberoTask:
     """
 
     def __init__(self, suite: str, task: str, *, size: int = 128, camera: str = "agentview",
-                 assets: str | Path | None = None, render: bool = True) -> None:
+                 assets: str | Path | None = None, render: bool = True, quality: str = "official") -> None:
+        if quality not in RENDER_QUALITIES:
+            raise ConfigError(f"LIBERO render quality {quality!r}: expected one of {', '.join(RENDER_QUALITIES)}")
         if camera not in CAMERAS:
             raise ConfigError(f"unknown LIBERO camera {camera!r}; expected one of {', '.join(CAMERAS)}")
         if not 16 <= size <= 1024:
@@ -219,6 +228,8 @@ class LiberoTask:
         self.raw = self.env.env
         self.dt = 1.0 / CONTROL_HZ
         self.rendering = render
+        self.quality = quality
+        self._quality_set = quality == "official"
         self.steps = 0
 
     # simulation -------------------------------------------------------
@@ -265,6 +276,12 @@ class LiberoTask:
         if not self.rendering:
             raise ConfigError("this LIBERO environment was made without a renderer (render=False)")
         self.raw.sim.forward()
+        if not self._quality_set:  # the renderer's scene exists once it has drawn
+            self.raw.sim.render(camera_name=camera or self.camera, width=self.size, height=self.size)
+            import mujoco
+
+            self.raw.sim._render_context_offscreen.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            self._quality_set = True
         img = self.raw.sim.render(camera_name=camera or self.camera, width=self.size, height=self.size)
         return np.ascontiguousarray(img[..., :3])
 

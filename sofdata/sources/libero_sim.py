@@ -38,8 +38,11 @@ class LiberoSimSource:
 
     def __init__(self, hdf5_dir: str | Path | None = None, suite: str = "libero_goal", tasks: list[str] | None = None,
                  episodes: int = 10, labeled: int = 0, size: int = 128, seed: int = 0,
-                 eye_in_hand: bool = False, assets: str | Path | None = None) -> None:
-        from sofdata.sim.libero_env import SUITES
+                 eye_in_hand: bool = False, assets: str | Path | None = None, render: str = "official") -> None:
+        from sofdata.sim.libero_env import RENDER_QUALITIES, SUITES
+
+        if render not in RENDER_QUALITIES:
+            raise ConfigError(f"libero-sim render {render!r}: expected one of {', '.join(RENDER_QUALITIES)}")
 
         if not hdf5_dir:
             raise ConfigError("libero-sim needs hdf5_dir: the folder its LIBERO-layout HDF5 files are written to")
@@ -53,7 +56,7 @@ class LiberoSimSource:
             raise ConfigError(f"--size must be in 16..1024, got {size}")
         self.hdf5_dir, self.suite = Path(hdf5_dir).expanduser(), suite
         self.episodes, self.labeled, self.size, self.seed = episodes, labeled, size, seed
-        self.eye_in_hand, self.assets = eye_in_hand, assets
+        self.eye_in_hand, self.assets, self.render = eye_in_hand, assets, render
         self._tasks = list(tasks) if tasks else None
 
     def task_names(self) -> list[str]:
@@ -73,7 +76,7 @@ class LiberoSimSource:
 
         return {"suite": self.suite, "task": task, "seed": self.seed, "size": self.size, "episodes": self.episodes,
                 "eye_in_hand": self.eye_in_hand, "libero": md.version("libero"), "robosuite": md.version("robosuite"),
-                "generator": 1}
+                "generator": 1, **({"render": self.render} if self.render != "official" else {})}
 
     def file_of(self, task: str) -> Path:
         return self.hdf5_dir / self.suite / f"{task}_demo.hdf5"
@@ -113,7 +116,7 @@ class LiberoSimSource:
         if path.exists() and self._matches(path, cfg):
             return path
         demos, seeds, t_sim, t_render, tried = [], [], 0.0, 0.0, 0
-        with LiberoTask(self.suite, task, size=self.size, assets=self.assets) as env:
+        with LiberoTask(self.suite, task, size=self.size, assets=self.assets, quality=self.render) as env:
             attempts = self.episodes * MAX_ATTEMPT_FACTOR
             for attempt in range(attempts):
                 if len(demos) == self.episodes:

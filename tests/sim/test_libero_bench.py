@@ -105,3 +105,26 @@ def test_evaluate_random_one_init_state_through_cli(tmp_path, cli):
     assert res["success_rate"] == 0.0 and len(doc[0]["videos"]) == 1
     assert (tmp_path / "results.md").read_text().startswith(f"| method | {TASK} | overall |")
     assert "overall" in r.output
+
+
+@needs_libero
+def test_fast_render_drops_only_the_reflections():
+    from sofdata.errors import ConfigError
+    from sofdata.sim.libero_env import LiberoTask
+    from sofdata.sources.libero_sim import LiberoSimSource
+
+    images = {}
+    for quality in ("official", "fast"):
+        with LiberoTask("libero_goal", TASK, size=64, quality=quality) as env:
+            env.reset(init_index=0)
+            images[quality] = env.render().astype(np.int16)
+            assert env.render().shape == (64, 64, 3)
+    diff = np.abs(images["official"] - images["fast"])
+    assert 0 < diff.mean() < 8  # the reflective floor and table change, the scene does not
+    assert (diff.max(-1) == 0).mean() > 0.5
+    with pytest.raises(ConfigError, match="render quality"):
+        LiberoTask("libero_goal", TASK, size=64, quality="ugly")
+    src = {q: LiberoSimSource(hdf5_dir="x", tasks=[TASK], render=q) for q in ("official", "fast")}
+    assert src["official"].episode_fingerprint(TASK, False) != src["fast"].episode_fingerprint(TASK, False)
+    with pytest.raises(ConfigError, match="render"):
+        LiberoSimSource(hdf5_dir="x", render="ugly")
