@@ -252,3 +252,17 @@ def test_direct_row_reads_of_fixed_point_flow_equal_zarr(tmp_path):
     chunk.write_bytes(bytes(raw))
     with pytest.raises(DamagedDataError, match="corrupt"):
         arr[9:10]
+
+
+@pytest.mark.parametrize("scale, offset", [(64, 0), (1024, 0), (10, 0), (64, 0.5)])
+def test_fixed_scale_decode_equals_numcodecs(scale, offset):
+    import numcodecs
+
+    from sofdata.store.integrity import _fixed_scale_decode
+
+    codec = numcodecs.get_codec({"id": "fixedscaleoffset", "offset": offset, "scale": scale, "dtype": "<f4",
+                                 "astype": "<i2"})
+    x = np.random.default_rng(scale).integers(-32768, 32768, (3, 5, 7, 2)).astype(np.int16)
+    got = _fixed_scale_decode(codec, x)
+    assert got.dtype == np.float32 and got.shape == x.shape
+    np.testing.assert_array_equal(got, codec.decode(x).reshape(x.shape))
