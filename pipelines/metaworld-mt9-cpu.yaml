@@ -9,6 +9,8 @@ name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
 runs: runs/metaworld-mt9-cpu
+# Two processes for ingest and the rollouts (same results as one; the 57 minutes above were measured with one).
+workers: 2
 seeds: [0, 1, 2]
 sources:
   - kind: metaworld
