@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from sofdata.errors import ConfigError, DamagedDataError, ProductError
 from sofdata.skills.model import FlowFrameDecoder, FlowFrameEncoder, SkillTokenizer, TokenizerConfig
 from sofdata.skills.segments import SegmentData, split_episodes
-from sofdata.skills.tokenize import TokenizeReport
+from sofdata.skills.tokenize import TokenizeReport, decode_codes
 from sofdata.skills.train import TokenizerRun, masked_l1, val_rows
 from sofdata.store import Episode, Store, open_store
 from sofdata.store.frames import resize_frames, take_padded
@@ -225,12 +225,7 @@ def reconstruct_frames(model: PixelSkillTokenizer, frames: np.ndarray, starts: n
 def decode_frames(model: PixelSkillTokenizer, codes: np.ndarray | torch.Tensor, first_frames: np.ndarray,
                   device: torch.device | None = None) -> np.ndarray:
     """Tokens (B,n) + first frames (B,h,w,3) uint8 -> predicted future frames (B,H,R,R,3) uint8."""
-    device = device or next(model.parameters()).device
-    cfg = model.cfg
-    images = resize_frames(np.asarray(first_frames), cfg.image_size).transpose(0, 3, 1, 2)
-    idx = torch.as_tensor(np.asarray(codes), dtype=torch.long, device=device)
-    frames = model.decode_indices(idx, torch.from_numpy(np.ascontiguousarray(images)).float().to(device))
-    return to_uint8(frames.permute(0, 1, 3, 4, 2))
+    return to_uint8(decode_codes(model, codes, first_frames, device).permute(0, 1, 3, 4, 2))
 
 
 @torch.no_grad()

@@ -58,15 +58,22 @@ def encode_episode(model: SkillTokenizer, ep: Episode, flow_version: str, stride
 
 
 @torch.no_grad()
+def decode_codes(model, codes: np.ndarray | torch.Tensor, first_frames: np.ndarray,
+                 device: torch.device | None = None) -> torch.Tensor:
+    """A tokenizer's ``decode_indices`` of tokens (B,n) given the first frames (B,h,w,3) uint8, resized to
+    its ``image_size``: its raw output (B,H,C,R,R). Shared by the flow and the pixel tokenizers."""
+    device = device or next(model.parameters()).device
+    images = resize_frames(np.asarray(first_frames), model.cfg.image_size).transpose(0, 3, 1, 2)
+    idx = torch.as_tensor(np.asarray(codes), dtype=torch.long, device=device)
+    return model.decode_indices(idx, torch.from_numpy(np.ascontiguousarray(images)).float().to(device))
+
+
+@torch.no_grad()
 def decode_plan(model: SkillTokenizer, codes: np.ndarray | torch.Tensor, first_frames: np.ndarray,
                 device: torch.device | None = None) -> np.ndarray:
     """Tokens (B,n) + first frames (B,h,w,3) uint8 -> flow plan (B,H,R,R,2) in working-res pixels."""
-    device = device or next(model.parameters()).device
-    cfg = model.cfg
-    images = resize_frames(np.asarray(first_frames), cfg.image_size).transpose(0, 3, 1, 2)
-    idx = torch.as_tensor(np.asarray(codes), dtype=torch.long, device=device)
-    flow = model.decode_indices(idx, torch.from_numpy(np.ascontiguousarray(images)).float().to(device))
-    return (flow * cfg.flow_scale).permute(0, 1, 3, 4, 2).cpu().numpy()
+    flow = decode_codes(model, codes, first_frames, device)
+    return (flow * model.cfg.flow_scale).permute(0, 1, 3, 4, 2).cpu().numpy()
 
 
 def default_version(ckpt_sha: str, stride: int) -> str:

@@ -134,13 +134,17 @@ def encode_image(frame: np.ndarray, codec: FrameCodec) -> bytes:
 _IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
 
-def decode_image(data: bytes | np.ndarray) -> np.ndarray:
-    """JPEG/PNG bytes -> (H,W,3) uint8 RGB."""
+_REDUCED_FLAG = {1: 0, 2: 16, 4: 32, 8: 64}  # the IMREAD_REDUCED_* bits without their IMREAD_COLOR (BGR) bit
+
+
+def decode_image(data: bytes | np.ndarray, reduce: int = 1) -> np.ndarray:
+    """JPEG/PNG bytes -> (H,W,3) uint8 RGB; ``reduce`` 2, 4 or 8: decoded at that fraction of its size
+    (JPEG inside libjpeg's inverse DCT, ceil(H/k) x ceil(W/k))."""
     buf = np.frombuffer(data, np.uint8) if not isinstance(data, np.ndarray) else data
     if _IMREAD_RGB is not None:
-        img = cv2.imdecode(buf, _IMREAD_RGB)
+        img = cv2.imdecode(buf, _IMREAD_RGB | _REDUCED_FLAG[reduce])
     else:
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR | _REDUCED_FLAG[reduce])
         img = None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if img is None:
         raise DamagedDataError(f"corrupt stored frame ({len(buf)} bytes)")
@@ -193,9 +197,6 @@ def jpeg_reduction(shape: tuple[int, int], size: tuple[int, int] | None) -> int:
     return 1
 
 
-_REDUCED_FLAG = {2: 16, 4: 32, 8: 64}  # the IMREAD_REDUCED_* bits without their IMREAD_COLOR (BGR) bit
-
-
 def decode_image_at(data: np.ndarray, shape: tuple[int, int], size: tuple[int, int] | None) -> np.ndarray:
     """A stored frame of ``shape`` (H, W) decoded and resized (INTER_AREA) to ``size`` (h, w), or as it is.
 
@@ -204,17 +205,8 @@ def decode_image_at(data: np.ndarray, shape: tuple[int, int], size: tuple[int, i
     training loaders see identical pixels.
     """
     k = jpeg_reduction(shape, size) if len(data) > 2 and data[0] == 0xFF and data[1] == 0xD8 else 1
-    if k == 1:
-        img = decode_image(data)
-        want = (shape[0], shape[1], 3)
-    else:
-        flags = _REDUCED_FLAG[k] | (_IMREAD_RGB if _IMREAD_RGB is not None else 0)
-        img = cv2.imdecode(data, flags)
-        if img is None:
-            raise DamagedDataError(f"corrupt stored frame ({len(data)} bytes)")
-        if _IMREAD_RGB is None:
-            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        want = (-(-shape[0] // k), -(-shape[1] // k), 3)
+    img = decode_image(data, k)
+    want = (-(-shape[0] // k), -(-shape[1] // k), 3)
     if img.shape != want:
         raise DamagedDataError(f"frame is {img.shape[:2]} decoded at 1/{k}, expected {want[:2]} "
                                f"(a {shape[0]}x{shape[1]} frame)")

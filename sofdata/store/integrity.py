@@ -186,6 +186,14 @@ def _row_slice(selection: Any, shape: tuple[int, ...]) -> range | None:
 _FIXED_SCALE = "numcodecs.fixedscaleoffset"
 
 
+def _split_fixed_scale(codecs: tuple) -> tuple[tuple, tuple]:
+    """(the leading FixedScaleOffset filters, the codecs after them)."""
+    n = 0
+    while n < len(codecs) and getattr(codecs[n], "codec_name", None) == _FIXED_SCALE:
+        n += 1
+    return codecs[:n], codecs[n:]
+
+
 class _DirectRows:
     """Reads rows of an array chunked along axis 0 only, whose codecs are the bytes serializer and
     bytes-to-bytes codecs (Blosc, crc32c), optionally after numcodecs' FixedScaleOffset filter (the
@@ -201,17 +209,15 @@ class _DirectRows:
         from zarr.core.buffer import default_buffer_prototype
 
         self.dir, self.meta = path, array.metadata
-        codecs = tuple(self.meta.codecs)
-        self.filters = [numcodecs.get_codec({"id": "fixedscaleoffset", **c.codec_config})
-                        for c in codecs if getattr(c, "codec_name", None) == _FIXED_SCALE]
-        self.codecs = codecs[len(self.filters):]
+        filters, self.codecs = _split_fixed_scale(tuple(self.meta.codecs))
+        self.filters = [numcodecs.get_codec({"id": "fixedscaleoffset", **c.codec_config}) for c in filters]
         self.shape = tuple(self.meta.shape)
         self.chunk_t = int(self.meta.chunk_grid.chunk_shape[0])
         self.dtype = self.meta.dtype.to_native_dtype()
         spec = self.meta.get_chunk_spec((0,) * len(self.shape), ArrayConfig(order="C", write_empty_chunks=True),
                                         default_buffer_prototype())
         self.fill = spec.fill_value
-        for c in codecs[: len(self.filters)]:  # the spec the serializer sees: the filter's stored dtype
+        for c in filters:  # the spec the serializer sees: the filter's stored dtype
             spec = c.resolve_metadata(spec)
         self.spec = spec
         self.tail = (0,) * (len(self.shape) - 1)
@@ -225,9 +231,7 @@ class _DirectRows:
             from zarr.core.metadata.v3 import ArrayV3Metadata
 
             meta = array.metadata
-            codecs = tuple(meta.codecs)
-            while codecs and getattr(codecs[0], "codec_name", None) == _FIXED_SCALE:
-                codecs = codecs[1:]
+            _, codecs = _split_fixed_scale(tuple(meta.codecs))
             ok = (isinstance(meta, ArrayV3Metadata) and isinstance(meta.chunk_grid, RegularChunkGrid)
                   and bool(codecs) and isinstance(codecs[0], BytesCodec)
                   and all(isinstance(c, BytesBytesCodec) for c in codecs[1:])
