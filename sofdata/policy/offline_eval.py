@@ -1,7 +1,7 @@
 """Offline decomposition of the SOF chain: which link loses the action information, and by how much.
 
-Flow2Action is fed, on held-out action-labeled episodes (its own validation
-episodes unless told otherwise), three kinds of flow plan and scored against
+Flow2Action is fed, on held-out action-labeled episodes (those held out from
+Flow2Action and from the skill policy unless told otherwise), three kinds of flow plan and scored against
 the true actions:
 
 (a) the estimated flow stored in the store (the ceiling of the chain),
@@ -237,6 +237,17 @@ def _to(x: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x)).to(device)
 
 
+def held_out_episodes(f2a_ckpt: dict[str, Any], policy_ckpt: dict[str, Any] | None) -> list[str]:
+    """Flow2Action's validation episodes that the skill policy was not trained on either (all of them when
+    none is left, e.g. runs with different seeds: the rows then say how many each model saw)."""
+    data = f2a_ckpt["data"]
+    ids = data.get("val_episodes") or data.get("train_episodes") or []
+    if policy_ckpt is None:
+        return ids
+    seen = set(policy_ckpt["data"].get("train_episodes") or [])
+    return [i for i in ids if i not in seen] or ids
+
+
 @torch.no_grad()
 def decompose(
     store_path: Any, *, tokenizer: Path, policy_run: Path | None, flow2action: Path, bc_run: Path | None = None,
@@ -245,7 +256,8 @@ def decompose(
 ) -> Decomposition:
     """Action error of Flow2Action fed (a) store flow, (b) its tokenizer reconstruction, (c) the flow decoded from
     the skill policy's tokens, beside BC and the zero action, on held-out labeled episodes (segments every ``every``
-    steps). ``episodes`` default to Flow2Action's validation episodes."""
+    steps). ``episodes`` default to the labeled episodes held out from Flow2Action and the skill policy
+    (``held_out_episodes``)."""
     from sofdata.policy.train import load_bc, load_flow2action, load_policy
     from sofdata.skills.tokenize import decode_plan
     from sofdata.skills.train import load_tokenizer
@@ -256,17 +268,22 @@ def decompose(
     tok, tok_ckpt = load_tokenizer(tokenizer, device)
     f2a, f2a_ckpt = load_flow2action(flow2action, device)
     dev = next(tok.parameters()).device
-    pol = load_policy(policy_run, device)[0] if policy_run else None
+    pol, pol_ckpt = load_policy(policy_run, device) if policy_run else (None, None)
     bc, bc_ckpt = load_bc(bc_run, device) if bc_run else (None, None)
     version = tok_ckpt["data"]["flow"]
     tc, fc = tok.cfg, f2a.cfg
     if (fc.horizon, fc.resolution) != (tc.horizon, tc.resolution):
         raise ConfigError(f"Flow2Action (horizon {fc.horizon}, resolution {fc.resolution}) does not match the tokenizer "
                           f"(horizon {tc.horizon}, resolution {tc.resolution})")
-    ids = episodes or f2a_ckpt["data"].get("val_episodes") or f2a_ckpt["data"].get("train_episodes")
+    ids = episodes or held_out_episodes(f2a_ckpt, pol_ckpt)
     eps: list[Episode] = [ep for ep in store.episodes(ids) if ep.has_actions and ep.has_product("flow", version)]
     if not eps:
         raise ProductError(f"no held-out action-labeled episode with flow {version!r} in {store.root}")
+    # Row (c) measures the policy's generalisation only on episodes it was not trained on
+    pol_seen = sorted(set(pol_ckpt["data"].get("train_episodes") or []) & {ep.id for ep in eps}) if pol else []
+    if pol_seen:
+        log.warning("the skill policy was trained on %d of the %d episodes scored (%s): row (c) is optimistic",
+                    len(pol_seen), len(eps), ", ".join(pol_seen))
     sig = flow_signal(store, version, resolutions=[tc.resolution], seed=seed) if signal else None
     floor = 0.0
     if sig:
@@ -326,7 +343,8 @@ def decompose(
         log.warning("BC was trained on %d of the %d held-out episodes (%s): its row is optimistic; train BC with "
                     "Flow2Action's seed for a clean comparison", len(bc_seen), len(eps), ", ".join(bc_seen))
     names = {"flow": "(a) Flow2Action on store flow", "recon": "(b) Flow2Action on tokenizer reconstruction",
-             **{f"policy-{d}": f"(c) Flow2Action on policy tokens ({d})" for d in decodings},
+             **{f"policy-{d}": f"(c) Flow2Action on policy tokens ({d})"
+                + (f" (policy trained on {len(pol_seen)} of these episodes)" if pol_seen else "") for d in decodings},
              "f2a-zero": "(d) Flow2Action on zero flow (its frame input only)",
              "bc": f"BC (trained on {len(bc_seen)} of these episodes)" if bc_seen else "BC",
              "zero": "zero action / zero flow"}
@@ -334,7 +352,8 @@ def decompose(
     notes = {"flow_version": version, "noise_floor_px_working_res": floor,
              "token_accuracy": {d: (hit / tot if tot else None) for d, (hit, tot) in token_hits.items()} if pol else {},
              "tokenizer": str(tokenizer), "flow2action": str(flow2action), "policy": str(policy_run) if policy_run else None,
-             "bc": str(bc_run) if bc_run else None, "bc_trained_on_held_out": bc_seen}
+             "bc": str(bc_run) if bc_run else None, "bc_trained_on_held_out": bc_seen,
+             "policy_trained_on_held_out": pol_seen}
     return Decomposition([ep.id for ep in eps], execute_steps, h, rows, notes, sig)
 
 
@@ -347,5 +366,5 @@ def write_decomposition(result: Decomposition, out_dir: Path) -> tuple[Path, Pat
     return js, md
 
 
-__all__ = ["Decomposition", "LinkRow", "decompose", "estimator_noise_floor", "flow_signal", "motion_masks",
-           "signal_figures", "write_decomposition"]
+__all__ = ["Decomposition", "LinkRow", "decompose", "estimator_noise_floor", "flow_signal", "held_out_episodes",
+           "motion_masks", "signal_figures", "write_decomposition"]

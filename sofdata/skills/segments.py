@@ -8,6 +8,7 @@ repeating the last flow field, and its ``valid`` mask marks the padding.
 from __future__ import annotations
 
 import logging
+import zlib
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,18 +26,23 @@ log = logging.getLogger(__name__)
 def split_episodes(episodes: list[Episode], val_fraction: float = 0.1, seed: int = 0) -> tuple[list[str], list[str]]:
     """Seeded episode-level split, per task, keeping at least one episode in each side.
 
+    Each episode gets a key from (seed, episode id) alone, and a task's lowest-key episodes are held out.
+    So the splits of two models with the same seed are nested: the episodes held out from the skill policy
+    (all episodes, 10%) that are labeled are a prefix of those held out from Flow2Action and BC (labeled
+    episodes, 20%), or the other way round, and the offline decomposition can score episodes held out from
+    every model. Adding episodes never moves an existing one from validation to training unless the task's
+    validation count changes.
+
     A task with a single episode goes to training only; if no episode ends in
     validation at all, one training episode is moved there (when there are two or more).
     """
     by_task: dict[str, list[str]] = defaultdict(list)
     for ep in episodes:
         by_task[ep.task or ep.language].append(ep.id)
-    rng = np.random.default_rng(seed)
     train, val = [], []
     for task in sorted(by_task):
-        ids = sorted(by_task[task])
-        order = [ids[i] for i in rng.permutation(len(ids))]
-        n_val = max(1, int(round(val_fraction * len(ids)))) if len(ids) >= 2 else 0
+        order = sorted(by_task[task], key=lambda i: (zlib.crc32(f"{seed}\0{i}".encode()), i))
+        n_val = max(1, int(round(val_fraction * len(order)))) if len(order) >= 2 else 0
         val += order[:n_val]
         train += order[n_val:]
     if not val and len(train) >= 2:

@@ -121,6 +121,9 @@ def test_offline_decomposition_cli_end_to_end(tmp_path, cli):
     assert len(sig) == 2 and all(f["moving_fraction"] > 0 for f in sig.values())
     assert "(a) Flow2Action on store flow" in (out / "offline.md").read_text() and "moving px" in r.output
     assert doc["notes"]["bc_trained_on_held_out"] == []  # same seed, same split
+    # the default episodes are held out from the skill policy too (row (c) is not its training fit)
+    pol_train = json.loads((runs / "pol" / "config.json").read_text())["data"]["train_episodes"]
+    assert doc["notes"]["policy_trained_on_held_out"] == [] and not set(doc["episodes"]) & set(pol_train)
     # held-out episodes BC was trained on are named in its row
     from sofdata.policy.offline_eval import decompose
 
@@ -129,6 +132,20 @@ def test_offline_decomposition_cli_end_to_end(tmp_path, cli):
                     episodes=bc_train[:1], every=4, signal=False)
     assert [r.link for r in res.rows if r.link.startswith("BC")] == ["BC (trained on 1 of these episodes)"]
     assert res.notes["bc_trained_on_held_out"] == bc_train[:1]
+    res = decompose(store, tokenizer=runs / "tok", policy_run=runs / "pol", flow2action=runs / "f2a",
+                    episodes=pol_train[:1], every=4, signal=False, decodings=("greedy",))
+    assert [r.link for r in res.rows if r.link.startswith("(c)")] == [
+        "(c) Flow2Action on policy tokens (greedy) (policy trained on 1 of these episodes)"]
+
+
+def test_held_out_episodes_leave_out_the_policys_training_split():
+    from sofdata.policy.offline_eval import held_out_episodes
+
+    f2a = {"data": {"train_episodes": ["a", "b"], "val_episodes": ["c", "d", "e"]}}
+    assert held_out_episodes(f2a, None) == ["c", "d", "e"]
+    assert held_out_episodes(f2a, {"data": {"train_episodes": ["a", "d"]}}) == ["c", "e"]
+    # nothing left (e.g. runs with different seeds): all of Flow2Action's, and the rows name the overlap
+    assert held_out_episodes(f2a, {"data": {"train_episodes": ["c", "d", "e"]}}) == ["c", "d", "e"]
 
 
 def test_flow_signal_of_a_store_version(tmp_path, cli):

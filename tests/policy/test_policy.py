@@ -81,7 +81,7 @@ def _linear_store(root, episodes=8, t=30, r=8):
 
 
 def test_flow2action_learns_known_linear_map(tmp_path):
-    _linear_store(tmp_path / "s.zarr")
+    _linear_store(tmp_path / "s.zarr", episodes=10)  # 2 validation episodes
     cfg = f2a_preset("tiny", horizon=4, resolution=8, use_frame=False)
     run = train_flow2action(tmp_path / "s.zarr", tmp_path / "f2a", cfg, steps=300, seed=0)
     r = run.report

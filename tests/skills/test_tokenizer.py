@@ -56,6 +56,29 @@ def test_split_is_seeded_and_keeps_both_sides(syn):
     assert split_episodes(eps[:2], 0.1, 0)[1] or split_episodes(eps[:2], 0.1, 0)[0]
 
 
+def test_splits_of_a_subset_are_nested():
+    """Models trained with one seed on all episodes (10% held out) and on the labeled third (20%) hold out nested
+    sets, so some labeled episodes are held out from both (what the offline decomposition scores)."""
+
+    class Ep:
+        def __init__(self, i: str, task: str) -> None:
+            self.id, self.task, self.language = i, task, ""
+
+    full = [Ep(f"{t}-{k:03d}", t) for t in ("a", "b", "c") for k in range(30)]
+    labeled = [e for e in full if int(e.id[-3:]) % 3 == 0]
+    lab_ids = {e.id for e in labeled}
+    both = 0
+    for seed in range(8):
+        pol_val = set(split_episodes(full, 0.1, seed)[1]) & lab_ids
+        f2a_val = set(split_episodes(labeled, 0.2, seed)[1])
+        assert pol_val <= f2a_val or f2a_val <= pol_val
+        both += len(pol_val & f2a_val)
+        # a key per episode: adding another task's episodes changes nothing
+        assert split_episodes(full[:30], 0.1, seed) == tuple(
+            [i for i in side if i.startswith("a")] for side in split_episodes(full, 0.1, seed))
+    assert both >= 8
+
+
 def test_training_decreases_loss_and_separates_patterns(syn, cli):
     run = syn / "tok"
     cli("train-tokenizer", "--store", syn / "s.zarr", "--out", run, "--preset", "tiny", "--horizon", "16",
