@@ -28,6 +28,10 @@ from sofdata.cli.skills_cmd import (
 
 OutOpt = Annotated[Path, typer.Option(help="Run directory (checkpoint, metrics.csv, curves.png, report.json).")]
 SeedOpt = Annotated[int, typer.Option(help="Seed of init, split and batches.", min=0)]
+ShiftOpt = Annotated[int, typer.Option(help="Random-shift augmentation of training frames: pad by this many pixels "
+                                       "(at the model's image size) and crop back at a random offset, as DrQ and "
+                                       "Diffusion Policy do (0: none; validation and rollouts are never shifted).",
+                                       min=0, max=16)]
 
 
 @handle_errors
@@ -36,14 +40,14 @@ def train_policy_cmd(
     skills: SkillsVersionOpt = None,
     preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
     task_embedding: Annotated[str, typer.Option(help="learned | text (offline sentence embedding, extra 'text').")] = "learned",
-    device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
+    shift: ShiftOpt = 0, device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train the skill policy (paper stage 2): frame + task -> skill tokens, NLL on action-free videos."""
     from sofdata.policy.skill_gpt import policy_preset
     from sofdata.policy.train import train_policy
 
-    cfg = policy_preset(preset, task_embedding=task_embedding)
+    cfg = policy_preset(preset, task_embedding=task_embedding, shift=shift)
     skills = choose_product(store, "skills", skills)
     run = train_policy(store, out, cfg, skills=skills, steps=steps, seed=seed, device=device, resume=resume,
                        precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_nll", "val_nll", "train_token_acc", "val_token_acc"]))
@@ -66,13 +70,15 @@ def train_flow2action_cmd(
     policy_run: Annotated[Path | None, typer.Option(help="Skill policy run (for --inputs policy).")] = None,
     frame_size: Annotated[int, typer.Option(help="Side of the frame Flow2Action sees (0: the flow resolution; "
                                             "larger: the plan is upsampled to it).", min=0, max=1024)] = 0,
+    shift: ShiftOpt = 0,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
-    run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow'), frame_size=frame_size), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
+    run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow'), frame_size=frame_size,
+                                                shift=shift), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision, policy_run=policy_run,
                             checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))
@@ -84,13 +90,13 @@ def train_flow2action_cmd(
 @handle_errors
 def train_bc_cmd(
     store: StoreOpt, out: OutOpt, preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
-    device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
+    shift: ShiftOpt = 0, device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train the BC baseline on the action-labeled episodes: frame + task -> action chunk."""
     from sofdata.policy.bc import bc_preset
     from sofdata.policy.train import train_bc
 
-    run = train_bc(store, out, bc_preset(preset), steps=steps, seed=seed, device=device, resume=resume,
+    run = train_bc(store, out, bc_preset(preset, shift=shift), steps=steps, seed=seed, device=device, resume=resume,
                    precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_mse", "val_mse"]))
     console.print(f"bc trained: val MSE {run.report.get('val_mse', 0):.4f} -> {out}")

@@ -270,6 +270,11 @@ def _training_common(opts: dict[str, Any], seed: int | None = None) -> dict[str,
             "device": opts.get("device", "auto"), "precision": opts.get("precision", "fp32")}
 
 
+def _shift(opts: dict[str, Any]) -> dict[str, Any]:
+    """The random-shift augmentation override of a policy-training stage, where the pipeline sets one."""
+    return {"shift": int(opts["shift"])} if "shift" in opts else {}
+
+
 def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
     from sofdata.skills.model import preset
     from sofdata.skills.train import train_tokenizer
@@ -309,7 +314,7 @@ def _train_policy(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any])
     from sofdata.policy.train import train_policy
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
-        res = train_policy(run.store, _fresh_dir(out), policy_preset(opts.get("preset", "paper")),
+        res = train_policy(run.store, _fresh_dir(out), policy_preset(opts.get("preset", "paper"), **_shift(opts)),
                            skills=state.get("tokenize", {}).get("summary", {}).get("version"),
                            **_training_common(opts, seed))
         return {k: res.report.get(k) for k in ("steps", "val_nll", "val_token_acc", "seconds")}
@@ -322,7 +327,7 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], state: dict[str, 
     from sofdata.policy.train import train_flow2action
 
     overrides = {"inputs": opts.get("inputs", "recon"),  # measured (issue 15): recon beats flow in closed loop
-                 "frame_size": opts.get("frame_size", 0)}
+                 "frame_size": opts.get("frame_size", 0), **_shift(opts)}
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         res = train_flow2action(run.store, _fresh_dir(out), f2a_preset(opts.get("preset", "paper"), **overrides),
@@ -339,7 +344,8 @@ def _train_bc(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
     from sofdata.policy.train import train_bc
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
-        res = train_bc(run.store, _fresh_dir(out), bc_preset(opts.get("preset", "paper")), **_training_common(opts, seed))
+        res = train_bc(run.store, _fresh_dir(out), bc_preset(opts.get("preset", "paper"), **_shift(opts)),
+                       **_training_common(opts, seed))
         return {k: res.report.get(k) for k in ("steps", "val_mse", "seconds")}
 
     return run.per_seed("train-bc", "bc", state, work)

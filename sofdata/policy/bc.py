@@ -22,6 +22,7 @@ class BCConfig:
     vision_stages: int = 3
     dim: int = 256
     task_embedding: str = "learned"
+    shift: int = 0  # random-shift augmentation of training frames, pixels at image_size (0: none)
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128

@@ -35,6 +35,9 @@ class Flow2ActionConfig:
     # Side of the frame it sees (0: the flow resolution). Larger: the plan is upsampled (bilinear) to it and
     # fused with the sharper frame, as BC sees its image at its own size.
     frame_size: int = 0
+    # Random-shift augmentation in training: the frame and the plan move together by up to this many pixels
+    # of the flow resolution (0: none).
+    shift: int = 0
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128

@@ -165,6 +165,7 @@ class LinkRow:
     flow_l1_px: float | None = None  # vs the stored flow, px at the tokenizer's working resolution
     flow_l1_moving_px: float | None = None  # the same on pixels whose stored flow is above the noise floor
     samples: int = 0
+    exec_mse_per_dim: list[float] | None = None  # exec_mse of each action dimension (MetaWorld: x, y, z, gripper)
 
 
 @dataclass
@@ -184,10 +185,12 @@ class Decomposition:
         fmt = lambda v: "—" if v is None else f"{v:.4f}"  # noqa: E731
         lines = [f"Held-out labeled episodes: {len(self.episodes)}; plan horizon {self.horizon}, "
                  f"first {self.execute_steps} actions executed.", "",
-                 "| link | action MSE (horizon) | action MSE (executed) | action MAE (executed) | "
-                 "flow L1 px | flow L1 px (moving) | samples |", "|---|---|---|---|---|---|---|"]
+                 "| link | action MSE (horizon) | action MSE (executed) | executed MSE per action dim | "
+                 "action MAE (executed) | flow L1 px | flow L1 px (moving) | samples |",
+                 "|---|---|---|---|---|---|---|---|"]
         for r in self.rows:
-            lines.append(f"| {r.link} | {fmt(r.action_mse)} | {fmt(r.exec_mse)} | {fmt(r.exec_mae)} | "
+            dims = "—" if not r.exec_mse_per_dim else " / ".join(f"{v:.4f}" for v in r.exec_mse_per_dim)
+            lines.append(f"| {r.link} | {fmt(r.action_mse)} | {fmt(r.exec_mse)} | {dims} | {fmt(r.exec_mae)} | "
                          f"{fmt(r.flow_l1_px)} | {fmt(r.flow_l1_moving_px)} | {r.samples} |")
         if self.signal:
             lines += ["", f"Flow signal of `{self.signal['version']}` ({self.signal['pairs']} pairs; noise floor from "
@@ -205,6 +208,7 @@ class Decomposition:
 class _Acc:
     def __init__(self) -> None:
         self.sse = self.sse_exec = self.sae_exec = self.n = self.n_exec = 0.0
+        self.sse_exec_dim: np.ndarray | None = None
         self.fl1 = self.fl1_mov = self.f_n = self.f_n_mov = 0.0
         self.samples = 0
 
@@ -216,6 +220,8 @@ class _Acc:
         self.sse_exec += float((err[:, :execute] * ve).sum())
         self.sae_exec += float((np.abs(pred - true).mean(-1)[:, :execute] * ve).sum())
         self.n_exec += float(ve.sum())
+        per_dim = (((pred - true) ** 2)[:, :execute] * ve[..., None]).sum((0, 1))
+        self.sse_exec_dim = per_dim if self.sse_exec_dim is None else self.sse_exec_dim + per_dim
         self.samples += len(pred)
 
     def add_flow(self, plan: np.ndarray, true: np.ndarray, valid: np.ndarray, floor: float) -> None:
@@ -229,8 +235,10 @@ class _Acc:
 
     def row(self, name: str) -> LinkRow:
         div = lambda a, b: a / b if b else None  # noqa: E731
+        per_dim = ([float(v) / self.n_exec for v in self.sse_exec_dim]
+                   if self.sse_exec_dim is not None and self.n_exec else None)
         return LinkRow(name, div(self.sse, self.n), div(self.sse_exec, self.n_exec), div(self.sae_exec, self.n_exec),
-                       div(self.fl1, self.f_n), div(self.fl1_mov, self.f_n_mov), self.samples)
+                       div(self.fl1, self.f_n), div(self.fl1_mov, self.f_n_mov), self.samples, per_dim)
 
 
 def _to(x: np.ndarray, device: torch.device) -> torch.Tensor:

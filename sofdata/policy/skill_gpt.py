@@ -33,6 +33,7 @@ class PolicyConfig:
     vision_width: int = 32
     vision_stages: int = 2  # QueST: truncated ResNet-18 (stem + layer1-2) + spatial softmax
     task_embedding: str = "learned"
+    shift: int = 0  # random-shift augmentation of training frames, pixels at image_size (0: none)
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from sofdata.errors import ConfigError, ProductError
+from sofdata.policy.augment import random_shift
 from sofdata.policy.bc import BCConfig, BCPolicyNet
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig
 from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
@@ -78,6 +79,7 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
 
     def loss(net, rows):
         images, task_ids, tokens = train.batch(rows, dev)
+        (images,) = random_shift((images,), rows, cfg.shift, seed)
         nll, acc = token_nll(net(images, task_ids, tokens), tokens)  # through forward: DDP syncs gradients
         return nll, {"nll": nll.item(), "token_acc": acc.item()}
 
@@ -168,6 +170,20 @@ def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.de
     return to(flows), to(frames).permute(0, 3, 1, 2), to(acts).float(), to(masks).float()
 
 
+def shift_plan(flow: torch.Tensor, frame: torch.Tensor, rows: np.ndarray, pad: int,
+               seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random-shift a batch of plans (B,H,R,R,2) and their frames (B,3,R,R) together (training only)."""
+    if pad <= 0:
+        return flow, frame
+    b, h, r, _, c = flow.shape
+    if frame.shape[-1] != r:
+        raise ConfigError(f"Flow2Action shift needs the frame at the flow resolution ({r} px), not "
+                          f"{frame.shape[-1]} px (frame_size 0)")
+    planes = flow.permute(0, 1, 4, 2, 3).reshape(b, h * c, r, r)
+    planes, frame = random_shift((planes, frame), rows, pad, seed)
+    return planes.reshape(b, h, c, r, r).permute(0, 1, 3, 4, 2), frame
+
+
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     err = ((pred - target) ** 2).mean(-1)
     return (err * mask).sum() / mask.sum().clamp(min=1)
@@ -218,6 +234,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
 
     def loss(net, rows):
         flow_t, frame, act, mask = f2a_batch(train, rows, cfg.horizon, dev)
+        flow_t, frame = shift_plan(flow_t, frame, rows, cfg.shift, seed)
         value = masked_mse(net(flow_t, frame), act, mask)
         return value, {"mse": value.item()}
 
@@ -275,6 +292,7 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
 
     def loss(net, rows):
         img, tid, act, mask = bc_batch(train, rows, cfg.chunk, dev)
+        (img,) = random_shift((img,), rows, cfg.shift, seed)
         value = masked_mse(net(img, tid), act, mask)
         return value, {"mse": value.item()}
 

@@ -112,10 +112,14 @@ def test_offline_decomposition_cli_end_to_end(tmp_path, cli):
     assert doc["episodes"] == f2a_val and all(row["samples"] > 0 for row in doc["rows"])
     for row in doc["rows"]:
         assert row["exec_mse"] is not None and row["exec_mse"] >= 0
+        # the executed error split by action dimension averages back to the executed error
+        assert len(row["exec_mse_per_dim"]) == 4
+        assert float(np.mean(row["exec_mse_per_dim"])) == pytest.approx(row["exec_mse"], rel=1e-5)
     # the zero action's error is the mean square of the true actions
     acts = np.concatenate([sofdata.open_store(store).episode(e).actions() for e in f2a_val])
     zero = doc["rows"][-1]
     assert zero["action_mse"] == pytest.approx(float((acts**2).mean()), rel=0.05)
+    assert zero["exec_mse_per_dim"][1] == 0.0 and zero["exec_mse_per_dim"][3] == pytest.approx(0.25)  # (s, 0, -s, 0.5)
     assert doc["rows"][0]["flow_l1_px"] == 0.0  # store flow against itself
     sig = doc["signal"]["resolutions"]
     assert len(sig) == 2 and all(f["moving_fraction"] > 0 for f in sig.values())
