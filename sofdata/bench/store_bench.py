@@ -31,7 +31,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +86,9 @@ class StoreBenchResult:
     stages: dict[str, StageFigures] = field(default_factory=dict)
     train_steps: int = 0
     train_stream_steps_per_s: float = 0.0
+    # The streamed loader alone on the big store (cold chunk cache, its prefetch workers, no model): the rate
+    # it could feed a trainer that needs no CPU (a GPU), against the in-memory training rate.
+    loader_alone_steps_per_s: float = 0.0
     small_frames: int = 0
     small_source_bytes: int = 0
     small_source_store_bytes: int = 0
@@ -113,6 +116,8 @@ class StoreBenchResult:
                 d[f"read_raw_over_bare{suffix}"] = round(reads["store_raw"] / reads["bare_imdecode"], 3)
         if self.small_train.get("memory"):
             d["train_stream_over_memory"] = round(self.small_train["stream"] / self.small_train["memory"], 3)
+            d["train_big_stream_over_memory"] = round(self.train_stream_steps_per_s / self.small_train["memory"], 3)
+            d["loader_alone_over_memory_training"] = round(self.loader_alone_steps_per_s / self.small_train["memory"], 3)
         return d
 
 
@@ -182,6 +187,31 @@ def _steps_per_s(train: Callable[[Callable[[dict], None]], Any]) -> float:
         raise RuntimeError("bench store: too few steps to time training; raise --steps")
     (s0, t0), (s1, t1) = marks[0], marks[-2]  # the last row also holds the final evaluation
     return (s1 - s0) / (t1 - t0)
+
+
+def loader_alone_steps_per_s(store_path: Path, cfg: Any, steps: int, cache_mb: float, seed: int = 1) -> float:
+    """Batches per second of the tokenizer's streamed loader on its own: a fresh chunk cache, the prefetch
+    workers of a training run, every batch built as training builds it, no model. A seed other than the
+    training run's, so the rows are not the ones it just read."""
+    from sofdata.skills.sampler import LoaderConfig, Prefetcher, stream_segments
+    from sofdata.store import open_store
+    from sofdata.train.runs import step_rng
+
+    store = open_store(store_path)
+    loader = replace(LoaderConfig.from_env(), mode="stream", cache_mb=cache_mb)
+    data = stream_segments(store, store.resolve_product("flow", None), cfg.resolution, cfg.image_size, loader=loader)
+    n = len(data)
+    fetch = Prefetcher(lambda rows: data.batch(rows, cfg.horizon), num_samples=n, batch=cfg.batch, seed=seed,
+                       steps=steps, workers=loader.workers, depth=loader.depth)
+    t0 = time.perf_counter()
+    try:
+        for s in range(steps):
+            rows = step_rng(seed, s).integers(0, n, cfg.batch)
+            fetch.observe(rows)
+            data.batch(rows, cfg.horizon)
+    finally:
+        fetch.close()
+    return steps / (time.perf_counter() - t0)
 
 
 @contextmanager
@@ -316,6 +346,9 @@ def bench_store(
             res.train_stream_steps_per_s = _steps_per_s(lambda on_log: train_tokenizer(
                 store, base / "runs" / "big-stream", tiny, steps=steps, seed=0, eval_every=steps, on_log=on_log))
         say(f"tokenizer on the big store, streamed: {res.train_stream_steps_per_s:.2f} steps/s")
+
+        res.loader_alone_steps_per_s = loader_alone_steps_per_s(store, tiny, steps, cache_mb)
+        say(f"streamed loader alone on the big store: {res.loader_alone_steps_per_s:.2f} steps/s")
 
         small_src, small_raw = base / "small_source.zarr", base / "small_raw.zarr"
         ingest("bridge", [small_root], small_src, options=IngestOptions())

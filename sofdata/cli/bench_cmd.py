@@ -218,7 +218,10 @@ def bench_store_cmd(
     for name, fig in r.stages.items():
         peak = f"{fig.peak_rss_mb:.0f} MB" if fig.peak_rss_mb is not None else "n/a"
         out.print(f"  {name:13s} {fig.seconds:7.1f} s   peak RSS {peak} (at start {fig.rss_start_mb or 0:.0f} MB)")
-    out.print(f"tokenizer, big store, streamed: {r.train_stream_steps_per_s:.2f} steps/s ({r.train_steps} steps)")
+    out.print(f"tokenizer, big store, streamed: {r.train_stream_steps_per_s:.2f} steps/s ({r.train_steps} steps) = "
+              f"{d.get('train_big_stream_over_memory', 0):.3f}x in memory on the small store")
+    out.print(f"streamed loader alone, big store (no model; what it can feed a GPU): {r.loader_alone_steps_per_s:.2f} "
+              f"batches/s = {d.get('loader_alone_over_memory_training', 0):.3f}x the in-memory training rate")
     out.print(f"tokenizer, small store: streamed {r.small_train.get('stream', 0):.2f} steps/s, in memory "
               f"{r.small_train.get('memory', 0):.2f} steps/s, ratio {d.get('train_stream_over_memory', 0):.3f}")
     out.print(f"random frame reads, one core ({r.read_frames} frames, interleaved; frames/s by summed wall time, "

@@ -71,6 +71,10 @@ def train_flow2action_cmd(
     frame_size: Annotated[int, typer.Option(help="Side of the frame Flow2Action sees (0: the flow resolution; "
                                             "larger: the plan is upsampled to it).", min=0, max=1024)] = 0,
     shift: ShiftOpt = 0,
+    plan_steps: Annotated[int, typer.Option(help="Read only the plan's first N steps and predict N actions (0: the "
+                                            "whole horizon). The closed loop executes the first actions of each "
+                                            "plan; with N small they no longer depend on the plan's far end, which "
+                                            "the skill policy predicts worst.", min=0, max=4096)] = 0,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
@@ -78,7 +82,7 @@ def train_flow2action_cmd(
     from sofdata.policy.train import train_flow2action
 
     run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow'), frame_size=frame_size,
-                                                shift=shift), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
+                                                shift=shift, plan_steps=plan_steps), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision, policy_run=policy_run,
                             checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))

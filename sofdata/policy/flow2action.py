@@ -2,7 +2,7 @@
 
 Input: the plan (H flow fields at the tokenizer's working resolution,
 normalised by its flow scale) stacked as 2H channels, plus the current frame
-(3 channels, same size). Output: H actions. Trained on ground-truth flow of the
+(3 channels, same size). Output: H actions (or the first ``plan_steps`` of the plan in, as many actions out). Trained on ground-truth flow of the
 action-labeled episodes; at run time it reads flow decoded from predicted tokens.
 """
 
@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from sofdata.errors import ConfigError
 from sofdata.policy.vision import ResNet
 from sofdata.train.presets import from_preset
 
@@ -38,6 +39,10 @@ class Flow2ActionConfig:
     # Random-shift augmentation in training: the frame and the plan move together by up to this many pixels
     # of the flow resolution (0: none).
     shift: int = 0
+    # Plan steps it reads and actions it predicts (0: the whole horizon). The closed loop executes the first
+    # actions of each plan and replans; reading only the plan's first steps keeps those actions from depending
+    # on the far end of the plan, which the skill policy predicts worst.
+    plan_steps: int = 0
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128
@@ -59,10 +64,17 @@ class Flow2Action(nn.Module):
     def __init__(self, cfg: Flow2ActionConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        in_ch = 2 * cfg.horizon + (3 if cfg.use_frame else 0)
+        if not 0 <= cfg.plan_steps <= cfg.horizon:
+            raise ConfigError(f"Flow2Action plan_steps {cfg.plan_steps} must be in 0..horizon ({cfg.horizon})")
+        in_ch = 2 * self.steps + (3 if cfg.use_frame else 0)
         self.backbone = ResNet(in_ch, cfg.width, cfg.stages, pool="avg")
         self.head = nn.Sequential(nn.Linear(self.backbone.out_channels, 256), nn.ReLU(),
-                                  nn.Linear(256, cfg.horizon * cfg.action_dim))
+                                  nn.Linear(256, self.steps * cfg.action_dim))
+
+    @property
+    def steps(self) -> int:
+        """Plan steps read and actions predicted: the first ``plan_steps`` of the horizon (0: all of it)."""
+        return self.cfg.plan_steps or self.cfg.horizon
 
     @property
     def image_size(self) -> int:
@@ -70,10 +82,12 @@ class Flow2Action(nn.Module):
         return self.cfg.frame_size or self.cfg.resolution
 
     def forward(self, flow: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
+        """(B,H,R,R,2) plan (only its first ``steps`` are read) -> (B,steps,A) actions."""
         b = flow.shape[0]
+        flow = flow[:, : self.steps]
         x = (flow / self.cfg.flow_scale).permute(0, 1, 4, 2, 3).reshape(b, -1, *flow.shape[2:4])
         if self.image_size != x.shape[-1]:
             x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False)
         if self.cfg.use_frame:
             x = torch.cat([x, frame.float() / 127.5 - 1.0], 1)
-        return torch.tanh(self.head(self.backbone(x))).view(b, self.cfg.horizon, self.cfg.action_dim)
+        return torch.tanh(self.head(self.backbone(x))).view(b, self.steps, self.cfg.action_dim)

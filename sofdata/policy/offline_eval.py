@@ -321,7 +321,8 @@ def decompose(
 
             def f2a_err(plan: np.ndarray, key: str) -> None:
                 pred = f2a(_to(plan.astype(np.float32), dev), frame_t).cpu().numpy()
-                accs[key].add_actions(pred, act, aval, execute_steps)
+                k = pred.shape[1]  # Flow2Action's plan_steps: fewer actions than the horizon
+                accs[key].add_actions(pred, act[:, :k], aval[:, :k], execute_steps)
                 accs[key].add_flow(plan, seg, valid, floor)
 
             f2a_err(seg, "flow")

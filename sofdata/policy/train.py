@@ -235,7 +235,8 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     def loss(net, rows):
         flow_t, frame, act, mask = f2a_batch(train, rows, cfg.horizon, dev)
         flow_t, frame = shift_plan(flow_t, frame, rows, cfg.shift, seed)
-        value = masked_mse(net(flow_t, frame), act, mask)
+        pred = net(flow_t, frame)
+        value = masked_mse(pred, act[:, : pred.shape[1]], mask[:, : pred.shape[1]])
         return value, {"mse": value.item()}
 
     loss = prefetching(loss, train, lambda rows: f2a_batch(train, rows, cfg.horizon, torch.device("cpu")),
@@ -244,6 +245,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     def evaluate(m):
         flow_t, frame, act, mask = f2a_batch(val, vrows, cfg.horizon, dev)
         pred = m(flow_t, frame)
+        act, mask = act[:, : pred.shape[1]], mask[:, : pred.shape[1]]
         mae = ((pred - act).abs().mean(-1) * mask).sum() / mask.sum()
         zero = masked_mse(torch.zeros_like(act), act, mask)
         return {"mse": masked_mse(pred, act, mask).item(), "mae": mae.item(), "zero_mse": zero.item()}

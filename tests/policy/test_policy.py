@@ -5,6 +5,7 @@ import pytest
 import torch
 
 import sofdata
+from sofdata.errors import ConfigError
 from sofdata.policy.flow2action import Flow2Action, f2a_preset
 from sofdata.policy.skill_gpt import SkillGPT, policy_preset
 from sofdata.policy.train import train_flow2action
@@ -92,6 +93,46 @@ def test_flow2action_shapes():
     m = Flow2Action(f2a_preset("tiny", horizon=8, resolution=16))
     out = m(torch.randn(2, 8, 16, 16, 2), torch.rand(2, 3, 16, 16) * 255)
     assert out.shape == (2, 8, 4) and out.abs().max() <= 1
+
+
+def test_flow2action_plan_steps_reads_only_the_start_of_the_plan():
+    torch.manual_seed(0)
+    m = Flow2Action(f2a_preset("tiny", horizon=8, resolution=16, plan_steps=3)).eval()
+    plan, frame = torch.randn(2, 8, 16, 16, 2), torch.rand(2, 3, 16, 16) * 255
+    out = m(plan, frame)
+    assert out.shape == (2, 3, 4)
+    changed = plan.clone()
+    changed[:, 3:] = torch.randn(2, 5, 16, 16, 2) * 10  # the plan's far end
+    assert torch.equal(m(changed, frame), out)
+    changed[:, 2] += 1.0
+    assert not torch.equal(m(changed, frame), out)
+    with pytest.raises(ConfigError, match="plan_steps"):
+        Flow2Action(f2a_preset("tiny", horizon=8, plan_steps=9))
+
+
+def test_flow2action_plan_steps_trains_and_runs_the_chain(tmp_path, cli):
+    from tests.policy.test_offline_eval import _square_store
+
+    store, runs = tmp_path / "sq.zarr", tmp_path / "runs"
+    _square_store(store, episodes=4, t=24)
+    cli("flow", "--store", store, "--estimator", "dis", "--preset", "fast")
+    cli("train-tokenizer", "--store", store, "--out", runs / "tok", "--preset", "tiny", "--steps", "2", "--horizon", "8")
+    cli("tokenize", "--store", store, "--tokenizer", runs / "tok")
+    cli("train-policy", "--store", store, "--out", runs / "pol", "--preset", "tiny", "--steps", "2")
+    cli("train-flow2action", "--store", store, "--out", runs / "f2a", "--tokenizer", runs / "tok", "--preset", "tiny",
+        "--steps", "3", "--plan-steps", "3")
+    assert json.loads((runs / "f2a" / "config.json").read_text())["config"]["plan_steps"] == 3
+    from sofdata.eval.closed_loop import SOFPolicy
+    from sofdata.policy.offline_eval import decompose
+    from sofdata.eval.bench import Observation
+
+    pol = SOFPolicy.from_runs(runs / "tok", runs / "pol", runs / "f2a", execute_steps=8)
+    frame = sofdata.open_store(store).episode("ep0").frames()[0]
+    actions = pol(Observation(image=frame, state=np.zeros(39, np.float32), task="slide", language="slide the square", step=0))
+    assert actions.shape == (3, 4)  # a 3-step plan reader executes its 3 actions, then replans
+    res = decompose(store, tokenizer=runs / "tok", policy_run=runs / "pol", flow2action=runs / "f2a", every=4,
+                    execute_steps=8, signal=False, decodings=("greedy",))
+    assert all(r.samples > 0 and r.exec_mse is not None for r in res.rows)
 
 
 def test_tiny_end_to_end_cli_with_two_rollouts(tmp_path, cli):

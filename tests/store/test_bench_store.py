@@ -21,4 +21,5 @@ def test_bench_store_tiny_runs_every_stage_and_reports_reads_three_ways(cli, tmp
         assert all(v > 0 for v in doc[key].values())
     assert {"read_source_over_bare", "read_source_over_bare_median", "read_source_over_bare_cpu"} <= set(doc)
     assert set(doc["small_train"]) == {"memory", "stream"} and doc["train_steps"] == 75
+    assert doc["loader_alone_steps_per_s"] > 0 and doc["loader_alone_over_memory_training"] > 0
     assert not (tmp_path / "w" / "big.zarr").exists()  # removed without --keep
