@@ -60,6 +60,10 @@ def train_tokenizer_cmd(
     epochs: EpochsOpt = None,
     resolution: Annotated[int | None, typer.Option(help="Flow working resolution RxR (preset default).", min=8, max=1024)] = None,
     horizon: Annotated[int | None, typer.Option(help="Skill block size H (flow steps per segment).", min=1, max=1024)] = None,
+    causal_decode: Annotated[bool, typer.Option(
+        "--causal-decode/--full-decode",
+        help="Decoder reads, for plan step t, only the codes of steps <= t (the first steps of a plan, executed "
+             "before replanning, then do not depend on its last codes); --full-decode: every code.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of init, split and batches.", min=0)] = 0,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "fp32",
@@ -72,7 +76,7 @@ def train_tokenizer_cmd(
     from sofdata.skills.train import train_tokenizer
 
     overrides = {k: v for k, v in {"resolution": resolution, "horizon": horizon}.items() if v}
-    cfg = make_preset(preset, **overrides)
+    cfg = make_preset(preset, **overrides, causal_decode=causal_decode)
     flow = choose_product(store, "flow", flow)
     run = train_tokenizer(store, out, cfg, flow=flow, steps=steps, epochs=epochs, seed=seed, device=device,
                           resume=resume, precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes),

@@ -281,7 +281,7 @@ def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, An
 
     if opts.get("target", "flow") == "pixels":  # the pixel ablation: skills of next-frame pixels
         return _train_pixel_tokenizer(run, opts, state)
-    overrides = {k: opts[k] for k in ("resolution", "horizon", "moving_weight") if k in opts}
+    overrides = {k: opts[k] for k in ("resolution", "horizon", "moving_weight", "causal_decode") if k in opts}
     res = train_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")), preset(opts.get("preset", "paper"), **overrides),
                           flow=state.get("flow", {}).get("summary", {}).get("version"), **_training_common(opts))
     return {k: res.report.get(k) for k in ("steps", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px", "val_code_usage",

@@ -51,6 +51,10 @@ class TokenizerConfig:
     # (0: plain L1). Raises the moving pixels (the arm, the objects) over a static background's estimator noise.
     moving_weight: float = 0.0
     flow_mean_abs: float = 0.0  # mean |flow| magnitude of the training data, px (set with moving_weight)
+    # Decoder cross-attention causal in time: plan step t reads the frame and the codes of steps <= t only
+    # (code j covers steps j*downsample .. (j+1)*downsample-1; the encoder is causal already). The first
+    # steps of a plan, the ones executed before replanning, then do not depend on its last codes.
+    causal_decode: bool = False
 
     def __post_init__(self) -> None:
         if self.horizon % self.downsample:
@@ -111,6 +115,15 @@ def sinusoidal(length: int, dim: int, device: torch.device) -> torch.Tensor:
 
 def causal_mask(n: int, device: torch.device) -> torch.Tensor:
     return torch.triu(torch.full((n, n), float("-inf"), device=device), diagonal=1)
+
+
+def code_mask(horizon: int, image_tokens: int, codes: int, device: torch.device) -> torch.Tensor:
+    """(horizon, image_tokens + codes) additive mask: step t sees every image token and codes j <= t // ds."""
+    ds = horizon // codes
+    step = torch.arange(horizon, device=device)[:, None]
+    code = torch.arange(codes, device=device)[None, :]
+    blocked = torch.cat([torch.zeros(horizon, image_tokens, dtype=torch.bool, device=device), code > step // ds], 1)
+    return torch.zeros(blocked.shape, device=device).masked_fill(blocked, float("-inf"))
 
 
 class FlowFrameEncoder(nn.Module):
@@ -235,10 +248,13 @@ class SkillTokenizer(nn.Module):
     def decode(self, codes: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
         """(B,n,dim) codes + (B,3,S,S) first frame -> (B,H,2,R,R) normalised flow."""
         b = codes.shape[0]
-        memory = torch.cat([self.image(image), self.code_proj(codes)], 1)
+        img = self.image(image)
+        memory = torch.cat([img, self.code_proj(codes)], 1)
         q = self.query + sinusoidal(self.cfg.horizon, self.query.shape[-1], codes.device)
+        mem_mask = code_mask(self.cfg.horizon, img.shape[1], codes.shape[1], codes.device) if self.cfg.causal_decode \
+            else None
         h = self.decoder(q.expand(b, -1, -1), memory, tgt_mask=causal_mask(self.cfg.horizon, codes.device),
-                         tgt_is_causal=True)
+                         tgt_is_causal=True, memory_mask=mem_mask)
         r = self.cfg.resolution
         return self.frame_decoder(h.flatten(0, 1)).view(b, self.cfg.horizon, -1, r, r)
 

@@ -38,6 +38,22 @@ def test_shapes_and_fsq_roundtrip(horizon, downsample):
     assert not torch.equal(model.decode(codes, torch.zeros_like(image)), recon)
 
 
+@pytest.mark.parametrize("causal", [True, False])
+def test_causal_decode_keeps_a_plans_start_from_its_last_codes(causal):
+    torch.manual_seed(0)
+    cfg = preset("tiny", horizon=16, downsample=4, causal_decode=causal)
+    model = SkillTokenizer(cfg).eval()
+    image = torch.rand(2, 3, cfg.image_size, cfg.image_size) * 255
+    idx = torch.randint(0, cfg.vocab_size, (2, 4))
+    later = idx.clone()
+    later[:, 2:] = (idx[:, 2:] + 17) % cfg.vocab_size  # other codes for steps 8..15
+    with torch.no_grad():
+        a, b = model.decode_indices(idx, image), model.decode_indices(later, image)
+    start_same = torch.allclose(a[:, :8], b[:, :8], atol=1e-6)
+    assert start_same == causal  # causal: steps 0..7 read codes 0 and 1 only; full: every code
+    assert not torch.allclose(a[:, 8:], b[:, 8:])
+
+
 def test_segments_pad_and_mark_episode_end(syn):
     data = load_segments(sofdata.open_store(syn / "s.zarr"), "synthetic", 16, 32)
     last = np.flatnonzero(data.samples[:, 0] == 0)[-1]  # final start of the first episode
