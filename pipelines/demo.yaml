@@ -14,11 +14,13 @@ sources:
 # defaults (SOF 0.84 +- 0.03, BC 0.86 +- 0.03): execute_steps 4 (SOF 0.83, BC 0.87), beam decoding (0.78,
 # 1 seed), gap-8 flow with F2A 1200 (0.68, 1 seed), train-flow2action inputs: policy (0.81), frame_size: 32
 # (0.80, 2 seeds).
+# Measured on 2026-12-17 with causal_decode + plan_steps 8 (issue 15; on MT9-cpu they took SOF from 0.61 to 0.70
+# over 3 seeds): SOF 1.00 vs BC 0.87 at 5 rollouts per task.
 stages:
   flow: {estimator: dis, preset: medium}
-  train-tokenizer: {preset: tiny, steps: 500}
+  train-tokenizer: {preset: tiny, steps: 500, causal_decode: true}
   tokenize: {stride: 1}
   train-policy: {preset: tiny, steps: 400}
-  train-flow2action: {preset: tiny, steps: 1200, inputs: recon}
+  train-flow2action: {preset: tiny, steps: 1200, inputs: recon, plan_steps: 8}
   train-bc: {preset: tiny, steps: 400}
   evaluate: {env: metaworld, policies: [sof, bc], episodes: 5, size: 64, max_steps: 200, videos: 1, decoding: greedy}

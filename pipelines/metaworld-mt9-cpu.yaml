@@ -2,9 +2,15 @@
 # per task 30 episodes of which 10 action-labeled, 64x64 frames, small presets,
 # 25 seeded evaluation rollouts per task for SOF and BC, 3 training seeds for the skill policy,
 # Flow2Action and BC (one shared tokenizer); eval/results.md has mean +- SE over seeds beside the paper.
-# Measured on 2026-12-16 with this file (issue 15): SOF 0.67 +- 0.02 vs BC 0.73 +- 0.02 over 3 seeds (the paper:
-# 0.69 vs 0.57); the offline decomposition puts the loss in the skill policy's tokens (Flow2Action's action MSE
-# 0.048 on reconstructions, 0.072 on the policy's greedy tokens, BC 0.051).
+# Measured on 2026-12-17 (issue 15), 3 seeds, 25 rollouts per task (the paper: SOF 0.69 vs BC 0.57):
+#   without causal_decode / plan_steps: SOF 0.61 +- 0.02 (0.65 / 0.61 / 0.57) vs BC 0.74 +- 0.02 (0.77 / 0.74 / 0.71);
+#   with them (this file):              SOF 0.70 +- 0.01 (0.70 / 0.71 / 0.68), same BC.
+# Why: the offline decomposition showed the 8 executed actions depending on the plan's last codes (Flow2Action
+# read all 32 plan steps; the decoder attended to every code), which the skill policy predicts worst. With a
+# causal decoder and Flow2Action reading the first 8 steps, the executed actions depend on codes 0-1 only.
+# Measured and not adopted (seed 0, SOF 0.65 / BC 0.77 without them): random-shift augmentation (policy shift 2:
+# SOF 0.52; BC shift 2: 0.54), plan_steps 16 without causal_decode (0.69; seed 1 0.67 vs 0.61), plan_steps 8
+# alone (0.67).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
@@ -29,9 +35,9 @@ sources:
 # (0.80, 2 seeds).
 stages:
   flow: {estimator: dis, preset: medium}
-  train-tokenizer: {preset: tiny, steps: 1500}
+  train-tokenizer: {preset: tiny, steps: 1500, causal_decode: true}
   tokenize: {stride: 1}
   train-policy: {preset: tiny, steps: 1500}
-  train-flow2action: {preset: tiny, steps: 1500, inputs: recon}
+  train-flow2action: {preset: tiny, steps: 1500, inputs: recon, plan_steps: 8}
   train-bc: {preset: tiny, steps: 1500}
   evaluate: {env: metaworld, policies: [sof, bc], episodes: 25, size: 64, max_steps: 500, videos: 1, decoding: greedy}

@@ -80,9 +80,9 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
     doc["store"], doc["runs"] = str(tmp_path / "s.zarr"), str(tmp_path / "runs")
     doc["stages"]["train-flow2action"].pop("inputs", None)
     base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
-    for stage, key, value in (("flow", "gap", 5), ("flow", "gap_seconds", 0.3), ("train-tokenizer", "moving_weight", 3.5), ("train-tokenizer", "causal_decode", True),
+    for stage, key, value in (("flow", "gap", 5), ("flow", "gap_seconds", 0.3), ("train-tokenizer", "moving_weight", 3.5), ("train-tokenizer", "causal_decode", False),
                               ("train-flow2action", "inputs", "recon"), ("train-flow2action", "inputs", "policy"),
-                              ("train-flow2action", "frame_size", 32), ("train-flow2action", "shift", 1), ("train-flow2action", "plan_steps", 8),
+                              ("train-flow2action", "frame_size", 32), ("train-flow2action", "shift", 1), ("train-flow2action", "plan_steps", 16),
                               ("train-policy", "shift", 2), ("train-bc", "shift", 2)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
