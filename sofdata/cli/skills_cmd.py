@@ -62,8 +62,9 @@ def train_tokenizer_cmd(
     horizon: Annotated[int | None, typer.Option(help="Skill block size H (flow steps per segment).", min=1, max=1024)] = None,
     causal_decode: Annotated[bool, typer.Option(
         "--causal-decode/--full-decode",
-        help="Decoder reads, for plan step t, only the codes of steps <= t (the first steps of a plan, executed "
-             "before replanning, then do not depend on its last codes); --full-decode: every code.")] = False,
+        help="Decoder reads, for plan step t, only the codes of its own and earlier blocks (j <= t / downsample): "
+             "the first steps of a plan, executed before replanning, then do not depend on its last codes. "
+             "--full-decode: every code.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of init, split and batches.", min=0)] = 0,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "fp32",

@@ -124,12 +124,17 @@ def export_hf(store_path: Any, out_dir: Path, *, skills: str | None = None, flow
         for name, ids in (("train", train), ("validation", val)):
             if not ids:
                 continue
-            ds = hf.Dataset.from_generator(
-                _rows, features=feats, cache_dir=cache, keep_in_memory=False,
-                gen_kwargs={"store_root": str(store.root), "ids": ids, "skills": version,
-                            "index_flow": rec["flow"], "flow": flow, "with_frames": with_frames,
-                            "horizon": int(rec["horizon"]), "res": flow_size, "token": token},
-            )
+            try:
+                ds = hf.Dataset.from_generator(
+                    _rows, features=feats, cache_dir=cache, keep_in_memory=False,
+                    gen_kwargs={"store_root": str(store.root), "ids": ids, "skills": version,
+                                "index_flow": rec["flow"], "flow": flow, "with_frames": with_frames,
+                                "horizon": int(rec["horizon"]), "res": flow_size, "token": token},
+                )
+            except ValueError as err:  # datasets refuses a split with no rows: every episode in it was left out
+                if "corresponds to no data" not in str(err) or not _FAILED.get(token):
+                    raise
+                continue
             splits[name] = ds
             counts[name] = len(ds)
         tmp_out = out_dir.with_name(out_dir.name + ".partial")

@@ -51,9 +51,9 @@ class TokenizerConfig:
     # (0: plain L1). Raises the moving pixels (the arm, the objects) over a static background's estimator noise.
     moving_weight: float = 0.0
     flow_mean_abs: float = 0.0  # mean |flow| magnitude of the training data, px (set with moving_weight)
-    # Decoder cross-attention causal in time: plan step t reads the frame and the codes of steps <= t only
-    # (code j covers steps j*downsample .. (j+1)*downsample-1; the encoder is causal already). The first
-    # steps of a plan, the ones executed before replanning, then do not depend on its last codes.
+    # Decoder cross-attention causal in time: plan step t reads the frame and only the codes of its own and
+    # earlier blocks, j <= t // downsample (code j covers steps j*downsample .. (j+1)*downsample-1; the encoder
+    # is causal already). The first steps of a plan, executed before replanning, then do not depend on its last codes.
     causal_decode: bool = False
 
     def __post_init__(self) -> None:
