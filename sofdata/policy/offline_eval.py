@@ -213,14 +213,15 @@ class _Acc:
         self.samples = 0
 
     def add_actions(self, pred: np.ndarray, true: np.ndarray, valid: np.ndarray, execute: int) -> None:
-        err = ((pred - true) ** 2).mean(-1)  # (B,K)
+        sq = (pred - true) ** 2  # (B,K,A)
+        err = sq.mean(-1)
         self.sse += float((err * valid).sum())
         self.n += float(valid.sum())
         ve = valid[:, :execute]
         self.sse_exec += float((err[:, :execute] * ve).sum())
         self.sae_exec += float((np.abs(pred - true).mean(-1)[:, :execute] * ve).sum())
         self.n_exec += float(ve.sum())
-        per_dim = (((pred - true) ** 2)[:, :execute] * ve[..., None]).sum((0, 1))
+        per_dim = (sq[:, :execute] * ve[..., None]).sum((0, 1))
         self.sse_exec_dim = per_dim if self.sse_exec_dim is None else self.sse_exec_dim + per_dim
         self.samples += len(pred)
 
@@ -256,6 +257,11 @@ def held_out_episodes(f2a_ckpt: dict[str, Any], policy_ckpt: dict[str, Any] | No
     return [i for i in ids if i not in seen] or ids
 
 
+def _trained_on(ckpt: dict[str, Any], eps: list[Episode]) -> list[str]:
+    """The ids of ``eps`` that the run of ``ckpt`` was trained on."""
+    return sorted(set(ckpt["data"].get("train_episodes") or []) & {ep.id for ep in eps})
+
+
 @torch.no_grad()
 def decompose(
     store_path: Any, *, tokenizer: Path, policy_run: Path | None, flow2action: Path, bc_run: Path | None = None,
@@ -288,7 +294,7 @@ def decompose(
     if not eps:
         raise ProductError(f"no held-out action-labeled episode with flow {version!r} in {store.root}")
     # Row (c) measures the policy's generalisation only on episodes it was not trained on
-    pol_seen = sorted(set(pol_ckpt["data"].get("train_episodes") or []) & {ep.id for ep in eps}) if pol else []
+    pol_seen = _trained_on(pol_ckpt, eps) if pol else []
     if pol_seen:
         log.warning("the skill policy was trained on %d of the %d episodes scored (%s): row (c) is optimistic",
                     len(pol_seen), len(eps), ", ".join(pol_seen))
@@ -347,7 +353,7 @@ def decompose(
             accs["zero"].add_actions(np.zeros_like(act), act, aval, execute_steps)
             accs["zero"].add_flow(np.zeros_like(seg), seg, valid, floor)
     # BC's own split is seeded by its seed: episodes held out here may be ones it was trained on
-    bc_seen = sorted(set(bc_ckpt["data"].get("train_episodes") or []) & {ep.id for ep in eps}) if bc is not None else []
+    bc_seen = _trained_on(bc_ckpt, eps) if bc is not None else []
     if bc_seen:
         log.warning("BC was trained on %d of the %d held-out episodes (%s): its row is optimistic; train BC with "
                     "Flow2Action's seed for a clean comparison", len(bc_seen), len(eps), ", ".join(bc_seen))
