@@ -53,13 +53,9 @@ def test_plan_and_frame_move_together():
 
 
 def test_shift_option_trains_records_and_changes_the_run(tmp_path, cli):
-    from tests.policy.test_offline_eval import _square_store
+    from tests.policy.test_offline_eval import tokenized_square_store
 
-    store, runs = tmp_path / "sq.zarr", tmp_path / "runs"
-    _square_store(store, episodes=4, t=24)
-    cli("flow", "--store", store, "--estimator", "dis", "--preset", "fast")
-    cli("train-tokenizer", "--store", store, "--out", runs / "tok", "--preset", "tiny", "--steps", "2", "--horizon", "8")
-    cli("tokenize", "--store", store, "--tokenizer", runs / "tok")
+    store, runs = tokenized_square_store(tmp_path, cli)
     losses = {}
     for stage, extra in (("train-policy", []), ("train-bc", []),
                          ("train-flow2action", ["--tokenizer", runs / "tok"])):

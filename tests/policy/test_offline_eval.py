@@ -89,6 +89,17 @@ def _square_store(root, episodes=6, t=48, seed=0):
     return store
 
 
+def tokenized_square_store(tmp_path, cli, episodes=4, t=24):
+    """A small square store with DIS flow, a 2-step tiny tokenizer (horizon 8) and its skill tokens:
+    (store, runs) with the tokenizer in ``runs / "tok"``."""
+    store, runs = tmp_path / "sq.zarr", tmp_path / "runs"
+    _square_store(store, episodes=episodes, t=t)
+    cli("flow", "--store", store, "--estimator", "dis", "--preset", "fast")
+    cli("train-tokenizer", "--store", store, "--out", runs / "tok", "--preset", "tiny", "--steps", "2", "--horizon", "8")
+    cli("tokenize", "--store", store, "--tokenizer", runs / "tok")
+    return store, runs
+
+
 def test_offline_decomposition_cli_end_to_end(tmp_path, cli):
     store, runs = tmp_path / "sq.zarr", tmp_path / "runs"
     _square_store(store)

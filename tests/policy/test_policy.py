@@ -111,13 +111,9 @@ def test_flow2action_plan_steps_reads_only_the_start_of_the_plan():
 
 
 def test_flow2action_plan_steps_trains_and_runs_the_chain(tmp_path, cli):
-    from tests.policy.test_offline_eval import _square_store
+    from tests.policy.test_offline_eval import tokenized_square_store
 
-    store, runs = tmp_path / "sq.zarr", tmp_path / "runs"
-    _square_store(store, episodes=4, t=24)
-    cli("flow", "--store", store, "--estimator", "dis", "--preset", "fast")
-    cli("train-tokenizer", "--store", store, "--out", runs / "tok", "--preset", "tiny", "--steps", "2", "--horizon", "8")
-    cli("tokenize", "--store", store, "--tokenizer", runs / "tok")
+    store, runs = tokenized_square_store(tmp_path, cli)
     cli("train-policy", "--store", store, "--out", runs / "pol", "--preset", "tiny", "--steps", "2")
     cli("train-flow2action", "--store", store, "--out", runs / "f2a", "--tokenizer", runs / "tok", "--preset", "tiny",
         "--steps", "3", "--plan-steps", "3")
