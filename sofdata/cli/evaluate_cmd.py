@@ -42,6 +42,10 @@ def evaluate(
     idm: Annotated[Path | None, typer.Option(help="pixels: train-idm run dir (--tokenizer: a pixel tokenizer).")] = None,
     execute_steps: Annotated[int | None, typer.Option(help="Actions executed per plan before replanning.", min=1, max=10000)] = None,
     decoding: Annotated[str, typer.Option(help="sof: greedy | topk (the paper's \"beam 5\") | beam.")] = "greedy",
+    samples: Annotated[int, typer.Option(
+        help="sof, s2a, pixels with --decoding topk: execute the mean action of N sampled token sequences per "
+             "replanning step (the action expected under the policy's tokens; 1: one sequence).",
+        min=1, max=1024)] = 1,
     camera: Annotated[str | None, typer.Option(
         help="Camera (must match training data; default corner, libero agentview).")] = None,
     size: Annotated[int, typer.Option(help="Image size (must match training data).", min=16, max=1024)] = 128,
@@ -88,7 +92,7 @@ def evaluate(
                         max_steps=max_steps, videos=videos, on_policy=on_policy, env=env, suite=suite,
                         init_states=init_states, libero_assets=libero_assets,
                         skill2action=skill2action, idm=idm, workers=workers,
-                        libero_render=libero_render)
+                        libero_render=libero_render, samples=samples)
     print_table(ev.results)
     console.print(f"wrote {ev.json_path} and {ev.markdown_path}")
 

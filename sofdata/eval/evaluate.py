@@ -17,7 +17,7 @@ POLICIES = ("scripted", "random", "sof", "bc", "s2a", "pixels")
 
 def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,
                  bc_run: Path | None, device: str, execute_steps: int | None, decoding: str,
-                 skill2action: Path | None = None, idm: Path | None = None):
+                 skill2action: Path | None = None, idm: Path | None = None, samples: int = 1):
     from sofdata.eval.bench import RandomPolicy, ScriptedPolicy
 
     if kind == "scripted":
@@ -30,7 +30,7 @@ def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, 
         from sofdata.eval.closed_loop import SOFPolicy
 
         return SOFPolicy.from_runs(tokenizer, policy_run, flow2action, device=device,
-                                   execute_steps=execute_steps, decoding=decoding)
+                                   execute_steps=execute_steps, decoding=decoding, samples=samples)
     if kind == "bc":
         if not bc_run:
             raise ConfigError("--policy bc needs --bc-run RUN")
@@ -43,14 +43,14 @@ def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, 
         from sofdata.eval.ablation_policies import Skill2ActionPolicy
 
         return Skill2ActionPolicy.from_runs(policy_run, skill2action, device=device, execute_steps=execute_steps,
-                                            decoding=decoding)
+                                            decoding=decoding, samples=samples)
     if kind == "pixels":  # the paper's ablation: skills of next-frame pixels + an inverse-dynamics model
         if not (tokenizer and policy_run and idm):
             raise ConfigError("--policy pixels needs --tokenizer RUN (a pixel tokenizer), --policy-run RUN and --idm RUN")
         from sofdata.eval.ablation_policies import PixelSkillPolicy
 
         return PixelSkillPolicy.from_runs(tokenizer, policy_run, idm, device=device, execute_steps=execute_steps,
-                                          decoding=decoding)
+                                          decoding=decoding, samples=samples)
     raise ConfigError(f"--policy {kind!r}: expected one of {', '.join(POLICIES)}")
 
 
@@ -69,13 +69,16 @@ def evaluate(
     on_policy: Callable[[str, list[str]], None] | None = None,
     skill2action: Path | None = None, idm: Path | None = None,
     env: str = "metaworld", suite: str = "libero_goal", init_states: int = 50, libero_assets: Path | None = None,
-    workers: int = 1, libero_render: str = "official",
+    workers: int = 1, libero_render: str = "official", samples: int = 1,
 ) -> Evaluation:
     """Seeded closed-loop rollouts of each policy on ``tasks`` (default: the paper's 9); writes
     ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``.
 
     ``env="libero"``: rollouts in LIBERO ``suite`` from its first ``init_states`` init states
     (``episodes`` per task, default one per init state; ``max_steps`` 0 = the suite's limit).
+
+    ``samples`` > 1 (``decoding="topk"``): the token-planning policies (sof, s2a, pixels) execute the mean
+    action of that many sampled token sequences per replanning step.
 
     ``workers`` > 1: every (policy, task) is a job for a pool of that many processes (one torch
     thread each). Rollouts are seeded per task and episode, and sampling policies reseed per task
@@ -85,7 +88,7 @@ def evaluate(
     out_dir = Path(out_dir)
     runs = {"tokenizer": tokenizer, "policy_run": policy_run, "flow2action": flow2action, "bc_run": bc_run,
             "device": device, "execute_steps": execute_steps, "decoding": decoding, "skill2action": skill2action,
-            "idm": idm}
+            "idm": idm, "samples": samples}
     if env == "libero":
         from sofdata.sim.libero_env import resolve_tasks
 

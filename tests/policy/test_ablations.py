@@ -177,7 +177,7 @@ def test_pixel_skills_idm_and_pixels_policy_through_the_cli(mw, cli, tmp_path):
         cfg = json.loads((root / f"idm-{inputs}" / "config.json").read_text())["config"]
         assert cfg["inputs"] == inputs and cfg["resolution"] == tok.cfg.resolution
     doc = _evaluate(cli, root / "eval", "--policy", "pixels", "--tokenizer", root / "ptok", "--policy-run",
-                    root / "ppol", "--idm", root / "idm-recon")
+                    root / "ppol", "--idm", root / "idm-recon", "--decoding", "topk", "--samples", "3")
     assert [d["method"] for d in doc] == ["pixels"] and doc[0]["tasks"]["handle-press"]["episodes"] == 1
     assert doc[0]["tasks"]["handle-press"]["steps"][0] > 0
     r = cli("evaluate", "--policy", "pixels", "--policy-run", root / "ppol", "--out", root / "e2", ok=False)
@@ -197,7 +197,7 @@ def test_skill2action_heads_and_s2a_policy_through_the_cli(mw, cli, tmp_path):
         assert saved["config"]["head"] == head and saved["config"]["horizon"] == 8
         assert len(saved["data"]["train_episodes"]) + len(saved["data"]["val_episodes"]) == 2  # the labeled ones
         doc = _evaluate(cli, tmp_path / f"eval-{head}", "--policy", "s2a", "--policy-run", root / "pol",
-                        "--skill2action", tmp_path / head)
+                        "--skill2action", tmp_path / head, *(("--decoding", "topk", "--samples", "3") * (head == "fc")))
         assert doc[0]["method"] == "s2a" and doc[0]["control_hz"] > 0
     cli("train-skill2action", "--store", store, "--out", tmp_path / "pol-in", "--inputs", "policy", "--policy-run",
         root / "pol", "--preset", "tiny", "--steps", "2", "--device", "cpu", "--skills", mw["skills"])
@@ -227,7 +227,8 @@ def test_new_stage_options_change_the_fingerprint_and_bad_values_are_rejected(tm
                                    ("train-skill2action", "inputs", "policy", "flow"),
                                    ("train-skill2action", "steps", 6, 0),
                                    ("train-idm", "inputs", "frames", "flow"),
-                                   ("train-idm", "steps", 6, -1)):
+                                   ("train-idm", "steps", 6, -1),
+                                   ("evaluate", "samples", 4, 0)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage][key] = value
         prints = PipelineRun(validate(changed, "x")).fingerprints()

@@ -131,6 +131,36 @@ def test_flow2action_plan_steps_trains_and_runs_the_chain(tmp_path, cli):
     assert all(r.samples > 0 and r.exec_mse is not None for r in res.rows)
 
 
+def test_sof_policy_with_samples_executes_the_mean_action_of_its_sampled_plans(tmp_path, cli):
+    from tests.policy.test_offline_eval import tokenized_square_store
+    from sofdata.eval.bench import Observation
+    from sofdata.eval.closed_loop import SOFPolicy
+    from sofdata.store.frames import resize_frames
+
+    store, runs = tokenized_square_store(tmp_path, cli)
+    cli("train-policy", "--store", store, "--out", runs / "pol", "--preset", "tiny", "--steps", "2")
+    cli("train-flow2action", "--store", store, "--out", runs / "f2a", "--tokenizer", runs / "tok", "--preset", "tiny",
+        "--steps", "2")
+    pol = SOFPolicy.from_runs(runs / "tok", runs / "pol", runs / "f2a", decoding="topk", samples=6, execute_steps=5)
+    frame = sofdata.open_store(store).episode("ep0").frames()[0]
+    pol.seed_task("slide")
+    tokens, plans = pol.plans(frame, "slide")
+    assert tokens.shape == (6, pol.policy.cfg.num_tokens) and plans.shape[0] == 6
+    assert len({tuple(t) for t in tokens}) > 1  # six draws, not one sequence six times
+    small = torch.from_numpy(resize_frames(frame[None], pol.f2a.image_size).transpose(0, 3, 1, 2).copy())
+    with torch.no_grad():
+        each = torch.stack([pol.f2a(torch.from_numpy(p[None]), small)[0] for p in plans])
+    pol.seed_task("slide")  # the same draws again
+    actions = pol(Observation(image=frame, state=np.zeros(39, np.float32), task="slide", language="slide", step=0))
+    np.testing.assert_allclose(actions, each.mean(0)[:5].numpy(), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(actions, each[0, :5].numpy())
+    for decoding in ("greedy", "beam"):
+        with pytest.raises(ConfigError, match="topk"):
+            SOFPolicy(pol.tokenizer, pol.policy, pol.f2a, decoding=decoding, samples=2)
+    with pytest.raises(ConfigError, match="at least 1"):
+        SOFPolicy(pol.tokenizer, pol.policy, pol.f2a, decoding="topk", samples=0)
+
+
 def test_tiny_end_to_end_cli_with_two_rollouts(tmp_path, cli):
     pytest.importorskip("metaworld")
     store, runs = tmp_path / "mw.zarr", tmp_path / "runs"
