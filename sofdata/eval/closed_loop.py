@@ -67,7 +67,7 @@ class SOFPolicy(TokenPlanner):
 
     @classmethod
     def from_runs(cls, tokenizer: Path, policy_run: Path, flow2action: Path, *, device: str = "cpu",
-                  execute_steps: int | None = None, decoding: str = "topk", samples: int = 1) -> "SOFPolicy":
+                  execute_steps: int | None = None, decoding: str = "topk", samples: int = 1) -> SOFPolicy:
         tok, _ = load_tokenizer(tokenizer, device)
         pol, _ = load_policy(policy_run, device)
         f2a, _ = load_flow2action(flow2action, device)
@@ -99,7 +99,7 @@ class BCPolicy:
         self.device = next(net.parameters()).device
 
     @classmethod
-    def from_run(cls, run: Path, *, device: str = "cpu", execute_steps: int | None = None) -> "BCPolicy":
+    def from_run(cls, run: Path, *, device: str = "cpu", execute_steps: int | None = None) -> BCPolicy:
         net, _ = load_bc(run, device)
         return cls(net, execute_steps)
 

@@ -118,9 +118,9 @@ def test_flow2action_plan_steps_trains_and_runs_the_chain(tmp_path, cli):
     cli("train-flow2action", "--store", store, "--out", runs / "f2a", "--tokenizer", runs / "tok", "--preset", "tiny",
         "--steps", "3", "--plan-steps", "3")
     assert json.loads((runs / "f2a" / "config.json").read_text())["config"]["plan_steps"] == 3
+    from sofdata.eval.bench import Observation
     from sofdata.eval.closed_loop import SOFPolicy
     from sofdata.policy.offline_eval import decompose
-    from sofdata.eval.bench import Observation
 
     pol = SOFPolicy.from_runs(runs / "tok", runs / "pol", runs / "f2a", execute_steps=8)
     frame = sofdata.open_store(store).episode("ep0").frames()[0]
@@ -132,10 +132,10 @@ def test_flow2action_plan_steps_trains_and_runs_the_chain(tmp_path, cli):
 
 
 def test_sof_policy_with_samples_executes_the_mean_action_of_its_sampled_plans(tmp_path, cli):
-    from tests.policy.test_offline_eval import tokenized_square_store
     from sofdata.eval.bench import Observation
     from sofdata.eval.closed_loop import SOFPolicy
     from sofdata.store.frames import resize_frames
+    from tests.policy.test_offline_eval import tokenized_square_store
 
     store, runs = tokenized_square_store(tmp_path, cli)
     cli("train-policy", "--store", store, "--out", runs / "pol", "--preset", "tiny", "--steps", "2")
