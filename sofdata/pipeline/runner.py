@@ -435,7 +435,7 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
         dec = decompose(run.store, tokenizer=run.run_dir("tokenizer"), flow2action=run.run_dir("flow2action", first),
                         policy_run=policy_run if has_checkpoint(policy_run) else None,
                         bc_run=bc_run if has_checkpoint(bc_run) else None,
-                        execute_steps=opts.get("execute_steps") or 8)
+                        execute_steps=opts.get("execute_steps") or 8, samples=opts.get("samples", 1))
         write_decomposition(dec, run.run_dir("eval"))
         run.say(dec.to_markdown())
         summary["offline"] = {r.link: r.exec_mse for r in dec.rows}

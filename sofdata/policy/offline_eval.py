@@ -266,18 +266,19 @@ def _trained_on(ckpt: dict[str, Any], eps: list[Episode]) -> list[str]:
 def decompose(
     store_path: Any, *, tokenizer: Path, policy_run: Path | None, flow2action: Path, bc_run: Path | None = None,
     episodes: list[str] | None = None, every: int = 8, execute_steps: int = 8, decodings: tuple[str, ...] = ("topk", "greedy"),
-    seed: int = 0, device: str = "cpu", batch: int = 64, signal: bool = True,
+    seed: int = 0, device: str = "cpu", batch: int = 64, signal: bool = True, samples: int = 1,
 ) -> Decomposition:
     """Action error of Flow2Action fed (a) store flow, (b) its tokenizer reconstruction, (c) the flow decoded from
     the skill policy's tokens, beside BC and the zero action, on held-out labeled episodes (segments every ``every``
     steps). ``episodes`` default to the labeled episodes held out from Flow2Action and the skill policy
-    (``held_out_episodes``)."""
+    (``held_out_episodes``). ``samples`` > 1 adds the closed loop's ``--samples`` rule as a row: the mean of the
+    actions (and plans) of that many top-k token sequences."""
     from sofdata.policy.train import load_bc, load_flow2action, load_policy
     from sofdata.skills.tokenize import decode_plan
     from sofdata.skills.train import load_tokenizer
 
-    if every < 1 or execute_steps < 1:
-        raise ConfigError("--every and --execute-steps must be >= 1")
+    if every < 1 or execute_steps < 1 or samples < 1:
+        raise ConfigError("--every, --execute-steps and --samples must be >= 1")
     store = open_store(store_path)
     tok, tok_ckpt = load_tokenizer(tokenizer, device)
     f2a, f2a_ckpt = load_flow2action(flow2action, device)
@@ -305,7 +306,8 @@ def decompose(
                      or (k.endswith("(stored)") and sig["size"] == [tc.resolution, tc.resolution]))
     gen = torch.Generator(device=dev).manual_seed(seed)
     h = tc.horizon
-    accs = {"flow": _Acc(), "recon": _Acc(), **{f"policy-{d}": _Acc() for d in decodings}, "f2a-zero": _Acc(),
+    accs = {"flow": _Acc(), "recon": _Acc(), **{f"policy-{d}": _Acc() for d in decodings},
+            **({"policy-mean": _Acc()} if samples > 1 else {}), "f2a-zero": _Acc(),
             "bc": _Acc(), "zero": _Acc()}
     token_hits = {d: [0, 0] for d in decodings}
     for ep in eps:
@@ -325,8 +327,11 @@ def decompose(
             aval = np.stack([take_padded(actions, int(t), h)[1] for t in f0]) & valid
             frame_t = _to(f2a_frames[f0].transpose(0, 3, 1, 2), dev)
 
-            def f2a_err(plan: np.ndarray, key: str) -> None:
-                pred = f2a(_to(plan.astype(np.float32), dev), frame_t).cpu().numpy()
+            def f2a_act(plan: np.ndarray) -> np.ndarray:
+                return f2a(_to(plan.astype(np.float32), dev), frame_t).cpu().numpy()
+
+            def f2a_err(plan: np.ndarray, key: str, pred: np.ndarray | None = None) -> None:
+                pred = f2a_act(plan) if pred is None else pred
                 k = pred.shape[1]  # Flow2Action's plan_steps: fewer actions than the horizon
                 accs[key].add_actions(pred, act[:, :k], aval[:, :k], execute_steps)
                 accs[key].add_flow(plan, seg, valid, floor)
@@ -344,6 +349,10 @@ def decompose(
                     token_hits[d][0] += int((tokens == true_idx).sum())
                     token_hits[d][1] += int(tokens.numel())
                     f2a_err(decode_plan(tok, tokens.cpu().numpy(), frames[f0], dev), f"policy-{d}")
+                if samples > 1:  # the closed loop's --samples: the mean action of N sampled sequences
+                    plans = [decode_plan(tok, pol.generate(img, tid, mode="topk", generator=gen).cpu().numpy(),
+                                         frames[f0], dev) for _ in range(samples)]
+                    f2a_err(np.mean(plans, 0), "policy-mean", np.mean([f2a_act(p) for p in plans], 0))
             if bc is not None:
                 img = _to(resize_frames(frames[f0], bc.cfg.image_size).transpose(0, 3, 1, 2), dev)
                 tid = bc.task.index([ep.task or ep.language] * len(st)).to(dev)
@@ -360,6 +369,8 @@ def decompose(
     names = {"flow": "(a) Flow2Action on store flow", "recon": "(b) Flow2Action on tokenizer reconstruction",
              **{f"policy-{d}": f"(c) Flow2Action on policy tokens ({d})"
                 + (f" (policy trained on {len(pol_seen)} of these episodes)" if pol_seen else "") for d in decodings},
+             "policy-mean": f"(c) Flow2Action on policy tokens (topk, mean action of {samples} samples)"
+                + (f" (policy trained on {len(pol_seen)} of these episodes)" if pol_seen else ""),
              "f2a-zero": "(d) Flow2Action on zero flow (its frame input only)",
              "bc": f"BC (trained on {len(bc_seen)} of these episodes)" if bc_seen else "BC",
              "zero": "zero action / zero flow"}

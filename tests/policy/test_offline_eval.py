@@ -113,11 +113,12 @@ def test_offline_decomposition_cli_end_to_end(tmp_path, cli):
     cli("train-bc", "--store", store, "--out", runs / "bc", "--preset", "tiny", "--steps", "4")
     out = tmp_path / "offline"
     r = cli("evaluate", "--offline", "--store", store, "--tokenizer", runs / "tok", "--policy-run", runs / "pol",
-            "--flow2action", runs / "f2a", "--bc-run", runs / "bc", "--every", "4", "--out", out)
+            "--flow2action", runs / "f2a", "--bc-run", runs / "bc", "--every", "4", "--out", out, "--samples", "3")
     doc = json.loads((out / "offline.json").read_text())
     links = [row["link"] for row in doc["rows"]]
     assert links == ["(a) Flow2Action on store flow", "(b) Flow2Action on tokenizer reconstruction",
                      "(c) Flow2Action on policy tokens (topk)", "(c) Flow2Action on policy tokens (greedy)",
+                     "(c) Flow2Action on policy tokens (topk, mean action of 3 samples)",
                      "(d) Flow2Action on zero flow (its frame input only)", "BC", "zero action / zero flow"]
     f2a_val = json.loads((runs / "f2a" / "config.json").read_text())["data"]["val_episodes"]
     assert doc["episodes"] == f2a_val and all(row["samples"] > 0 for row in doc["rows"])
