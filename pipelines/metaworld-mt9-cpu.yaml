@@ -15,7 +15,8 @@
 # evaluate samples 16 with topk decoding (0.69 / 0.68, seeds 0-1, though it halves the offline executed error),
 # train-policy steps 3000 (0.72 / 0.69), policy image_size 64 (0.66, seed 0; BC at 64: 0.68 vs 0.77),
 # execute_steps 4 (0.72 / 0.73 / 0.67; BC 0.76 vs 0.77, seed 0). Paired sign tests vs this file: SOF p >= 0.20
-# each (none significant); BC at 64 px is worse (p = 0.001).
+# each (none significant); BC at 64 px is worse (p = 0.001). Also worse: topk decoding (0.65 / 0.67) and
+# Flow2Action frame_size 32 (0.70 / 0.65).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
