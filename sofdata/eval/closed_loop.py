@@ -51,10 +51,11 @@ class TokenPlanner:
 
     @torch.no_grad()
     def tokens(self, image: np.ndarray, task: str) -> torch.Tensor:
-        """-> tokens (samples, n) for one frame."""
-        tid = self.policy.task.index([task] * self.samples).to(self.device)
-        return self.policy.generate(self._tensor(image, self.policy.cfg.image_size, self.samples), tid,
-                                    mode=self.decoding, generator=self.generator)
+        """-> tokens (samples, n) for one frame (its observation encoded once, shared by the samples)."""
+        tid = self.policy.task.index([task]).to(self.device)
+        ctx = self.policy.context(self._tensor(image, self.policy.cfg.image_size), tid)
+        return self.policy.generate_from(ctx.expand(self.samples, -1, -1), mode=self.decoding,
+                                         generator=self.generator)
 
 
 class SOFPolicy(TokenPlanner):

@@ -344,13 +344,14 @@ def decompose(
             if pol is not None:
                 img = _to(resize_frames(frames[f0], pol.cfg.image_size).transpose(0, 3, 1, 2), dev)
                 tid = pol.task.index([ep.task or ep.language] * len(st)).to(dev)
+                ctx = pol.context(img, tid)  # encoded once for every decoding and sample below
                 for d in decodings:
-                    tokens = pol.generate(img, tid, mode=d, generator=gen)
+                    tokens = pol.generate_from(ctx, mode=d, generator=gen)
                     token_hits[d][0] += int((tokens == true_idx).sum())
                     token_hits[d][1] += int(tokens.numel())
                     f2a_err(decode_plan(tok, tokens.cpu().numpy(), frames[f0], dev), f"policy-{d}")
                 if samples > 1:  # the closed loop's --samples: the mean action of N sampled sequences
-                    plans = [decode_plan(tok, pol.generate(img, tid, mode="topk", generator=gen).cpu().numpy(),
+                    plans = [decode_plan(tok, pol.generate_from(ctx, mode="topk", generator=gen).cpu().numpy(),
                                          frames[f0], dev) for _ in range(samples)]
                     f2a_err(np.mean(plans, 0), "policy-mean", np.mean([f2a_act(p) for p in plans], 0))
             if bc is not None:

@@ -107,7 +107,12 @@ class SkillGPT(nn.Module):
     def generate(self, images: torch.Tensor, task_ids: torch.Tensor, mode: str = "topk", k: int = 5,
                  temperature: float = 1.0, beams: int = 5, generator: torch.Generator | None = None) -> torch.Tensor:
         """Decode n tokens: ``greedy``, ``topk`` (QueST's "beam size 5": top-k sampling) or true ``beam`` search."""
-        ctx = self.context(images, task_ids)
+        return self.generate_from(self.context(images, task_ids), mode, k, temperature, beams, generator)
+
+    @torch.no_grad()
+    def generate_from(self, ctx: torch.Tensor, mode: str = "topk", k: int = 5, temperature: float = 1.0,
+                      beams: int = 5, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``generate`` from a context (B,2,d) of ``context``: several decodings of one observation share it."""
         b, n = ctx.shape[0], self.cfg.num_tokens
         if mode == "beam":
             return self._beam(ctx, beams)
