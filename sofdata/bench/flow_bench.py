@@ -21,6 +21,7 @@ import resource
 import statistics
 import tempfile
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,6 +84,32 @@ def opencv_threads(n: int | None):
         yield
     finally:
         cv2.setNumThreads(before)
+
+
+@contextmanager
+def one_core() -> Iterator[None]:
+    """Run the block on one CPU: every thread of this process (those started before, such as zarr's
+    I/O loop, and those the block starts) pinned to the lowest CPU of the affinity, OpenCV's pool
+    off; restored after. Where affinity cannot be set (not Linux), OpenCV's pool only."""
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    tids = [int(t) for t in os.listdir("/proc/self/task")] if affinity and os.path.isdir("/proc/self/task") else []
+
+    def pin(cpus: set[int]) -> None:
+        for tid in tids:
+            try:
+                os.sched_setaffinity(tid, cpus)
+            except OSError:  # the thread ended meanwhile
+                pass
+
+    with opencv_threads(1):
+        if affinity:
+            pin({min(affinity)})
+        try:
+            yield
+        finally:
+            if affinity:
+                tids[:] = [int(t) for t in os.listdir("/proc/self/task")]  # threads the block started too
+                pin(affinity)
 
 
 def load_average() -> float | None:

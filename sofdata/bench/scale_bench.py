@@ -4,8 +4,10 @@ Three ways of running the same dis flow stage are timed, interleaved
 ``repeats`` times (a shared or throttled machine drifts; interleaving keeps the
 comparison fair) and the medians compared:
 
-- ``one_core``: in-process, one DIS thread and OpenCV's pool off (the per-core baseline;
-  reading and writing still overlap on their own threads, as in every mode);
+- ``one_core``: in-process, one DIS thread, every thread of the process (reader, writer, zarr's
+  I/O loop) pinned to one CPU: the per-core baseline. Unpinned, its reader and writer threads ran on
+  the other core beside the estimator, so the "one core" figure had more than one core (572 pairs/s
+  against bare DIS at 556 on one thread) and every scaling over it read low;
 - ``in_process``: in-process with the default thread count (what a plain ``sofdata flow`` does);
 - ``cluster``: ``--workers N`` style, one estimator thread per Dask worker process,
   on a cluster started once (its start-up is timed apart).
@@ -24,12 +26,13 @@ import os
 import statistics
 import tempfile
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 
-from sofdata.bench.flow_bench import opencv_threads, texture_store
+from sofdata.bench.flow_bench import one_core, texture_store
 from sofdata.flow.stage import FlowConfig, run_flow
 
 
@@ -173,7 +176,7 @@ def bench_scale(workers: int = 2, episodes: int = 48, frames: int = 64, size: in
                 result.io_all.append(sum(client.run(_bare_io_rate, size).values()))
                 for mode, cfg in configs.items():
                     scheduler = client.scheduler.address if mode == "cluster" else None
-                    with opencv_threads(1 if mode == "one_core" else None):
+                    with one_core() if mode == "one_core" else nullcontext():
                         t0 = time.perf_counter()
                         rep = run_flow(store.root, cfg, name=f"{mode}-{r}", scheduler=scheduler)
                         result.times[mode].append(time.perf_counter() - t0)

@@ -38,6 +38,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from sofdata.bench.flow_bench import one_core
+
 log = logging.getLogger(__name__)
 
 H, W = 480, 640
@@ -228,21 +230,6 @@ def _env(**values: str) -> Iterator[None]:
                 os.environ[k] = v
 
 
-@contextmanager
-def _one_core() -> Iterator[None]:
-    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    if affinity:
-        os.sched_setaffinity(0, {min(affinity)})
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(threads)
-        if affinity:
-            os.sched_setaffinity(0, affinity)
-
-
 def random_reads(source_store: Path, raw_store: Path, frames: int, seed: int = 0) -> dict[str, dict[str, float]]:
     """Frames/s of random single-frame reads on one core: store (source codec), store (raw codec)
     and bare cv2.imdecode of the same JPEG bytes (held in memory), interleaved frame by frame.
@@ -275,7 +262,7 @@ def random_reads(source_store: Path, raw_store: Path, frames: int, seed: int = 0
 
     calls = {"bare_imdecode": bare, "store_source": lambda k, t: eps_src[k].frames(t, t + 1),
              "store_raw": lambda k, t: eps_raw[k].frames(t, t + 1)}
-    with _one_core():
+    with one_core():
         for k, t in picks[: min(20, len(picks))]:  # warm the page cache and the code paths
             for fn in calls.values():
                 fn(k, t)

@@ -132,14 +132,14 @@ def bench_scale_cmd(
                         f"{r.cores} cores, median of {repeats}")
     for col in ("mode", "seconds", "pairs/s", "runs (s)"):
         table.add_column(col, justify="right" if col != "mode" else "left")
-    labels = {"one_core": "in-process, 1 thread", "in_process": "in-process (default threads)",
+    labels = {"one_core": "in-process, one core (pinned)", "in_process": "in-process (default threads)",
               "cluster": f"{r.workers} Dask workers"}
     for mode, label in labels.items():
         table.add_row(label, f"{r.median(mode):.2f}", f"{r.pairs_per_s(mode):.0f}",
                       " ".join(f"{t:.2f}" for t in r.times[mode]))
     out.print(table)
     out.print(f"cluster start {r.cluster_start_s:.1f} s (once per command, not in the times above)")
-    out.print(f"{r.workers} workers vs in-process 1 thread: {r.speedup_per_core:.2f}x; "
+    out.print(f"{r.workers} workers vs in-process on one core: {r.speedup_per_core:.2f}x; "
               f"vs in-process default: {r.speedup:.2f}x")
     out.print(f"machine ceilings, {r.workers} processes at once vs one alone: compute (bare DIS) {r.ceiling:.2f}x "
               f"({' '.join(f'{a:.0f}/{b:.0f}' for a, b in zip(r.bare_all, r.bare_one))} pairs/s), memory (store work "

@@ -136,3 +136,44 @@ def test_bench_scale_rejects_differing_output(tmp_path):
     run_flow(store.root, FlowConfig("dis", {"preset": "ultrafast"}), name="cluster-0", overwrite=True)
     with pytest.raises(RuntimeError, match="cluster run 0 differs"):
         _check_same_flow(store.root, modes, 1)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2
+                    or not os.path.isdir("/proc/self/task"), reason="needs Linux thread affinity and 2+ CPUs")
+def test_one_core_pins_every_thread_and_restores():
+    """The benchmarks' one-core baseline really is one core: threads started before (zarr's I/O loop, a
+    pool) and inside the block run on one CPU, and every thread gets the full affinity back after."""
+    import threading
+
+    import cv2
+
+    from sofdata.bench.flow_bench import one_core
+
+    full = os.sched_getaffinity(0)
+    threads_before = cv2.getNumThreads()
+    stop = threading.Event()
+    early = threading.Thread(target=stop.wait, daemon=True)
+    early.start()
+    seen: dict[str, set[int]] = {}
+
+    def inside() -> None:
+        seen["late"] = os.sched_getaffinity(0)
+        stop.wait()
+
+    try:
+        with one_core():
+            late = threading.Thread(target=inside, daemon=True)
+            late.start()
+            while "late" not in seen:
+                stop.wait(0.01)
+            affinities = {int(t): os.sched_getaffinity(int(t)) for t in os.listdir("/proc/self/task")}
+            assert cv2.getNumThreads() == 1
+            assert early.native_id in affinities and late.native_id in affinities
+            assert all(a == {min(full)} for a in affinities.values()), affinities
+        assert seen["late"] == {min(full)}
+        assert os.sched_getaffinity(early.native_id) == full
+        assert os.sched_getaffinity(late.native_id) == full
+        assert os.sched_getaffinity(0) == full
+        assert cv2.getNumThreads() == threads_before
+    finally:
+        stop.set()
