@@ -130,6 +130,9 @@ def metaworld_cmd(
     seed: Annotated[int, typer.Option(help="Seed of the MT1 goals and the resets.", min=0)] = 0,
     labeled: Annotated[int, typer.Option(help="Episodes per task kept action-labeled (the paper's D_act).", min=0)] = 0,
     keep_failures: Annotated[bool, typer.Option("--keep-failures", help="Also keep unsuccessful episodes.")] = False,
+    action_noise: Annotated[float, typer.Option(
+        help="Std of Gaussian noise added to the expert's actions (in [-1, 1]) before they are applied: videos "
+             "that drift and show the expert's corrections (DART-style). 0: the plain expert.", min=0.0, max=2.0)] = 0.0,
     frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
@@ -142,7 +145,8 @@ def metaworld_cmd(
     the unlabeled episodes are kept apart, for evaluation only.
     """
     opts = {"tasks": [t for t in tasks.split(",") if t] or None, "episodes": episodes, "camera": camera,
-            "size": size, "seed": seed, "labeled": labeled, "keep_failures": keep_failures}
+            "size": size, "seed": seed, "labeled": labeled, "keep_failures": keep_failures,
+            "action_noise": action_noise}
     run_ingest("metaworld", [], store, opts, resize=None, frame_codec=frame_codec, overwrite=overwrite,
                dry_run=dry_run,
                workers=workers, scheduler=scheduler)

@@ -131,13 +131,22 @@ class MetaWorldTask:
             warnings.simplefilter("ignore")
             return np.asarray(self.expert.get_action(obs), dtype=np.float32)
 
-    def simulate_expert(self, goal_index: int, reset_seed: int, max_steps: int = MAX_STEPS) -> EpisodeSim:
-        """State-only rollout of the scripted expert, stopping at the first success."""
+    def simulate_expert(self, goal_index: int, reset_seed: int, max_steps: int = MAX_STEPS,
+                        action_noise: float = 0.0) -> EpisodeSim:
+        """State-only rollout of the scripted expert, stopping at the first success.
+
+        ``action_noise`` > 0: Gaussian noise of that std (seeded by ``reset_seed``) is added to every
+        expert action before it is applied (DART-style), so the episode drifts off the expert's path and
+        shows the expert's corrections; the recorded actions are the ones applied."""
         obs = self.reset(goal_index, reset_seed)
         actions, states, success = [], [obs], False
+        rng = np.random.default_rng(reset_seed) if action_noise > 0 else None
         for _ in range(max_steps):
             # The env clips to [-1, 1] anyway; record what is actually applied.
-            action = np.clip(self.expert_action(obs), -1.0, 1.0)
+            action = self.expert_action(obs)
+            if rng is not None:
+                action = action + rng.normal(0.0, action_noise, action.shape).astype(np.float32)
+            action = np.clip(action, -1.0, 1.0)
             obs, success = self.step(action)
             actions.append(action)
             states.append(obs)

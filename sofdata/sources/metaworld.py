@@ -26,7 +26,8 @@ class MetaWorldSource:
     name = "metaworld"
 
     def __init__(self, tasks: list[str] | None = None, episodes: int = 10, camera: str = "corner",
-                 size: int = 128, seed: int = 0, labeled: int = 0, keep_failures: bool = False) -> None:
+                 size: int = 128, seed: int = 0, labeled: int = 0, keep_failures: bool = False,
+                 action_noise: float = 0.0) -> None:
         from sofdata.sim.metaworld_env import CAMERAS, PAPER_TASKS, canonical_task
 
         if episodes < 1:
@@ -39,17 +40,25 @@ class MetaWorldSource:
             raise ConfigError(f"--size must be in 16..1024, got {size}")
         self.tasks = [canonical_task(t) for t in (tasks or PAPER_TASKS)]
         self.episodes, self.camera, self.size = episodes, camera, size
+        if not 0.0 <= action_noise <= 2.0:
+            raise ConfigError(f"--action-noise must be in 0..2 (std of the noise on actions in [-1, 1]), got {action_noise}")
         self.seed, self.labeled, self.keep_failures = seed, labeled, keep_failures
+        self.action_noise = float(action_noise)
 
     def _episode_config(self, task: str) -> dict:
         import importlib.metadata as md
 
-        return {"task": task, "seed": self.seed, "camera": self.camera, "size": self.size,
-                "metaworld": md.version("metaworld"), "keep_failures": self.keep_failures}
+        cfg = {"task": task, "seed": self.seed, "camera": self.camera, "size": self.size,
+               "metaworld": md.version("metaworld"), "keep_failures": self.keep_failures}
+        if self.action_noise:  # only when set: stores ingested without it keep their fingerprints
+            cfg["action_noise"] = self.action_noise
+        return cfg
 
     def units(self, paths: list[Path]) -> list[Unit]:
-        return [Unit(source=self.name, path=f"metaworld://{t}?seed={self.seed}&camera={self.camera}&size={self.size}",
-                     name=f"mw-{t}-s{self.seed}") for t in self.tasks]
+        noise = f"&action_noise={self.action_noise:g}" if self.action_noise else ""
+        tag = f"-n{self.action_noise:g}" if self.action_noise else ""
+        return [Unit(source=self.name, path=f"metaworld://{t}?seed={self.seed}&camera={self.camera}&size={self.size}{noise}",
+                     name=f"mw-{t}-s{self.seed}{tag}") for t in self.tasks]
 
     def _task_of(self, unit: Unit) -> str:
         return unit.path.split("://", 1)[1].split("?", 1)[0]
@@ -76,7 +85,8 @@ class MetaWorldSource:
             for attempt in range(self.episodes * MAX_ATTEMPT_FACTOR):
                 if kept == self.episodes:
                     break
-                sim = env.simulate_expert(attempt, TRAIN_SEED_BASE + self.seed * 100_000 + attempt)
+                sim = env.simulate_expert(attempt, TRAIN_SEED_BASE + self.seed * 100_000 + attempt,
+                                          action_noise=self.action_noise)
                 if not sim.success and not self.keep_failures:
                     continue
                 labeled = kept < self.labeled
@@ -100,7 +110,8 @@ class MetaWorldSource:
                     states={"obs": sim.states},
                     fingerprint=self.episode_fingerprint(task, labeled),
                     extra={"env": "metaworld", "renderer": os.environ.get("MUJOCO_GL", ""), "seed": self.seed, "goal_index": sim.goal_index,
-                           "reset_seed": sim.reset_seed, "success": sim.success, "labeled": labeled},
+                           "reset_seed": sim.reset_seed, "success": sim.success, "labeled": labeled,
+                           **({"action_noise": self.action_noise} if self.action_noise else {})},
                 )
             if kept < self.episodes:
                 raise ConfigError(

@@ -123,3 +123,35 @@ def test_a_sampling_policy_reseeds_per_task_so_task_order_does_not_matter():
     np.testing.assert_array_equal(a(None), b(None))
     b.seed_task("handle-press")
     assert not np.array_equal(a(None), b(None))
+
+
+def test_action_noise_episodes_drift_replay_exactly_and_leave_plain_ones_alone(mw_store, tmp_path, cli):
+    """--action-noise: the applied (recorded) actions carry seeded noise, the rendered episode replays them
+    (ingest checks the replay ends in the simulated state), the episodes get their own ids and
+    fingerprints, and a plain ingest keeps the fingerprints it always had."""
+    from sofdata.sources.metaworld import MetaWorldSource
+
+    plain = MetaWorldSource(tasks=["handle-press"], size=64)
+    noisy = MetaWorldSource(tasks=["handle-press"], size=64, action_noise=0.3)
+    assert plain.episode_fingerprint("handle-press", True) == sofdata.open_store(mw_store).episode(
+        "mw-handle-press-s0.000").meta["source_fingerprint"]
+    assert noisy.episode_fingerprint("handle-press", True) != plain.episode_fingerprint("handle-press", True)
+    with pytest.raises(sofdata.errors.ConfigError, match="action-noise"):
+        MetaWorldSource(action_noise=-0.1)
+
+    out = tmp_path / "noisy.zarr"
+    args = ("ingest", "metaworld", "--store", out, "--tasks", "handle-press", "--episodes", "2", "--size", "64",
+            "--labeled", "2", "--action-noise", "0.3")
+    cli(*args)
+    eps = sofdata.open_store(out).episodes()
+    assert [e.id for e in eps] == ["mw-handle-press-s0-n0.3.000", "mw-handle-press-s0-n0.3.001"]
+    ref = sofdata.open_store(mw_store).episode("mw-handle-press-s0.000")
+    ep = eps[0]
+    assert ep.meta["extra"]["action_noise"] == 0.3 and ep.meta["extra"]["success"] is True
+    acts, ref_acts = ep.actions(), ref.actions()
+    assert np.abs(acts).max() <= 1.0
+    n = min(len(acts), len(ref_acts))
+    assert np.abs(acts[:n] - ref_acts[:n]).mean() > 0.1  # the same init state, other actions
+    again = tmp_path / "again.zarr"
+    cli(*[again if a == out else a for a in args])
+    np.testing.assert_array_equal(sofdata.open_store(again).episode(ep.id).actions(), acts)  # seeded
