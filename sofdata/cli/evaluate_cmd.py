@@ -69,6 +69,10 @@ def evaluate(
     workers: Annotated[int, typer.Option(
         help="Processes for the rollouts, one (policy, task) per job; same results as 1 (e.g. 2 on 2 cores).",
         min=1, max=256)] = 1,
+    visited: Annotated[int, typer.Option(
+        help="metaworld: also decompose the SOF chain on the states the rollouts visit: at every K-th replanning "
+             "point the scripted expert's future from a copy of the state is scored like --offline, per window "
+             "of steps (visited.md; needs --tokenizer and --flow2action). 0: off.", min=0, max=100000)] = 0,
 ) -> None:
     """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table."""
     if offline:
@@ -93,9 +97,12 @@ def evaluate(
                         max_steps=max_steps, videos=videos, on_policy=on_policy, env=env, suite=suite,
                         init_states=init_states, libero_assets=libero_assets,
                         skill2action=skill2action, idm=idm, workers=workers,
-                        libero_render=libero_render, samples=samples)
+                        libero_render=libero_render, samples=samples, visited=visited)
     print_table(ev.results)
     console.print(f"wrote {ev.json_path} and {ev.markdown_path}")
+    if visited:
+        out.print((out_dir / "visited.md").read_text())
+        console.print(f"wrote {out_dir / 'visited.md'} and {out_dir / 'visited.json'}")
 
 
 def _offline(store: Path | None, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,

@@ -94,15 +94,20 @@ def task_seed(task: str) -> int:
 
 def run_episode(policy: Callable[[Any], np.ndarray], render: Callable[[], np.ndarray],
                 observe: Callable[[np.ndarray, int], Any], step: Callable[[np.ndarray], bool], limit: int, *,
-                policy_ms: list[float], record: bool = False, success: bool = False) -> tuple[bool, int, list]:
+                policy_ms: list[float], record: bool = False, success: bool = False,
+                on_plan: Callable[[np.ndarray, int, int], None] | None = None) -> tuple[bool, int, list]:
     """One closed-loop rollout: render, ask the policy for a chunk (timed into ``policy_ms``), execute it
-    until success or ``limit`` steps, replan. Returns (success, steps, frames: empty unless ``record``)."""
+    until success or ``limit`` steps, replan. Returns (success, steps, frames: empty unless ``record``).
+    ``on_plan(image, step, k)`` sees the state of the k-th replanning point before the policy does."""
     frames: list[np.ndarray] = []
-    steps = 0
+    steps = plans = 0
     while steps < limit and not success:
         image = render()
         if record:
             frames.append(image)
+        if on_plan is not None:
+            on_plan(image, steps, plans)
+        plans += 1
         t0 = time.perf_counter()
         chunk = np.atleast_2d(policy(observe(image, steps)))
         policy_ms.append((time.perf_counter() - t0) * 1000)
@@ -120,8 +125,11 @@ def evaluate_policy(
     policy: Policy, tasks: list[str], *, episodes: int = 25, method: str = "policy", camera: str = "corner",
     size: int = 128, seed: int = 0, max_steps: int = MAX_STEPS, video_dir: Path | None = None,
     videos_per_task: int = 0, on_episode: Callable[[str, int, bool], None] | None = None,
+    visited: Any = None,
 ) -> EvalResult:
-    """Run ``episodes`` seeded rollouts per task; returns success rates with standard errors."""
+    """Run ``episodes`` seeded rollouts per task; returns success rates with standard errors.
+    ``visited`` (an ``eval.visited.VisitedSpec``): record the scripted expert's future from the visited
+    states into its store (``eval.visited``)."""
     from sofdata.media.video import write_video
 
     start = time.perf_counter()
@@ -140,13 +148,20 @@ def evaluate_policy(
             def observe(image: np.ndarray, t: int, env: MetaWorldTask = env, now: dict = now) -> Observation:
                 return Observation(image, now["state"], env.task, instruction(env.task), t)
 
+            recorder = visited.recorder(env, method) if visited is not None else None
             for i in range(episodes):
-                now["state"] = env.reset(i, EVAL_SEED_BASE + seed * 100_000 + i)
+                reset_seed = EVAL_SEED_BASE + seed * 100_000 + i
+                now["state"] = env.reset(i, reset_seed)
                 if hasattr(policy, "reset"):
                     policy.reset(env.task)
                 record = video_dir is not None and i < videos_per_task
+                on_plan = None
+                if recorder is not None:
+                    def on_plan(image: np.ndarray, t: int, k: int, i: int = i, seed_i: int = reset_seed,
+                                recorder: Any = recorder, now: dict = now) -> None:
+                        recorder.visit(now["state"], i, seed_i, t, k)
                 success, step, frames = run_episode(policy, env.render, observe, step_env, max_steps,
-                                                    policy_ms=res.policy_ms, record=record)
+                                                    policy_ms=res.policy_ms, record=record, on_plan=on_plan)
                 if record:
                     path = Path(video_dir) / f"{method}-{env.task}-{i:02d}.mp4"
                     write_video(path, frames, fps=20)
@@ -155,6 +170,8 @@ def evaluate_policy(
                 res.steps.append(step)
                 if on_episode:
                     on_episode(task, i, success)
+            if recorder is not None:
+                recorder.close()
         results.append(res)
     return EvalResult(method, results, time.perf_counter() - start, videos)
 

@@ -69,7 +69,7 @@ def evaluate(
     on_policy: Callable[[str, list[str]], None] | None = None,
     skill2action: Path | None = None, idm: Path | None = None,
     env: str = "metaworld", suite: str = "libero_goal", init_states: int = 50, libero_assets: Path | None = None,
-    workers: int = 1, libero_render: str = "official", samples: int = 1,
+    workers: int = 1, libero_render: str = "official", samples: int = 1, visited: int = 0,
 ) -> Evaluation:
     """Seeded closed-loop rollouts of each policy on ``tasks`` (default: the paper's 9); writes
     ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``.
@@ -84,6 +84,9 @@ def evaluate(
     thread each). Rollouts are seeded per task and episode, and sampling policies reseed per task
     (``bench.evaluate_policy``), so the results equal those of one process; a method's ``seconds``
     is then the sum of its tasks' seconds.
+
+    ``visited`` k > 0 (MetaWorld): the decomposition on the states the rollouts visit, from the
+    scripted expert's future at every k-th replanning point (``eval.visited``): ``visited.md``.
     """
     out_dir = Path(out_dir)
     runs = {"tokenizer": tokenizer, "policy_run": policy_run, "flow2action": flow2action, "bc_run": bc_run,
@@ -104,6 +107,15 @@ def evaluate(
                    "video_dir": out_dir / "videos", "videos_per_task": videos}
     else:
         raise ConfigError(f"--env {env!r}: expected metaworld or libero")
+    spec = None
+    if visited:
+        from sofdata.eval.visited import prepare
+
+        if env != "metaworld":
+            raise ConfigError("--visited needs --env metaworld (a scripted expert and a simulator state to copy)")
+        if flow2action is None:
+            raise ConfigError("--visited needs --flow2action RUN (the decomposition scores it)")
+        spec = rollout["visited"] = prepare(out_dir, visited, tokenizer)
     if workers < 1:
         raise ConfigError(f"--workers {workers}: expected at least 1")
     if workers > 1:
@@ -116,6 +128,11 @@ def evaluate(
                 on_policy(kind, task_list)
             results.append(_merge(kind, [_rollout(env, policy, kind, task, rollout) for task in task_list]))
     js, md = write_results(results, out_dir)
+    if spec is not None:
+        from sofdata.eval.visited import score_visited
+
+        score_visited(spec, out_dir, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action,
+                      bc_run=bc_run, execute_steps=execute_steps, decoding=decoding, device=device)
     return Evaluation(results, js, md)
 
 

@@ -23,7 +23,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from functools import partial
 from typing import Any
 
@@ -74,6 +74,16 @@ class FlowConfig:
     # gives comparable motion per flow field for an 80 Hz simulator and a 5 Hz real dataset.
     gap_seconds: float | None = None
     encoding: str = "fixed16"
+
+    @classmethod
+    def from_record(cls, config: dict[str, Any]) -> FlowConfig:
+        """The config a flow version's record holds (``prepare_version``), e.g. to compute the same
+        flow version on other data."""
+        known = {f.name for f in fields(cls)}
+        cfg = {k: v for k, v in config.items() if k in known}
+        if cfg.get("size_hw") is not None:
+            cfg["size_hw"] = tuple(cfg["size_hw"])
+        return cls(**cfg)
 
     def __post_init__(self) -> None:
         if self.encoding not in ENCODINGS:

@@ -107,7 +107,7 @@ class MetaWorldTask:
             raise ConfigError(f"unknown MetaWorld task {task!r}; known: {', '.join(known)}")
         if camera not in CAMERAS:
             raise ConfigError(f"unknown camera {camera!r}; expected one of {', '.join(CAMERAS)}")
-        self.camera, self.size, self.seed = camera, size, seed
+        self.camera, self.size, self.seed, self.split = camera, size, seed, split
         # MT1 ships no test goals: evaluation draws its 50 goals from a disjoint MT1 seed.
         mt = metaworld.MT1(env_name, seed=seed if split == "train" else EVAL_SEED_BASE + seed)
         self.goals = mt.train_tasks
@@ -153,6 +153,32 @@ class MetaWorldTask:
             if success:
                 break
         return EpisodeSim(np.stack(actions), np.stack(states), success, goal_index, reset_seed)
+
+    def copy_state_to(self, other: "MetaWorldTask") -> None:
+        """Put ``other`` (the same task, reset to the same goal and seed) in this simulator's exact
+        state: joint positions and velocities, the mocap target that drives the arm, the previous
+        observation folded into the next one. Its step counter restarts (its own episode)."""
+        import mujoco
+
+        src, dst = self.env, other.env
+        dst.data.qpos[:] = src.data.qpos
+        dst.data.qvel[:] = src.data.qvel
+        dst.data.mocap_pos[:] = src.data.mocap_pos
+        dst.data.mocap_quat[:] = src.data.mocap_quat
+        mujoco.mj_forward(dst.model, dst.data)
+        dst._prev_obs = np.copy(src._prev_obs)
+        dst.curr_path_length = 0
+
+    def expert_future(self, obs: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """The scripted expert from the current state (``obs``) for ``steps`` steps, rendered:
+        frames (steps+1,H,W,3) from the current one on, and the (steps,4) actions applied."""
+        frames, actions = [self.render()], []
+        for _ in range(steps):
+            action = np.clip(self.expert_action(obs), -1.0, 1.0)
+            obs, _ = self.step(action)
+            actions.append(action)
+            frames.append(self.render())
+        return np.stack(frames), np.stack(actions).astype(np.float32)
 
     # rendering --------------------------------------------------------
     def _get_renderer(self):
