@@ -17,6 +17,11 @@
 # execute_steps 4 (0.72 / 0.73 / 0.67; BC 0.76 vs 0.77, seed 0). Paired sign tests vs this file: SOF p >= 0.20
 # each (none significant); BC at 64 px is worse (p = 0.001). Also worse: topk decoding (0.65 / 0.67) and
 # Flow2Action frame_size 32 (0.70 / 0.65).
+# Measured on this file's chain and not adopted (later the same day), only the skill policy's videos changed:
+# 50 action-free videos per task (the paper's number; 40 unlabeled + the same 10 labeled, same tokenizer and
+# Flow2Action): 0.67 / 0.68 / 0.65 on 3 seeds, pooled paired sign test p = 0.02 (worse), though its token accuracy
+# rose (0.34 vs 0.30); the 20 unlabeled videos replaced by videos with noise on the expert's actions
+# (metaworld action_noise 0.3, DART-style): 0.64 (seed 0, p = 0.03; token accuracy 0.17).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
