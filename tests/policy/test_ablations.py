@@ -228,7 +228,8 @@ def test_new_stage_options_change_the_fingerprint_and_bad_values_are_rejected(tm
                                    ("train-skill2action", "steps", 6, 0),
                                    ("train-idm", "inputs", "frames", "flow"),
                                    ("train-idm", "steps", 6, -1),
-                                   ("evaluate", "samples", 4, 0)):
+                                   ("evaluate", "samples", 4, 0),
+                                   ("evaluate", "visited", 4, -1)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage][key] = value
         prints = PipelineRun(validate(changed, "x")).fingerprints()
