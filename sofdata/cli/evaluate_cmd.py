@@ -69,6 +69,10 @@ def evaluate(
     workers: Annotated[int, typer.Option(
         help="Processes for the rollouts, one (policy, task) per job; same results as 1 (e.g. 2 on 2 cores).",
         min=1, max=256)] = 1,
+    temporal_ensemble: Annotated[bool, typer.Option(
+        "--temporal-ensemble", help="Every policy (BC too) plans its whole chunk, replans every --execute-steps K "
+        "steps and executes for each step the mean of the plans covering it (ACT's temporal ensembling, "
+        "weights exp(-0.01 i), oldest first).")] = False,
     visited: Annotated[int, typer.Option(
         help="metaworld: also decompose the SOF chain on the states the rollouts visit: at every K-th replanning "
              "point the scripted expert's future from a copy of the state is scored like --offline, per window "
@@ -97,7 +101,8 @@ def evaluate(
                         max_steps=max_steps, videos=videos, on_policy=on_policy, env=env, suite=suite,
                         init_states=init_states, libero_assets=libero_assets,
                         skill2action=skill2action, idm=idm, workers=workers,
-                        libero_render=libero_render, samples=samples, visited=visited)
+                        libero_render=libero_render, samples=samples, visited=visited,
+                        temporal_ensemble=temporal_ensemble)
     print_table(ev.results)
     console.print(f"wrote {ev.json_path} and {ev.markdown_path}")
     if visited:

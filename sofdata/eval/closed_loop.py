@@ -109,3 +109,40 @@ class BCPolicy:
         img = resize_frames(obs.image[None], self.net.cfg.image_size).transpose(0, 3, 1, 2)
         tid = self.net.task.index([obs.task]).to(self.device)
         return self.net(torch.from_numpy(np.ascontiguousarray(img)).to(self.device), tid)[0, : self.execute_steps].cpu().numpy()
+
+
+class TemporalEnsemble:
+    """ACT's temporal ensembling for any chunking policy: replan every ``every`` steps, and execute for
+    each step the weighted mean of every plan made so far that covers it, weight ``exp(-m * i)`` for the
+    i-th oldest of them (older plans weigh more; ACT's m = 0.01). ``policy`` returns its whole plan
+    (8 actions for SOF with ``plan_steps 8``, BC's chunk); with ``every`` 4, each executed action is then
+    the mean of two plans made 4 steps apart, so one replanning step's wrong tokens move the robot half as
+    far. The same wrapper serves every policy of an evaluation, BC included."""
+
+    def __init__(self, policy, every: int, m: float = 0.01) -> None:
+        if every < 1:
+            raise ConfigError(f"temporal ensemble: replan every {every} steps, expected at least 1")
+        self.policy, self.every, self.m = policy, int(every), float(m)
+        self.plans: list[tuple[int, np.ndarray]] = []  # (step made at, (K,A) actions), oldest first
+
+    def seed_task(self, task: str) -> None:
+        if hasattr(self.policy, "seed_task"):
+            self.policy.seed_task(task)
+
+    def reset(self, task: str) -> None:
+        self.plans = []
+        if hasattr(self.policy, "reset"):
+            self.policy.reset(task)
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        t = int(obs.step)
+        if self.plans and t <= self.plans[-1][0]:  # a new episode without reset(): nothing carries over
+            self.plans = []
+        plan = np.atleast_2d(np.asarray(self.policy(obs), dtype=np.float32))
+        self.plans = [(s, p) for s, p in self.plans if s + len(p) > t] + [(t, plan)]
+        out = []
+        for u in range(t, t + min(self.every, len(plan))):
+            cover = [p[u - s] for s, p in self.plans if s <= u < s + len(p)]
+            w = np.exp(-self.m * np.arange(len(cover), dtype=np.float32))
+            out.append((w[:, None] * np.stack(cover)).sum(0) / w.sum())
+        return np.stack(out)

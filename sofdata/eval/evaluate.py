@@ -17,7 +17,19 @@ POLICIES = ("scripted", "random", "sof", "bc", "s2a", "pixels")
 
 def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,
                  bc_run: Path | None, device: str, execute_steps: int | None, decoding: str,
-                 skill2action: Path | None = None, idm: Path | None = None, samples: int = 1):
+                 skill2action: Path | None = None, idm: Path | None = None, samples: int = 1,
+                 temporal_ensemble: bool = False):
+    """The bench policy ``kind`` from its runs. ``temporal_ensemble``: the policy plans its whole chunk and
+    ``closed_loop.TemporalEnsemble`` replans every ``execute_steps`` steps, averaging overlapping plans."""
+    if temporal_ensemble:
+        from sofdata.eval.closed_loop import TemporalEnsemble
+
+        if not execute_steps:
+            raise ConfigError("--temporal-ensemble needs --execute-steps K (replan every K steps, K < the plan length)")
+        inner = build_policy(kind, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action, bc_run=bc_run,
+                             device=device, execute_steps=None, decoding=decoding, skill2action=skill2action, idm=idm,
+                             samples=samples)
+        return TemporalEnsemble(inner, execute_steps)
     from sofdata.eval.bench import RandomPolicy, ScriptedPolicy
 
     if kind == "scripted":
@@ -70,6 +82,7 @@ def evaluate(
     skill2action: Path | None = None, idm: Path | None = None,
     env: str = "metaworld", suite: str = "libero_goal", init_states: int = 50, libero_assets: Path | None = None,
     workers: int = 1, libero_render: str = "official", samples: int = 1, visited: int = 0,
+    temporal_ensemble: bool = False,
 ) -> Evaluation:
     """Seeded closed-loop rollouts of each policy on ``tasks`` (default: the paper's 9); writes
     ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``.
@@ -85,13 +98,16 @@ def evaluate(
     (``bench.evaluate_policy``), so the results equal those of one process; a method's ``seconds``
     is then the sum of its tasks' seconds.
 
+    ``temporal_ensemble``: every policy replans every ``execute_steps`` steps and executes the mean of its
+    overlapping plans (``closed_loop.TemporalEnsemble``).
+
     ``visited`` k > 0 (MetaWorld): the decomposition on the states the rollouts visit, from the
     scripted expert's future at every k-th replanning point (``eval.visited``): ``visited.md``.
     """
     out_dir = Path(out_dir)
     runs = {"tokenizer": tokenizer, "policy_run": policy_run, "flow2action": flow2action, "bc_run": bc_run,
             "device": device, "execute_steps": execute_steps, "decoding": decoding, "skill2action": skill2action,
-            "idm": idm, "samples": samples}
+            "idm": idm, "samples": samples, "temporal_ensemble": temporal_ensemble}
     if env == "libero":
         from sofdata.sim.libero_env import resolve_tasks
 

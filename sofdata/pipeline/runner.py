@@ -412,6 +412,7 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
                       env=env, suite=opts.get("suite", "libero_goal"), init_states=opts.get("init_states", 50),
                       libero_assets=libero_assets, workers=workers, libero_render=render,
                       samples=opts.get("samples", 1), visited=opts.get("visited", 0),
+                      temporal_ensemble=opts.get("temporal_ensemble", False),
                       on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x "
                                                          f"{episodes or opts.get('init_states', 50)} rollouts"))
         run.say(to_markdown(ev.results))

@@ -229,7 +229,8 @@ def test_new_stage_options_change_the_fingerprint_and_bad_values_are_rejected(tm
                                    ("train-idm", "inputs", "frames", "flow"),
                                    ("train-idm", "steps", 6, -1),
                                    ("evaluate", "samples", 4, 0),
-                                   ("evaluate", "visited", 4, -1)):
+                                   ("evaluate", "visited", 4, -1),
+                                   ("evaluate", "temporal_ensemble", True, "yes")):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage][key] = value
         prints = PipelineRun(validate(changed, "x")).fingerprints()

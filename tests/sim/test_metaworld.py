@@ -155,3 +155,49 @@ def test_action_noise_episodes_drift_replay_exactly_and_leave_plain_ones_alone(m
     again = tmp_path / "again.zarr"
     cli(*[again if a == out else a for a in args])
     np.testing.assert_array_equal(sofdata.open_store(again).episode(ep.id).actions(), acts)  # seeded
+
+
+def test_temporal_ensemble_executes_the_weighted_mean_of_the_plans_covering_each_step():
+    from sofdata.eval.bench import Observation
+    from sofdata.eval.closed_loop import TemporalEnsemble
+
+    class Planner:  # plan made at step t: 8 actions, action u of it = 100 * t + u (in every dimension)
+        def __init__(self):
+            self.calls = []
+
+        def reset(self, task):
+            self.calls.append("reset")
+
+        def __call__(self, obs):
+            self.calls.append(obs.step)
+            return np.repeat((100.0 * obs.step + np.arange(obs.step, obs.step + 8))[:, None], 4, 1)
+
+    inner = Planner()
+    ens = TemporalEnsemble(inner, every=4, m=0.01)
+    obs = lambda t: Observation(np.zeros((8, 8, 3), np.uint8), np.zeros(39, np.float32), "t", "t", t)
+    first = ens(obs(0))
+    np.testing.assert_allclose(first[:, 0], [0, 1, 2, 3])  # only the first plan covers steps 0-3
+    second = ens(obs(4))
+    w = np.exp(-0.01 * np.arange(2))  # the older plan (step 0) first
+    expect = [(w[0] * u + w[1] * (400 + u)) / w.sum() for u in range(4, 8)]
+    np.testing.assert_allclose(second[:, 0], expect, rtol=1e-6)
+    assert second.shape == (4, 4)
+    third = ens(obs(8))  # the step-0 plan ends at step 7: steps 8-11 mix the step-4 and step-8 plans
+    np.testing.assert_allclose(third[:, 0], [(w[0] * (400 + u) + w[1] * (800 + u)) / w.sum() for u in range(8, 12)],
+                               rtol=1e-6)
+    ens.reset("t")
+    np.testing.assert_allclose(ens(obs(0))[:, 0], [0, 1, 2, 3])  # a new episode: no plan carries over
+    ens(obs(4))
+    np.testing.assert_allclose(ens(obs(0))[:, 0], [0, 1, 2, 3])  # step 0 again without reset() too
+    assert inner.calls[:3] == [0, 4, 8] and "reset" in inner.calls
+
+
+def test_temporal_ensemble_through_the_cli_and_its_one_line_error(tmp_path, cli):
+    out = tmp_path / "ev"
+    cli("evaluate", "--policy", "scripted", "--tasks", "handle-press", "--episodes", "1", "--size", "64",
+        "--max-steps", "30", "--videos", "0", "--out", out, "--temporal-ensemble", "--execute-steps", "2")
+    doc = json.loads((out / "results.json").read_text())
+    assert doc[0]["tasks"]["handle-press"]["episodes"] == 1
+    r = cli("evaluate", "--policy", "scripted", "--tasks", "handle-press", "--episodes", "1", "--out", out,
+            "--temporal-ensemble", ok=False)
+    assert r.exit_code == 1 and "--temporal-ensemble needs --execute-steps" in r.output
