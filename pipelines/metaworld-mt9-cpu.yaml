@@ -22,6 +22,9 @@
 # Flow2Action): 0.67 / 0.68 / 0.65 on 3 seeds, pooled paired sign test p = 0.02 (worse), though its token accuracy
 # rose (0.34 vs 0.30); the 20 unlabeled videos replaced by videos with noise on the expert's actions
 # (metaworld action_noise 0.3, DART-style): 0.64 (seed 0, p = 0.03; token accuracy 0.17).
+# evaluate temporal_ensemble: true with execute_steps: 4 (ACT's temporal ensembling, both policies): SOF
+# 0.747 / 0.764 / 0.738 (paired p 0.09 / 0.07 / 0.05 vs this file), BC 0.769 / 0.813 / 0.782 (p 1.0 / 0.005 /
+# 0.001): both up about 0.05, BC still ahead. Not on here yet: the file's 60-minute budget is not re-measured with it.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
