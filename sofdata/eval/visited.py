@@ -18,7 +18,6 @@ reached by itself. ``visited.md`` / ``visited.json`` hold the table.
 from __future__ import annotations
 
 import json
-import logging
 import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -28,8 +27,6 @@ import numpy as np
 
 from sofdata.errors import ConfigError
 from sofdata.store import open_store
-
-log = logging.getLogger(__name__)
 
 WINDOWS: tuple[tuple[int, int | None], ...] = ((0, 1), (1, 64), (64, 192), (192, None))  # rollout steps [lo, hi)
 STORE_NAME = "visited.zarr"
@@ -82,7 +79,7 @@ class VisitedRecorder:
     def visit(self, obs: np.ndarray, episode: int, reset_seed: int, step: int, plan: int) -> None:
         if plan % self.spec.every:
             return
-        from sofdata.sim.metaworld_env import MetaWorldTask, instruction
+        from sofdata.sim.metaworld_env import MetaWorldTask, camera_transform, instruction
 
         env = self.env
         if self.twin is None:
@@ -93,7 +90,7 @@ class VisitedRecorder:
         eid = f"{self.method}.{env.task}.e{episode:03d}.t{step:03d}"
         meta = {"source": f"visited://{eid}", "source_kind": "visited", "source_fingerprint": eid, "source_key": eid,
                 "language": instruction(env.task), "fps": 1.0 / env.dt, "camera": env.camera, "task": env.task,
-                "transform": "rot180", "extra": {"method": self.method, "episode": episode, "step": step,
+                "transform": camera_transform(env.camera), "extra": {"method": self.method, "episode": episode, "step": step,
                                                  "reset_seed": reset_seed}}
         with self.store.episode_writer(eid, meta, frame_codec="raw") as writer:
             writer.append_frames(frames, np.arange(len(frames)) * env.dt)
