@@ -11,7 +11,10 @@ start of every stage):
 2. ``ingest``: ``sofdata ingest bridge`` with the default frame codec (``source``: the
    JPEG files are kept as they are);
 3. ``flow``: DIS flow at the working size (``size_hw``), the flow stage as it is;
-4. ``train_stream``: the tiny tokenizer for ``steps`` steps, streaming from the big store.
+4. ``train_stream``: the tiny tokenizer for ``steps`` steps, streaming from the big store
+   (every frame it reads is a JPEG decoded at a reduced scale and resized);
+5. ``proxies``: ``sofdata proxies`` at the tokenizer's image size;
+6. ``train_stream_proxies``: the same training, the frames read from the proxies.
 
 Then, on a small store (the first ``small_episodes`` trajectories, ingested with the
 ``source`` codec and, for comparison, with the lossless ``raw`` codec that was the only
@@ -88,9 +91,13 @@ class StoreBenchResult:
     stages: dict[str, StageFigures] = field(default_factory=dict)
     train_steps: int = 0
     train_stream_steps_per_s: float = 0.0
+    proxy_size: str = ""
+    proxy_store_bytes: int = 0
+    train_stream_proxies_steps_per_s: float = 0.0
     # The streamed loader alone on the big store (cold chunk cache, its prefetch workers, no model): the rate
     # it could feed a trainer that needs no CPU (a GPU), against the in-memory training rate.
     loader_alone_steps_per_s: float = 0.0
+    loader_alone_proxies_steps_per_s: float = 0.0
     small_frames: int = 0
     small_source_bytes: int = 0
     small_source_store_bytes: int = 0
@@ -120,6 +127,12 @@ class StoreBenchResult:
             d["train_stream_over_memory"] = round(self.small_train["stream"] / self.small_train["memory"], 3)
             d["train_big_stream_over_memory"] = round(self.train_stream_steps_per_s / self.small_train["memory"], 3)
             d["loader_alone_over_memory_training"] = round(self.loader_alone_steps_per_s / self.small_train["memory"], 3)
+            d["train_big_stream_proxies_over_memory"] = round(
+                self.train_stream_proxies_steps_per_s / self.small_train["memory"], 3)
+            d["loader_alone_proxies_over_memory_training"] = round(
+                self.loader_alone_proxies_steps_per_s / self.small_train["memory"], 3)
+        d["store_with_proxies_over_source"] = round((self.store_bytes + self.proxy_store_bytes)
+                                                    / max(1, self.source_bytes), 4)
         return d
 
 
@@ -209,8 +222,7 @@ def loader_alone_steps_per_s(store_path: Path, cfg: Any, steps: int, cache_mb: f
     try:
         for s in range(steps):
             rows = step_rng(seed, s).integers(0, n, cfg.batch)
-            fetch.observe(rows)
-            data.batch(rows, cfg.horizon)
+            fetch(rows)
     finally:
         fetch.close()
     return steps / (time.perf_counter() - t0)
@@ -286,6 +298,7 @@ def bench_store(
     keep: bool = False, on_progress: Callable[[str], None] | None = None,
 ) -> StoreBenchResult:
     from sofdata.flow.stage import FlowConfig, run_flow
+    from sofdata.ingest.proxies import make_proxies
     from sofdata.ingest.stage import IngestOptions, ingest
     from sofdata.skills.model import preset
     from sofdata.skills.train import train_tokenizer
@@ -336,6 +349,20 @@ def bench_store(
 
         res.loader_alone_steps_per_s = loader_alone_steps_per_s(store, tiny, steps, cache_mb)
         say(f"streamed loader alone on the big store: {res.loader_alone_steps_per_s:.2f} steps/s")
+
+        res.proxy_size = f"{tiny.image_size}x{tiny.image_size}"
+        with _stage(res, "proxies"):
+            prep = make_proxies(store, [(tiny.image_size, tiny.image_size)])
+        if prep.errors:
+            raise RuntimeError(f"bench store: proxy errors: {prep.errors[:3]}")
+        res.proxy_store_bytes = _store_part_bytes(store, "proxies")
+        with _stage(res, "train_stream_proxies"), _env(SOFDATA_LOADER="stream", SOFDATA_CACHE_MB=str(cache_mb)):
+            res.train_stream_proxies_steps_per_s = _steps_per_s(lambda on_log: train_tokenizer(
+                store, base / "runs" / "big-stream-proxies", tiny, steps=steps, seed=0, eval_every=steps,
+                on_log=on_log))
+        res.loader_alone_proxies_steps_per_s = loader_alone_steps_per_s(store, tiny, steps, cache_mb)
+        say(f"with proxies at {res.proxy_size} ({res.proxy_store_bytes / 2**20:.1f} MB): training "
+            f"{res.train_stream_proxies_steps_per_s:.2f} steps/s, loader alone {res.loader_alone_proxies_steps_per_s:.2f}")
 
         small_src, small_raw = base / "small_source.zarr", base / "small_raw.zarr"
         ingest("bridge", [small_root], small_src, options=IngestOptions())

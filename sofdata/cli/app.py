@@ -14,6 +14,7 @@ from sofdata.cli.evaluate_cmd import evaluate
 from sofdata.cli.flow_cmd import flow, viz_app
 from sofdata.cli.inspect_cmd import inspect
 from sofdata.cli.pipeline_cmd import demo_cmd, run_cmd, status_cmd
+from sofdata.cli.proxies_cmd import proxies_cmd
 from sofdata.cli.policy_cmd import train_bc_cmd, train_flow2action_cmd, train_policy_cmd
 from sofdata.cli.skills_cmd import skills_app, tokenize_cmd, train_tokenizer_cmd
 from sofdata.cli.verify_cmd import verify
@@ -22,7 +23,7 @@ from sofdata.cli.view_cmd import view
 app = typer.Typer(
     name="sofdata",
     help="Optical-flow and skill-token datasets from action-free robot videos.\n\n"
-    "Stages: ingest -> flow -> train-tokenizer -> tokenize -> train-policy / "
+    "Stages: ingest -> flow (-> proxies) -> train-tokenizer -> tokenize -> train-policy / "
     "train-flow2action -> evaluate. Every stage is incremental: rerunning does only missing work.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
@@ -32,6 +33,7 @@ app.add_typer(ingest_cli.app, name="ingest")
 app.command("inspect")(inspect)
 app.command("verify")(verify)
 app.command("flow")(flow)
+app.command("proxies")(proxies_cmd)
 app.command("train-tokenizer")(train_tokenizer_cmd)
 app.command("tokenize")(tokenize_cmd)
 app.add_typer(skills_app, name="skills")

@@ -194,7 +194,8 @@ def bench_store_cmd(
     as_json: JsonOpt = False,
 ) -> None:
     """BridgeData-like JPEG trajectories >= RATIO x the memory budget: ingest, DIS flow, streamed tokenizer
-    training; store vs source bytes, peak RSS per stage, steps/s streamed vs in memory, random reads."""
+    training without and with frame proxies; store vs source bytes, peak RSS per stage, steps/s streamed vs in
+    memory, random reads."""
     from sofdata.bench.store_bench import bench_store
 
     r = bench_store(cache_mb=cache_mb, ratio=ratio, frames_per_traj=frames, quality=quality,
@@ -217,11 +218,16 @@ def bench_store_cmd(
               f"{r.small_source_store_bytes / max(1, r.small_source_bytes):.3f}x")
     for name, fig in r.stages.items():
         peak = f"{fig.peak_rss_mb:.0f} MB" if fig.peak_rss_mb is not None else "n/a"
-        out.print(f"  {name:13s} {fig.seconds:7.1f} s   peak RSS {peak} (at start {fig.rss_start_mb or 0:.0f} MB)")
+        out.print(f"  {name:21s} {fig.seconds:7.1f} s   peak RSS {peak} (at start {fig.rss_start_mb or 0:.0f} MB)")
     out.print(f"tokenizer, big store, streamed: {r.train_stream_steps_per_s:.2f} steps/s ({r.train_steps} steps) = "
               f"{d.get('train_big_stream_over_memory', 0):.3f}x in memory on the small store")
     out.print(f"streamed loader alone, big store (no model; what it can feed a GPU): {r.loader_alone_steps_per_s:.2f} "
               f"batches/s = {d.get('loader_alone_over_memory_training', 0):.3f}x the in-memory training rate")
+    out.print(f"with proxies at {r.proxy_size} (`sofdata proxies`, {r.proxy_store_bytes / mb:.1f} MB; whole store "
+              f"{d['store_with_proxies_over_source']:.3f}x source): tokenizer streamed "
+              f"{r.train_stream_proxies_steps_per_s:.2f} steps/s = {d.get('train_big_stream_proxies_over_memory', 0):.3f}x "
+              f"in memory; loader alone {r.loader_alone_proxies_steps_per_s:.2f} batches/s = "
+              f"{d.get('loader_alone_proxies_over_memory_training', 0):.3f}x")
     out.print(f"tokenizer, small store: streamed {r.small_train.get('stream', 0):.2f} steps/s, in memory "
               f"{r.small_train.get('memory', 0):.2f} steps/s, ratio {d.get('train_stream_over_memory', 0):.3f}")
     out.print(f"random frame reads, one core ({r.read_frames} frames, interleaved; frames/s by summed wall time, "

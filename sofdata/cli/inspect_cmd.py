@@ -40,5 +40,5 @@ def inspect(store: StoreArg, as_json: JsonOpt = False) -> None:
     out.print(f"{len(summary['episodes'])} episodes, {total} frames")
     for kind, versions in summary["products"].items():
         for v in versions:
-            done = sum(v["name"] in e["flows" if kind == "flow" else "skills"] for e in summary["episodes"])
+            done = sum(v["name"] in e[{"flow": "flows"}.get(kind, kind)] for e in summary["episodes"])
             out.print(f"{kind} version [bold]{v['name']}[/]: {done}/{len(summary['episodes'])} episodes")

@@ -77,14 +77,15 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
     model = SkillGPT(cfg, tasks, languages)
     vrows = np.arange(min(len(val.samples), 1024))
 
+    batch = prefetching(lambda rows: train.batch(rows, torch.device("cpu")), train,
+                        num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
+
     def loss(net, rows):
-        images, task_ids, tokens = train.batch(rows, dev)
+        images, task_ids, tokens = (t.to(dev) for t in batch(rows))
         (images,) = random_shift((images,), rows, cfg.shift, seed)
         nll, acc = token_nll(net(images, task_ids, tokens), tokens)  # through forward: DDP syncs gradients
         return nll, {"nll": nll.item(), "token_acc": acc.item()}
 
-    loss = prefetching(loss, train, lambda rows: train.batch(rows, torch.device("cpu")),
-                       num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
 
     def evaluate(m):
         nll, acc = m.nll(*val.batch(vrows, dev))
@@ -232,15 +233,16 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     model = Flow2Action(cfg)
     vrows = np.arange(min(len(val.samples), 1024))
 
+    batch = prefetching(lambda rows: f2a_batch(train, rows, cfg.horizon, torch.device("cpu")), train,
+                        num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
+
     def loss(net, rows):
-        flow_t, frame, act, mask = f2a_batch(train, rows, cfg.horizon, dev)
+        flow_t, frame, act, mask = (t.to(dev) for t in batch(rows))
         flow_t, frame = shift_plan(flow_t, frame, rows, cfg.shift, seed)
         pred = net(flow_t, frame)
         value = masked_mse(pred, act[:, : pred.shape[1]], mask[:, : pred.shape[1]])
         return value, {"mse": value.item()}
 
-    loss = prefetching(loss, train, lambda rows: f2a_batch(train, rows, cfg.horizon, torch.device("cpu")),
-                       num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
 
     def evaluate(m):
         flow_t, frame, act, mask = f2a_batch(val, vrows, cfg.horizon, dev)
@@ -292,14 +294,15 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
     model = BCPolicyNet(cfg, tasks, languages)
     vrows = np.arange(min(len(val.samples), 1024))
 
+    batch = prefetching(lambda rows: bc_batch(train, rows, cfg.chunk, torch.device("cpu")), train,
+                        num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
+
     def loss(net, rows):
-        img, tid, act, mask = bc_batch(train, rows, cfg.chunk, dev)
+        img, tid, act, mask = (t.to(dev) for t in batch(rows))
         (img,) = random_shift((img,), rows, cfg.shift, seed)
         value = masked_mse(net(img, tid), act, mask)
         return value, {"mse": value.item()}
 
-    loss = prefetching(loss, train, lambda rows: bc_batch(train, rows, cfg.chunk, torch.device("cpu")),
-                       num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
 
     def evaluate(m):
         img, tid, act, mask = bc_batch(val, vrows, cfg.chunk, dev)

@@ -18,8 +18,9 @@ same samples, and training ends with the same weights.
 
 ``Prefetcher`` predicts the rows of the next steps (the same ``step_rng`` the
 loop uses, sharded like ``ddp.shard`` under torchrun, so each rank reads only its
-own share of the index) and warms the cache for them in worker threads while the
-current step trains.
+own share of the index) and builds their batches in worker threads while the
+current step trains; the step then takes its batch as built (each batch is built
+once, by the same function on the same rows, so the values are the same).
 
 ``LoaderConfig`` (``SOFDATA_LOADER=stream|memory``, ``SOFDATA_CACHE_MB``,
 ``SOFDATA_LOADER_WORKERS``) picks the loader; streaming is the default.
@@ -42,7 +43,7 @@ import numpy as np
 from sofdata.errors import ConfigError, ProductError
 from sofdata.skills.segments import SegmentData, load_segments, resize_flow
 from sofdata.store import Episode, Store
-from sofdata.store.layout import FLOW_CHUNK_T, FRAME_CHUNK_T
+from sofdata.store.layout import FLOW_CHUNK_T
 from sofdata.train.runs import step_rng
 
 log = logging.getLogger(__name__)
@@ -158,9 +159,9 @@ class StoreReader:
 
     def frame(self, eid: str, t: int, size: int | tuple[int, int] | None) -> np.ndarray:
         """Frame ``t`` at ``size``, cached by storage chunk: one frame of an image-coded episode
-        (one JPEG decode), ``FRAME_CHUNK_T`` frames of a raw one (one Blosc chunk)."""
+        (one JPEG decode), a Blosc chunk of a raw one or of the episode's proxies at ``size``."""
         ep = self.episode(eid)
-        per = 1 if ep.frame_codec != "raw" else FRAME_CHUNK_T
+        per = ep.frame_chunk(size)
         chunk = t // per
 
         def load() -> np.ndarray:
@@ -168,7 +169,8 @@ class StoreReader:
             block.setflags(write=False)  # shared by every batch that hits the cache
             return block
 
-        return self.cache.get(("frames", self.root, eid, chunk, size), load)[t - chunk * per]
+        # the chunking is in the key: proxies made since an entry was cached change it for the same frames
+        return self.cache.get(("frames", self.root, eid, per, chunk, size), load)[t - chunk * per]
 
 
 class LazyFlow:
@@ -302,22 +304,24 @@ def _world() -> tuple[int, int]:
 
 
 class Prefetcher:
-    """Warms the cache for the next ``depth`` steps' rows while the current step trains.
+    """Builds the batches of the next ``depth`` steps while the current step trains.
 
-    ``touch(rows)`` reads what a batch of ``rows`` needs (usually: builds and drops the batch).
-    The rows of step s are the loop's own (``step_rng(seed, s)``, this rank's shard), so the
-    prefetch never changes what is trained on: a wrong guess only costs time.
+    ``build(rows)`` makes a batch of ``rows`` on the CPU. Calling the prefetcher with a step's rows
+    returns that batch: the one a worker built ahead, or ``build(rows)`` now if none was (the first
+    step, rows off the schedule). The rows of step s are the loop's own (``step_rng(seed, s)``, this
+    rank's shard), so prefetching never changes what is trained on: a wrong guess only costs time.
     """
 
-    def __init__(self, touch: Callable[[np.ndarray], Any], *, num_samples: int, batch: int, seed: int,
+    def __init__(self, build: Callable[[np.ndarray], Any], *, num_samples: int, batch: int, seed: int,
                  steps: int, workers: int = 2, depth: int = 3) -> None:
-        self.touch, self.n, self.batch, self.seed, self.steps = touch, num_samples, batch, seed, steps
+        self.build, self.n, self.batch, self.seed, self.steps = build, num_samples, batch, seed, steps
         self.depth = depth if workers > 0 else 0
         self.rank, self.size = _world()
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="sofdata-prefetch") if workers else None
         self.futures: dict[int, Future] = {}
         self.next_step: int | None = None
-        if self.pool is not None:  # idle threads go when the training stage drops its loss function
+        self.prefetched = self.built_here = 0
+        if self.pool is not None:  # idle threads go when the training stage drops its batch function
             weakref.finalize(self, self.pool.shutdown, False, cancel_futures=True)
 
     def rows(self, step: int) -> np.ndarray:
@@ -330,38 +334,39 @@ class Prefetcher:
                 return s
         return None
 
-    def observe(self, rows: np.ndarray) -> None:
-        """Called with each step's rows before its batch is built."""
+    def observe(self, rows: np.ndarray) -> Future | None:
+        """Called with each step's rows before its batch is needed: schedules the next steps' batches and
+        returns the pending build of this step's (None if there is none)."""
         if self.pool is None or self.depth == 0:
-            return
+            return None
         if self.next_step is not None and self.next_step < self.steps and np.array_equal(self.rows(self.next_step), rows):
             step = self.next_step
         else:
             found = self._find(rows)  # first call (or a resumed run): where in the schedule are we?
             if found is None:
-                return
+                return None
             step = found
         pending = self.futures.pop(step, None)
-        if pending is not None:
-            pending.result()  # this step's reads are under way: let them finish rather than repeat them
         for s in [s for s in self.futures if s < step]:
-            self.futures.pop(s)
+            self.futures.pop(s).cancel()
         self.next_step = step + 1
         for s in range(step + 1, min(step + 1 + self.depth, self.steps)):
             if s not in self.futures:
-                self.futures[s] = self.pool.submit(self.touch, self.rows(s))
+                self.futures[s] = self.pool.submit(self.build, self.rows(s))
+        return pending
+
+    def __call__(self, rows: np.ndarray) -> Any:
+        pending = self.observe(rows)
+        if pending is not None and not pending.cancelled():
+            self.prefetched += 1
+            return pending.result()
+        self.built_here += 1
+        return self.build(rows)
 
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
             self.pool = None
-
-    def wrap(self, loss: Callable[[Any, np.ndarray], Any]) -> Callable[[Any, np.ndarray], Any]:
-        def wrapped(net: Any, rows: np.ndarray) -> Any:
-            self.observe(rows)
-            return loss(net, rows)
-
-        return wrapped
 
 
 def is_streamed(data: Any) -> bool:
@@ -373,14 +378,14 @@ def is_streamed(data: Any) -> bool:
     return False
 
 
-def prefetching(loss: Callable[[Any, np.ndarray], Any], data: Any, touch: Callable[[np.ndarray], Any], *,
-                num_samples: int, batch: int, seed: int, steps: int,
-                loader: LoaderConfig | None = None) -> Callable[[Any, np.ndarray], Any]:
-    """``loss`` with prefetching in front when ``data`` is streamed; unchanged for in-memory data."""
+def prefetching(build: Callable[[np.ndarray], Any], data: Any, *, num_samples: int, batch: int, seed: int,
+                steps: int, loader: LoaderConfig | None = None) -> Callable[[np.ndarray], Any]:
+    """The batch function ``build`` (rows -> a CPU batch) with prefetching in front when ``data`` is
+    streamed; ``build`` itself for in-memory data (a batch costs about a millisecond there)."""
     loader = loader or LoaderConfig.from_env()
     if not is_streamed(data) or not loader.workers:
-        return loss
-    fetch = Prefetcher(touch, num_samples=num_samples, batch=batch, seed=seed, steps=steps,
+        return build
+    fetch = Prefetcher(build, num_samples=num_samples, batch=batch, seed=seed, steps=steps,
                        workers=loader.workers, depth=loader.depth)
     data.prefetcher = fetch
-    return fetch.wrap(loss)
+    return fetch

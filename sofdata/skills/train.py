@@ -37,7 +37,12 @@ def val_rows(data: SegmentData, seed: int, limit: int = VAL_SEGMENTS) -> np.ndar
 
 
 def to_tensors(data: SegmentData, rows: np.ndarray, cfg: TokenizerConfig, device: torch.device):
-    flow, valid, images = data.batch(rows, cfg.horizon)
+    return batch_tensors(data.batch(rows, cfg.horizon), cfg, device)
+
+
+def batch_tensors(batch: tuple[np.ndarray, np.ndarray, np.ndarray], cfg: TokenizerConfig, device: torch.device):
+    """A ``SegmentData.batch`` as model inputs: flow / flow_scale, valid, first frames as float."""
+    flow, valid, images = batch
     return (torch.from_numpy(flow).to(device) / cfg.flow_scale, torch.from_numpy(valid).to(device),
             torch.from_numpy(images).to(device).float())
 
@@ -130,14 +135,15 @@ def train_tokenizer(
     model = SkillTokenizer(cfg)
     vrows = val_rows(val, seed)
 
+    batch = prefetching(lambda rows: train.batch(rows, cfg.horizon), train, num_samples=len(train),
+                        batch=cfg.batch, seed=seed, steps=steps)
+
     def loss(net, rows):
-        flow_t, valid, images = to_tensors(train, rows, cfg, dev)
+        flow_t, valid, images = batch_tensors(batch(rows), cfg, dev)
         recon, _ = net(flow_t, images)
         value = weighted_l1(recon, flow_t, valid.float(), cfg)
         return value, {"l1_px": masked_l1(recon.detach(), flow_t, valid.float()).item() * cfg.flow_scale}
 
-    loss = prefetching(loss, train, lambda rows: train.batch(rows, cfg.horizon), num_samples=len(train),
-                       batch=cfg.batch, seed=seed, steps=steps)
     lineage = {"store": str(store.root), "flow": flow_version,
                "flow_record": store.product_version("flow", flow_version).record,
                "train_episodes": train_ids, "val_episodes": val_ids}

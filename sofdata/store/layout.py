@@ -23,6 +23,9 @@ A store is a Zarr v3 hierarchy in a local directory ``NAME.zarr``::
           skills/<version>/       a committed skill product; attrs["sofdata"] = lineage
             codes       (S,n)     int16   FSQ indices
             starts      (S,)      int32   index into the flow sequence where each segment starts
+          proxies/<h>x<w>/        optional working-size copy of the frames (`sofdata proxies`)
+            frames      (T,h,w,3) uint8   exactly what frames(size=(h, w)) decodes (INTER_AREA), Blosc,
+                                  chunks of ``proxy_chunk_t`` frames; read in its place
       products/
         flow/<version>/zarr.json        version record: estimator, parameters, weights hash
         skills/<version>/zarr.json      version record: tokenizer checkpoint hash, flow version
@@ -79,7 +82,9 @@ SKILLS = "skills"
 CODES = "codes"
 STARTS = "starts"
 
-PRODUCT_KINDS = (FLOW, SKILLS)
+PROXIES = "proxies"
+
+PRODUCT_KINDS = (FLOW, SKILLS, PROXIES)
 
 # Frames are chunked along time: 16 frames per chunk keeps a chunk at ~0.8 MB
 # for 128x128 (15 MB at 480x640) so a random segment read touches few chunks,
@@ -87,6 +92,18 @@ PRODUCT_KINDS = (FLOW, SKILLS)
 FRAME_CHUNK_T = 16
 # Flow fields are read as segments of up to 32 steps for training.
 FLOW_CHUNK_T = 8
+
+
+def proxy_name(hw: tuple[int, int]) -> str:
+    """The version name of the frame proxies at (h, w): '32x32'."""
+    return f"{int(hw[0])}x{int(hw[1])}"
+
+
+def proxy_chunk_t(hw: tuple[int, int]) -> int:
+    """Frames per chunk of proxies at (h, w): about 192 KB a chunk (a random read decodes one chunk),
+    16 to 256 frames, a multiple of 16: 64 at 32x32, 16 from 64x64 up."""
+    per = (192 * 1024) // (int(hw[0]) * int(hw[1]) * 3)
+    return int(min(256, max(16, per // 16 * 16)))
 
 # zstd inside Blosc: fast to decode (the training loader reads at hundreds of
 # samples/s) and ~2-4x smaller than raw on rendered scenes. Byte shuffle helps

@@ -67,7 +67,7 @@ def code_version() -> str:
 
 def upstream(ep: Any, kind: str, flow: str | None = None) -> dict[str, Any]:
     """The stamps of what a ``kind`` product of ``ep`` is made from (skills: from flow version ``flow``)."""
-    if kind == layout.FLOW:
+    if kind in (layout.FLOW, layout.PROXIES):
         return {"episode_committed_at": ep.meta["committed_at"]}
     if kind == layout.SKILLS:
         flow_lineage = ep.product_lineage(layout.FLOW, flow) if flow else None

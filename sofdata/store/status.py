@@ -19,7 +19,7 @@ def store_status(path: str | Path) -> list[dict[str, Any]]:
              "summary": {"episodes": len(eps), "frames": sum(e.num_frames for e in eps)}}]
     for kind in layout.PRODUCT_KINDS:
         versions = st.product_versions(kind)
-        if not versions:
+        if not versions and kind != layout.PROXIES:  # proxies are optional: no row when there are none
             rows.append({"stage": kind, "state": "missing", "ran_at": None, "summary": {}})
         for v in versions:
             have, stale = 0, 0

@@ -65,6 +65,7 @@ class Episode:
         self.meta = meta
         self._frames_dir: str | None = None
         self._raw_frames: CheckedArray | None = None
+        self._proxies: dict[tuple[int, int], CheckedArray | None] = {}
 
     def __repr__(self) -> str:
         return f"Episode({self.id!r}, frames={self.num_frames}, {self.height}x{self.width})"
@@ -99,11 +100,44 @@ class Episode:
         ``size`` (h = w, or (h, w)): the frames resized with INTER_AREA, as ``resize_frames`` does;
         JPEG-coded frames then decode at a reduced scale first (``frame_codec.decode_image_at``),
         several times faster when the size is a fraction of the camera's. Readers that want frames
-        at a working size pass it here, so every loader sees the same pixels.
+        at a working size pass it here, so every loader sees the same pixels. Where the episode
+        has frame proxies at that size (``sofdata proxies``), they are read instead: the same
+        pixels, without decoding camera-size frames.
         """
         hw = None if size is None else ((size, size) if isinstance(size, int) else tuple(size))
         if hw == (self.height, self.width):
             hw = None
+        if hw is not None:
+            proxy = self.proxy(hw)
+            if proxy is not None:
+                return proxy[start:stop]
+        return self.decoded_frames(start, stop, hw)
+
+    def proxy(self, hw: tuple[int, int]) -> CheckedArray | None:
+        """The committed, current frame proxies at (h, w), or None (looked up once per Episode handle)."""
+        hw = (int(hw[0]), int(hw[1]))
+        if hw not in self._proxies:
+            self._proxies[hw] = None
+            name = layout.proxy_name(hw)
+            lineage = self.product_lineage(layout.PROXIES, name) if (self.path / layout.PROXIES).is_dir() else None
+            if (lineage is not None and lineage.get("episode_committed_at") == self.meta.get("committed_at")
+                    and lineage.get("num_frames") == self.num_frames):
+                record = (lineage.get(layout.INTEGRITY_KEY) or {}).get("arrays", {})
+                path = layout.product_dir(self.store.root, self.id, layout.PROXIES, name) / layout.FRAMES
+                self._proxies[hw] = open_checked(path, f"episode {self.id}: proxies {name}/frames",
+                                                 record.get(layout.FRAMES, {}) if record else None)
+        return self._proxies[hw]
+
+    def frame_chunk(self, size: int | tuple[int, int] | None) -> int:
+        """Frames one storage read of ``frames(size=size)`` decodes: a proxy chunk, a raw chunk, or one image."""
+        hw = None if size is None else ((size, size) if isinstance(size, int) else tuple(size))
+        if hw is not None and hw != (self.height, self.width) and self.proxy(hw) is not None:
+            return layout.proxy_chunk_t(hw)
+        return 1 if self.frame_codec != "raw" else layout.FRAME_CHUNK_T
+
+    def decoded_frames(self, start: int = 0, stop: int | None = None,
+                       hw: tuple[int, int] | None = None) -> np.ndarray:
+        """``frames`` from the stored frames themselves, never from proxies."""
         if self.frame_codec == "raw":
             if self._raw_frames is None:  # opened once per Episode (metadata parsing cost about 1 ms a read)
                 self._raw_frames = self._array(layout.FRAMES)
@@ -367,6 +401,7 @@ class Store:
                     "frame_codec": ep.frame_codec,
                     "flows": ep.product_names(layout.FLOW),
                     "skills": ep.product_names(layout.SKILLS),
+                    "proxies": ep.product_names(layout.PROXIES),
                 }
             )
         return {

@@ -69,7 +69,8 @@ def _expected_arrays(meta: dict[str, Any]) -> list[str]:
     return names
 
 
-_PRODUCT_ARRAYS = {layout.FLOW: [layout.FLOW, layout.FLOW_INDEX], layout.SKILLS: [layout.CODES, layout.STARTS]}
+_PRODUCT_ARRAYS = {layout.FLOW: [layout.FLOW, layout.FLOW_INDEX], layout.SKILLS: [layout.CODES, layout.STARTS],
+                   layout.PROXIES: [layout.FRAMES]}
 
 
 def _group_attrs(group_dir: Path) -> dict[str, Any]:

@@ -494,7 +494,7 @@ class _DirectChunks:
 
 
 class ProductWriter(_StagedGroup):
-    """Writes one product (a flow or skill version) of one episode, committed atomically."""
+    """Writes one product (a flow or skill version, frame proxies) of one episode, committed atomically."""
 
     direct = True
 
@@ -509,9 +509,9 @@ class ProductWriter(_StagedGroup):
         self._direct: dict[str, _DirectChunks] = {}
         self._final_meta: dict[str, bytes] = {}
 
-    def append(self, name: str, rows: np.ndarray, chunk_t: int = layout.FLOW_CHUNK_T) -> None:
-        """Append rows of unknown total count (resizes the array as it grows)."""
-        self._buffer(name, chunk_t, layout.NUMERIC_CODEC).append(rows)
+    def append(self, name: str, rows: np.ndarray, chunk_t: int = layout.FLOW_CHUNK_T, codec: Any = None) -> None:
+        """Append rows of unknown total count (resizes the array as it grows); ``codec``: NUMERIC_CODEC."""
+        self._buffer(name, chunk_t, codec or layout.NUMERIC_CODEC).append(rows)
 
     def create(self, name: str, shape: tuple[int, ...], dtype: str, chunk_t: int = layout.FLOW_CHUNK_T,
                fixed_scale: int | None = None) -> None:

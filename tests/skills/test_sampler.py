@@ -1,5 +1,7 @@
 """Streaming loaders: the same samples as the in-memory ones for a seed, bounded memory, same training."""
 
+import threading
+
 import numpy as np
 import pytest
 import torch
@@ -120,16 +122,25 @@ def test_action_stages_train_the_same_streamed_or_in_memory(tmp_path, monkeypatc
 
 
 def test_prefetcher_follows_the_loop_schedule_and_shards_under_ddp(monkeypatch):
-    seen = []
-    fetch = Prefetcher(lambda rows: seen.append(rows.copy()), num_samples=100, batch=8, seed=3, steps=20,
-                       workers=1, depth=2)
-    fetch.observe(fetch.rows(5))  # a resumed run: found in the schedule
-    fetch.observe(fetch.rows(6))
+    seen, lock = [], threading.Lock()
+
+    def build(rows):
+        with lock:
+            seen.append(tuple(rows))
+        return ("batch", tuple(rows))
+
+    fetch = Prefetcher(build, num_samples=100, batch=8, seed=3, steps=20, workers=1, depth=2)
+    assert fetch(fetch.rows(5)) == ("batch", tuple(fetch.rows(5)))  # a resumed run: found in the schedule, built now
+    assert fetch(fetch.rows(6)) == ("batch", tuple(fetch.rows(6)))  # built ahead by the worker, handed over
+    assert fetch(fetch.rows(7)) == ("batch", tuple(fetch.rows(7)))
+    off = np.arange(8)  # rows off the schedule: built here, the schedule is left as it is
+    assert fetch(off) == ("batch", tuple(off))
     for pending in fetch.futures.values():
         pending.result()
     fetch.close()
-    got = {tuple(r) for r in seen}
-    assert {tuple(fetch.rows(s)) for s in (6, 7, 8)} <= got
+    assert (fetch.prefetched, fetch.built_here) == (2, 2)
+    assert seen.count(tuple(fetch.rows(6))) == 1 and seen.count(tuple(fetch.rows(7))) == 1  # each batch built once
+    assert {tuple(fetch.rows(s)) for s in (6, 7, 8, 9)} <= set(seen)
     monkeypatch.setenv("RANK", "1")
     monkeypatch.setenv("WORLD_SIZE", "2")
     sharded = Prefetcher(lambda rows: None, num_samples=100, batch=8, seed=3, steps=20, workers=0)
