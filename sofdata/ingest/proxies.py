@@ -80,6 +80,7 @@ def make_proxies(store_path: str | Path, sizes: Iterable[tuple[int, int]], *, ep
     t0 = time.perf_counter()
     hws = _check_sizes(sizes)
     store = open_store(store_path)
+    store.clean_staging()  # what a killed run left half-written
     report = ProxyReport(version=",".join(layout.proxy_name(hw) for hw in hws))
     eps = store.episodes(episodes, errors=report.errors)
     todo = [ep for ep in eps if any(needs_proxy(ep, hw) for hw in hws)]

@@ -1,4 +1,4 @@
-"""Eight SIGKILLs per store stage (ingest, flow, tokenize), each landing mid-run at a different moment; after a
+"""Eight SIGKILLs per store stage (ingest, flow, tokenize, proxies), each landing mid-run at a different moment; after a
 rerun the store equals an uninterrupted run's, array for array (issue 14's kill-resume bar)."""
 
 import os
@@ -35,6 +35,8 @@ def _snapshot(store: Path) -> dict[str, object]:
         for v in ep.product_names("skills"):
             codes, starts = ep.skills(v)
             out[f"{ep.id}/skills/{v}"] = (codes.tobytes(), starts.tobytes())
+        for v in ep.product_names("proxies"):
+            out[f"{ep.id}/proxies/{v}"] = ep.proxy(tuple(map(int, v.split("x"))))[:].tobytes()
     return out
 
 
@@ -43,7 +45,7 @@ def _committed(store: Path, stage: str) -> int:
     eps = store / "episodes"
     if not eps.is_dir():
         return 0
-    sub = {"ingest": None, "flow": "flow/v", "tokenize": "skills"}[stage]
+    sub = {"ingest": None, "flow": "flow/v", "tokenize": "skills", "proxies": "proxies/16x16"}[stage]
     return sum(1 for ep in eps.iterdir() if ep.is_dir() and (sub is None or (ep / sub).is_dir()))
 
 
@@ -64,7 +66,7 @@ def _kill_midway(args: list[str], store: Path, stage: str, more: int) -> bool:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stage", ["ingest", "flow", "tokenize"])
+@pytest.mark.parametrize("stage", ["ingest", "flow", "tokenize", "proxies"])
 def test_eight_kills_then_rerun_equals_clean_run(tmp_path, stage):
     src = tmp_path / "in" / "many_demo.hdf5"
     src.parent.mkdir()
@@ -73,8 +75,11 @@ def test_eight_kills_then_rerun_equals_clean_run(tmp_path, stage):
     ingest = ["ingest", "libero", str(src), "--store"]
     flow = ["flow", "--estimator", "dis", "--preset", "ultrafast", "--name", "v", "--store"]
     _run([*ingest, str(clean)])
-    if stage != "ingest":
+    if stage in ("flow", "tokenize"):
         _run([*flow, str(clean)])
+    proxies = ["proxies", "--size", "16", "--size", "40x32", "--store"]
+    if stage == "proxies":
+        _run([*proxies, str(clean)])
     tok = tmp_path / "tok"
     if stage == "tokenize":
         _run(["train-tokenizer", "--store", str(clean), "--out", str(tok), "--preset", "tiny", "--steps", "20",
@@ -82,17 +87,19 @@ def test_eight_kills_then_rerun_equals_clean_run(tmp_path, stage):
         _run(["tokenize", "--store", str(clean), "--tokenizer", str(tok)])
     want = _snapshot(clean)
 
-    args = {"ingest": ingest, "flow": flow, "tokenize": ["tokenize", "--tokenizer", str(tok), "--store"]}[stage]
+    args = {"ingest": ingest, "flow": flow, "tokenize": ["tokenize", "--tokenizer", str(tok), "--store"],
+            "proxies": proxies}[stage]
     killed = tmp_path / "killed.zarr"
     if stage != "ingest":  # the same inputs as the clean run: its store without this stage's products
         shutil.copytree(clean, killed)
         for ep in (killed / "episodes").iterdir():
-            shutil.rmtree(ep / ("skills" if stage == "tokenize" else "flow"), ignore_errors=True)
+            shutil.rmtree(ep / {"tokenize": "skills", "flow": "flow", "proxies": "proxies"}[stage], ignore_errors=True)
         if stage == "flow":
             shutil.rmtree(killed / "products" / "flow", ignore_errors=True)
             for ep in (killed / "episodes").iterdir():
                 shutil.rmtree(ep / "skills", ignore_errors=True)
         shutil.rmtree(killed / "products" / "skills", ignore_errors=True)
+        shutil.rmtree(killed / "products" / "proxies", ignore_errors=True)
     mid = 0
     for k in range(KILLS):  # each run resumes what the last left and is killed 1-3 commits later
         mid += _kill_midway([*args, str(killed)], killed, stage, more=1 + k % 3)
