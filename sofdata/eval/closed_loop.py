@@ -50,12 +50,22 @@ class TokenPlanner:
         return torch.from_numpy(np.ascontiguousarray(img)).to(self.device).expand(copies, -1, -1, -1)
 
     @torch.no_grad()
-    def tokens(self, image: np.ndarray, task: str) -> torch.Tensor:
-        """-> tokens (samples, n) for one frame (its observation encoded once, shared by the samples)."""
+    def tokens(self, image: np.ndarray, task: str, count: int | None = None) -> torch.Tensor:
+        """-> tokens (samples, n) for one frame (its observation encoded once, shared by the samples);
+        ``count`` (greedy): only the first ``count`` (see ``SkillGPT.generate_from``)."""
         tid = self.policy.task.index([task]).to(self.device)
         ctx = self.policy.context(self._tensor(image, self.policy.cfg.image_size), tid)
         return self.policy.generate_from(ctx.expand(self.samples, -1, -1), mode=self.decoding,
-                                         generator=self.generator)
+                                         generator=self.generator, count=count)
+
+
+def acting_tokens(tokenizer_cfg, plan_steps: int, num_tokens: int) -> int | None:
+    """How many leading tokens the first ``plan_steps`` decoded plan steps depend on: with a causal
+    decoder (``causal_decode``) step t reads codes j <= t // (horizon / n); None (all) otherwise."""
+    if not getattr(tokenizer_cfg, "causal_decode", False) or plan_steps >= tokenizer_cfg.horizon:
+        return None
+    ds = tokenizer_cfg.horizon // num_tokens
+    return min(num_tokens, (plan_steps - 1) // ds + 1)
 
 
 class SOFPolicy(TokenPlanner):
@@ -65,6 +75,8 @@ class SOFPolicy(TokenPlanner):
                  seed: int = 0, samples: int = 1) -> None:
         super().__init__(policy, execute_steps, decoding, seed, samples)
         self.tokenizer, self.f2a = tokenizer, flow2action
+        self.acting_tokens = acting_tokens(tokenizer.cfg, flow2action.steps, policy.cfg.num_tokens) \
+            if decoding == "greedy" else None
 
     @classmethod
     def from_runs(cls, tokenizer: Path, policy_run: Path, flow2action: Path, *, device: str = "cpu",
@@ -86,8 +98,21 @@ class SOFPolicy(TokenPlanner):
         return tokens[0], plans[0]
 
     @torch.no_grad()
+    def acting_plans(self, image: np.ndarray, task: str) -> np.ndarray:
+        """The flow plans (samples,H,R,R,2) whose first ``f2a.steps`` steps Flow2Action reads: with greedy
+        decoding and a causal tokenizer decoder, from the only tokens those steps depend on (the rest padded
+        with the last decoded one, which the decoder's mask hides from them). Flow2Action's input, and so
+        the actions, are those of ``plans``; the later plan steps are not (``plans`` gives the whole plan)."""
+        if self.acting_tokens is None:
+            return self.plans(image, task)[1]
+        head = self.tokens(image, task, count=self.acting_tokens).cpu().numpy()
+        n = self.policy.cfg.num_tokens
+        tokens = np.concatenate([head, np.repeat(head[:, -1:], n - head.shape[1], 1)], 1)
+        return decode_plan(self.tokenizer, tokens, np.repeat(image[None], len(tokens), 0), self.device)
+
+    @torch.no_grad()
     def __call__(self, obs: Observation) -> np.ndarray:
-        _, plans = self.plans(obs.image, obs.task)
+        plans = self.acting_plans(obs.image, obs.task)
         actions = self.f2a(torch.from_numpy(plans).to(self.device),
                            self._tensor(obs.image, self.f2a.image_size, len(plans))).mean(0)
         return actions[: self.execute_steps].cpu().numpy()

@@ -111,9 +111,16 @@ class SkillGPT(nn.Module):
 
     @torch.no_grad()
     def generate_from(self, ctx: torch.Tensor, mode: str = "topk", k: int = 5, temperature: float = 1.0,
-                      beams: int = 5, generator: torch.Generator | None = None) -> torch.Tensor:
-        """``generate`` from a context (B,2,d) of ``context``: several decodings of one observation share it."""
+                      beams: int = 5, generator: torch.Generator | None = None, count: int | None = None
+                      ) -> torch.Tensor:
+        """``generate`` from a context (B,2,d) of ``context``: several decodings of one observation share it.
+        ``count`` (greedy only): decode just the first ``count`` tokens, the same ones a full decoding starts
+        with (each token depends only on those before it)."""
         b, n = ctx.shape[0], self.cfg.num_tokens
+        if count is not None:
+            if mode != "greedy":
+                raise ConfigError(f"decoding the first {count} tokens only is exact for greedy decoding, not {mode!r}")
+            n = max(1, min(int(count), n))
         if mode == "beam":
             return self._beam(ctx, beams)
         seq = torch.full((b, 1), self.sos, dtype=torch.long, device=ctx.device)

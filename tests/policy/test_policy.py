@@ -131,6 +131,42 @@ def test_flow2action_plan_steps_trains_and_runs_the_chain(tmp_path, cli):
     assert all(r.samples > 0 and r.exec_mse is not None for r in res.rows)
 
 
+@pytest.mark.parametrize("causal", [True, False])
+def test_greedy_sof_policy_decodes_only_the_tokens_its_executed_plan_steps_depend_on(causal):
+    from sofdata.eval.bench import Observation
+    from sofdata.eval.closed_loop import SOFPolicy, acting_tokens
+    from sofdata.skills.model import SkillTokenizer
+    from sofdata.skills.model import preset as tok_preset
+    from sofdata.store.frames import resize_frames
+
+    torch.manual_seed(0)
+    tok = SkillTokenizer(tok_preset("tiny", horizon=16, downsample=2, resolution=8, image_size=16,
+                                    causal_decode=causal)).eval()  # 8 tokens, 2 plan steps each
+    n = tok.cfg.num_tokens
+    pol = SkillGPT(policy_preset("tiny", vocab_size=tok.cfg.vocab_size, num_tokens=n, image_size=16), ["a", "b"]).eval()
+    f2a = Flow2Action(f2a_preset("tiny", horizon=16, resolution=8, plan_steps=5)).eval()
+    sof = SOFPolicy(tok, pol, f2a, execute_steps=5, decoding="greedy")
+    assert sof.acting_tokens == (3 if causal else None)  # plan steps 0-4 read codes 0-2 (t // 2)
+    assert acting_tokens(tok.cfg, 16, n) is None  # the whole plan read: every token
+    assert SOFPolicy(tok, pol, f2a, decoding="topk").acting_tokens is None  # sampling draws stay as they were
+    rng = np.random.default_rng(1)
+    calls = []
+    real = pol.logits
+    pol.logits = lambda ctx, prefix: calls.append(prefix.shape[1]) or real(ctx, prefix)
+    for _ in range(6):
+        frame = rng.integers(0, 255, (40, 40, 3), dtype=np.uint8)
+        tokens, plans = sof.plans(frame, "b")  # the full decoding
+        small = torch.from_numpy(resize_frames(frame[None], f2a.image_size).transpose(0, 3, 1, 2).copy())
+        with torch.no_grad():
+            want = f2a(torch.from_numpy(plans), small)[0, :5].numpy()
+        calls.clear()
+        got = sof(Observation(image=frame, state=np.zeros(39, np.float32), task="b", language="b", step=0))
+        assert calls == ([1, 2, 3] if causal else list(range(1, n + 1)))
+        np.testing.assert_array_equal(got, want)  # bit for bit: the later codes are masked from these steps
+    with pytest.raises(ConfigError, match="greedy"):
+        pol.generate_from(torch.zeros(1, 2, pol.cfg.dim), mode="topk", count=2)
+
+
 def test_sof_policy_with_samples_executes_the_mean_action_of_its_sampled_plans(tmp_path, cli):
     from sofdata.eval.bench import Observation
     from sofdata.eval.closed_loop import SOFPolicy
