@@ -155,7 +155,7 @@ def test_greedy_sof_policy_decodes_only_the_tokens_its_executed_plan_steps_depen
     pol.logits = lambda ctx, prefix: calls.append(prefix.shape[1]) or real(ctx, prefix)
     for _ in range(6):
         frame = rng.integers(0, 255, (40, 40, 3), dtype=np.uint8)
-        tokens, plans = sof.plans(frame, "b")  # the full decoding
+        _, plans = sof.plans(frame, "b")  # the full decoding
         small = torch.from_numpy(resize_frames(frame[None], f2a.image_size).transpose(0, 3, 1, 2).copy())
         with torch.no_grad():
             want = f2a(torch.from_numpy(plans), small)[0, :5].numpy()
