@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -15,13 +16,15 @@ from sofdata.policy.bc import BCConfig, BCPolicyNet
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig
 from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
 from sofdata.policy.streaming import stream_actions, stream_tokens
-from sofdata.skills.sampler import LoaderConfig, prefetching
+from sofdata.skills.sampler import LoaderConfig, is_streamed, prefetching
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.store.frames import take_padded
 from sofdata.train.runs import load_checkpoint, load_trained, resolve_device
 from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
 from sofdata.train.trainer import Cadence
+
+log = logging.getLogger(__name__)
 
 # --- skill policy ---------------------------------------------------------------------------
 
@@ -124,6 +127,7 @@ class ActionData:
     task_ids: list[int]
     samples: np.ndarray
     plans: list[np.ndarray] | None = None  # per episode (T',H,R,R,2) float16: a plan per start (Flow2Action "recon")
+    recon: Any = None  # recon_plans.ReconOnTheFly: plans made per batch instead (streamed, too many to precompute)
 
 
 def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str]) -> ActionData:
@@ -160,8 +164,14 @@ def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_s
 
 def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.device):
     flows, frames, acts, masks = [], [], [], []
-    for e, s in data.samples[rows]:
-        f = data.plans[e][s].astype(np.float32) if data.plans is not None else take_padded(data.flows[e], s, horizon)[0]
+    made = data.recon.plans(data, rows) if data.recon is not None else None
+    for j, (e, s) in enumerate(data.samples[rows]):
+        if made is not None:
+            f = made[j]
+        elif data.plans is not None:
+            f = data.plans[e][s].astype(np.float32)
+        else:
+            f = take_padded(data.flows[e], s, horizon)[0]
         a, m = take_padded(data.actions[e], int(data.starts[e][s, 0]), horizon)
         flows.append(f)
         frames.append(data.frames[e][data.starts[e][s, 0]])
@@ -221,11 +231,18 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     if cfg.inputs == "recon":
         if tokenizer is None:
             raise ConfigError("Flow2Action inputs 'recon' needs --tokenizer (the plans are its reconstructions)")
-        from sofdata.policy.recon_plans import attach_reconstructions
+        from sofdata.policy.recon_plans import attach_recon_on_the_fly, attach_reconstructions, plan_bytes
 
         by_id = {e.id: e for e in eps}
-        attach_reconstructions(tokenizer, train, [by_id[i] for i in train_ids], device)
-        attach_reconstructions(tokenizer, val, [by_id[i] for i in (val_ids or train_ids)], device)
+        need = plan_bytes(tc, len(train.samples) + len(val.samples))
+        loader = LoaderConfig.from_env()
+        per_batch = is_streamed(train) and need > loader.cache_mb * 2**20
+        attach = attach_recon_on_the_fly if per_batch else attach_reconstructions
+        log.info("Flow2Action recon plans: %s (%.0f MB for all, cache %.0f MB)",
+                 "made per batch" if per_batch else "precomputed", need / 2**20, loader.cache_mb)
+        attach(tokenizer, train, [by_id[i] for i in train_ids], device)
+        attach(tokenizer, val, [by_id[i] for i in (val_ids or train_ids)], device)
+        recon_mode = "per_batch" if per_batch else "precomputed"
     if tokenizer is None and cfg.flow_scale == 1.0:
         cfg = replace(cfg, flow_scale=float(max(np.concatenate([f.reshape(-1) for f in train.flows]).std(), 1e-3)))
     dev = resolve_device(device)
@@ -259,7 +276,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         "flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
         seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint,
         plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])],
-        report_extra={"labeled_episodes": len(eps)})
+        report_extra={"labeled_episodes": len(eps), **({"recon_plans": recon_mode} if cfg.inputs == "recon" else {})})
 
 
 def load_flow2action(run_dir: Path, device: str = "cpu") -> tuple[Flow2Action, dict[str, Any]]:
