@@ -62,12 +62,12 @@ def plan_bytes(tokenizer_cfg: dict, samples: int) -> int:
 class ReconOnTheFly:
     """Reconstructions made per batch, for streamed data (``data.reader``) whose plans would not fit the cache."""
 
-    def __init__(self, model, data: "ActionData", episodes: list) -> None:
+    def __init__(self, model, data: ActionData, episodes: list) -> None:
         self.model, self.reader = model, data.reader
         self.ids = [ep.id for ep in episodes]
         self.lock = threading.Lock()  # one batch at a time through the model (prefetch threads and the step)
 
-    def plans(self, data: "ActionData", rows: np.ndarray) -> np.ndarray:
+    def plans(self, data: ActionData, rows: np.ndarray) -> np.ndarray:
         """(B,H,R,R,2) float32 plans of the segments ``rows`` of ``data``."""
         cfg = self.model.cfg
         segments, firsts = [], []
@@ -78,7 +78,7 @@ class ReconOnTheFly:
             return reconstruct_batch(self.model, np.stack(segments), np.stack(firsts)).astype(np.float32)
 
 
-def attach_recon_on_the_fly(tokenizer: Path, data: "ActionData", episodes: list, device: str = "cpu") -> None:
+def attach_recon_on_the_fly(tokenizer: Path, data: ActionData, episodes: list, device: str = "cpu") -> None:
     """Set ``data.recon``: ``f2a_batch`` then reconstructs each batch's segments (nothing precomputed)."""
     from sofdata.skills.train import load_tokenizer
 
@@ -86,7 +86,7 @@ def attach_recon_on_the_fly(tokenizer: Path, data: "ActionData", episodes: list,
     data.recon = ReconOnTheFly(model, data, episodes)
 
 
-def attach_reconstructions(tokenizer: Path, data: "ActionData", episodes: list, device: str = "cpu") -> None:
+def attach_reconstructions(tokenizer: Path, data: ActionData, episodes: list, device: str = "cpu") -> None:
     """Fill ``data.plans``: per episode (``episodes`` in ``data``'s order), the reconstruction of the segment
     at every flow step, conditioned on the stored frame (as the closed loop conditions on the camera frame)."""
     from sofdata.skills.train import load_tokenizer
@@ -117,7 +117,7 @@ def policy_segments(tokenizer_model, policy_model, first_frames: np.ndarray, tas
     return out
 
 
-def attach_policy_plans(tokenizer: Path, policy_run: Path, data: "ActionData", episodes: list,
+def attach_policy_plans(tokenizer: Path, policy_run: Path, data: ActionData, episodes: list,
                         device: str = "cpu") -> None:
     """Fill ``data.plans`` with the plans the skill policy proposes (greedy tokens, decoded) at every flow step."""
     from sofdata.policy.train import load_policy
