@@ -1,4 +1,4 @@
-# The paper's MT9 split at a CPU-feasible scale (57 minutes of stages on 2 cores, measured with 3 seeds):
+# The paper's MT9 split at a CPU-feasible scale (51.5 minutes on 2 cores from an empty folder, 3 seeds, measured):
 # per task 30 episodes of which 10 action-labeled, 64x64 frames, small presets,
 # 25 seeded evaluation rollouts per task for SOF and BC, 3 training seeds for the skill policy,
 # Flow2Action and BC (one shared tokenizer); eval/results.md has mean +- SE over seeds beside the paper.
@@ -22,9 +22,14 @@
 # Flow2Action): 0.67 / 0.68 / 0.65 on 3 seeds, pooled paired sign test p = 0.02 (worse), though its token accuracy
 # rose (0.34 vs 0.30); the 20 unlabeled videos replaced by videos with noise on the expert's actions
 # (metaworld action_noise 0.3, DART-style): 0.64 (seed 0, p = 0.03; token accuracy 0.17).
-# evaluate temporal_ensemble: true with execute_steps: 4 (ACT's temporal ensembling, both policies): SOF
-# 0.747 / 0.764 / 0.738 (paired p 0.09 / 0.07 / 0.05 vs this file), BC 0.769 / 0.813 / 0.782 (p 1.0 / 0.005 /
-# 0.001): both up about 0.05, BC still ahead. Not on here yet: the file's 60-minute budget is not re-measured with it.
+# evaluate temporal_ensemble: true with execute_steps: 4 (ACT's temporal ensembling, both policies), on that
+# chain: SOF 0.747 / 0.764 / 0.738 (paired p 0.09 / 0.07 / 0.05), BC 0.769 / 0.813 / 0.782 (p 1.0 / 0.005 / 0.001).
+# On since 2026-12-17 (evening). A fresh run of this file from an empty folder took 51.5 minutes (3090 s; evaluate
+# 927 s) on 2 cores: SOF 0.71 +- 0.02 (0.73 / 0.67 / 0.72) vs BC 0.75 +- 0.02 (0.75 / 0.70 / 0.78). The same
+# chain without temporal_ensemble (execute_steps 8): SOF 0.69 +- 0.02 (0.73 / 0.69 / 0.65), BC 0.72 +- 0.03
+# (0.73 / 0.66 / 0.75). Pooled paired sign tests, with vs without: SOF 50 wins / 40 losses (p = 0.34), BC 37 / 17
+# (p = 0.009). BC gets the better recipe, so SOF is compared with it. The fresh chain differs from the one above
+# (training is not bit-reproducible across thread counts and machines), so seed figures move by a few points.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
@@ -54,4 +59,5 @@ stages:
   train-policy: {preset: tiny, steps: 1500}
   train-flow2action: {preset: tiny, steps: 1500, inputs: recon, plan_steps: 8}
   train-bc: {preset: tiny, steps: 1500}
-  evaluate: {env: metaworld, policies: [sof, bc], episodes: 25, size: 64, max_steps: 500, videos: 1, decoding: greedy}
+  evaluate: {env: metaworld, policies: [sof, bc], episodes: 25, size: 64, max_steps: 500, videos: 1, decoding: greedy,
+             temporal_ensemble: true, execute_steps: 4}
