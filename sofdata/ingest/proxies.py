@@ -61,7 +61,7 @@ def write_proxy(store: Store, ep: Episode, hw: tuple[int, int]) -> int:
             writer.append(layout.FRAMES, ep.decoded_frames(lo, lo + chunk, hw), chunk, codec=layout.IMAGE_CODEC)
         writer.commit({**cfg, "config_hash": config_hash(cfg), "num_frames": ep.num_frames,
                        "frame_codec": ep.frame_codec, **upstream(ep, layout.PROXIES)}, overwrite=True)
-    ep._proxies.pop((int(hw[0]), int(hw[1])), None)
+    ep.forget_proxies()
     return ep.num_frames
 
 

@@ -8,11 +8,18 @@ import numpy as np
 from sofdata.errors import SofdataError
 
 
+def as_hw(size: int | tuple[int, int] | None) -> tuple[int, int] | None:
+    """A frame size given as h = w, (h, w) or None, as (h, w) or None."""
+    if size is None:
+        return None
+    return (int(size), int(size)) if isinstance(size, int) else (int(size[0]), int(size[1]))
+
+
 def resize_frames(frames: np.ndarray, size: int | tuple[int, int] | None) -> np.ndarray:
     """(T,H,W,3) -> (T,h,w,3) with INTER_AREA; ``size`` is h = w, (h, w), or None (unchanged)."""
     if size is None:
         return frames
-    h, w = (size, size) if isinstance(size, int) else size
+    h, w = as_hw(size)
     if frames.shape[1:3] == (h, w):
         return frames
     return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in frames])

@@ -17,7 +17,7 @@ import zarr
 from sofdata.errors import DamagedDataError, ProductError, StoreError
 from sofdata.store import layout
 from sofdata.store.frame_codec import FrameCodec, read_frames
-from sofdata.store.frames import resize_frames
+from sofdata.store.frames import as_hw, resize_frames
 from sofdata.store.integrity import CheckedArray, open_checked, read_json
 from sofdata.store.writer import (
     EpisodeWriter,
@@ -104,7 +104,7 @@ class Episode:
         has frame proxies at that size (``sofdata proxies``), they are read instead: the same
         pixels, without decoding camera-size frames.
         """
-        hw = None if size is None else ((size, size) if isinstance(size, int) else tuple(size))
+        hw = as_hw(size)
         if hw == (self.height, self.width):
             hw = None
         if hw is not None:
@@ -114,8 +114,9 @@ class Episode:
         return self.decoded_frames(start, stop, hw)
 
     def proxy(self, hw: tuple[int, int]) -> CheckedArray | None:
-        """The committed, current frame proxies at (h, w), or None (looked up once per Episode handle)."""
-        hw = (int(hw[0]), int(hw[1]))
+        """The committed, current frame proxies at (h, w), or None (looked up once per Episode handle,
+        until ``forget_proxies``)."""
+        hw = as_hw(hw)
         if hw not in self._proxies:
             self._proxies[hw] = None
             name = layout.proxy_name(hw)
@@ -128,9 +129,13 @@ class Episode:
                                                  record.get(layout.FRAMES, {}) if record else None)
         return self._proxies[hw]
 
+    def forget_proxies(self) -> None:
+        """Look the proxies up again on the next sized read (after ``sofdata proxies`` wrote some)."""
+        self._proxies.clear()
+
     def frame_chunk(self, size: int | tuple[int, int] | None) -> int:
         """Frames one storage read of ``frames(size=size)`` decodes: a proxy chunk, a raw chunk, or one image."""
-        hw = None if size is None else ((size, size) if isinstance(size, int) else tuple(size))
+        hw = as_hw(size)
         if hw is not None and hw != (self.height, self.width) and self.proxy(hw) is not None:
             return layout.proxy_chunk_t(hw)
         return 1 if self.frame_codec != "raw" else layout.FRAME_CHUNK_T
