@@ -89,7 +89,6 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
         nll, acc = token_nll(net(images, task_ids, tokens), tokens)  # through forward: DDP syncs gradients
         return nll, {"nll": nll.item(), "token_acc": acc.item()}
 
-
     def evaluate(m):
         nll, acc = m.nll(*val.batch(vrows, dev))
         return {"nll": nll.item(), "token_acc": acc.item()}
@@ -236,13 +235,12 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         by_id = {e.id: e for e in eps}
         need = plan_bytes(tc, len(train.samples) + len(val.samples))
         loader = LoaderConfig.from_env()
-        per_batch = is_streamed(train) and need > loader.cache_mb * 2**20
-        attach = attach_recon_on_the_fly if per_batch else attach_reconstructions
-        log.info("Flow2Action recon plans: %s (%.0f MB for all, cache %.0f MB)",
-                 "made per batch" if per_batch else "precomputed", need / 2**20, loader.cache_mb)
+        recon_mode = "per_batch" if is_streamed(train) and need > loader.cache_mb * 2**20 else "precomputed"
+        attach = attach_recon_on_the_fly if recon_mode == "per_batch" else attach_reconstructions
+        log.info("Flow2Action recon plans: %s (%.0f MB for all, cache %.0f MB)", recon_mode, need / 2**20,
+                 loader.cache_mb)
         attach(tokenizer, train, [by_id[i] for i in train_ids], device)
         attach(tokenizer, val, [by_id[i] for i in (val_ids or train_ids)], device)
-        recon_mode = "per_batch" if per_batch else "precomputed"
     if tokenizer is None and cfg.flow_scale == 1.0:
         cfg = replace(cfg, flow_scale=float(max(np.concatenate([f.reshape(-1) for f in train.flows]).std(), 1e-3)))
     dev = resolve_device(device)
@@ -259,7 +257,6 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         pred = net(flow_t, frame)
         value = masked_mse(pred, act[:, : pred.shape[1]], mask[:, : pred.shape[1]])
         return value, {"mse": value.item()}
-
 
     def evaluate(m):
         flow_t, frame, act, mask = f2a_batch(val, vrows, cfg.horizon, dev)
@@ -319,7 +316,6 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
         (img,) = random_shift((img,), rows, cfg.shift, seed)
         value = masked_mse(net(img, tid), act, mask)
         return value, {"mse": value.item()}
-
 
     def evaluate(m):
         img, tid, act, mask = bc_batch(val, vrows, cfg.chunk, dev)
