@@ -83,11 +83,12 @@ def make_proxies(store_path: str | Path, sizes: Iterable[tuple[int, int]], *, ep
     store.clean_staging()  # what a killed run left half-written
     report = ProxyReport(version=",".join(layout.proxy_name(hw) for hw in hws))
     eps = store.episodes(episodes, errors=report.errors)
-    todo = [ep for ep in eps if any(needs_proxy(ep, hw) for hw in hws)]
-    report.skipped = [ep.id for ep in eps if ep not in todo]
+    missing = {ep.id: [hw for hw in hws if needs_proxy(ep, hw)] for ep in eps}  # looked up once per episode
+    todo = [ep for ep in eps if missing[ep.id]]
+    report.skipped = [ep.id for ep in eps if not missing[ep.id]]
 
     def work(ep: Episode) -> int:
-        return sum(write_proxy(store, ep, hw) for hw in hws if needs_proxy(ep, hw))
+        return sum(write_proxy(store, ep, hw) for hw in missing[ep.id])
 
     with writing(store, "proxies"):
         for hw in hws:
