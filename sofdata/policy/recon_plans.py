@@ -5,10 +5,12 @@ skill tokens, smoother and weaker than the estimate (the offline decomposition m
 ``inputs="recon"`` every training segment is passed through the tokenizer (encode, quantise, decode with
 the segment's first frame) once, before training, and Flow2Action learns from those plans.
 
+``inputs="policy"`` (the ablation) trains it on the plans decoded from the skill policy's greedy tokens.
+
 Those plans take H x R x R x 2 float16 values per labeled step (32 KB at the tiny preset). When the
 streaming loader's cache could not hold them all (a large labeled store), nothing is precomputed:
-``ReconOnTheFly`` reconstructs each batch's segments as the batch is built (the prefetch workers do it
-ahead of the step), the first frames read through the loader's cache at the tokenizer's image size.
+``ReconOnTheFly`` / ``PolicyPlansOnTheFly`` make each batch's plans as the batch is built (the prefetch
+workers do it ahead of the step), the frames read through the loader's cache at the models' image sizes.
 The plans are the same function of the same segments, computed in batches of another composition
 (float rounding differs in the last bits).
 """
@@ -59,31 +61,76 @@ def plan_bytes(tokenizer_cfg: dict, samples: int) -> int:
     return int(samples) * tokenizer_cfg["horizon"] * tokenizer_cfg["resolution"] ** 2 * 2 * 2
 
 
-class ReconOnTheFly:
-    """Reconstructions made per batch, for streamed data (``data.reader``) whose plans would not fit the cache."""
+class PlansOnTheFly:
+    """Plans made per batch, for streamed data (``data.reader``) whose plans would not fit the cache.
 
-    def __init__(self, model, data: ActionData, episodes: list) -> None:
-        self.model, self.reader = model, data.reader
+    ``inputs`` reads what a batch's plans are made of (through the loader's cache, outside the lock: the
+    prefetch threads read in parallel); ``make`` runs the models on them, one batch at a time."""
+
+    def __init__(self, data: ActionData, episodes: list) -> None:
+        self.reader = data.reader
         self.ids = [ep.id for ep in episodes]
         self.lock = threading.Lock()  # one batch at a time through the model (prefetch threads and the step)
 
+    def frame(self, data: ActionData, e: int, s: int, size: int) -> np.ndarray:
+        """The frame where segment ``s`` of episode ``e`` starts, at ``size``."""
+        return self.reader.frame(self.ids[e], int(data.starts[e][s, 0]), size)
+
     def plans(self, data: ActionData, rows: np.ndarray) -> np.ndarray:
-        """(B,H,R,R,2) float32 plans of the segments ``rows`` of ``data``."""
-        cfg = self.model.cfg
-        segments, firsts = [], []
-        for e, s in data.samples[rows]:
-            segments.append(take_padded(data.flows[e], int(s), cfg.horizon)[0])
-            firsts.append(self.reader.frame(self.ids[e], int(data.starts[e][s, 0]), cfg.image_size))
+        """(B,H,R,R,2) float32 plans of the segments ``rows`` of ``data`` (float16 values, as precomputed)."""
+        inputs = self.inputs(data, rows)
         with self.lock:
-            return reconstruct_batch(self.model, np.stack(segments), np.stack(firsts)).astype(np.float32)
+            return self.make(*inputs).astype(np.float16).astype(np.float32)
+
+    def inputs(self, data: ActionData, rows: np.ndarray) -> tuple:
+        raise NotImplementedError
+
+    def make(self, *inputs) -> np.ndarray:
+        raise NotImplementedError
+
+
+class ReconOnTheFly(PlansOnTheFly):
+    """The tokenizer's reconstruction of each segment (``inputs: recon``)."""
+
+    def __init__(self, model, data: ActionData, episodes: list) -> None:
+        super().__init__(data, episodes)
+        self.model = model
+
+    def inputs(self, data: ActionData, rows: np.ndarray) -> tuple:
+        cfg = self.model.cfg
+        segments = [take_padded(data.flows[e], int(s), cfg.horizon)[0] for e, s in data.samples[rows]]
+        firsts = [self.frame(data, e, s, cfg.image_size) for e, s in data.samples[rows]]
+        return np.stack(segments), np.stack(firsts)
+
+    def make(self, segments: np.ndarray, firsts: np.ndarray) -> np.ndarray:
+        return reconstruct_batch(self.model, segments, firsts)
+
+
+class PolicyPlansOnTheFly(PlansOnTheFly):
+    """The plan decoded from the skill policy's tokens at each segment's first frame (``inputs: policy``)."""
+
+    def __init__(self, tokenizer_model, policy_model, data: ActionData, episodes: list,
+                 decoding: str = "greedy") -> None:
+        super().__init__(data, episodes)
+        self.tokenizer, self.policy, self.decoding = tokenizer_model, policy_model, decoding
+        self.tasks = [ep.task or ep.language for ep in episodes]
+
+    def inputs(self, data: ActionData, rows: np.ndarray) -> tuple:
+        sizes = self.policy.cfg.image_size, self.tokenizer.cfg.image_size
+        seen = [self.frame(data, e, s, sizes[0]) for e, s in data.samples[rows]]
+        firsts = [self.frame(data, e, s, sizes[1]) for e, s in data.samples[rows]]
+        return np.stack(seen), np.stack(firsts), [self.tasks[e] for e, _ in data.samples[rows]]
+
+    def make(self, seen: np.ndarray, firsts: np.ndarray, tasks: list[str]) -> np.ndarray:
+        return policy_plan_batch(self.tokenizer, self.policy, seen, firsts, tasks, self.decoding)
 
 
 def attach_recon_on_the_fly(tokenizer: Path, data: ActionData, episodes: list, device: str = "cpu") -> None:
-    """Set ``data.recon``: ``f2a_batch`` then reconstructs each batch's segments (nothing precomputed)."""
+    """Set ``data.planner``: ``f2a_batch`` then reconstructs each batch's segments (nothing precomputed)."""
     from sofdata.skills.train import load_tokenizer
 
     model, _ = load_tokenizer(tokenizer, device)
-    data.recon = ReconOnTheFly(model, data, episodes)
+    data.planner = ReconOnTheFly(model, data, episodes)
 
 
 def attach_reconstructions(tokenizer: Path, data: ActionData, episodes: list, device: str = "cpu") -> None:
@@ -99,31 +146,43 @@ def attach_reconstructions(tokenizer: Path, data: ActionData, episodes: list, de
 
 
 @torch.no_grad()
+def policy_plan_batch(tokenizer_model, policy_model, seen: np.ndarray, first_frames: np.ndarray, tasks: list[str],
+                      decoding: str = "greedy") -> np.ndarray:
+    """(B,H,R,R,2) float32 plans the closed loop feeds Flow2Action: the policy's tokens for the frames it sees
+    (``seen``, (B,s,s,3) at its image size) and ``tasks``, decoded with the first frames (B,h,w,3)."""
+    from sofdata.skills.tokenize import decode_plan
+
+    dev = next(policy_model.parameters()).device
+    images = resize_frames(seen, policy_model.cfg.image_size).transpose(0, 3, 1, 2)
+    img = torch.from_numpy(np.ascontiguousarray(images)).float().to(dev)
+    tokens = policy_model.generate(img, policy_model.task.index(list(tasks)).to(dev), mode=decoding)
+    return decode_plan(tokenizer_model, tokens.cpu().numpy(), first_frames, dev)
+
+
 def policy_segments(tokenizer_model, policy_model, first_frames: np.ndarray, task: str,
                     decoding: str = "greedy", batch: int = 128) -> np.ndarray:
     """(S,H,R,R,2) float16 plans decoded from the skill policy's tokens for ``first_frames`` (S,h,w,3): exactly
     what the closed loop feeds Flow2Action (frame -> policy tokens -> tokenizer decoder)."""
-    from sofdata.skills.tokenize import decode_plan
-
-    dev = next(policy_model.parameters()).device
     cfg = tokenizer_model.cfg
     out = np.empty((len(first_frames), cfg.horizon, cfg.resolution, cfg.resolution, 2), np.float16)
-    images = resize_frames(first_frames, policy_model.cfg.image_size).transpose(0, 3, 1, 2)
     for s in range(0, len(first_frames), batch):
-        img = torch.from_numpy(np.ascontiguousarray(images[s : s + batch])).float().to(dev)
-        tid = policy_model.task.index([task] * len(img)).to(dev)
-        tokens = policy_model.generate(img, tid, mode=decoding)
-        out[s : s + batch] = decode_plan(tokenizer_model, tokens.cpu().numpy(), first_frames[s : s + batch], dev)
+        frames = first_frames[s : s + batch]
+        out[s : s + batch] = policy_plan_batch(tokenizer_model, policy_model, frames, frames, [task] * len(frames),
+                                               decoding)
     return out
 
 
 def attach_policy_plans(tokenizer: Path, policy_run: Path, data: ActionData, episodes: list,
-                        device: str = "cpu") -> None:
-    """Fill ``data.plans`` with the plans the skill policy proposes (greedy tokens, decoded) at every flow step."""
+                        device: str = "cpu", per_batch: bool = False) -> None:
+    """Fill ``data.plans`` with the plans the skill policy proposes (greedy tokens, decoded) at every flow step,
+    or with ``per_batch`` set ``data.planner`` to make them per batch instead (nothing precomputed)."""
     from sofdata.policy.train import load_policy
     from sofdata.skills.train import load_tokenizer
 
     model, _ = load_tokenizer(tokenizer, device)
     policy, _ = load_policy(policy_run, device)
+    if per_batch:
+        data.planner = PolicyPlansOnTheFly(model, policy, data, episodes)
+        return
     data.plans = [policy_segments(model, policy, ep.frames()[index[:, 0]], ep.task or ep.language)
                   for ep, index in zip(episodes, data.starts)]

@@ -14,6 +14,12 @@ from sofdata.errors import ConfigError, ProductError
 from sofdata.policy.augment import random_shift
 from sofdata.policy.bc import BCConfig, BCPolicyNet
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig
+from sofdata.policy.recon_plans import (
+    attach_policy_plans,
+    attach_recon_on_the_fly,
+    attach_reconstructions,
+    plan_bytes,
+)
 from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
 from sofdata.policy.streaming import stream_actions, stream_tokens
 from sofdata.skills.sampler import LoaderConfig, is_streamed, prefetching
@@ -126,7 +132,7 @@ class ActionData:
     task_ids: list[int]
     samples: np.ndarray
     plans: list[np.ndarray] | None = None  # per episode (T',H,R,R,2) float16: a plan per start (Flow2Action "recon")
-    recon: Any = None  # recon_plans.ReconOnTheFly: plans made per batch instead (streamed, too many to precompute)
+    planner: Any = None  # recon_plans.PlansOnTheFly: plans made per batch instead (streamed, too many to precompute)
 
 
 def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str]) -> ActionData:
@@ -163,7 +169,7 @@ def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_s
 
 def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.device):
     flows, frames, acts, masks = [], [], [], []
-    made = data.recon.plans(data, rows) if data.recon is not None else None
+    made = data.planner.plans(data, rows) if data.planner is not None else None
     for j, (e, s) in enumerate(data.samples[rows]):
         if made is not None:
             f = made[j]
@@ -218,29 +224,23 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
     if cfg.inputs not in ("flow", "recon", "policy"):
         raise ConfigError(f"Flow2Action inputs {cfg.inputs!r}: expected flow, recon or policy")
-    if cfg.inputs == "policy":
-        if tokenizer is None or policy_run is None:
-            raise ConfigError("Flow2Action inputs 'policy' needs --tokenizer and --policy-run (the plans are the "
-                              "policy's decoded tokens)")
-        from sofdata.policy.recon_plans import attach_policy_plans
-
-        by_id = {e.id: e for e in eps}
-        attach_policy_plans(tokenizer, policy_run, train, [by_id[i] for i in train_ids], device)
-        attach_policy_plans(tokenizer, policy_run, val, [by_id[i] for i in (val_ids or train_ids)], device)
-    if cfg.inputs == "recon":
+    plan_mode = None
+    if cfg.inputs in ("recon", "policy"):
         if tokenizer is None:
-            raise ConfigError("Flow2Action inputs 'recon' needs --tokenizer (the plans are its reconstructions)")
-        from sofdata.policy.recon_plans import attach_recon_on_the_fly, attach_reconstructions, plan_bytes
-
+            raise ConfigError(f"Flow2Action inputs {cfg.inputs!r} needs --tokenizer (the plans are decoded by it)")
+        if cfg.inputs == "policy" and policy_run is None:
+            raise ConfigError("Flow2Action inputs 'policy' needs --policy-run (the plans are the policy's decoded "
+                              "tokens)")
+        plan_mode = plans_mode(train, plan_bytes(tc, len(train.samples) + len(val.samples)))
         by_id = {e.id: e for e in eps}
-        need = plan_bytes(tc, len(train.samples) + len(val.samples))
-        loader = LoaderConfig.from_env()
-        recon_mode = "per_batch" if is_streamed(train) and need > loader.cache_mb * 2**20 else "precomputed"
-        attach = attach_recon_on_the_fly if recon_mode == "per_batch" else attach_reconstructions
-        log.info("Flow2Action recon plans: %s (%.0f MB for all, cache %.0f MB)", recon_mode, need / 2**20,
-                 loader.cache_mb)
-        attach(tokenizer, train, [by_id[i] for i in train_ids], device)
-        attach(tokenizer, val, [by_id[i] for i in (val_ids or train_ids)], device)
+        for data, ids in ((train, train_ids), (val, val_ids or train_ids)):
+            episodes = [by_id[i] for i in ids]
+            if cfg.inputs == "policy":
+                attach_policy_plans(tokenizer, policy_run, data, episodes, device, per_batch=plan_mode == "per_batch")
+            elif plan_mode == "per_batch":
+                attach_recon_on_the_fly(tokenizer, data, episodes, device)
+            else:
+                attach_reconstructions(tokenizer, data, episodes, device)
     if tokenizer is None and cfg.flow_scale == 1.0:
         cfg = replace(cfg, flow_scale=float(max(np.concatenate([f.reshape(-1) for f in train.flows]).std(), 1e-3)))
     dev = resolve_device(device)
@@ -273,7 +273,16 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         "flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
         seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint,
         plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])],
-        report_extra={"labeled_episodes": len(eps), **({"recon_plans": recon_mode} if cfg.inputs == "recon" else {})})
+        report_extra={"labeled_episodes": len(eps), **({"plans": plan_mode} if plan_mode else {})})
+
+
+def plans_mode(train: ActionData, need: int) -> str:
+    """``precomputed`` when every plan (``need`` bytes) fits the streaming loader's cache budget, or the data is in
+    memory anyway; else ``per_batch``."""
+    loader = LoaderConfig.from_env()
+    mode = "per_batch" if is_streamed(train) and need > loader.cache_mb * 2**20 else "precomputed"
+    log.info("Flow2Action plans: %s (%.0f MB for all, cache %.0f MB)", mode, need / 2**20, loader.cache_mb)
+    return mode
 
 
 def load_flow2action(run_dir: Path, device: str = "cpu") -> tuple[Flow2Action, dict[str, Any]]:
