@@ -65,6 +65,9 @@ def train_tokenizer_cmd(
         help="Decoder reads, for plan step t, only the codes of its own and earlier blocks (j <= t / downsample): "
              "the first steps of a plan, executed before replanning, then do not depend on its last codes. "
              "--full-decode: every code.")] = False,
+    codebook: Annotated[int | None, typer.Option(
+        help="Nominal FSQ codebook size, with QueST's levels: 16, 64, 256 (8x6x5 = 240 codes), 512, 1024 "
+             "(8x5x5x5 = 1000 codes, the paper's and the default), 2048, 4096.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of init, split and batches.", min=0)] = 0,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "fp32",
@@ -73,10 +76,13 @@ def train_tokenizer_cmd(
     checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train the FSQ skill autoencoder (paper stage 1) on flow segments of a store."""
+    from sofdata.skills.model import codebook_levels
     from sofdata.skills.model import preset as make_preset
     from sofdata.skills.train import train_tokenizer
 
     overrides = {k: v for k, v in {"resolution": resolution, "horizon": horizon}.items() if v}
+    if codebook is not None:
+        overrides["fsq_levels"] = codebook_levels(codebook)
     cfg = make_preset(preset, **overrides, causal_decode=causal_decode)
     flow = choose_product(store, "flow", flow)
     run = train_tokenizer(store, out, cfg, flow=flow, steps=steps, epochs=epochs, seed=seed, device=device,

@@ -276,12 +276,14 @@ def _shift(opts: dict[str, Any]) -> dict[str, Any]:
 
 
 def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
-    from sofdata.skills.model import preset
+    from sofdata.skills.model import codebook_levels, preset
     from sofdata.skills.train import train_tokenizer
 
     if opts.get("target", "flow") == "pixels":  # the pixel ablation: skills of next-frame pixels
         return _train_pixel_tokenizer(run, opts, state)
     overrides = {k: opts[k] for k in ("resolution", "horizon", "moving_weight", "causal_decode") if k in opts}
+    if "codebook" in opts:
+        overrides["fsq_levels"] = codebook_levels(opts["codebook"])
     res = train_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")), preset(opts.get("preset", "paper"), **overrides),
                           flow=state.get("flow", {}).get("summary", {}).get("version"), **_training_common(opts))
     return {k: res.report.get(k) for k in ("steps", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px", "val_code_usage",
@@ -289,10 +291,12 @@ def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, An
 
 
 def _train_pixel_tokenizer(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
-    from sofdata.skills.model import preset
+    from sofdata.skills.model import codebook_levels, preset
     from sofdata.skills.pixels import train_pixel_tokenizer
 
     overrides = {k: opts[k] for k in ("resolution", "horizon") if k in opts}
+    if "codebook" in opts:
+        overrides["fsq_levels"] = codebook_levels(opts["codebook"])
     res = train_pixel_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")),
                                 preset(opts.get("preset", "paper"), **overrides),
                                 encoder_input=opts.get("pixel_input", "frames"), **_training_common(opts))

@@ -88,6 +88,18 @@ class TokenizerConfig:
         return cls(**d)
 
 
+# FSQ levels by nominal codebook size, as QueST publishes them (the vocabulary is their product).
+CODEBOOK_LEVELS: dict[int, tuple[int, ...]] = {16: (5, 3), 64: (8, 8), 256: (8, 6, 5), 512: (8, 8, 8),
+                                               1024: (8, 5, 5, 5), 2048: (8, 8, 6, 5), 4096: (7, 5, 5, 5, 5)}
+
+
+def codebook_levels(size: int) -> tuple[int, ...]:
+    """FSQ levels of a nominal codebook ``size`` (1024 -> (8, 5, 5, 5), 1000 codes)."""
+    if size not in CODEBOOK_LEVELS:
+        raise ConfigError(f"codebook {size}: expected one of {', '.join(map(str, CODEBOOK_LEVELS))}")
+    return CODEBOOK_LEVELS[size]
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     # Half-width conv stem at R=32: the ~1 h CPU setting of MODELS.md.

@@ -223,6 +223,7 @@ def test_new_stage_options_change_the_fingerprint_and_bad_values_are_rejected(tm
     base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
     for stage, key, value, bad in (("train-tokenizer", "target", "pixels", "depth"),
                                    ("train-tokenizer", "pixel_input", "delta", "diff"),
+                                   ("train-tokenizer", "codebook", 256, 100),
                                    ("train-skill2action", "head", "fc", "mlp"),
                                    ("train-skill2action", "inputs", "policy", "flow"),
                                    ("train-skill2action", "steps", 6, 0),

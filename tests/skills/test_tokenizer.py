@@ -128,6 +128,31 @@ def test_training_decreases_loss_and_separates_patterns(syn, cli):
     assert plan.shape == (2, 16, 16, 16, 2) and np.isfinite(plan).all()
 
 
+def test_codebook_option_sets_the_fsq_levels_through_tokens_and_policy(tmp_path, cli):
+    from sofdata.errors import ConfigError
+    from sofdata.skills.model import TokenizerConfig, codebook_levels
+
+    assert codebook_levels(1024) == TokenizerConfig().fsq_levels == (8, 5, 5, 5)  # the paper's, the default
+    with pytest.raises(ConfigError, match="codebook 100"):
+        codebook_levels(100)
+    store, run = tmp_path / "s.zarr", tmp_path / "tok"
+    pattern_store(store, episodes_per_pattern=1, t=24)
+    cli("train-tokenizer", "--store", store, "--out", run, "--preset", "tiny", "--horizon", "8", "--steps", "3",
+        "--codebook", "16")
+    assert json.loads((run / "config.json").read_text())["config"]["fsq_levels"] == [5, 3]
+    assert json.loads((run / "report.json").read_text())["vocab_size"] == 15
+    cli("tokenize", "--store", store, "--tokenizer", run)
+    st = sofdata.open_store(store)
+    codes = np.concatenate([ep.skills()[0] for ep in st.episodes()])
+    assert codes.max() < 15 and len(np.unique(codes)) > 1
+    assert st.product_version("skills", st.resolve_product("skills", None)).record["vocab_size"] == 15
+    cli("train-policy", "--store", store, "--out", tmp_path / "pol", "--preset", "tiny", "--steps", "2")
+    assert json.loads((tmp_path / "pol" / "config.json").read_text())["config"]["vocab_size"] == 15
+    r = cli("train-tokenizer", "--store", store, "--out", tmp_path / "bad", "--preset", "tiny", "--steps", "1",
+            "--codebook", "100", ok=False)
+    assert r.exit_code != 0 and "codebook 100" in r.output
+
+
 def test_resume_equals_uninterrupted(syn):
     cfg = preset("tiny", **TINY)
     full = train_tokenizer(syn / "s.zarr", syn / "full", cfg, steps=30, seed=1)
