@@ -14,6 +14,7 @@ from sofdata.cli.common import (
     choose_product,
     console,
     handle_errors,
+    print_warnings,
 )
 from sofdata.cli.policy_cmd import OutOpt, SeedOpt
 from sofdata.cli.skills_cmd import (
@@ -51,6 +52,7 @@ def train_pixel_tokenizer_cmd(
     console.print(f"pixel tokenizer trained: {r['steps']} steps in {r['seconds']:.0f} s; val L1 {r.get('val_l1', 0):.2f} "
                   f"levels (copy-first-frame {r.get('val_copy_l1', 0):.2f}); codes used {r.get('val_code_usage', 0):.1%} "
                   f"of {r['vocab_size']} -> {out}")
+    print_warnings(r.get("warnings", []))
 
 
 @handle_errors

@@ -8,14 +8,18 @@ import typer
 
 from sofdata.cli import bench_cmd, common, export_cmd
 from sofdata.cli import ingest as ingest_cli
-from sofdata.cli.ablation_cmd import train_idm_cmd, train_pixel_tokenizer_cmd, train_skill2action_cmd
+from sofdata.cli.ablation_cmd import (
+    train_idm_cmd,
+    train_pixel_tokenizer_cmd,
+    train_skill2action_cmd,
+)
 from sofdata.cli.common import ErrorMappingGroup, setup_logging
 from sofdata.cli.evaluate_cmd import evaluate
 from sofdata.cli.flow_cmd import flow, viz_app
 from sofdata.cli.inspect_cmd import inspect
 from sofdata.cli.pipeline_cmd import demo_cmd, run_cmd, status_cmd
-from sofdata.cli.proxies_cmd import proxies_cmd
 from sofdata.cli.policy_cmd import train_bc_cmd, train_flow2action_cmd, train_policy_cmd
+from sofdata.cli.proxies_cmd import proxies_cmd
 from sofdata.cli.skills_cmd import skills_app, tokenize_cmd, train_tokenizer_cmd
 from sofdata.cli.verify_cmd import verify
 from sofdata.cli.view_cmd import view

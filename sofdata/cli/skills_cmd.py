@@ -17,6 +17,7 @@ from sofdata.cli.common import (
     console,
     handle_errors,
     print_errors,
+    print_warnings,
     progress,
 )
 
@@ -94,6 +95,7 @@ def train_tokenizer_cmd(
                   f"(zero-flow {r.get('val_zero_l1_px', 0):.4f}, mean-flow {r.get('val_mean_l1_px', 0):.4f}); "
                   f"codes used {r.get('val_code_usage', 0):.1%} of {r['vocab_size']}, "
                   f"perplexity {r.get('val_perplexity', 0):.1f} -> {out}")
+    print_warnings(r.get("warnings", []))
 
 
 @handle_errors

@@ -286,8 +286,8 @@ def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, An
         overrides["fsq_levels"] = codebook_levels(opts["codebook"])
     res = train_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")), preset(opts.get("preset", "paper"), **overrides),
                           flow=state.get("flow", {}).get("summary", {}).get("version"), **_training_common(opts))
-    return {k: res.report.get(k) for k in ("steps", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px", "val_code_usage",
-                                           "val_perplexity", "seconds")}
+    return _tokenizer_summary(run, res.report, ("steps", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px",
+                                                "val_code_usage", "val_perplexity", "seconds"))
 
 
 def _train_pixel_tokenizer(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:
@@ -300,8 +300,15 @@ def _train_pixel_tokenizer(run: PipelineRun, opts: dict[str, Any], _state: dict[
     res = train_pixel_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")),
                                 preset(opts.get("preset", "paper"), **overrides),
                                 encoder_input=opts.get("pixel_input", "frames"), **_training_common(opts))
-    return {k: res.report.get(k) for k in ("steps", "target", "val_l1", "val_copy_l1", "val_code_usage",
-                                           "val_perplexity", "seconds")}
+    return _tokenizer_summary(run, res.report, ("steps", "target", "val_l1", "val_copy_l1", "val_code_usage",
+                                                "val_perplexity", "seconds"))
+
+
+def _tokenizer_summary(run: PipelineRun, report: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
+    """The stage summary of a tokenizer run; its warnings (a collapsed codebook) said as the stage ends."""
+    for line in report.get("warnings", []):
+        run.say(f"[train-tokenizer] WARNING: {line}")
+    return {k: report.get(k) for k in keys} | ({"warnings": report["warnings"]} if report.get("warnings") else {})
 
 
 def _tokenize(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) -> dict[str, Any]:

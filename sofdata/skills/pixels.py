@@ -39,7 +39,7 @@ from sofdata.store.stages import run_episodes
 from sofdata.store.writers import writing
 from sofdata.train.runs import checkpoint_hash, load_trained, resolve_device
 from sofdata.train.stage import check_fresh, loop_config, run_training_stage
-from sofdata.train.trainer import Cadence, perplexity
+from sofdata.train.trainer import Cadence, codebook_warnings, perplexity
 
 log = logging.getLogger(__name__)
 
@@ -141,8 +141,7 @@ def evaluate_pixel_tokenizer(model: PixelSkillTokenizer, data: SegmentData, rows
         count += n
         codes.append(idx.cpu().numpy())
     out = {k: v / max(count, 1.0) * LEVELS for k, v in sums.items()}
-    used, ppl = perplexity(np.concatenate(codes), cfg.vocab_size)
-    out.update({"code_usage": used, "perplexity": ppl})
+    out.update(perplexity(np.concatenate(codes), cfg.vocab_size))
     return out
 
 
@@ -177,6 +176,7 @@ def train_pixel_tokenizer(
         extra_state={"config": cfg.to_dict(), "data": lineage, "seed": seed}, samples_key="train_segments",
         report_extra={"val_segments": len(vrows), "vocab_size": cfg.vocab_size, "target": TARGET,
                       "encoder_input": encoder_input},
+        report_tail=lambda res: {"warnings": codebook_warnings(res.final, "l1", "copy_l1", "the copied first frame", "levels")},
         plot_groups=[("L1 (8-bit levels at working resolution)", ["train_l1", "val_l1", "val_copy_l1"]),
                      ("codebook", ["val_code_usage"]), ("perplexity", ["val_perplexity"])],
     )

@@ -16,7 +16,7 @@ from sofdata.skills.segments import SegmentData, split_episodes
 from sofdata.store import open_store
 from sofdata.train.runs import has_checkpoint, load_checkpoint, load_trained, resolve_device
 from sofdata.train.stage import check_fresh, loop_config, run_training_stage
-from sofdata.train.trainer import Cadence, perplexity
+from sofdata.train.trainer import Cadence, codebook_warnings, perplexity
 
 VAL_SEGMENTS = 1024
 
@@ -90,8 +90,7 @@ def evaluate_tokenizer(model: SkillTokenizer, data: SegmentData, rows: np.ndarra
         count += n
         codes.append(idx.cpu().numpy())
     out = {k: v / max(count, 1.0) * cfg.flow_scale for k, v in sums.items()}
-    used, ppl = perplexity(np.concatenate(codes), cfg.vocab_size)
-    out.update({"code_usage": used, "perplexity": ppl})
+    out.update(perplexity(np.concatenate(codes), cfg.vocab_size))
     return out
 
 
@@ -154,7 +153,8 @@ def train_tokenizer(
                          checkpoint=checkpoint),
         extra_state={"config": cfg.to_dict(), "data": lineage, "seed": seed}, samples_key="train_segments",
         report_extra={"val_segments": int(len(vrows)), "vocab_size": cfg.vocab_size},
-        report_tail=lambda res: {"flow": flow_version, "resumed_from": res.resumed_from},
+        report_tail=lambda res: {"flow": flow_version, "resumed_from": res.resumed_from,
+                                 "warnings": codebook_warnings(res.final, "l1_px", "zero_l1_px", "zero flow", "px")},
         plot_groups=[("L1 (px at working resolution)", ["train_l1_px", "val_l1_px", "val_zero_l1_px",
                                                         "val_mean_l1_px"]),
                      ("codebook", ["val_code_usage"]), ("perplexity", ["val_perplexity"])],

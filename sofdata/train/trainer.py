@@ -239,9 +239,36 @@ def train_loop(
     return LoopResult(step=end, seconds=time.perf_counter() - t0, final=final, resumed_from=resumed_from)
 
 
-def perplexity(indices: np.ndarray, vocab: int) -> tuple[float, float]:
-    """(fraction of codes used, perplexity of the code histogram)."""
+def codebook_warnings(final: dict, loss: str, baseline: str, baseline_name: str, units: str) -> list[str]:
+    """What a tokenizer's final validation says is wrong with its tokens, one line each (empty: nothing):
+    a codebook that collapsed (the perplexity of whole token sequences below 2: about one skill for every
+    segment), or reconstructions no better than the trivial ``baseline`` (zero flow, the copied first frame):
+    tokens that carry no information."""
+    out = []
+    ppl = final.get("val_skill_perplexity")
+    if ppl is not None and ppl < 2.0:
+        out.append(f"the codebook collapsed: skill perplexity {ppl:.2f} on validation (code perplexity "
+                   f"{final.get('val_perplexity', 0):.2f}, {final.get('val_code_usage', 0):.1%} of the codes used), "
+                   "so the tokens tell segments apart hardly at all; try another --seed, --codebook or more --steps")
+    rec, base = final.get(f"val_{loss}"), final.get(f"val_{baseline}")
+    if rec is not None and base is not None and rec >= 0.98 * base:
+        out.append(f"the reconstructions are no better than {baseline_name} (val {loss} {rec:.4g} vs {base:.4g} "
+                   f"{units}): the tokens carry no motion")
+    return out
+
+
+def perplexity(indices: np.ndarray, vocab: int) -> dict[str, float]:
+    """Codebook figures of ``indices`` (segments x tokens): ``code_usage`` (fraction of the codes used),
+    ``perplexity`` of the code histogram, and ``skill_perplexity``, the perplexity of whole token sequences
+    (1.0: every segment got the same skill, whatever the code histogram says)."""
     counts = np.bincount(indices.reshape(-1), minlength=vocab).astype(np.float64)
+    rows = indices.reshape(len(indices), -1)
+    seqs = np.unique(rows, axis=0, return_counts=True)[1].astype(np.float64) if len(rows) else np.ones(1)
+    return {"code_usage": float((counts > 0).mean()), "perplexity": _perplexity(counts),
+            "skill_perplexity": _perplexity(seqs)}
+
+
+def _perplexity(counts: np.ndarray) -> float:
     p = counts / max(1.0, counts.sum())
     nz = p[p > 0]
-    return float((counts > 0).mean()), float(math.exp(-(nz * np.log(nz)).sum()))
+    return float(math.exp(-(nz * np.log(nz)).sum()))

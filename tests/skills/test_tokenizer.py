@@ -165,3 +165,34 @@ def test_resume_equals_uninterrupted(syn):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
     with pytest.raises(sofdata.SofdataError, match="--resume"):
         train_tokenizer(syn / "s.zarr", syn / "full", cfg, steps=30)
+
+
+def test_a_collapsed_codebook_is_said_in_the_report_and_the_cli(tmp_path, cli):
+    """Flow that is zero everywhere: every segment looks alike, one code is used, reconstructions are zero flow.
+    The run still finishes (it is a result), and says so instead of handing on silent garbage."""
+    from sofdata.train.trainer import codebook_warnings, perplexity
+
+    # two tokens per segment, each position its own constant code: code perplexity 2, yet one skill for all
+    same = perplexity(np.tile([[3, 7]], (50, 1)), 16)
+    assert same["perplexity"] == pytest.approx(2.0) and same["skill_perplexity"] == pytest.approx(1.0)
+    assert same["code_usage"] == pytest.approx(2 / 16)
+    assert perplexity(np.array([[0, 1], [1, 0], [0, 0], [1, 1]]), 2)["skill_perplexity"] == pytest.approx(4.0)
+    assert codebook_warnings({"val_skill_perplexity": 240.0, "val_l1_px": 0.005, "val_zero_l1_px": 0.008}, "l1_px",
+                             "zero_l1_px", "zero flow", "px") == []
+    store = sofdata.create_store(tmp_path / "z.zarr")
+    store.register_product("flow", "still", {"estimator": {"name": "synthetic"}, "config_hash": "x"})
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        with store.episode_writer(f"still-{k}", {"task": "still", "source": "synthetic"}) as w:
+            w.append_frames(rng.integers(0, 255, (20, 16, 16, 3), dtype=np.uint8), np.arange(20) / 10.0)
+            w.commit()
+        with store.product_writer(f"still-{k}", "flow", "still") as pw:
+            pw.append("flow", np.zeros((19, 16, 16, 2), np.float16))
+            pw.write("index", np.stack([np.arange(19), np.arange(1, 20)], 1).astype(np.int32))
+            pw.commit({"kind": "flow", "version": "still"})
+    r = cli("train-tokenizer", "--store", store.root, "--out", tmp_path / "tok", "--preset", "tiny", "--horizon", "8",
+            "--steps", "3")
+    report = json.loads((tmp_path / "tok" / "report.json").read_text())
+    assert report["val_skill_perplexity"] < 2 and any("collapsed" in w for w in report["warnings"])
+    assert any("no better than zero flow" in w for w in report["warnings"])
+    assert "WARNING" in r.output and "collapsed" in r.output
