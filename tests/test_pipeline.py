@@ -281,3 +281,33 @@ def test_schema_presets_are_exactly_the_models_presets():
             "train-bc": BC_PRESETS, "train-skill2action": S2A_PRESETS, "train-idm": IDM_PRESETS}
     for stage, presets in code.items():
         assert set(stages[stage]["properties"]["preset"]["enum"]) == set(presets), stage
+
+
+def test_a_stage_goes_stale_only_when_what_it_reads_changed(tmp_path):
+    """BC reads only the ingested episodes: a new Flow2Action or tokenizer option leaves its runs valid (it used to
+    retrain, with its evaluation, whenever any stage before it in the file changed). What does read the change goes
+    stale, evaluate included; a new source makes everything stale."""
+    from sofdata.pipeline.runner import PipelineRun
+    from sofdata.pipeline.spec import load_pipeline
+
+    pipe = _tiny_pipeline(tmp_path)
+    full = ["train-policy.preset=tiny", "train-flow2action.preset=tiny", "train-bc.preset=tiny",
+            "train-skill2action.preset=tiny", "evaluate.episodes=1"]
+
+    def prints(*more: str) -> dict[str, str]:
+        return PipelineRun(load_pipeline(pipe, [*full, *more])).fingerprints()
+
+    base = prints()
+    changed = {s for s, v in prints("train-flow2action.steps=7").items() if v != base[s]}
+    assert changed == {"train-flow2action", "evaluate"}
+    changed = {s for s, v in prints("train-tokenizer.steps=7").items() if v != base[s]}
+    assert changed == {"train-tokenizer", "tokenize", "train-policy", "train-flow2action", "train-skill2action",
+                       "evaluate"}
+    changed = {s for s, v in prints("train-bc.steps=7").items() if v != base[s]}
+    assert changed == {"train-bc", "evaluate"}
+    changed = {s for s, v in prints("train-skill2action.steps=7").items() if v != base[s]}
+    assert changed == {"train-skill2action", "evaluate"}
+    from fixtures import write_libero
+
+    write_libero(tmp_path / "data" / "close_the_drawer_demo.hdf5", {0: 12}, h=32, w=32)
+    assert all(v != base[s] for s, v in prints().items())

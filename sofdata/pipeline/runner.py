@@ -1,8 +1,10 @@
 """Run a pipeline's stages in order, each skipped when its inputs are unchanged.
 
 Each stage has a fingerprint: the hash of its options, the code version and
-the fingerprint of the stage before it (ingest: of its source files), so a
-change upstream makes everything downstream stale. The state of every stage
+the fingerprints of the stages it reads (ingest: of its source files), so a
+change upstream makes everything downstream stale, and only that: a stage
+reads the stage before it, except those in ``PARENTS`` (BC reads only the
+ingested episodes, so a new Flow2Action option leaves its runs valid). The state of every stage
 (fingerprint, when it ran, what it produced) is kept in
 ``<runs>/pipeline-state.json``. Inside a stage the work is incremental anyway
 (ingest and flow only touch new episodes).
@@ -28,6 +30,11 @@ STATE_FILE = "pipeline-state.json"
 # Stages that run once per training seed when the pipeline lists ``seeds`` (the tokenizer is shared).
 SEEDED = ("train-policy", "train-flow2action", "train-bc", "train-skill2action", "train-idm", "evaluate")
 Say = Callable[[str], None]
+# Stages that do not read the stage before them: what they read instead (each of those that the pipeline has).
+# BC learns from the ingested episodes alone; Skill2Action and the IDM from the skill chain, not from Flow2Action
+# or BC; evaluate rolls out every trained model.
+PARENTS: dict[str, tuple[str, ...]] = {"train-bc": ("ingest",), "train-skill2action": ("train-policy",),
+                                       "train-idm": ("train-policy",), "evaluate": STAGES[:-1]}
 
 
 @dataclass
@@ -96,12 +103,13 @@ class PipelineRun:
 
     def chain_fingerprints(self) -> dict[str, str]:
         """Each stage's hash of its options, the code and everything upstream, without the seed list."""
-        out, upstream = {}, self.ingest_fingerprint()
-        out["ingest"] = upstream
-        for stage in self.stages()[1:]:
-            upstream = config_hash({"stage": stage, "options": self.options(stage), "upstream": upstream,
-                                    "code": code_version()})
-            out[stage] = upstream
+        out = {"ingest": self.ingest_fingerprint()}
+        stages = self.stages()
+        for before, stage in zip(stages, stages[1:]):
+            parents = [p for p in PARENTS.get(stage, ()) if p in out] or [before]
+            upstream = out[parents[0]] if len(parents) == 1 else [out[p] for p in parents]
+            out[stage] = config_hash({"stage": stage, "options": self.options(stage), "upstream": upstream,
+                                      "code": code_version()})
         self._chain = out
         return out
 
