@@ -1,4 +1,4 @@
-# The paper's MT9 split at a CPU-feasible scale (51.5 minutes on 2 cores from an empty folder, 3 seeds, measured):
+# The paper's MT9 split at a CPU-feasible scale (51.5 and 62.3 minutes on 2 cores from an empty folder, 3 seeds, two runs measured):
 # per task 30 episodes of which 10 action-labeled, 64x64 frames, small presets,
 # 25 seeded evaluation rollouts per task for SOF and BC, 3 training seeds for the skill policy,
 # Flow2Action and BC (one shared tokenizer); eval/results.md has mean +- SE over seeds beside the paper.
@@ -30,6 +30,15 @@
 # (0.73 / 0.66 / 0.75). Pooled paired sign tests, with vs without: SOF 50 wins / 40 losses (p = 0.34), BC 37 / 17
 # (p = 0.009). BC gets the better recipe, so SOF is compared with it. The fresh chain differs from the one above
 # (training is not bit-reproducible across thread counts and machines), so seed figures move by a few points.
+# 2026-12-17 (late): the same file from an empty folder again reproduced those figures seed for seed (SOF 0.73 / 0.67
+# / 0.72, BC 0.75 / 0.70 / 0.78; tokenizer val L1 0.00478 px, 52.6% of the codes) but took 62.3 minutes (3739 s:
+# ingest 227, tokenizer 843, policy 627, Flow2Action 412, BC 470, evaluate 1122 s) on a slower day of this machine.
+# On that chain, Flow2Action trained on the skill policy's own plans (train-flow2action inputs: policy: the plan
+# decoded from the policy's greedy tokens at each labeled segment's first frame, exactly what it reads in closed
+# loop) instead of the tokenizer's reconstructions: SOF 0.74 +- 0.00 (0.73 / 0.75 / 0.74) vs 0.71 +- 0.02, pooled
+# paired sign test 70 wins / 46 losses, p = 0.03 (better; bin-picking 0.15 -> 0.35, faucet-close 0.68 -> 0.89,
+# box-close 0.51 -> 0.36). BC 0.75 +- 0.02 on the same chain: SOF is 0.01 behind. On since then (this file). On the
+# demo data it did not help (0.81 vs 0.84, above), so the demo keeps recon.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
@@ -57,7 +66,7 @@ stages:
   train-tokenizer: {preset: tiny, steps: 1500, causal_decode: true}
   tokenize: {stride: 1}
   train-policy: {preset: tiny, steps: 1500}
-  train-flow2action: {preset: tiny, steps: 1500, inputs: recon, plan_steps: 8}
+  train-flow2action: {preset: tiny, steps: 1500, inputs: policy, plan_steps: 8}
   train-bc: {preset: tiny, steps: 1500}
   evaluate: {env: metaworld, policies: [sof, bc], episodes: 25, size: 64, max_steps: 500, videos: 1, decoding: greedy,
              temporal_ensemble: true, execute_steps: 4}
