@@ -68,7 +68,7 @@ def train_tokenizer_cmd(
              "--full-decode: every code.")] = False,
     codebook: Annotated[int | None, typer.Option(
         help="Nominal FSQ codebook size, with QueST's levels: 16, 64, 256 (8x6x5 = 240 codes), 512, 1024 "
-             "(8x5x5x5 = 1000 codes, the paper's and the default), 2048, 4096.")] = None,
+             "(8x5x5x5 = 1000 codes, the paper's and the default), 2048, 4096.", min=16, max=4096)] = None,
     seed: Annotated[int, typer.Option(help="Seed of init, split and batches.", min=0)] = 0,
     device: DeviceOpt = "auto",
     precision: PrecisionOpt = "fp32",
