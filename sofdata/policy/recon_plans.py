@@ -117,9 +117,10 @@ class PolicyPlansOnTheFly(PlansOnTheFly):
 
     def inputs(self, data: ActionData, rows: np.ndarray) -> tuple:
         sizes = self.policy.cfg.image_size, self.tokenizer.cfg.image_size
-        seen = [self.frame(data, e, s, sizes[0]) for e, s in data.samples[rows]]
-        firsts = [self.frame(data, e, s, sizes[1]) for e, s in data.samples[rows]]
-        return np.stack(seen), np.stack(firsts), [self.tasks[e] for e, _ in data.samples[rows]]
+        seen = np.stack([self.frame(data, e, s, sizes[0]) for e, s in data.samples[rows]])
+        firsts = seen if sizes[1] == sizes[0] else np.stack([self.frame(data, e, s, sizes[1])
+                                                             for e, s in data.samples[rows]])
+        return seen, firsts, [self.tasks[e] for e, _ in data.samples[rows]]
 
     def make(self, seen: np.ndarray, firsts: np.ndarray, tasks: list[str]) -> np.ndarray:
         return policy_plan_batch(self.tokenizer, self.policy, seen, firsts, tasks, self.decoding)

@@ -176,7 +176,8 @@ def train_pixel_tokenizer(
         extra_state={"config": cfg.to_dict(), "data": lineage, "seed": seed}, samples_key="train_segments",
         report_extra={"val_segments": len(vrows), "vocab_size": cfg.vocab_size, "target": TARGET,
                       "encoder_input": encoder_input},
-        report_tail=lambda res: {"warnings": codebook_warnings(res.final, "l1", "copy_l1", "the copied first frame", "levels")},
+        report_tail=lambda res: {"warnings": codebook_warnings(
+            res.final, "l1", "copy_l1", "the copied first frame", "levels")},
         plot_groups=[("L1 (8-bit levels at working resolution)", ["train_l1", "val_l1", "val_copy_l1"]),
                      ("codebook", ["val_code_usage"]), ("perplexity", ["val_perplexity"])],
     )
