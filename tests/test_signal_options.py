@@ -82,7 +82,7 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
     base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
     for stage, key, value in (("flow", "gap", 5), ("flow", "gap_seconds", 0.3), ("train-tokenizer", "moving_weight", 3.5), ("train-tokenizer", "causal_decode", False),
                               ("train-flow2action", "inputs", "recon"), ("train-flow2action", "inputs", "policy"),
-                              ("train-flow2action", "frame_size", 32), ("train-flow2action", "shift", 1), ("train-flow2action", "plan_steps", 16),
+                              ("train-flow2action", "frame_size", 32), ("train-flow2action", "shift", 1), ("train-flow2action", "plan_steps", 16), ("train-flow2action", "pool", "spatial_softmax"),
                               ("train-policy", "shift", 2), ("train-bc", "shift", 2)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
@@ -94,7 +94,7 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
             assert prints["train-tokenizer"] == base["train-tokenizer"] and prints["tokenize"] == base["tokenize"]
         bad = json.loads(json.dumps(doc))
         bad["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
-        bad["stages"][stage][key] = {"inputs": "pixels", "causal_decode": "yes"}.get(key, -1)
+        bad["stages"][stage][key] = {"inputs": "pixels", "causal_decode": "yes", "pool": "max"}.get(key, -1)
         with pytest.raises(ConfigError, match=key if key != "inputs" else "allowed: flow, recon"):
             validate(bad, "x")
 

@@ -75,6 +75,9 @@ def train_flow2action_cmd(
                                             "whole horizon). The closed loop executes the first actions of each "
                                             "plan; with N small they no longer depend on the plan's far end, which "
                                             "the skill policy predicts worst.", min=0, max=4096)] = 0,
+    pool: Annotated[str, typer.Option(help="avg: global average of the backbone's features; spatial_softmax: "
+                                      "each feature's expected image position (where the gripper and the "
+                                      "object are), as BC reads its image.")] = "avg",
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
@@ -82,7 +85,7 @@ def train_flow2action_cmd(
     from sofdata.policy.train import train_flow2action
 
     run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow'), frame_size=frame_size,
-                                                shift=shift, plan_steps=plan_steps), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
+                                                shift=shift, plan_steps=plan_steps, pool=pool), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision, policy_run=policy_run,
                             checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))

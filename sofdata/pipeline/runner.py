@@ -346,7 +346,8 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], state: dict[str, 
     from sofdata.policy.train import train_flow2action
 
     overrides = {"inputs": opts.get("inputs", "recon"),  # measured (issue 15): recon beats flow in closed loop
-                 "frame_size": opts.get("frame_size", 0), "plan_steps": opts.get("plan_steps", 0), **_shift(opts)}
+                 "frame_size": opts.get("frame_size", 0), "plan_steps": opts.get("plan_steps", 0),
+                 "pool": opts.get("pool", "avg"), **_shift(opts)}
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         res = train_flow2action(run.store, _fresh_dir(out), f2a_preset(opts.get("preset", "paper"), **overrides),

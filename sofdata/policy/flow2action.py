@@ -43,6 +43,9 @@ class Flow2ActionConfig:
     # actions of each plan and replans; reading only the plan's first steps keeps those actions from depending
     # on the far end of the plan, which the skill policy predicts worst.
     plan_steps: int = 0
+    # How the backbone's feature map becomes a vector: "avg" (global average) or "spatial_softmax" (each
+    # channel's expected x, y: where things are, as BC's encoder reads its image; Levine et al., 2016).
+    pool: str = "avg"
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128
@@ -51,6 +54,7 @@ class Flow2ActionConfig:
         return asdict(self)
 
 
+POOLS = ("avg", "spatial_softmax")
 F2A_PRESETS = {"paper": {}, "tiny": {"width": 16, "stages": 3, "batch": 64, "lr": 1e-3}}
 
 
@@ -66,8 +70,10 @@ class Flow2Action(nn.Module):
         self.cfg = cfg
         if not 0 <= cfg.plan_steps <= cfg.horizon:
             raise ConfigError(f"Flow2Action plan_steps {cfg.plan_steps} must be in 0..horizon ({cfg.horizon})")
+        if cfg.pool not in POOLS:
+            raise ConfigError(f"Flow2Action pool {cfg.pool!r}: allowed: {', '.join(POOLS)}")
         in_ch = 2 * self.steps + (3 if cfg.use_frame else 0)
-        self.backbone = ResNet(in_ch, cfg.width, cfg.stages, pool="avg")
+        self.backbone = ResNet(in_ch, cfg.width, cfg.stages, pool=cfg.pool)
         self.head = nn.Sequential(nn.Linear(self.backbone.out_channels, 256), nn.ReLU(),
                                   nn.Linear(256, self.steps * cfg.action_dim))
 

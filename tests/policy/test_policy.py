@@ -131,6 +131,32 @@ def test_flow2action_plan_steps_trains_and_runs_the_chain(tmp_path, cli):
     assert all(r.samples > 0 and r.exec_mse is not None for r in res.rows)
 
 
+def test_flow2action_spatial_softmax_pool_reads_where_things_are(tmp_path, cli):
+    torch.manual_seed(0)
+    m = Flow2Action(f2a_preset("tiny", horizon=4, resolution=16, pool="spatial_softmax")).eval()
+    assert m.backbone.out_channels == 2 * 16 * 2**2  # (x, y) per channel of the last stage
+    # a spatial-softmax backbone tells a bright square on the left from the same square on the right
+    left, right = torch.zeros(1, 3, 16, 16), torch.zeros(1, 3, 16, 16)
+    left[..., 6:10, 1:5], right[..., 6:10, 11:15] = 255, 255
+    zero = torch.zeros(1, 4, 16, 16, 2)
+    assert not torch.allclose(m(zero, left), m(zero, right))
+    with pytest.raises(ConfigError, match="pool 'max': allowed: avg, spatial_softmax"):
+        Flow2Action(f2a_preset("tiny", pool="max"))
+    from tests.policy.test_offline_eval import tokenized_square_store
+
+    store, runs = tokenized_square_store(tmp_path, cli)
+    cli("train-flow2action", "--store", store, "--out", runs / "f2a", "--tokenizer", runs / "tok", "--preset", "tiny",
+        "--steps", "3", "--pool", "spatial_softmax")
+    assert json.loads((runs / "f2a" / "config.json").read_text())["config"]["pool"] == "spatial_softmax"
+    from sofdata.policy.train import load_flow2action
+
+    f2a, _ = load_flow2action(runs / "f2a", "cpu")
+    assert f2a.cfg.pool == "spatial_softmax" and f2a.backbone.pool == "spatial_softmax"
+    bad = cli("train-flow2action", "--store", store, "--out", runs / "f2b", "--tokenizer", runs / "tok",
+              "--preset", "tiny", "--steps", "3", "--pool", "max", ok=False)
+    assert bad.exit_code != 0 and "pool 'max'" in bad.output and "Traceback" not in bad.output
+
+
 @pytest.mark.parametrize("causal", [True, False])
 def test_greedy_sof_policy_decodes_only_the_tokens_its_executed_plan_steps_depend_on(causal):
     from sofdata.eval.bench import Observation
