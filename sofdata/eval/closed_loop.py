@@ -99,16 +99,19 @@ class SOFPolicy(TokenPlanner):
 
     @torch.no_grad()
     def acting_plans(self, image: np.ndarray, task: str) -> np.ndarray:
-        """The flow plans (samples,H,R,R,2) whose first ``f2a.steps`` steps Flow2Action reads: with greedy
-        decoding and a causal tokenizer decoder, from the only tokens those steps depend on (the rest padded
-        with the last decoded one, which the decoder's mask hides from them). Flow2Action's input, and so
-        the actions, are those of ``plans``; the later plan steps are not (``plans`` gives the whole plan)."""
+        """The first ``f2a.steps`` steps of the flow plans (samples,steps,R,R,2), the only ones Flow2Action
+        reads, decoded alone (the decoder is causal over steps). With greedy decoding and a causal tokenizer
+        decoder, from the only tokens those steps depend on (the rest padded with the last decoded one, which
+        the decoder's mask hides from them). They equal the first steps of ``plans``, so the actions are
+        those of the whole plan (``plans`` gives the whole plan)."""
         if self.acting_tokens is None:
-            return self.plans(image, task)[1]
-        head = self.tokens(image, task, count=self.acting_tokens).cpu().numpy()
-        n = self.policy.cfg.num_tokens
-        tokens = np.concatenate([head, np.repeat(head[:, -1:], n - head.shape[1], 1)], 1)
-        return decode_plan(self.tokenizer, tokens, np.repeat(image[None], len(tokens), 0), self.device)
+            tokens = self.tokens(image, task).cpu().numpy()
+        else:
+            head = self.tokens(image, task, count=self.acting_tokens).cpu().numpy()
+            n = self.policy.cfg.num_tokens
+            tokens = np.concatenate([head, np.repeat(head[:, -1:], n - head.shape[1], 1)], 1)
+        return decode_plan(self.tokenizer, tokens, np.repeat(image[None], len(tokens), 0), self.device,
+                           steps=self.f2a.steps)
 
     @torch.no_grad()
     def __call__(self, obs: Observation) -> np.ndarray:

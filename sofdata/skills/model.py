@@ -257,21 +257,26 @@ class SkillTokenizer(nn.Module):
     def codes_from_indices(self, indices: torch.Tensor) -> torch.Tensor:
         return self.fsq.indices_to_codes(indices)
 
-    def decode(self, codes: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-        """(B,n,dim) codes + (B,3,S,S) first frame -> (B,H,2,R,R) normalised flow."""
-        b = codes.shape[0]
+    def decode(self, codes: torch.Tensor, image: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+        """(B,n,dim) codes + (B,3,S,S) first frame -> (B,H,2,R,R) normalised flow. ``steps``: only the
+        plan's first ``steps`` steps (B,steps,2,R,R), exactly as in the whole plan: the decoder's queries
+        attend causally to each other, so the later queries are never read by the earlier ones."""
+        b, horizon = codes.shape[0], self.cfg.horizon
+        steps = horizon if steps is None else steps
+        if not 1 <= steps <= horizon:
+            raise ValueError(f"decode steps {steps} must be in 1..{horizon}")
         img = self.image(image)
         memory = torch.cat([img, self.code_proj(codes)], 1)
-        q = self.query + sinusoidal(self.cfg.horizon, self.query.shape[-1], codes.device)
-        mem_mask = code_mask(self.cfg.horizon, img.shape[1], codes.shape[1], codes.device) if self.cfg.causal_decode \
-            else None
-        h = self.decoder(q.expand(b, -1, -1), memory, tgt_mask=causal_mask(self.cfg.horizon, codes.device),
+        q = (self.query + sinusoidal(horizon, self.query.shape[-1], codes.device))[:, :steps]
+        mem_mask = code_mask(horizon, img.shape[1], codes.shape[1], codes.device)[:steps] \
+            if self.cfg.causal_decode else None
+        h = self.decoder(q.expand(b, -1, -1), memory, tgt_mask=causal_mask(steps, codes.device),
                          tgt_is_causal=True, memory_mask=mem_mask)
         r = self.cfg.resolution
-        return self.frame_decoder(h.flatten(0, 1)).view(b, self.cfg.horizon, -1, r, r)
+        return self.frame_decoder(h.flatten(0, 1)).view(b, steps, -1, r, r)
 
-    def decode_indices(self, indices: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-        return self.decode(self.codes_from_indices(indices), image)
+    def decode_indices(self, indices: torch.Tensor, image: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+        return self.decode(self.codes_from_indices(indices), image, steps)
 
     def forward(self, flow: torch.Tensor, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         codes, indices = self.encode(flow)

@@ -188,7 +188,8 @@ def test_greedy_sof_policy_decodes_only_the_tokens_its_executed_plan_steps_depen
         calls.clear()
         got = sof(Observation(image=frame, state=np.zeros(39, np.float32), task="b", language="b", step=0))
         assert calls == ([1, 2, 3] if causal else list(range(1, n + 1)))
-        np.testing.assert_array_equal(got, want)  # bit for bit: the later codes are masked from these steps
+        # the later codes are masked from these steps; the steps are decoded alone (float rounding only)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     with pytest.raises(ConfigError, match="greedy"):
         pol.generate_from(torch.zeros(1, 2, pol.cfg.dim), mode="topk", count=2)
 

@@ -54,6 +54,26 @@ def test_causal_decode_keeps_a_plans_start_from_its_last_codes(causal):
     assert not torch.allclose(a[:, 8:], b[:, 8:])
 
 
+@pytest.mark.parametrize("causal", [True, False])
+def test_decoding_a_plans_first_steps_alone_gives_them_as_in_the_whole_plan(causal):
+    torch.manual_seed(0)
+    cfg = preset("tiny", horizon=16, downsample=4, causal_decode=causal)
+    model = SkillTokenizer(cfg).eval()
+    image = torch.rand(3, 3, cfg.image_size, cfg.image_size) * 255
+    idx = torch.randint(0, cfg.vocab_size, (3, 4))
+    with torch.no_grad():
+        whole = model.decode_indices(idx, image)
+        for steps in (1, 5, 8, 16):
+            head = model.decode_indices(idx, image, steps)
+            assert head.shape == (3, steps, 2, cfg.resolution, cfg.resolution)
+            torch.testing.assert_close(head, whole[:, :steps], rtol=1e-5, atol=1e-6)
+    plan = decode_plan(model, idx.numpy(), np.zeros((3, 20, 20, 3), np.uint8), steps=6)
+    assert plan.shape == (3, 6, cfg.resolution, cfg.resolution, 2)
+    for bad in (0, 17):
+        with pytest.raises(ValueError, match="1..16"):
+            model.decode_indices(idx, image, bad)
+
+
 def test_segments_pad_and_mark_episode_end(syn):
     data = load_segments(sofdata.open_store(syn / "s.zarr"), "synthetic", 16, 32)
     last = np.flatnonzero(data.samples[:, 0] == 0)[-1]  # final start of the first episode
