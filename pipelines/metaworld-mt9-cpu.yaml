@@ -39,6 +39,8 @@
 # paired sign test 70 wins / 46 losses, p = 0.03 (better; bin-picking 0.15 -> 0.35, faucet-close 0.68 -> 0.89,
 # box-close 0.51 -> 0.36). BC 0.75 +- 0.02 on the same chain: SOF is 0.01 behind. On since then (this file). On the
 # demo data it did not help (0.81 vs 0.84, above), so the demo keeps recon.
+# Measured on that chain and not adopted (2026-12-18): Flow2Action pool: spatial_softmax (BC's pooling): SOF 0.75 /
+# 0.73 / 0.75 vs 0.73 / 0.75 / 0.74, pooled paired sign test 35 wins / 34 losses.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
