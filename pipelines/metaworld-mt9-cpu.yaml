@@ -41,6 +41,8 @@
 # demo data it did not help (0.81 vs 0.84, above), so the demo keeps recon.
 # Measured on that chain and not adopted (2026-12-18): Flow2Action pool: spatial_softmax (BC's pooling): SOF 0.75 /
 # 0.73 / 0.75 vs 0.73 / 0.75 / 0.74, pooled paired sign test 35 wins / 34 losses.
+# train-flow2action steps 3000: SOF 0.77 / 0.76 / 0.66 (seed 2: 7 wins / 26 losses, p = 0.001), pooled 37 / 45;
+# its validation MSE fell 5% (0.0426 / 0.0447 vs 0.0451 / 0.0469) but the rollouts did not follow.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
