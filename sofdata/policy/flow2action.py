@@ -55,6 +55,13 @@ class Flow2ActionConfig:
 
 
 POOLS = ("avg", "spatial_softmax")
+
+
+def check_pool(pool: str) -> None:
+    if pool not in POOLS:
+        raise ConfigError(f"Flow2Action pool {pool!r}: allowed: {', '.join(POOLS)}")
+
+
 F2A_PRESETS = {"paper": {}, "tiny": {"width": 16, "stages": 3, "batch": 64, "lr": 1e-3}}
 
 
@@ -70,8 +77,7 @@ class Flow2Action(nn.Module):
         self.cfg = cfg
         if not 0 <= cfg.plan_steps <= cfg.horizon:
             raise ConfigError(f"Flow2Action plan_steps {cfg.plan_steps} must be in 0..horizon ({cfg.horizon})")
-        if cfg.pool not in POOLS:
-            raise ConfigError(f"Flow2Action pool {cfg.pool!r}: allowed: {', '.join(POOLS)}")
+        check_pool(cfg.pool)
         in_ch = 2 * self.steps + (3 if cfg.use_frame else 0)
         self.backbone = ResNet(in_ch, cfg.width, cfg.stages, pool=cfg.pool)
         self.head = nn.Sequential(nn.Linear(self.backbone.out_channels, 256), nn.ReLU(),

@@ -13,7 +13,7 @@ import torch
 from sofdata.errors import ConfigError, ProductError
 from sofdata.policy.augment import random_shift
 from sofdata.policy.bc import BCConfig, BCPolicyNet
-from sofdata.policy.flow2action import POOLS, Flow2Action, Flow2ActionConfig
+from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig, check_pool
 from sofdata.policy.recon_plans import (
     attach_policy_plans,
     attach_recon_on_the_fly,
@@ -210,8 +210,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
                       resume: bool = False, precision: str = "fp32", on_log: LogFn | None = None,
                       checkpoint: Cadence | None = None, policy_run: Path | None = None) -> RunResult:
     out_dir = Path(out_dir)
-    if cfg.pool not in POOLS:  # before any data is read
-        raise ConfigError(f"Flow2Action pool {cfg.pool!r}: allowed: {', '.join(POOLS)}")
+    check_pool(cfg.pool)  # before any data is read
     check_fresh(out_dir, resume)
     store = open_store(store_path)
     if tokenizer is not None:  # match the plans the tokenizer decodes: resolution, horizon, scale, flow

@@ -38,13 +38,18 @@ def test_shapes_and_fsq_roundtrip(horizon, downsample):
     assert not torch.equal(model.decode(codes, torch.zeros_like(image)), recon)
 
 
-@pytest.mark.parametrize("causal", [True, False])
-def test_causal_decode_keeps_a_plans_start_from_its_last_codes(causal):
+def _tiny_decoder(causal: bool, batch: int):
+    """A seeded 16-step tiny tokenizer (4 codes), random first frames and codes for ``batch`` plans."""
     torch.manual_seed(0)
     cfg = preset("tiny", horizon=16, downsample=4, causal_decode=causal)
     model = SkillTokenizer(cfg).eval()
-    image = torch.rand(2, 3, cfg.image_size, cfg.image_size) * 255
-    idx = torch.randint(0, cfg.vocab_size, (2, 4))
+    image = torch.rand(batch, 3, cfg.image_size, cfg.image_size) * 255
+    return cfg, model, image, torch.randint(0, cfg.vocab_size, (batch, 4))
+
+
+@pytest.mark.parametrize("causal", [True, False])
+def test_causal_decode_keeps_a_plans_start_from_its_last_codes(causal):
+    cfg, model, image, idx = _tiny_decoder(causal, 2)
     later = idx.clone()
     later[:, 2:] = (idx[:, 2:] + 17) % cfg.vocab_size  # other codes for steps 8..15
     with torch.no_grad():
@@ -56,11 +61,7 @@ def test_causal_decode_keeps_a_plans_start_from_its_last_codes(causal):
 
 @pytest.mark.parametrize("causal", [True, False])
 def test_decoding_a_plans_first_steps_alone_gives_them_as_in_the_whole_plan(causal):
-    torch.manual_seed(0)
-    cfg = preset("tiny", horizon=16, downsample=4, causal_decode=causal)
-    model = SkillTokenizer(cfg).eval()
-    image = torch.rand(3, 3, cfg.image_size, cfg.image_size) * 255
-    idx = torch.randint(0, cfg.vocab_size, (3, 4))
+    cfg, model, image, idx = _tiny_decoder(causal, 3)
     with torch.no_grad():
         whole = model.decode_indices(idx, image)
         for steps in (1, 5, 8, 16):
