@@ -131,7 +131,7 @@ class ActionData:
     starts: list[np.ndarray]  # flow index (T',2)
     task_ids: list[int]
     samples: np.ndarray
-    plans: list[np.ndarray] | None = None  # per episode (T',H,R,R,2) float16: a plan per start (Flow2Action "recon")
+    plans: list[np.ndarray] | None = None  # per episode (T',K,R,R,2) float16: a plan per start, its first K steps
     planner: Any = None  # recon_plans.PlansOnTheFly: plans made per batch instead (streamed, too many to precompute)
 
 
@@ -232,16 +232,20 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         if cfg.inputs == "policy" and policy_run is None:
             raise ConfigError("Flow2Action inputs 'policy' needs --policy-run (the plans are the policy's decoded "
                               "tokens)")
-        plan_mode = plans_mode(train, plan_bytes(tc, len(train.samples) + len(val.samples)))
+        # Only the plan steps Flow2Action reads are made (the decoder is causal over steps: they equal the
+        # whole plan's first steps): plan_steps 8 of 32 keeps a quarter of the plans' memory.
+        plan_steps = cfg.plan_steps or None
+        plan_mode = plans_mode(train, plan_bytes(tc, len(train.samples) + len(val.samples), plan_steps))
         by_id = {e.id: e for e in eps}
         for data, ids in ((train, train_ids), (val, val_ids or train_ids)):
             episodes = [by_id[i] for i in ids]
             if cfg.inputs == "policy":
-                attach_policy_plans(tokenizer, policy_run, data, episodes, device, per_batch=plan_mode == "per_batch")
+                attach_policy_plans(tokenizer, policy_run, data, episodes, device, per_batch=plan_mode == "per_batch",
+                                    steps=plan_steps)
             elif plan_mode == "per_batch":
-                attach_recon_on_the_fly(tokenizer, data, episodes, device)
+                attach_recon_on_the_fly(tokenizer, data, episodes, device, steps=plan_steps)
             else:
-                attach_reconstructions(tokenizer, data, episodes, device)
+                attach_reconstructions(tokenizer, data, episodes, device, steps=plan_steps)
     if tokenizer is None and cfg.flow_scale == 1.0:
         cfg = replace(cfg, flow_scale=float(max(np.concatenate([f.reshape(-1) for f in train.flows]).std(), 1e-3)))
     dev = resolve_device(device)

@@ -73,3 +73,52 @@ def test_policy_plans_are_made_per_batch_too_and_equal_the_precomputed_ones(tmp_
         first = eps[e].frames()[eps[e].flow_index(flow)[s : s + 1, 0]]
         want = policy_segments(tok, pol, first, eps[e].task or eps[e].language)[0]
         np.testing.assert_allclose(made[j], want.astype(np.float32), rtol=1e-2, atol=2e-3)  # float16 plans
+
+
+def test_only_the_plan_steps_flow2action_reads_are_made(tmp_path, cli, monkeypatch):
+    """plan_steps K: the training plans (recon or policy, precomputed or per batch) are their first K steps only,
+    equal to the whole plans' first K, and the cache budget counts K steps (a quarter of the memory for 8 of 32)."""
+    from sofdata.policy.recon_plans import PolicyPlansOnTheFly, ReconOnTheFly, policy_segments
+    from sofdata.policy.train import load_policy
+
+    store, runs = tokenized_square_store(tmp_path, cli)
+    cli("train-policy", "--store", store, "--out", runs / "pol", "--preset", "tiny", "--steps", "2")
+    tok, ckpt = load_tokenizer(runs / "tok", "cpu")
+    pol, _ = load_policy(runs / "pol", "cpu")
+    cfg, k = tok.cfg, 3
+    assert cfg.horizon > k
+    st = open_store(store)
+    eps = [e for e in st.episodes() if e.has_actions]
+    flow = ckpt["data"]["flow"]
+    ep = eps[0]
+    index = ep.flow_index(flow)
+    starts = np.arange(5)
+    firsts = ep.frames()[index[starts, 0]]
+    seg = np.asarray(stream_actions([ep], flow, cfg.resolution, 16, [], cache=ChunkCache(1 << 16)).flows[0])
+    whole = reconstruct_segments(tok, seg, firsts, starts).astype(np.float32)
+    head = reconstruct_segments(tok, seg, firsts, starts, steps=k)
+    assert head.shape == (5, k, cfg.resolution, cfg.resolution, 2)
+    np.testing.assert_allclose(head.astype(np.float32), whole[:, :k], rtol=1e-2, atol=2e-3)
+    whole = policy_segments(tok, pol, firsts, ep.task or ep.language).astype(np.float32)
+    head = policy_segments(tok, pol, firsts, ep.task or ep.language, steps=k)
+    assert head.shape == (5, k, cfg.resolution, cfg.resolution, 2)
+    np.testing.assert_allclose(head.astype(np.float32), whole[:, :k], rtol=1e-2, atol=2e-3)
+
+    data = stream_actions(eps, flow, cfg.resolution, 16, [], cache=ChunkCache(1 << 16))
+    rows = np.array([0, 4, 9])
+    for planner in (ReconOnTheFly(tok, data, eps, steps=k), PolicyPlansOnTheFly(tok, pol, data, eps, steps=k)):
+        assert planner.plans(data, rows).shape == (3, k, cfg.resolution, cfg.resolution, 2)
+
+    n = 92  # the square store's labeled segments, train + val
+    full, part = plan_bytes(ckpt["config"], n), plan_bytes(ckpt["config"], n, k)
+    assert part * cfg.horizon == full * k
+    monkeypatch.setenv("SOFDATA_LOADER", "stream")
+    monkeypatch.setenv("SOFDATA_CACHE_MB", str((full + part) / 2 / 2**20))  # holds K steps, not the whole plans
+    for inputs in ("recon", "policy"):
+        for steps, mode in ((k, "precomputed"), (0, "per_batch")):
+            out = runs / f"{inputs}-{steps}"
+            cli("train-flow2action", "--store", store, "--out", out, "--tokenizer", runs / "tok", "--preset", "tiny",
+                "--steps", "2", "--inputs", inputs, "--policy-run", runs / "pol", "--plan-steps", steps,
+                "--device", "cpu")
+            report = json.loads((out / "report.json").read_text())
+            assert report["plans"] == mode and report["steps"] == 2
