@@ -43,6 +43,16 @@
 # 0.73 / 0.75 vs 0.73 / 0.75 / 0.74, pooled paired sign test 35 wins / 34 losses.
 # train-flow2action steps 3000: SOF 0.77 / 0.76 / 0.66 (seed 2: 7 wins / 26 losses, p = 0.001), pooled 37 / 45;
 # its validation MSE fell 5% (0.0426 / 0.0447 vs 0.0451 / 0.0469) but the rollouts did not follow.
+# 2026-12-18: flow over frames 0.05 s apart (flow gap_seconds: 0.05; 4 frames at MetaWorld's 80 Hz, 1 at LIBERO's
+# 20 Hz) instead of consecutive frames, the chain after flow retrained, on this file's chain otherwise (BC unchanged):
+#   gap 1 (before): SOF 0.74 +- 0.00 (0.73 / 0.75 / 0.74); tokenizer val L1 0.00478 vs mean-flow 0.00682 px (0.70x)
+#   gap 4 (on):     SOF 0.77 +- 0.01 (0.75 / 0.78 / 0.77), pooled paired sign test vs gap 1: 54 wins / 37 losses
+#                   (p = 0.09); tokenizer 0.00977 vs 0.0216 px (0.45x), 45.5% of the codes; skill-policy token
+#                   accuracy 0.35 / 0.36 / 0.34 (was 0.27 / 0.27 / 0.28); Flow2Action val MSE 0.042 / 0.038 / 0.037
+#                   (was 0.045 / 0.047 / 0.045). BC on the same store and labeled episodes: 0.75 +- 0.02.
+#   gap 8 (0.1 s):  SOF 0.70 +- 0.02 (0.68 / 0.75 / 0.67), worse than gap 4 (84 / 38, p < 0.001).
+# At 64 px the moving pixels' flow (p50) is 0.11 px at gap 1, below DIS's measured noise floor (0.16-0.17 px); 0.47 px
+# at gap 4 (81% of moving pixels above the floor, was 32%).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
@@ -66,7 +76,7 @@ sources:
 # 1 seed), gap-8 flow with F2A 1200 (0.68, 1 seed), train-flow2action inputs: policy (0.81), frame_size: 32
 # (0.80, 2 seeds).
 stages:
-  flow: {estimator: dis, preset: medium}
+  flow: {estimator: dis, preset: medium, gap_seconds: 0.05}
   train-tokenizer: {preset: tiny, steps: 1500, causal_decode: true}
   tokenize: {stride: 1}
   train-policy: {preset: tiny, steps: 1500}

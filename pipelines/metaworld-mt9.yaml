@@ -14,7 +14,9 @@ sources:
       size: 128
       camera: corner
 stages:
-  flow: {estimator: auto, preset: medium}
+  # Flow over frames 0.05 s apart (4 at MetaWorld's 80 Hz): measured on MT9-cpu (see that file), consecutive
+  # frames' motion is below the estimator's noise floor.
+  flow: {estimator: auto, preset: medium, gap_seconds: 0.05}
   train-tokenizer: {preset: cpu, steps: 2400, precision: bf16}
   tokenize: {stride: 1}
   train-policy: {preset: paper, steps: 1050, precision: bf16}
