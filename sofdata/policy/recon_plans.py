@@ -84,7 +84,8 @@ class PlansOnTheFly:
         return self.reader.frame(self.ids[e], int(data.starts[e][s, 0]), size)
 
     def plans(self, data: ActionData, rows: np.ndarray) -> np.ndarray:
-        """(B,K,R,R,2) float32 plans (K = ``steps``) of the segments ``rows`` of ``data`` (float16 values, as precomputed)."""
+        """(B,K,R,R,2) float32 plans (K = ``steps``) of the segments ``rows`` of ``data`` (float16 values, as
+        precomputed)."""
         inputs = self.inputs(data, rows)
         with self.lock:
             return self.make(*inputs).astype(np.float16).astype(np.float32)
