@@ -50,6 +50,7 @@
 #                   (p = 0.09); tokenizer 0.00977 vs 0.0216 px (0.45x), 45.5% of the codes; skill-policy token
 #                   accuracy 0.35 / 0.36 / 0.34 (was 0.27 / 0.27 / 0.28); Flow2Action val MSE 0.042 / 0.038 / 0.037
 #                   (was 0.045 / 0.047 / 0.045). BC on the same store and labeled episodes: 0.75 +- 0.02.
+#   gap 2 (0.025 s): SOF 0.73 +- 0.01 (0.74 / 0.71 / 0.75), worse than gap 4 (59 / 37, p = 0.03); tokenizer 0.57x.
 #   gap 8 (0.1 s):  SOF 0.70 +- 0.02 (0.68 / 0.75 / 0.67), worse than gap 4 (84 / 38, p < 0.001).
 # At 64 px the moving pixels' flow (p50) is 0.11 px at gap 1, below DIS's measured noise floor (0.16-0.17 px); 0.47 px
 # at gap 4 (81% of moving pixels above the floor, was 32%).
