@@ -90,11 +90,10 @@ def test_only_the_plan_steps_flow2action_reads_are_made(tmp_path, cli, monkeypat
     st = open_store(store)
     eps = [e for e in st.episodes() if e.has_actions]
     flow = ckpt["data"]["flow"]
-    ep = eps[0]
-    index = ep.flow_index(flow)
+    data = stream_actions(eps, flow, cfg.resolution, 16, [], cache=ChunkCache(1 << 16))
+    ep, seg = eps[0], np.asarray(data.flows[0])
     starts = np.arange(5)
-    firsts = ep.frames()[index[starts, 0]]
-    seg = np.asarray(stream_actions([ep], flow, cfg.resolution, 16, [], cache=ChunkCache(1 << 16)).flows[0])
+    firsts = ep.frames()[ep.flow_index(flow)[starts, 0]]
     whole = reconstruct_segments(tok, seg, firsts, starts).astype(np.float32)
     head = reconstruct_segments(tok, seg, firsts, starts, steps=k)
     assert head.shape == (5, k, cfg.resolution, cfg.resolution, 2)
@@ -104,12 +103,11 @@ def test_only_the_plan_steps_flow2action_reads_are_made(tmp_path, cli, monkeypat
     assert head.shape == (5, k, cfg.resolution, cfg.resolution, 2)
     np.testing.assert_allclose(head.astype(np.float32), whole[:, :k], rtol=1e-2, atol=2e-3)
 
-    data = stream_actions(eps, flow, cfg.resolution, 16, [], cache=ChunkCache(1 << 16))
     rows = np.array([0, 4, 9])
     for planner in (ReconOnTheFly(tok, data, eps, steps=k), PolicyPlansOnTheFly(tok, pol, data, eps, steps=k)):
         assert planner.plans(data, rows).shape == (3, k, cfg.resolution, cfg.resolution, 2)
 
-    n = 92  # the square store's labeled segments, train + val
+    n = len(data.samples)  # every labeled segment: train + val
     full, part = plan_bytes(ckpt["config"], n), plan_bytes(ckpt["config"], n, k)
     assert part * cfg.horizon == full * k
     monkeypatch.setenv("SOFDATA_LOADER", "stream")
