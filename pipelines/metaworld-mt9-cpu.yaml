@@ -54,6 +54,16 @@
 #   gap 8 (0.1 s):  SOF 0.70 +- 0.02 (0.68 / 0.75 / 0.67), worse than gap 4 (84 / 38, p < 0.001).
 # At 64 px the moving pixels' flow (p50) is 0.11 px at gap 1, below DIS's measured noise floor (0.16-0.17 px); 0.47 px
 # at gap 4 (81% of moving pixels above the floor, was 32%).
+# Measured on the gap-4 chain and not adopted (2026-12-18; SOF 0.747 / 0.778 / 0.773 per seed on it, pooled paired
+# sign tests over the same init states):
+#   train-tokenizer moving_weight 1 (chain after flow retrained): SOF 0.724 / 0.813 / 0.729, 47 wins / 54 losses
+#   (p = 0.55); tokenizer val L1 0.0113 px = 0.52x the mean-flow baseline (over the bar's 0.5x), token accuracy 0.36 /
+#   0.37 / 0.36 but Flow2Action val MSE 0.046 / 0.043 / 0.050.
+#   train-flow2action plan_steps 12: 0.733 / 0.724 / 0.720, 29 / 56 (p = 0.005, worse).
+#   train-flow2action frame_size 32 with pool spatial_softmax (BC's image size and pooling): 0.733 / 0.756 / 0.782,
+#   42 / 48 (p = 0.60).
+#   evaluate execute_steps 2 (temporal ensemble replanning every 2 steps, both policies; seeds 0-1): SOF 0.747 /
+#   0.764, 13 / 16 (p = 0.71); BC 0.751 / 0.733 vs 0.751 / 0.702, 13 / 6 (p = 0.17).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
