@@ -1,4 +1,5 @@
-# The paper's MT9 split at a CPU-feasible scale (51.5 and 62.3 minutes on 2 cores from an empty folder, 3 seeds, two runs measured):
+# The paper's MT9 split at a CPU-feasible scale (39.0 minutes on 2 cores from an empty folder, 3 seeds, on 2026-12-18;
+# 51.5 and 62.3 minutes on 2026-12-17 before the flow gap):
 # per task 30 episodes of which 10 action-labeled, 64x64 frames, small presets,
 # 25 seeded evaluation rollouts per task for SOF and BC, 3 training seeds for the skill policy,
 # Flow2Action and BC (one shared tokenizer); eval/results.md has mean +- SE over seeds beside the paper.
@@ -64,6 +65,12 @@
 #   42 / 48 (p = 0.60).
 #   evaluate execute_steps 2 (temporal ensemble replanning every 2 steps, both policies; seeds 0-1): SOF 0.747 /
 #   0.764, 13 / 16 (p = 0.71); BC 0.751 / 0.733 vs 0.751 / 0.702, 13 / 6 (p = 0.17).
+# 2026-12-18: this file from an empty folder (fresh clone of 15ff032, nothing else on the machine) took 39.0 minutes
+# (2339 s: ingest 152, flow 8, tokenizer 559, tokenize 16, policy 387, Flow2Action 212, BC 290, evaluate 710 s):
+# SOF 0.75 +- 0.01 (0.74 / 0.75 / 0.77) vs BC 0.75 +- 0.02 (0.75 / 0.70 / 0.78), pooled paired sign test 56 wins / 51
+# losses (p = 0.70). Tokenizer and skill policy reproduced the gap-4 chain's bit for bit; Flow2Action did not (that
+# chain's training plans were decoded whole, these only for the 8 steps read: equal to float16 rounding), and SOF
+# moved from 0.77 to 0.75 (26 / 35 against it, p = 0.31): the spread of one retraining.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
