@@ -83,7 +83,8 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
     for stage, key, value in (("flow", "gap", 5), ("flow", "gap_seconds", 0.3), ("train-tokenizer", "moving_weight", 3.5), ("train-tokenizer", "causal_decode", False),
                               ("train-flow2action", "inputs", "recon"), ("train-flow2action", "inputs", "policy"),
                               ("train-flow2action", "frame_size", 32), ("train-flow2action", "shift", 1), ("train-flow2action", "plan_steps", 16), ("train-flow2action", "pool", "spatial_softmax"),
-                              ("train-policy", "shift", 2), ("train-bc", "shift", 2)):
+                              ("train-policy", "shift", 2), ("train-policy", "lead_tokens", 2),
+                              ("train-policy", "tail_weight", 0.25), ("train-bc", "shift", 2)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value
@@ -191,3 +192,37 @@ def test_flow2action_frame_size(tmp_path, cli):
         "--preset", "tiny", "--steps", "2", "--frame-size", "32")
     net, ckpt = load_flow2action(tmp_path / "f2a")
     assert ckpt["config"]["frame_size"] == 32 and net.image_size == 32 and net.cfg.resolution < 32
+
+
+def test_lead_token_weights_loss_and_lineage(tmp_path, cli):
+    """lead_tokens / tail_weight: the tokens after the first N weigh tail_weight in the NLL; recorded in the run."""
+    from sofdata.policy.skill_gpt import policy_preset, token_nll, token_weights
+
+    logits = torch.zeros(1, 4, 3)
+    logits[0, 0, 1] = logits[0, 1, 2] = 5.0  # position 0 right, position 1 wrong, 2-3 uniform
+    tokens = torch.tensor([[1, 0, 1, 1]])  # uniform logits pick 0: positions 1-3 wrong
+    per = torch.nn.functional.cross_entropy(logits[0], tokens[0], reduction="none")
+    w = token_weights(policy_preset("tiny", num_tokens=4, lead_tokens=1, tail_weight=0.5))
+    assert w.tolist() == [1.0, 0.5, 0.5, 0.5]
+    loss, acc = token_nll(logits, tokens, w)
+    assert loss.item() == pytest.approx(((per * w).sum() / w.sum()).item())
+    assert token_nll(logits, tokens)[0].item() == pytest.approx(per.mean().item()) and acc.item() == 0.25
+    assert loss.item() < per.mean().item()  # the right lead token weighs more than the wrong tail
+    assert token_weights(policy_preset("tiny", num_tokens=4)) is None
+    assert token_weights(policy_preset("tiny", num_tokens=4, lead_tokens=2)) is None  # tail_weight 1: all equal
+    with pytest.raises(ConfigError, match="lead_tokens"):
+        token_weights(policy_preset("tiny", num_tokens=4, lead_tokens=5, tail_weight=0.5))
+    store = _store(tmp_path / "s.zarr")
+    cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "fast")
+    cli("train-tokenizer", "--store", store.root, "--out", tmp_path / "tok", "--preset", "tiny", "--steps", "2",
+        "--horizon", "8")
+    cli("tokenize", "--store", store.root, "--tokenizer", tmp_path / "tok")
+    r = cli("train-policy", "--store", store.root, "--out", tmp_path / "pol", "--preset", "tiny", "--steps", "2",
+            "--lead-tokens", "1", "--tail-weight", "0.25")
+    saved = json.loads((tmp_path / "pol" / "config.json").read_text())["config"]
+    assert saved["lead_tokens"] == 1 and saved["tail_weight"] == 0.25
+    report = json.loads((tmp_path / "pol" / "report.json").read_text())
+    assert 0.0 <= report["val_lead_token_acc"] <= 1.0 and "policy trained" in r.output
+    r = cli("train-policy", "--store", store.root, "--out", tmp_path / "pol2", "--preset", "tiny", "--steps", "2",
+            "--lead-tokens", "9", "--tail-weight", "0.5", ok=False)
+    assert r.exit_code != 0 and "lead_tokens 9" in r.output

@@ -40,14 +40,21 @@ def train_policy_cmd(
     skills: SkillsVersionOpt = None,
     preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
     task_embedding: Annotated[str, typer.Option(help="learned | text (offline sentence embedding, extra 'text').")] = "learned",
-    shift: ShiftOpt = 0, device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
+    shift: ShiftOpt = 0,
+    lead_tokens: Annotated[int, typer.Option(
+        help="The first N tokens of each plan keep loss weight 1, the rest get --tail-weight (0: all weigh the "
+             "same). The closed loop acts on the first codes only when the tokenizer decodes causally and "
+             "Flow2Action reads the plan's first steps (plan_steps 8 at 4 steps a code: 2).", min=0)] = 0,
+    tail_weight: Annotated[float, typer.Option(help="Loss weight of the tokens after --lead-tokens.", min=0)] = 1.0,
+    device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train the skill policy (paper stage 2): frame + task -> skill tokens, NLL on action-free videos."""
     from sofdata.policy.skill_gpt import policy_preset
     from sofdata.policy.train import train_policy
 
-    cfg = policy_preset(preset, task_embedding=task_embedding, shift=shift)
+    cfg = policy_preset(preset, task_embedding=task_embedding, shift=shift, lead_tokens=lead_tokens,
+                        tail_weight=tail_weight)
     skills = choose_product(store, "skills", skills)
     run = train_policy(store, out, cfg, skills=skills, steps=steps, seed=seed, device=device, resume=resume,
                        precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_nll", "val_nll", "train_token_acc", "val_token_acc"]))

@@ -34,6 +34,11 @@ class PolicyConfig:
     vision_stages: int = 2  # QueST: truncated ResNet-18 (stem + layer1-2) + spatial softmax
     task_embedding: str = "learned"
     shift: int = 0  # random-shift augmentation of training frames, pixels at image_size (0: none)
+    # Loss weight of the tokens after the first ``lead_tokens`` (0: every token weighs the same). The closed
+    # loop executes only each plan's first steps; with a causal tokenizer decoder and Flow2Action reading the
+    # first plan_steps, those depend on the first codes alone (plan_steps 8 at 4 steps a code: 2).
+    lead_tokens: int = 0
+    tail_weight: float = 1.0
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128
@@ -53,10 +58,26 @@ def policy_preset(name: str, **overrides: Any) -> PolicyConfig:
     return from_preset(PolicyConfig, POLICY_PRESETS, name, **overrides)
 
 
-def token_nll(logits: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(mean NLL, token accuracy) of logits (B,n,V) against tokens (B,n)."""
-    loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), tokens.reshape(-1))
+def token_nll(logits: torch.Tensor, tokens: torch.Tensor, weights: torch.Tensor | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean NLL, token accuracy) of logits (B,n,V) against tokens (B,n); ``weights`` (n,): each position's
+    weight in the mean NLL (None: all equal). The accuracy is always unweighted."""
+    nll = F.cross_entropy(logits.transpose(1, 2), tokens, reduction="none")  # (B,n)
+    loss = nll.mean() if weights is None else (nll * weights).sum(1).mean() / weights.sum()
     return loss, (logits.argmax(-1) == tokens).float().mean()
+
+
+def token_weights(cfg: PolicyConfig) -> torch.Tensor | None:
+    """Per-position loss weights (n,) of ``cfg`` (its lead tokens 1, the rest tail_weight); None: all equal."""
+    if not 0 <= cfg.lead_tokens <= cfg.num_tokens:
+        raise ConfigError(f"policy lead_tokens {cfg.lead_tokens} must be in 0..{cfg.num_tokens} (the tokens per plan)")
+    if cfg.tail_weight < 0:
+        raise ConfigError(f"policy tail_weight {cfg.tail_weight} must be >= 0")
+    if cfg.lead_tokens == 0 or cfg.tail_weight == 1:
+        return None
+    w = torch.full((cfg.num_tokens,), float(cfg.tail_weight))
+    w[: cfg.lead_tokens] = 1.0
+    return w
 
 
 class SkillGPT(nn.Module):

@@ -20,7 +20,7 @@ from sofdata.policy.recon_plans import (
     attach_reconstructions,
     plan_bytes,
 )
-from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll
+from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll, token_weights
 from sofdata.policy.streaming import stream_actions, stream_tokens
 from sofdata.skills.sampler import LoaderConfig, is_streamed, prefetching
 from sofdata.skills.segments import resize_flow, split_episodes
@@ -89,15 +89,26 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
     batch = prefetching(lambda rows: train.batch(rows, torch.device("cpu")), train,
                         num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
 
+    weights = token_weights(cfg)
+    weights = None if weights is None else weights.to(dev)
+    lead = cfg.lead_tokens if weights is not None else 0
+
     def loss(net, rows):
         images, task_ids, tokens = (t.to(dev) for t in batch(rows))
         (images,) = random_shift((images,), rows, cfg.shift, seed)
-        nll, acc = token_nll(net(images, task_ids, tokens), tokens)  # through forward: DDP syncs gradients
-        return nll, {"nll": nll.item(), "token_acc": acc.item()}
+        logits = net(images, task_ids, tokens)  # through forward: DDP syncs gradients
+        weighted, acc = token_nll(logits, tokens, weights)
+        nll = weighted if weights is None else token_nll(logits.detach(), tokens)[0]
+        return weighted, {"nll": nll.item(), "token_acc": acc.item()}
 
     def evaluate(m):
-        nll, acc = m.nll(*val.batch(vrows, dev))
-        return {"nll": nll.item(), "token_acc": acc.item()}
+        images, task_ids, tokens = val.batch(vrows, dev)
+        logits = m(images, task_ids, tokens)
+        nll, acc = token_nll(logits, tokens)
+        out = {"nll": nll.item(), "token_acc": acc.item()}
+        if lead:  # teacher-forced accuracy of the tokens the closed loop acts on
+            out["lead_token_acc"] = (logits[:, :lead].argmax(-1) == tokens[:, :lead]).float().mean().item()
+        return out
 
     lineage = {"store": str(store.root), "skills": version, "flow": record["flow"], "tokenizer": record["tokenizer"],
                "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
@@ -105,7 +116,7 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
         "policy", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
         seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint, stop_after=stop_after,
         plot_groups=[("NLL", ["train_nll", "val_nll"]),
-                     ("token accuracy", ["train_token_acc", "val_token_acc"])])
+                     ("token accuracy", ["train_token_acc", "val_token_acc"] + (["val_lead_token_acc"] if lead else []))])
 
 
 def load_policy(run_dir: Path, device: str = "cpu") -> tuple[SkillGPT, dict[str, Any]]:
