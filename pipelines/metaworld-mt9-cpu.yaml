@@ -71,6 +71,13 @@
 # losses (p = 0.70). Tokenizer and skill policy reproduced the gap-4 chain's bit for bit; Flow2Action did not (that
 # chain's training plans were decoded whole, these only for the 8 steps read: equal to float16 rounding), and SOF
 # moved from 0.77 to 0.75 (26 / 35 against it, p = 0.31): the spread of one retraining.
+# Measured on that fresh chain and not adopted (2026-12-18, later; pooled paired sign tests against its SOF):
+#   50 videos per task (the paper's number; the same 10 labeled; everything after ingest retrained): SOF 0.716 / 0.738
+#   / 0.733, 42 / 58 (p = 0.13); policy token accuracy 0.38 / 0.38 / 0.36 (was 0.35 / 0.36 / 0.34).
+#   50 videos and train-policy steps 3000: SOF 0.680 / 0.720 / 0.827, 53 / 60 (p = 0.57); token accuracy 0.42 / 0.41 /
+#   0.41, Flow2Action val MSE 0.036 / 0.035 / 0.032 (was 0.043 / 0.037 / 0.038).
+#   train-policy lead_tokens 2 with tail_weight 0.25 (the 2 codes the executed steps depend on weigh 4x the other 6):
+#   SOF 0.764 / 0.693 / 0.778, 46 / 51 (p = 0.69); held-out greedy accuracy of the first token 0.46 (was 0.40).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
