@@ -78,6 +78,8 @@
 #   0.41, Flow2Action val MSE 0.036 / 0.035 / 0.032 (was 0.043 / 0.037 / 0.038).
 #   train-policy lead_tokens 2 with tail_weight 0.25 (the 2 codes the executed steps depend on weigh 4x the other 6):
 #   SOF 0.764 / 0.693 / 0.778, 46 / 51 (p = 0.69); held-out greedy accuracy of the first token 0.46 (was 0.40).
+#   For scale: the same policy and Flow2Action retrained by the same code with one torch thread: SOF 0.707 / 0.707 /
+#   0.778, 36 / 51 (p = 0.13), offline figures within 0.01. Against it the three above: 55 / 56, 62 / 54, 64 / 54.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
