@@ -80,6 +80,8 @@
 #   SOF 0.764 / 0.693 / 0.778, 46 / 51 (p = 0.69); held-out greedy accuracy of the first token 0.46 (was 0.40).
 #   For scale: the same policy and Flow2Action retrained by the same code with one torch thread: SOF 0.707 / 0.707 /
 #   0.778, 36 / 51 (p = 0.13), offline figures within 0.01. Against it the three above: 55 / 56, 62 / 54, 64 / 54.
+# This file with seeds [0, 1, 2, 3, 4] (seeds 3-4 added to the fresh chain): SOF 0.74 +- 0.01 (0.742 / 0.747 / 0.769 /
+# 0.716 / 0.720) vs BC 0.74 +- 0.01 (0.751 / 0.702 / 0.782 / 0.751 / 0.729), pooled paired sign test 97 / 102 (p = 0.78).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
