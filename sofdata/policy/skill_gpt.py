@@ -121,9 +121,6 @@ class SkillGPT(nn.Module):
         sos = torch.full_like(tokens[:, :1], self.sos)
         return self.logits(self.context(images, task_ids), torch.cat([sos, tokens[:, :-1]], 1))
 
-    def nll(self, images: torch.Tensor, task_ids: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return token_nll(self(images, task_ids, tokens), tokens)
-
     @torch.no_grad()
     def generate(self, images: torch.Tensor, task_ids: torch.Tensor, mode: str = "topk", k: int = 5,
                  temperature: float = 1.0, beams: int = 5, generator: torch.Generator | None = None) -> torch.Tensor:
