@@ -29,6 +29,27 @@ def test_invalid_pipeline_names_key_and_allowed_values(tmp_path):
         load_pipeline(bad)
 
 
+def test_training_stages_share_their_common_keys_and_reject_others():
+    doc = yaml.safe_load((BUILTIN_DIR / "demo.yaml").read_text())
+    # the shared keys (steps, seed, device, precision) and the frame models' shift come from one definition
+    doc["stages"]["train-policy"] = {"steps": 5, "seed": 1, "device": "cpu", "precision": "fp32", "shift": 2,
+                                     "lead_tokens": 2}
+    doc["stages"]["train-bc"] = {"steps": 5, "shift": 2}
+    doc["stages"]["train-flow2action"] = {"steps": 5, "shift": 1, "plan_steps": 8}
+    validate(doc, "x.yaml")
+    doc["stages"]["train-bc"] = {"steps": 5, "lead_tokens": 2}  # a skill-policy option, not BC's
+    with pytest.raises(ConfigError, match=r"stages\.train-bc: .*'lead_tokens' was unexpected.*"
+                                          r"allowed keys: device, precision, preset, seed, shift, steps$"):
+        validate(doc, "x.yaml")
+    doc["stages"]["train-bc"] = {"steps": 0}  # the shared definition's bounds still apply
+    with pytest.raises(ConfigError, match=r"stages\.train-bc\.steps: 0 is less than the minimum"):
+        validate(doc, "x.yaml")
+    doc["stages"]["train-bc"] = {}
+    doc["stages"]["train-tokenizer"] = {"shift": 1}  # the tokenizer reads flow: no frame augmentation
+    with pytest.raises(ConfigError, match=r"train-tokenizer: .*allowed keys: .*resolution, seed, steps"):
+        validate(doc, "x.yaml")
+
+
 def test_overrides():
     doc = {"stages": {"flow": {"estimator": "neuflow"}}, "sources": [{"kind": "libero", "paths": ["a"]}]}
     apply_override(doc, "flow.estimator=dis")

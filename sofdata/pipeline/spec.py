@@ -21,17 +21,27 @@ def _key_path(error: jsonschema.ValidationError) -> str:
     return ".".join(str(p) for p in error.absolute_path) or "(top level)"
 
 
+def _allowed_keys(schema: dict[str, Any], root: dict[str, Any]) -> set[str]:
+    """The keys a mapping's schema names, its own and those of the ``#/$defs/...`` it builds on."""
+    keys = set(schema.get("properties", {}))
+    ref = schema.get("$ref", "")
+    if ref.startswith("#/$defs/"):
+        keys |= _allowed_keys(root["$defs"][ref.removeprefix("#/$defs/")], root)
+    return keys
+
+
 def validate(doc: Any, origin: str) -> dict[str, Any]:
     """Raise ConfigError naming the key and what is allowed, for the first problem found."""
-    validator = jsonschema.Draft202012Validator(load_schema("pipeline"))
+    schema = load_schema("pipeline")
+    validator = jsonschema.Draft202012Validator(schema)
     errors = sorted(validator.iter_errors(doc), key=lambda e: (len(list(e.absolute_path)), str(e.absolute_path)))
     if errors:
         err = errors[0]
         allowed = ""
         if err.validator == "enum":
             allowed = f"; allowed: {', '.join(map(str, err.validator_value))}"
-        elif err.validator == "additionalProperties":
-            props = sorted(err.schema.get("properties", {}))
+        elif err.validator in ("additionalProperties", "unevaluatedProperties"):
+            props = sorted(_allowed_keys(err.schema, schema))
             allowed = f"; allowed keys: {', '.join(props)}"
         raise ConfigError(f"{origin}: invalid pipeline at {_key_path(err)}: {err.message}{allowed}")
     return doc
