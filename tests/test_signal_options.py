@@ -1,6 +1,7 @@
 """Options that raise the flow signal (issue 15): each is validated by the pipeline schema, recorded in the
 lineage, and changes the fingerprint so stale products are recomputed."""
 
+import csv
 import json
 
 import numpy as np
@@ -223,6 +224,10 @@ def test_lead_token_weights_loss_and_lineage(tmp_path, cli):
     assert saved["lead_tokens"] == 1 and saved["tail_weight"] == 0.25
     report = json.loads((tmp_path / "pol" / "report.json").read_text())
     assert 0.0 <= report["val_lead_token_acc"] <= 1.0 and "policy trained" in r.output
+    rows = list(csv.DictReader((tmp_path / "pol" / "metrics.csv").open()))
+    logged = [row for row in rows if row.get("train_nll")]
+    # the gradient's loss is the weighted NLL; the logged nll stays the plain mean, comparable across runs
+    assert logged and all(float(row["train_loss"]) != float(row["train_nll"]) for row in logged)
     r = cli("train-policy", "--store", store.root, "--out", tmp_path / "pol2", "--preset", "tiny", "--steps", "2",
             "--lead-tokens", "9", "--tail-weight", "0.5", ok=False)
     assert r.exit_code != 0 and "lead_tokens 9" in r.output

@@ -62,9 +62,19 @@ def token_nll(logits: torch.Tensor, tokens: torch.Tensor, weights: torch.Tensor 
               ) -> tuple[torch.Tensor, torch.Tensor]:
     """(mean NLL, token accuracy) of logits (B,n,V) against tokens (B,n); ``weights`` (n,): each position's
     weight in the mean NLL (None: all equal). The accuracy is always unweighted."""
-    nll = F.cross_entropy(logits.transpose(1, 2), tokens, reduction="none")  # (B,n)
-    loss = nll.mean() if weights is None else (nll * weights).sum(1).mean() / weights.sum()
-    return loss, (logits.argmax(-1) == tokens).float().mean()
+    nll, acc = token_losses(logits, tokens)
+    return weighted_mean(nll, weights), acc
+
+
+def token_losses(logits: torch.Tensor, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(per-position NLL (B,n), token accuracy) of logits (B,n,V) against tokens (B,n)."""
+    nll = F.cross_entropy(logits.transpose(1, 2), tokens, reduction="none")
+    return nll, (logits.argmax(-1) == tokens).float().mean()
+
+
+def weighted_mean(nll: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """Mean of per-position losses (B,n), each position weighted by ``weights`` (n,) (None: all equal)."""
+    return nll.mean() if weights is None else (nll * weights).sum(1).mean() / weights.sum()
 
 
 def token_weights(cfg: PolicyConfig) -> torch.Tensor | None:

@@ -20,7 +20,14 @@ from sofdata.policy.recon_plans import (
     attach_reconstructions,
     plan_bytes,
 )
-from sofdata.policy.skill_gpt import PolicyConfig, SkillGPT, token_nll, token_weights
+from sofdata.policy.skill_gpt import (
+    PolicyConfig,
+    SkillGPT,
+    token_losses,
+    token_nll,
+    token_weights,
+    weighted_mean,
+)
 from sofdata.policy.streaming import stream_actions, stream_tokens
 from sofdata.skills.sampler import LoaderConfig, is_streamed, prefetching
 from sofdata.skills.segments import resize_flow, split_episodes
@@ -97,9 +104,8 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
         images, task_ids, tokens = (t.to(dev) for t in batch(rows))
         (images,) = random_shift((images,), rows, cfg.shift, seed)
         logits = net(images, task_ids, tokens)  # through forward: DDP syncs gradients
-        weighted, acc = token_nll(logits, tokens, weights)
-        nll = weighted if weights is None else token_nll(logits.detach(), tokens)[0]
-        return weighted, {"nll": nll.item(), "token_acc": acc.item()}
+        per, acc = token_losses(logits, tokens)  # one softmax for the weighted loss and the logged NLL
+        return weighted_mean(per, weights), {"nll": per.mean().item(), "token_acc": acc.item()}
 
     def evaluate(m):
         images, task_ids, tokens = val.batch(vrows, dev)
