@@ -39,12 +39,37 @@ class Policy(Protocol):
     def __call__(self, obs: Observation) -> np.ndarray: ...
 
 
+# A failed rollout "ended stuck" when the hand spanned less than STUCK_METRES over its last STUCK_WINDOW
+# steps (it stopped, or pushed against something); otherwise it wandered. Where a policy's failures fall
+# says what to fix: a stuck one is out of ideas at a state, a wandering one keeps changing its mind.
+STUCK_WINDOW = 100
+STUCK_METRES = 0.01
+
+
+def tail_span(positions: np.ndarray, window: int = STUCK_WINDOW) -> float:
+    """Diagonal (m) of the box the hand positions (T,3) of the last ``window`` steps span."""
+    tail = np.asarray(positions, dtype=np.float64)[-window:]
+    return float(np.linalg.norm(tail.max(0) - tail.min(0))) if len(tail) else 0.0
+
+
 @dataclass
 class TaskResult:
     task: str
     successes: list[bool]
     steps: list[int]
     policy_ms: list[float] = field(default_factory=list)
+    tail_span_m: list[float] = field(default_factory=list)  # per rollout (MetaWorld): see STUCK_WINDOW
+
+    @property
+    def failures(self) -> int:
+        return sum(not s for s in self.successes)
+
+    @property
+    def stuck_failures(self) -> int | None:
+        """Failed rollouts whose hand ended still (None where hand positions were not recorded)."""
+        if len(self.tail_span_m) != len(self.successes):
+            return None
+        return sum(not ok and span < STUCK_METRES for ok, span in zip(self.successes, self.tail_span_m))
 
     @property
     def rate(self) -> float:
@@ -73,6 +98,14 @@ class EvalResult:
         return math.sqrt(sum(t.stderr**2 for t in self.tasks)) / n if n else 0.0
 
     @property
+    def stuck_failures(self) -> tuple[int, int] | None:
+        """(failed rollouts that ended stuck, failed rollouts) over the tasks; None where not recorded."""
+        stuck = [t.stuck_failures for t in self.tasks]
+        if not stuck or any(s is None for s in stuck):
+            return None
+        return sum(stuck), sum(t.failures for t in self.tasks)
+
+    @property
     def control_hz(self) -> float | None:
         """Median image-to-action frequency over all policy calls."""
         ms = [m for t in self.tasks for m in t.policy_ms]
@@ -83,7 +116,9 @@ class EvalResult:
             "method": self.method, "overall": self.overall, "overall_stderr": self.overall_stderr,
             "control_hz": self.control_hz, "seconds": self.seconds, "videos": self.videos,
             "tasks": {t.task: {"success_rate": t.rate, "stderr": t.stderr, "episodes": len(t.successes),
-                               "successes": [bool(s) for s in t.successes], "steps": t.steps} for t in self.tasks},
+                               "successes": [bool(s) for s in t.successes], "steps": t.steps,
+                               **({"tail_span_m": t.tail_span_m, "stuck_failures": t.stuck_failures}
+                                  if t.stuck_failures is not None else {})} for t in self.tasks},
         }
 
 
@@ -141,8 +176,11 @@ def evaluate_policy(
         with MetaWorldTask(task, seed=seed, camera=camera, size=size, split="test") as env:
             now: dict[str, np.ndarray] = {}  # the latest low-dim state, for privileged (scripted) policies
 
-            def step_env(action: np.ndarray, env: MetaWorldTask = env, now: dict = now) -> bool:
+            hand: list[np.ndarray] = []  # this rollout's hand positions (MetaWorld's state starts with them)
+
+            def step_env(action: np.ndarray, env: MetaWorldTask = env, now: dict = now, hand: list = hand) -> bool:
                 now["state"], done = env.step(action)
+                hand.append(now["state"][:3])
                 return done
 
             def observe(image: np.ndarray, t: int, env: MetaWorldTask = env, now: dict = now) -> Observation:
@@ -152,6 +190,7 @@ def evaluate_policy(
             for i in range(episodes):
                 reset_seed = EVAL_SEED_BASE + seed * 100_000 + i
                 now["state"] = env.reset(i, reset_seed)
+                hand[:] = [now["state"][:3]]
                 if hasattr(policy, "reset"):
                     policy.reset(env.task)
                 record = video_dir is not None and i < videos_per_task
@@ -168,6 +207,7 @@ def evaluate_policy(
                     videos.append(str(path))
                 res.successes.append(success)
                 res.steps.append(step)
+                res.tail_span_m.append(tail_span(np.stack(hand)))
                 if on_episode:
                     on_episode(task, i, success)
             if recorder is not None:
@@ -227,6 +267,10 @@ def to_markdown(results: list[EvalResult]) -> str:
     hz = [f"{r.method}: {r.control_hz:.1f} Hz" for r in results if r.control_hz]
     if hz:
         lines += ["", "Control frequency (median, image to action): " + ", ".join(hz)]
+    stuck = [f"{r.method}: {r.stuck_failures[0]} / {r.stuck_failures[1]}" for r in results if r.stuck_failures]
+    if stuck:
+        lines += ["", f"Failed rollouts that ended stuck (the hand spanned under {STUCK_METRES * 100:.0f} cm in its "
+                  f"last {STUCK_WINDOW} steps; the rest wandered): " + ", ".join(stuck)]
     return "\n".join(lines) + "\n"
 
 
@@ -239,5 +283,6 @@ def write_results(results: list[EvalResult], out_dir: Path) -> tuple[Path, Path]
     return js, md
 
 
-__all__ = ["EvalResult", "Observation", "RandomPolicy", "ScriptedPolicy", "TaskResult",
-           "evaluate_policy", "results_table", "run_episode", "task_seed", "to_markdown", "write_results"]
+__all__ = ["STUCK_METRES", "STUCK_WINDOW", "EvalResult", "Observation", "RandomPolicy", "ScriptedPolicy", "TaskResult",
+           "evaluate_policy", "results_table", "run_episode", "tail_span", "task_seed", "to_markdown",
+           "write_results"]

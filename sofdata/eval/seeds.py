@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,14 @@ class SeededResult:
     seeds: list[int]
     per_seed_overall: list[float]
     tasks: dict[str, list[float]]  # task -> success rate per seed
+    stuck: list[tuple[int, int] | None] = field(default_factory=list)  # per seed: (ended stuck, failed) rollouts
+
+    @property
+    def stuck_total(self) -> tuple[int, int] | None:
+        """(failed rollouts that ended stuck, failed rollouts) over all seeds; None unless every seed has them."""
+        if not self.stuck or any(s is None for s in self.stuck):
+            return None
+        return sum(s[0] for s in self.stuck), sum(s[1] for s in self.stuck)
 
     @property
     def overall(self) -> tuple[float, float]:
@@ -59,6 +67,7 @@ class SeededResult:
         mean, se = self.overall
         return {"method": self.method, "seeds": self.seeds, "overall": mean, "overall_se": se,
                 "per_seed_overall": self.per_seed_overall,
+                **({"stuck_failures": list(self.stuck_total)} if self.stuck_total else {}),
                 "tasks": {t: {"success_rate": self.task(t)[0], "se": self.task(t)[1], "per_seed": v}
                           for t, v in self.tasks.items()}}
 
@@ -77,6 +86,9 @@ def aggregate(result_files: Sequence[Path], seeds: Sequence[int]) -> list[Seeded
             res.per_seed_overall.append(float(row["overall"]))
             for task, t in row["tasks"].items():
                 res.tasks.setdefault(task, []).append(float(t["success_rate"]))
+            stuck = [t.get("stuck_failures") for t in row["tasks"].values()]
+            failed = sum(not ok for t in row["tasks"].values() for ok in t.get("successes", []))
+            res.stuck.append(None if not stuck or None in stuck else (sum(stuck), failed))
     for res in by_method.values():
         uneven = [t for t, v in res.tasks.items() if len(v) != len(res.seeds)]
         if uneven:
@@ -107,6 +119,12 @@ def to_markdown(results: Sequence[SeededResult], *, paper: bool = True) -> str:
     lines += ["", f"± is the standard error over training seeds ({', '.join(map(str, results[0].seeds))}); "
               "per seed the overall was " + "; ".join(
                   f"{r.method} " + " / ".join(f"{v:.2f}" for v in r.per_seed_overall) for r in results) + "."]
+    stuck = [f"{r.method} {r.stuck_total[0]} / {r.stuck_total[1]}" for r in results if r.stuck_total]
+    if stuck:
+        from sofdata.eval.bench import STUCK_METRES, STUCK_WINDOW
+
+        lines.append(f"Failed rollouts that ended stuck, all seeds (the hand spanned under {STUCK_METRES * 100:.0f} "
+                     f"cm in its last {STUCK_WINDOW} steps; the rest wandered): " + ", ".join(stuck) + ".")
     if paper:
         lines.append("Paper rows: the paper's MetaWorld table (50 videos + 10 labeled demos per task, "
                      "its own seeds and image size).")

@@ -201,3 +201,35 @@ def test_temporal_ensemble_through_the_cli_and_its_one_line_error(tmp_path, cli)
     r = cli("evaluate", "--policy", "scripted", "--tasks", "handle-press", "--episodes", "1", "--out", out,
             "--temporal-ensemble", ok=False)
     assert r.exit_code == 1 and "--temporal-ensemble needs --execute-steps" in r.output
+
+
+def test_failed_rollouts_are_split_into_stuck_and_wandering(tmp_path):
+    """Each MetaWorld rollout records how far its hand moved at the end: a policy that stops is stuck on
+    every failure, a random one wanders; results.json/.md and the seeds' table carry the counts."""
+    from sofdata.eval.bench import STUCK_WINDOW, RandomPolicy, evaluate_policy, tail_span, write_results
+    from sofdata.eval.seeds import write_aggregate
+
+    assert tail_span(np.array([[0.0, 0, 0], [0.003, 0.004, 0]])) == pytest.approx(0.005)
+    moves = np.zeros((STUCK_WINDOW + 5, 3))
+    moves[:5, 0] = np.arange(5)  # the moves are older than the window: it ends still
+    assert tail_span(moves) == 0.0 and tail_span(moves, window=STUCK_WINDOW + 5) == pytest.approx(4.0)
+
+    def still(obs):
+        return np.zeros((1, 4), np.float32)
+
+    kw = {"episodes": 2, "size": 64, "max_steps": STUCK_WINDOW + 20}
+    results = [evaluate_policy(still, ["handle-press"], method="still", **kw),
+               evaluate_policy(RandomPolicy(), ["handle-press"], method="random", **kw)]
+    still_task, random_task = (r.tasks[0] for r in results)
+    assert still_task.failures == random_task.failures == 2
+    assert max(still_task.tail_span_m) < 0.01 and min(random_task.tail_span_m) > 0.01
+    assert results[0].stuck_failures == (2, 2) and results[1].stuck_failures == (0, 2)
+    for seed in (0, 1):
+        write_results(results, tmp_path / f"seed-{seed}")
+    doc = json.loads((tmp_path / "seed-0" / "results.json").read_text())
+    assert doc[0]["tasks"]["handle-press"]["stuck_failures"] == 2 and len(doc[1]["tasks"]["handle-press"]["tail_span_m"]) == 2
+    assert "ended stuck" in (tmp_path / "seed-0" / "results.md").read_text() and "still: 2 / 2" in (
+        tmp_path / "seed-0" / "results.md").read_text()
+    seeded = write_aggregate([tmp_path / "seed-0", tmp_path / "seed-1"], tmp_path, [0, 1])
+    assert [r.stuck_total for r in seeded] == [(4, 4), (0, 4)]
+    assert "still 4 / 4, random 0 / 4" in (tmp_path / "results.md").read_text()
