@@ -206,7 +206,13 @@ def test_temporal_ensemble_through_the_cli_and_its_one_line_error(tmp_path, cli)
 def test_failed_rollouts_are_split_into_stuck_and_wandering(tmp_path):
     """Each MetaWorld rollout records how far its hand moved at the end: a policy that stops is stuck on
     every failure, a random one wanders; results.json/.md and the seeds' table carry the counts."""
-    from sofdata.eval.bench import STUCK_WINDOW, RandomPolicy, evaluate_policy, tail_span, write_results
+    from sofdata.eval.bench import (
+        STUCK_WINDOW,
+        RandomPolicy,
+        evaluate_policy,
+        tail_span,
+        write_results,
+    )
     from sofdata.eval.seeds import write_aggregate
 
     assert tail_span(np.array([[0.0, 0, 0], [0.003, 0.004, 0]])) == pytest.approx(0.005)
