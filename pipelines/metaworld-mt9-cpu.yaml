@@ -82,6 +82,14 @@
 #   0.778, 36 / 51 (p = 0.13), offline figures within 0.01. Against it the three above: 55 / 56, 62 / 54, 64 / 54.
 # This file with seeds [0, 1, 2, 3, 4] (seeds 3-4 added to the fresh chain): SOF 0.74 +- 0.01 (0.742 / 0.747 / 0.769 /
 # 0.716 / 0.720) vs BC 0.74 +- 0.01 (0.751 / 0.702 / 0.782 / 0.751 / 0.729), pooled paired sign test 97 / 102 (p = 0.78).
+# Measured on that fresh chain and not adopted (2026-12-18, evening):
+#   train-tokenizer codebook 256 (240 codes, 80% used; val L1 0.48x the mean-flow baseline; token accuracy 0.40-0.42):
+#   SOF 0.76 +- 0.02 over 5 seeds (0.751 / 0.738 / 0.804 / 0.720 / 0.787), 99 / 75 against this file (p = 0.08),
+#   110 / 91 against BC (p = 0.20): 0.02 over BC, not significant, so this file keeps 1000 codes.
+#   train-tokenizer resolution 32: SOF 0.71 +- 0.03 (0.729 / 0.738 / 0.653), 44 / 75 (p = 0.006, worse); token
+#   accuracy 0.28; the tokenizer took 2.0x as long.
+# Failure modes (eval results.md; seed 0 of the fresh chain): 14 of SOF's 58 failed rollouts ended stuck (hand within
+# 1 cm over the last 100 steps), 34 of BC's 56; SOF's failures wander (all 20 on assembly).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr

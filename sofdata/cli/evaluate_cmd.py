@@ -13,7 +13,7 @@ from sofdata.errors import ConfigError
 
 
 def print_table(results) -> None:
-    from sofdata.eval.bench import results_table
+    from sofdata.eval.bench import STUCK_WINDOW, results_table
 
     header, rows = results_table(results)
     table = Table(title="Success rate (± standard error)")
@@ -25,6 +25,10 @@ def print_table(results) -> None:
     for r in results:
         if r.control_hz:
             out.print(f"{r.method}: control frequency {r.control_hz:.1f} Hz (median, image to action)")
+        if r.stuck_failures and r.stuck_failures[1]:
+            stuck, failed = r.stuck_failures
+            out.print(f"{r.method}: {stuck} of {failed} failed rollouts ended stuck (the hand still for "
+                      f"{STUCK_WINDOW} steps), {failed - stuck} wandered")
 
 
 @handle_errors

@@ -74,6 +74,7 @@ def test_evaluate_scripted_and_random_through_cli(tmp_path, cli):
     doc = json.loads((tmp_path / "results.json").read_text())
     assert doc[0]["method"] == "scripted" and doc[0]["tasks"]["handle-press"]["success_rate"] == 1.0
     assert doc[1]["method"] == "random" and doc[1]["tasks"]["handle-press"]["success_rate"] == 0.0
+    assert "random: 0 of 2 failed rollouts ended stuck" in r.output and "2 wandered" in r.output
     md = (tmp_path / "results.md").read_text()
     assert md.startswith("| method | handle-press | overall |") and "scripted" in md
     assert len(doc[0]["videos"]) == 1 and (tmp_path / "videos").is_dir()
