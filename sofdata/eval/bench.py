@@ -40,8 +40,8 @@ class Policy(Protocol):
 
 
 # A failed rollout "ended stuck" when the hand spanned less than STUCK_METRES over its last STUCK_WINDOW
-# steps (it stopped, or pushed against something); otherwise it wandered. Where a policy's failures fall
-# says what to fix: a stuck one is out of ideas at a state, a wandering one keeps changing its mind.
+# steps (it stopped, or pushed against something); otherwise it wandered (kept moving without finishing).
+# Two policies with the same success rate can fail in these two different ways.
 STUCK_WINDOW = 100
 STUCK_METRES = 0.01
 
