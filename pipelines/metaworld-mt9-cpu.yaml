@@ -89,7 +89,8 @@
 #   train-tokenizer resolution 32: SOF 0.71 +- 0.03 (0.729 / 0.738 / 0.653), 44 / 75 (p = 0.006, worse); token
 #   accuracy 0.28; the tokenizer took 2.0x as long.
 # Failure modes (eval results.md; seed 0 of the fresh chain): 14 of SOF's 58 failed rollouts ended stuck (hand within
-# 1 cm over the last 100 steps), 34 of BC's 56; SOF's failures wander (all 20 on assembly).
+# 1 cm over the last 100 steps), 34 of BC's 56; SOF's failures wander (all 20 on assembly). Consecutive plans' mean
+# |action| difference on their 4 shared steps (6 tasks): SOF 0.154 in successes vs 0.238 in failures, BC 0.131 vs 0.221.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
