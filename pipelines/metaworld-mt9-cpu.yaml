@@ -86,6 +86,7 @@
 #   train-tokenizer codebook 256 (240 codes, 80% used; val L1 0.48x the mean-flow baseline; token accuracy 0.40-0.42):
 #   SOF 0.76 +- 0.02 over 5 seeds (0.751 / 0.738 / 0.804 / 0.720 / 0.787), 99 / 75 against this file (p = 0.08),
 #   110 / 91 against BC (p = 0.20): 0.02 over BC, not significant, so this file keeps 1000 codes.
+#   train-tokenizer codebook 64 (all 64 used, 0.48x): SOF 0.76 +- 0.02 (0.733 / 0.751 / 0.787), 47 / 44 (p = 0.83).
 #   train-tokenizer resolution 32: SOF 0.71 +- 0.03 (0.729 / 0.738 / 0.653), 44 / 75 (p = 0.006, worse); token
 #   accuracy 0.28; the tokenizer took 2.0x as long.
 # Failure modes (eval results.md; seed 0 of the fresh chain): 14 of SOF's 58 failed rollouts ended stuck (hand within
