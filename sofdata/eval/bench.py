@@ -46,6 +46,11 @@ STUCK_WINDOW = 100
 STUCK_METRES = 0.01
 
 
+def stuck_rule() -> str:
+    """The rule in words, for every table and line that counts stuck failures."""
+    return f"the hand spanned under {STUCK_METRES * 100:.0f} cm in its last {STUCK_WINDOW} steps; the rest wandered"
+
+
 def tail_span(positions: np.ndarray, window: int = STUCK_WINDOW) -> float:
     """Diagonal (m) of the box the hand positions (T,3) of the last ``window`` steps span."""
     tail = np.asarray(positions, dtype=np.float64)[-window:]
@@ -269,8 +274,7 @@ def to_markdown(results: list[EvalResult]) -> str:
         lines += ["", "Control frequency (median, image to action): " + ", ".join(hz)]
     stuck = [f"{r.method}: {r.stuck_failures[0]} / {r.stuck_failures[1]}" for r in results if r.stuck_failures]
     if stuck:
-        lines += ["", f"Failed rollouts that ended stuck (the hand spanned under {STUCK_METRES * 100:.0f} cm in its "
-                  f"last {STUCK_WINDOW} steps; the rest wandered): " + ", ".join(stuck)]
+        lines += ["", f"Failed rollouts that ended stuck ({stuck_rule()}): " + ", ".join(stuck)]
     return "\n".join(lines) + "\n"
 
 
@@ -284,5 +288,5 @@ def write_results(results: list[EvalResult], out_dir: Path) -> tuple[Path, Path]
 
 
 __all__ = ["STUCK_METRES", "STUCK_WINDOW", "EvalResult", "Observation", "RandomPolicy", "ScriptedPolicy", "TaskResult",
-           "evaluate_policy", "results_table", "run_episode", "tail_span", "task_seed", "to_markdown",
+           "evaluate_policy", "results_table", "run_episode", "stuck_rule", "tail_span", "task_seed", "to_markdown",
            "write_results"]

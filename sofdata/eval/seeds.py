@@ -121,10 +121,9 @@ def to_markdown(results: Sequence[SeededResult], *, paper: bool = True) -> str:
                   f"{r.method} " + " / ".join(f"{v:.2f}" for v in r.per_seed_overall) for r in results) + "."]
     stuck = [f"{r.method} {r.stuck_total[0]} / {r.stuck_total[1]}" for r in results if r.stuck_total]
     if stuck:
-        from sofdata.eval.bench import STUCK_METRES, STUCK_WINDOW
+        from sofdata.eval.bench import stuck_rule
 
-        lines.append(f"Failed rollouts that ended stuck, all seeds (the hand spanned under {STUCK_METRES * 100:.0f} "
-                     f"cm in its last {STUCK_WINDOW} steps; the rest wandered): " + ", ".join(stuck) + ".")
+        lines.append(f"Failed rollouts that ended stuck, all seeds ({stuck_rule()}): " + ", ".join(stuck) + ".")
     if paper:
         lines.append("Paper rows: the paper's MetaWorld table (50 videos + 10 labeled demos per task, "
                      "its own seeds and image size).")
