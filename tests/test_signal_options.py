@@ -85,7 +85,10 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
                               ("train-flow2action", "inputs", "recon"), ("train-flow2action", "inputs", "policy"),
                               ("train-flow2action", "frame_size", 32), ("train-flow2action", "shift", 1), ("train-flow2action", "plan_steps", 16), ("train-flow2action", "pool", "spatial_softmax"),
                               ("train-policy", "shift", 2), ("train-policy", "lead_tokens", 2),
-                              ("train-policy", "tail_weight", 0.25), ("train-bc", "shift", 2)):
+                              ("train-policy", "tail_weight", 0.25), ("train-bc", "shift", 2),
+                              ("train-policy", "dim", 256), ("train-policy", "layers", 4),
+                              ("train-policy", "vision_width", 32), ("train-bc", "dim", 256),
+                              ("train-bc", "vision_width", 32)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value
@@ -231,3 +234,31 @@ def test_lead_token_weights_loss_and_lineage(tmp_path, cli):
     r = cli("train-policy", "--store", store.root, "--out", tmp_path / "pol2", "--preset", "tiny", "--steps", "2",
             "--lead-tokens", "9", "--tail-weight", "0.5", ok=False)
     assert r.exit_code != 0 and "lead_tokens 9" in r.output
+
+
+def test_model_size_options_reach_the_saved_configs_and_a_bad_width_is_one_line(tmp_path, cli):
+    """train-policy --dim/--layers/--vision-width and train-bc --dim/--vision-width override the preset; the
+    checkpoint's config records them, and the models built from it have those sizes."""
+    from sofdata.policy.train import load_bc, load_policy
+
+    store = _store(tmp_path / "s.zarr")
+    cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "fast")
+    cli("train-tokenizer", "--store", store.root, "--out", tmp_path / "tok", "--preset", "tiny", "--steps", "2",
+        "--horizon", "8")
+    cli("tokenize", "--store", store.root, "--tokenizer", tmp_path / "tok")
+    cli("train-policy", "--store", store.root, "--out", tmp_path / "pol", "--preset", "tiny", "--steps", "2",
+        "--dim", "64", "--layers", "3", "--vision-width", "8")
+    pol, ckpt = load_policy(tmp_path / "pol", "cpu")
+    assert (ckpt["config"]["dim"], ckpt["config"]["layers"], ckpt["config"]["vision_width"]) == (64, 3, 8)
+    assert len(pol.blocks.layers) == 3 and pol.task.table.embedding_dim == 64
+    small = sum(p.numel() for p in pol.parameters())
+    cli("train-policy", "--store", store.root, "--out", tmp_path / "pol2", "--preset", "tiny", "--steps", "2")
+    assert sum(p.numel() for p in load_policy(tmp_path / "pol2", "cpu")[0].parameters()) > small  # tiny: 128 x 2
+    r = cli("train-policy", "--store", store.root, "--out", tmp_path / "pol3", "--preset", "tiny", "--steps", "2",
+            "--dim", "30", ok=False)
+    assert r.exit_code != 0 and "dim 30 is not a multiple of its 4 attention heads" in r.output
+    assert "Traceback" not in r.output and not (tmp_path / "pol3" / "checkpoint.pt").exists()
+    cli("train-bc", "--store", store.root, "--out", tmp_path / "bc", "--preset", "tiny", "--steps", "2",
+        "--dim", "64", "--vision-width", "8")
+    bc, ckpt = load_bc(tmp_path / "bc", "cpu")
+    assert (ckpt["config"]["dim"], ckpt["config"]["vision_width"]) == (64, 8) and bc.mlp[0].out_features == 64

@@ -33,6 +33,17 @@ ShiftOpt = Annotated[int, typer.Option(help="Random-shift augmentation of traini
                                        "Diffusion Policy do (0: none; validation and rollouts are never shifted).",
                                        min=0, max=16)]
 
+DimOpt = Annotated[int | None, typer.Option(help="Width of the model after its vision encoder (default: the "
+                                            "preset's).", min=8)]
+VisionWidthOpt = Annotated[int | None, typer.Option(help="Channels of the vision encoder's first stage, doubling at "
+                                                    "each stage after (default: the preset's; paper 32, tiny 16).",
+                                                    min=4)]
+
+
+def _sizes(**sizes: int | None) -> dict[str, int]:
+    """The model-size options given on the command line (None: the preset's)."""
+    return {k: v for k, v in sizes.items() if v is not None}
+
 
 @handle_errors
 def train_policy_cmd(
@@ -46,6 +57,10 @@ def train_policy_cmd(
              "same). The closed loop acts on the first codes only when the tokenizer decodes causally and "
              "Flow2Action reads the plan's first steps (plan_steps 8 at 4 steps a code: 2).", min=0)] = 0,
     tail_weight: Annotated[float, typer.Option(help="Loss weight of the tokens after --lead-tokens.", min=0)] = 1.0,
+    dim: DimOpt = None,
+    layers: Annotated[int | None, typer.Option(help="Transformer layers (default: the preset's; paper 6, tiny 2).",
+                                               min=1)] = None,
+    vision_width: VisionWidthOpt = None,
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
@@ -54,7 +69,7 @@ def train_policy_cmd(
     from sofdata.policy.train import train_policy
 
     cfg = policy_preset(preset, task_embedding=task_embedding, shift=shift, lead_tokens=lead_tokens,
-                        tail_weight=tail_weight)
+                        tail_weight=tail_weight, **_sizes(dim=dim, layers=layers, vision_width=vision_width))
     skills = choose_product(store, "skills", skills)
     run = train_policy(store, out, cfg, skills=skills, steps=steps, seed=seed, device=device, resume=resume,
                        precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_nll", "val_nll", "train_token_acc", "val_token_acc"]))
@@ -104,13 +119,14 @@ def train_flow2action_cmd(
 @handle_errors
 def train_bc_cmd(
     store: StoreOpt, out: OutOpt, preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
-    shift: ShiftOpt = 0, device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
+    shift: ShiftOpt = 0, dim: DimOpt = None, vision_width: VisionWidthOpt = None,
+    device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train the BC baseline on the action-labeled episodes: frame + task -> action chunk."""
     from sofdata.policy.bc import bc_preset
     from sofdata.policy.train import train_bc
 
-    run = train_bc(store, out, bc_preset(preset, shift=shift), steps=steps, seed=seed, device=device, resume=resume,
+    run = train_bc(store, out, bc_preset(preset, shift=shift, **_sizes(dim=dim, vision_width=vision_width)), steps=steps, seed=seed, device=device, resume=resume,
                    precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_mse", "val_mse"]))
     console.print(f"bc trained: val MSE {run.report.get('val_mse', 0):.4f} -> {out}")

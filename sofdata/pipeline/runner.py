@@ -333,7 +333,8 @@ def _train_policy(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any])
     from sofdata.policy.train import train_policy
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
-        overrides = {**_shift(opts), **{k: opts[k] for k in ("lead_tokens", "tail_weight") if k in opts}}
+        overrides = {**_shift(opts), **{k: opts[k] for k in ("lead_tokens", "tail_weight", "dim", "layers",
+                                                             "vision_width") if k in opts}}
         res = train_policy(run.store, _fresh_dir(out), policy_preset(opts.get("preset", "paper"), **overrides),
                            skills=state.get("tokenize", {}).get("summary", {}).get("version"),
                            **_training_common(opts, seed))
@@ -366,7 +367,8 @@ def _train_bc(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
     from sofdata.policy.train import train_bc
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
-        res = train_bc(run.store, _fresh_dir(out), bc_preset(opts.get("preset", "paper"), **_shift(opts)),
+        overrides = {**_shift(opts), **{k: opts[k] for k in ("dim", "vision_width") if k in opts}}
+        res = train_bc(run.store, _fresh_dir(out), bc_preset(opts.get("preset", "paper"), **overrides),
                        **_training_common(opts, seed))
         return {k: res.report.get(k) for k in ("steps", "val_mse", "seconds")}
 

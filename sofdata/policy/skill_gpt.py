@@ -43,6 +43,10 @@ class PolicyConfig:
     weight_decay: float = 1e-4
     batch: int = 128
 
+    def __post_init__(self) -> None:
+        if self.dim % self.heads:
+            raise ConfigError(f"policy dim {self.dim} is not a multiple of its {self.heads} attention heads")
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
