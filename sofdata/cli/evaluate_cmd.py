@@ -34,7 +34,9 @@ def print_table(results) -> None:
 @handle_errors
 def evaluate(
     env: Annotated[str, typer.Option(help="Benchmark environment: metaworld | libero (extra sofdata[libero]).")] = "metaworld",
-    policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc | s2a | pixels; repeat to compare rows.")] = ["scripted"],  # noqa: B006
+    policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc | s2a | pixels | oracle (MetaWorld: SOF fed the tokens of the "
+                                                         "scripted expert's own future, the upper bound of the chain after the skill policy); "
+                                                         "repeat to compare rows.")] = ["scripted"],  # noqa: B006
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9; libero: all of the suite, names as LIBERO spells them).")] = "",
     episodes: Annotated[int | None, typer.Option(
         help="Seeded rollouts per task (metaworld default 25; libero: one per init state).", min=1, max=100000)] = None,

@@ -198,6 +198,8 @@ def evaluate_policy(
                 hand[:] = [now["state"][:3]]
                 if hasattr(policy, "reset"):
                     policy.reset(env.task)
+                if hasattr(policy, "bind"):  # a privileged policy that reads the simulator (eval.oracle)
+                    policy.bind(env, i, reset_seed)
                 record = video_dir is not None and i < videos_per_task
                 on_plan = None
                 if recorder is not None:
@@ -217,6 +219,8 @@ def evaluate_policy(
                     on_episode(task, i, success)
             if recorder is not None:
                 recorder.close()
+            if hasattr(policy, "release"):  # e.g. the oracle's twin simulator, closed with the task's own
+                policy.release()
         results.append(res)
     return EvalResult(method, results, time.perf_counter() - start, videos)
 

@@ -162,6 +162,14 @@ class TemporalEnsemble:
         if hasattr(self.policy, "reset"):
             self.policy.reset(task)
 
+    def bind(self, env, episode: int, reset_seed: int) -> None:
+        if hasattr(self.policy, "bind"):  # the wrapped policy reads the simulator (eval.oracle)
+            self.policy.bind(env, episode, reset_seed)
+
+    def release(self) -> None:
+        if hasattr(self.policy, "release"):
+            self.policy.release()
+
     def __call__(self, obs: Observation) -> np.ndarray:
         t = int(obs.step)
         if self.plans and t <= self.plans[-1][0]:  # a new episode without reset(): nothing carries over

@@ -12,7 +12,7 @@ from pathlib import Path
 from sofdata.errors import ConfigError, SofdataError
 from sofdata.eval.bench import EvalResult, evaluate_policy, write_results
 
-POLICIES = ("scripted", "random", "sof", "bc", "s2a", "pixels")
+POLICIES = ("scripted", "random", "sof", "bc", "s2a", "pixels", "oracle")
 
 
 def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,
@@ -43,6 +43,12 @@ def build_policy(kind: str, *, tokenizer: Path | None, policy_run: Path | None, 
 
         return SOFPolicy.from_runs(tokenizer, policy_run, flow2action, device=device,
                                    execute_steps=execute_steps, decoding=decoding, samples=samples)
+    if kind == "oracle":  # SOF's tokens replaced by those of the scripted expert's own future (MetaWorld)
+        if not (tokenizer and flow2action):
+            raise ConfigError("--policy oracle needs --tokenizer RUN and --flow2action RUN")
+        from sofdata.eval.oracle import OracleSkillPolicy
+
+        return OracleSkillPolicy.from_runs(tokenizer, flow2action, device=device, execute_steps=execute_steps)
     if kind == "bc":
         if not bc_run:
             raise ConfigError("--policy bc needs --bc-run RUN")
@@ -153,6 +159,8 @@ def evaluate(
 
 
 def _build(env: str, kind: str, runs: dict):
+    if env != "metaworld" and kind == "oracle":
+        raise ConfigError("--policy oracle needs --env metaworld (a scripted expert and a simulator state to copy)")
     if env == "libero" and kind in ("scripted", "random"):
         from sofdata.eval.libero_bench import LiberoRandomPolicy, LiberoScriptedPolicy
 

@@ -284,6 +284,43 @@ def test_tiny_end_to_end_cli_with_two_rollouts(tmp_path, cli):
             "--size", "64", "--max-steps", "8", "--out", seen, "--visited", "1", "--tokenizer", runs / "tok", ok=False)
     assert r.exit_code == 1 and "--visited needs --flow2action" in r.output
 
+    # --policy oracle: SOF's chain fed the tokens of the expert's own future from the rollout's state
+    from sofdata.eval.bench import Observation
+    from sofdata.eval.oracle import OracleSkillPolicy
+    from sofdata.policy.train import load_policy
+    from sofdata.sim.metaworld_env import instruction
+    from sofdata.skills.tokenize import encode_episode
+    from sofdata.skills.train import load_tokenizer
+
+    oracle = OracleSkillPolicy.from_runs(runs / "tok", runs / "f2a")
+    with MetaWorldTask("handle-press", camera="corner", size=64, split="test") as env:
+        obs = env.reset(0, EVAL_SEED_BASE)
+        oracle.bind(env, 0, EVAL_SEED_BASE)
+        before, qpos, steps = env.render(), env.env.data.qpos.copy(), env.env.curr_path_length
+        tokens, frames = oracle.expert_tokens(Observation(before, obs, "handle-press", instruction("handle-press"), 0))
+        # the expert's future from the init state is the one --visited recorded there ...
+        np.testing.assert_array_equal(frames, ep0.frames()[: len(frames)])
+        # ... and the rollout's own simulator is where it was
+        np.testing.assert_array_equal(env.render(), before)
+        np.testing.assert_array_equal(env.env.data.qpos, qpos)
+        assert env.env.curr_path_length == steps
+        actions = oracle(Observation(before, obs, "handle-press", instruction("handle-press"), 0))
+        oracle.release()
+    assert tokens.shape == (load_policy(runs / "pol")[0].cfg.num_tokens,) and actions.shape == (oracle.f2a.steps, 4)
+    # its tokens are the tokenizer's codes of the store's flow of those frames (quantised to fixed16)
+    tok, _ = load_tokenizer(runs / "tok")
+    codes, _ = encode_episode(tok, ep0, "dis-fast", 1, torch.device("cpu"))
+    assert codes.shape[1] == len(tokens) and (codes[0] == tokens).mean() >= 0.75
+    out = tmp_path / "eval-oracle"
+    r = cli("evaluate", "--policy", "oracle", "--policy", "sof", "--tokenizer", runs / "tok", "--policy-run",
+            runs / "pol", "--flow2action", runs / "f2a", "--tasks", "handle-press", "--episodes", "2", "--size", "64",
+            "--max-steps", "40", "--out", out, "--videos", "0", "--temporal-ensemble", "--execute-steps", "4")
+    doc = json.loads((out / "results.json").read_text())
+    assert [d["method"] for d in doc] == ["oracle", "sof"] and doc[0]["tasks"]["handle-press"]["episodes"] == 2
+    assert "| oracle |" in (out / "results.md").read_text() and "Traceback" not in r.output
+    r = cli("evaluate", "--policy", "oracle", "--tasks", "handle-press", "--episodes", "1", "--out", out, ok=False)
+    assert r.exit_code == 1 and "--policy oracle needs --tokenizer RUN and --flow2action RUN" in r.output
+
 
 def test_copy_state_to_puts_a_twin_simulator_in_the_same_state():
     pytest.importorskip("metaworld")
