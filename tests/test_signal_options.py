@@ -88,7 +88,7 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
                               ("train-policy", "tail_weight", 0.25), ("train-bc", "shift", 2),
                               ("train-policy", "dim", 256), ("train-policy", "layers", 4),
                               ("train-policy", "vision_width", 32), ("train-bc", "dim", 256),
-                              ("train-bc", "vision_width", 32)):
+                              ("train-bc", "vision_width", 32), ("train-flow2action", "use_frame", False)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value
@@ -99,7 +99,7 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
             assert prints["train-tokenizer"] == base["train-tokenizer"] and prints["tokenize"] == base["tokenize"]
         bad = json.loads(json.dumps(doc))
         bad["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
-        bad["stages"][stage][key] = {"inputs": "pixels", "causal_decode": "yes", "pool": "max"}.get(key, -1)
+        bad["stages"][stage][key] = {"inputs": "pixels", "causal_decode": "yes", "pool": "max", "use_frame": "no"}.get(key, -1)
         with pytest.raises(ConfigError, match=key if key != "inputs" else "allowed: flow, recon"):
             validate(bad, "x")
 

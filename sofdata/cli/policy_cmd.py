@@ -100,6 +100,8 @@ def train_flow2action_cmd(
     pool: Annotated[str, typer.Option(help="avg: global average of the backbone's features; spatial_softmax: "
                                       "each feature's expected image position (where the gripper and the "
                                       "object are), as BC reads its image.")] = "avg",
+    use_frame: Annotated[bool, typer.Option(help="Read the current frame beside the plan; --no-use-frame: actions "
+                                            "from the flow plan alone.")] = True,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
@@ -107,7 +109,7 @@ def train_flow2action_cmd(
     from sofdata.policy.train import train_flow2action
 
     run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow'), frame_size=frame_size,
-                                                shift=shift, plan_steps=plan_steps, pool=pool), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
+                                                shift=shift, plan_steps=plan_steps, pool=pool, use_frame=use_frame), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision, policy_run=policy_run,
                             checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))

@@ -129,6 +129,18 @@ def test_flow2action_plan_steps_trains_and_runs_the_chain(tmp_path, cli):
     res = decompose(store, tokenizer=runs / "tok", policy_run=runs / "pol", flow2action=runs / "f2a", every=4,
                     execute_steps=8, signal=False, decodings=("greedy",))
     assert all(r.samples > 0 and r.exec_mse is not None for r in res.rows)
+    # --no-use-frame: the actions come from the plan alone, whatever the frame shows
+    cli("train-flow2action", "--store", store, "--out", runs / "f2a-nf", "--tokenizer", runs / "tok", "--preset",
+        "tiny", "--steps", "3", "--plan-steps", "3", "--no-use-frame")
+    pol = SOFPolicy.from_runs(runs / "tok", runs / "pol", runs / "f2a-nf", execute_steps=8, decoding="greedy")
+    assert pol.f2a.cfg.use_frame is False
+    plan = torch.randn(1, 3, pol.f2a.cfg.resolution, pol.f2a.cfg.resolution, 2)
+    with torch.no_grad():
+        a = pol.f2a(plan, torch.zeros(1, 3, pol.f2a.image_size, pol.f2a.image_size))
+        b = pol.f2a(plan, torch.full((1, 3, pol.f2a.image_size, pol.f2a.image_size), 255.0))
+    assert torch.equal(a, b)
+    assert pol(Observation(image=frame, state=np.zeros(39, np.float32), task="slide", language="slide the square",
+                           step=0)).shape == (3, 4)
 
 
 def test_flow2action_spatial_softmax_pool_reads_where_things_are(tmp_path, cli):
