@@ -92,6 +92,12 @@
 # Failure modes (eval results.md; seed 0 of the fresh chain): 14 of SOF's 58 failed rollouts ended stuck (hand within
 # 1 cm over the last 100 steps), 34 of BC's 56; SOF's failures wander (all 20 on assembly). Consecutive plans' mean
 # |action| difference on their 4 shared steps (6 tasks): SOF 0.154 in successes vs 0.238 in failures, BC 0.131 vs 0.221.
+# Measured on that fresh chain and not adopted (2026-12-18, late; 3 seeds, pooled paired sign tests against its SOF):
+#   train-policy vision_width 32: SOF 0.756 / 0.711 / 0.769, 40 / 45 (p = 0.67); token accuracy 0.35-0.37.
+#   train-policy dim 256, layers 4: SOF 0.724 / 0.751 / 0.764, 42 / 46 (p = 0.75); token accuracy 0.35-0.40.
+#   codebook 256 with train-policy dim 256, layers 4: SOF 0.769 / 0.729 / 0.791, 55 / 48 (p = 0.56), 56 / 57 against
+#   codebook 256 alone; token accuracy 0.43-0.44, Flow2Action val MSE 0.035-0.040.
+#   train-flow2action use_frame false (the plan alone): SOF 0.720 / 0.778 / 0.742, 41 / 45 (p = 0.75).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
