@@ -79,9 +79,8 @@ class OracleSkillPolicy:
         self.twin.reset(self.episode, self.reset_seed)
         self.env.copy_state_to(self.twin)
         frames, _ = self.twin.expert_future(obs.state, tc.horizon + gap - 1)
-        flow = self.estimator(frames[: tc.horizon], frames[gap : gap + tc.horizon])  # (H,h,w,2) px
-        if self.flow_cfg.size_hw is not None:  # the flow version's working size, then the tokenizer's
-            flow = resize_flow(flow, self.flow_cfg.size_hw[0])
+        small = resize_frames(frames, self.flow_cfg.size_hw)  # the flow version's frame size (None: as rendered)
+        flow = self.estimator(small[: tc.horizon], small[gap : gap + tc.horizon])  # (H,h,w,2) px
         flow = resize_flow(flow, tc.resolution) / tc.flow_scale
         x = torch.from_numpy(np.ascontiguousarray(flow.transpose(0, 3, 1, 2)[None])).float().to(self.device)
         _, idx = self.tokenizer.encode(x)
