@@ -98,6 +98,8 @@
 #   codebook 256 with train-policy dim 256, layers 4: SOF 0.769 / 0.729 / 0.791, 55 / 48 (p = 0.56), 56 / 57 against
 #   codebook 256 alone; token accuracy 0.43-0.44, Flow2Action val MSE 0.035-0.040.
 #   train-flow2action use_frame false (the plan alone): SOF 0.720 / 0.778 / 0.742, 41 / 45 (p = 0.75).
+# Oracle (evaluate --policy oracle: the scripted expert's own tokens, seed 0): 0.54 of 90 rollouts with this file's
+# Flow2Action (SOF 0.72 on them, p = 0.002); 0.76 of 45 with a Flow2Action trained on recon, equal to SOF there (34 / 34).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
