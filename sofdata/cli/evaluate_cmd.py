@@ -35,7 +35,8 @@ def print_table(results) -> None:
 def evaluate(
     env: Annotated[str, typer.Option(help="Benchmark environment: metaworld | libero (extra sofdata[libero]).")] = "metaworld",
     policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc | s2a | pixels | oracle (MetaWorld: SOF fed the tokens of the "
-                                                         "scripted expert's own future, the upper bound of the chain after the skill policy); "
+                                                         "scripted expert's own future: what the chain after the skill policy does with "
+                                                         "perfect skills); "
                                                          "repeat to compare rows.")] = ["scripted"],  # noqa: B006
     tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9; libero: all of the suite, names as LIBERO spells them).")] = "",
     episodes: Annotated[int | None, typer.Option(

@@ -19,6 +19,12 @@ from sofdata.skills.train import load_tokenizer
 from sofdata.store.frames import resize_frames
 
 
+def frame_tensor(image: np.ndarray, size: int, device: torch.device) -> torch.Tensor:
+    """One (h,w,3) uint8 frame -> (1,3,size,size) uint8 tensor on ``device``, as the models read it."""
+    img = resize_frames(image[None], size).transpose(0, 3, 1, 2)
+    return torch.from_numpy(np.ascontiguousarray(img)).to(device)
+
+
 class TokenPlanner:
     """Replans every ``execute_steps`` actions: the skill policy decodes tokens for the current frame.
 
@@ -46,8 +52,7 @@ class TokenPlanner:
         pass
 
     def _tensor(self, image: np.ndarray, size: int, copies: int = 1) -> torch.Tensor:
-        img = resize_frames(image[None], size).transpose(0, 3, 1, 2)
-        return torch.from_numpy(np.ascontiguousarray(img)).to(self.device).expand(copies, -1, -1, -1)
+        return frame_tensor(image, size, self.device).expand(copies, -1, -1, -1)
 
     @torch.no_grad()
     def tokens(self, image: np.ndarray, task: str, count: int | None = None) -> torch.Tensor:
@@ -134,9 +139,9 @@ class BCPolicy:
 
     @torch.no_grad()
     def __call__(self, obs: Observation) -> np.ndarray:
-        img = resize_frames(obs.image[None], self.net.cfg.image_size).transpose(0, 3, 1, 2)
         tid = self.net.task.index([obs.task]).to(self.device)
-        return self.net(torch.from_numpy(np.ascontiguousarray(img)).to(self.device), tid)[0, : self.execute_steps].cpu().numpy()
+        img = frame_tensor(obs.image, self.net.cfg.image_size, self.device)
+        return self.net(img, tid)[0, : self.execute_steps].cpu().numpy()
 
 
 class TemporalEnsemble:

@@ -1,12 +1,15 @@
-"""SOF with the expert's skills: the closed-loop upper bound of everything after the skill policy (MetaWorld).
+"""SOF with the expert's skills: how far the chain after the skill policy gets with perfect skills (MetaWorld).
 
 At each replanning point the scripted expert is run from a copy of the rollout's state in a twin
 simulator (``MetaWorldTask.copy_state_to``, as ``--visited`` does) for one tokenizer segment, rendered
 like the rollout; the tokenizer's own flow estimator (from its lineage) turns those frames into flow,
 the tokenizer encodes it, and its tokens go through the same decoder and Flow2Action as SOF's. The
-rollout differs from SOF's only in where the tokens come from, so ``oracle`` minus ``sof`` is the
-success the skill policy costs in closed loop, and 1 minus ``oracle`` what the tokenizer and
-Flow2Action cost. The expert sees privileged state; nothing here is a deployable policy.
+rollout differs from SOF's only in where the tokens come from. With a Flow2Action trained on the
+tokenizer's reconstructions (``inputs: recon``), ``oracle`` minus ``sof`` is the success the skill policy
+costs in closed loop, and 1 minus ``oracle`` what the tokenizer and Flow2Action cost. A Flow2Action
+trained on the skill policy's own plans (``inputs: policy``) has learned to read those plans, and can
+score lower on the expert's (measured on MT9-cpu: 0.54 vs SOF's 0.72), so it is no upper bound. The
+expert sees privileged state; nothing here is a deployable policy.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import torch
 
 from sofdata.errors import ConfigError
 from sofdata.eval.bench import Observation
+from sofdata.eval.closed_loop import frame_tensor
 from sofdata.policy.train import load_flow2action
 from sofdata.skills.segments import resize_flow
 from sofdata.skills.tokenize import decode_plan
@@ -63,19 +67,12 @@ class OracleSkillPolicy:
             self.twin = MetaWorldTask(env.task, seed=env.seed, camera=env.camera, size=env.size, split=env.split)
         self.env, self.episode, self.reset_seed = env, episode, reset_seed
 
-    def gap(self) -> int:
-        """Frames between a flow pair's two frames, as the tokenizer's flow version has them at this fps."""
-        cfg = self.flow_cfg
-        if cfg.gap_seconds is None:
-            return cfg.frame_gap
-        return max(1, int(round(cfg.gap_seconds / float(self.env.dt))))
-
     @torch.no_grad()
     def expert_tokens(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
         """-> (tokens (n,), the expert's frames (horizon + gap, h, w, 3)) from the rollout's current state."""
         if self.env is None:
             raise ConfigError("--policy oracle runs only inside a MetaWorld evaluation (it needs the simulator)")
-        tc, gap = self.tokenizer.cfg, self.gap()
+        tc, gap = self.tokenizer.cfg, self.flow_cfg.gap_at(1.0 / self.env.dt)
         self.twin.reset(self.episode, self.reset_seed)
         self.env.copy_state_to(self.twin)
         frames, _ = self.twin.expert_future(obs.state, tc.horizon + gap - 1)
@@ -90,13 +87,9 @@ class OracleSkillPolicy:
     def __call__(self, obs: Observation) -> np.ndarray:
         tokens, _ = self.expert_tokens(obs)
         plan = decode_plan(self.tokenizer, tokens[None], obs.image[None], self.device, steps=self.f2a.steps)
-        image = self._frame(obs.image)
+        image = frame_tensor(obs.image, self.f2a.image_size, self.device)
         actions = self.f2a(torch.from_numpy(plan).to(self.device), image)[0]
         return actions[: self.execute_steps].cpu().numpy()
-
-    def _frame(self, image: np.ndarray) -> torch.Tensor:
-        img = resize_frames(image[None], self.f2a.image_size).transpose(0, 3, 1, 2)
-        return torch.from_numpy(np.ascontiguousarray(img)).to(self.device)
 
     def release(self) -> None:
         """Close the twin simulator (``bench.evaluate_policy`` calls this after each task)."""

@@ -103,9 +103,13 @@ class FlowConfig:
 
     def gap_for(self, ep: Episode) -> int:
         """The frame gap of ``ep``'s pairs: from ``gap_seconds`` and its fps when set (no fps: 1 frame)."""
+        return self.gap_at(ep.fps)
+
+    def gap_at(self, fps: float | None) -> int:
+        """The frame gap of pairs in a video of ``fps`` frames a second (``gap_seconds`` without fps: 1 frame)."""
         if self.gap_seconds is None:
             return self.frame_gap
-        return max(1, int(round(self.gap_seconds * float(ep.fps or 0)))) if ep.fps else 1
+        return max(1, int(round(self.gap_seconds * float(fps)))) if fps else 1
         if self.batch is not None and self.batch < 1:
             raise ConfigError(f"--batch must be >= 1, got {self.batch}")
 

@@ -278,6 +278,11 @@ def _training_common(opts: dict[str, Any], seed: int | None = None) -> dict[str,
             "device": opts.get("device", "auto"), "precision": opts.get("precision", "fp32")}
 
 
+def _given(opts: dict[str, Any], *keys: str) -> dict[str, Any]:
+    """The stage options among ``keys`` that the pipeline sets (the rest stay the preset's)."""
+    return {k: opts[k] for k in keys if k in opts}
+
+
 def _shift(opts: dict[str, Any]) -> dict[str, Any]:
     """The random-shift augmentation override of a policy-training stage, where the pipeline sets one."""
     return {"shift": int(opts["shift"])} if "shift" in opts else {}
@@ -333,8 +338,7 @@ def _train_policy(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any])
     from sofdata.policy.train import train_policy
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
-        overrides = {**_shift(opts), **{k: opts[k] for k in ("lead_tokens", "tail_weight", "dim", "layers",
-                                                             "vision_width") if k in opts}}
+        overrides = {**_shift(opts), **_given(opts, "lead_tokens", "tail_weight", "dim", "layers", "vision_width")}
         res = train_policy(run.store, _fresh_dir(out), policy_preset(opts.get("preset", "paper"), **overrides),
                            skills=state.get("tokenize", {}).get("summary", {}).get("version"),
                            **_training_common(opts, seed))
@@ -367,7 +371,7 @@ def _train_bc(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
     from sofdata.policy.train import train_bc
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
-        overrides = {**_shift(opts), **{k: opts[k] for k in ("dim", "vision_width") if k in opts}}
+        overrides = {**_shift(opts), **_given(opts, "dim", "vision_width")}
         res = train_bc(run.store, _fresh_dir(out), bc_preset(opts.get("preset", "paper"), **overrides),
                        **_training_common(opts, seed))
         return {k: res.report.get(k) for k in ("steps", "val_mse", "seconds")}
