@@ -88,7 +88,8 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
                               ("train-policy", "tail_weight", 0.25), ("train-bc", "shift", 2),
                               ("train-policy", "dim", 256), ("train-policy", "layers", 4),
                               ("train-policy", "vision_width", 32), ("train-bc", "dim", 256),
-                              ("train-bc", "vision_width", 32), ("train-flow2action", "use_frame", False)):
+                              ("train-bc", "vision_width", 32), ("train-flow2action", "use_frame", False),
+                              ("train-flow2action", "pseudo_label", True)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value
@@ -99,7 +100,8 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
             assert prints["train-tokenizer"] == base["train-tokenizer"] and prints["tokenize"] == base["tokenize"]
         bad = json.loads(json.dumps(doc))
         bad["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
-        bad["stages"][stage][key] = {"inputs": "pixels", "causal_decode": "yes", "pool": "max", "use_frame": "no"}.get(key, -1)
+        bad["stages"][stage][key] = {"inputs": "pixels", "causal_decode": "yes", "pool": "max", "use_frame": "no",
+                                          "pseudo_label": "yes"}.get(key, -1)
         with pytest.raises(ConfigError, match=key if key != "inputs" else "allowed: flow, recon"):
             validate(bad, "x")
 

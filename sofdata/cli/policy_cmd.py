@@ -102,6 +102,10 @@ def train_flow2action_cmd(
                                       "object are), as BC reads its image.")] = "avg",
     use_frame: Annotated[bool, typer.Option(help="Read the current frame beside the plan; --no-use-frame: actions "
                                             "from the flow plan alone.")] = True,
+    pseudo_label: Annotated[bool, typer.Option(help="Train on the action-free episodes too: a labeler (Flow2Action "
+                                               "on the store's flow of the labeled training episodes, in "
+                                               "OUT/labeler) infers their actions first. Validation stays on "
+                                               "held-out labeled episodes.")] = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
@@ -109,12 +113,15 @@ def train_flow2action_cmd(
     from sofdata.policy.train import train_flow2action
 
     run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow'), frame_size=frame_size,
-                                                shift=shift, plan_steps=plan_steps, pool=pool, use_frame=use_frame), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
+                                                shift=shift, plan_steps=plan_steps, pool=pool, use_frame=use_frame,
+                                                pseudo_label=pseudo_label), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision, policy_run=policy_run,
                             checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))
     r = run.report
-    console.print(f"flow2action trained on {r['labeled_episodes']} labeled episodes: val MSE {r.get('val_mse', 0):.4f} "
+    pseudo = (f" and {r['pseudo_labeled_episodes']} pseudo-labeled (labeler val MSE {r['labeler_val_mse']:.4f})"
+              if "pseudo_labeled_episodes" in r else "")
+    console.print(f"flow2action trained on {r['labeled_episodes']} labeled episodes{pseudo}: val MSE {r.get('val_mse', 0):.4f} "
                   f"(zero-action {r.get('val_zero_mse', 0):.4f}), MAE {r.get('val_mae', 0):.4f} -> {out}")
 
 

@@ -354,7 +354,8 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], state: dict[str, 
 
     overrides = {"inputs": opts.get("inputs", "recon"),  # measured (issue 15): recon beats flow in closed loop
                  "frame_size": opts.get("frame_size", 0), "plan_steps": opts.get("plan_steps", 0),
-                 "pool": opts.get("pool", "avg"), "use_frame": opts.get("use_frame", True), **_shift(opts)}
+                 "pool": opts.get("pool", "avg"), "use_frame": opts.get("use_frame", True),
+                 "pseudo_label": opts.get("pseudo_label", False), **_shift(opts)}
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         res = train_flow2action(run.store, _fresh_dir(out), f2a_preset(opts.get("preset", "paper"), **overrides),

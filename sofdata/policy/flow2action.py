@@ -46,6 +46,9 @@ class Flow2ActionConfig:
     # How the backbone's feature map becomes a vector: "avg" (global average) or "spatial_softmax" (each
     # channel's expected x, y: where things are, as BC's encoder reads its image; Levine et al., 2016).
     pool: str = "avg"
+    # Train on the action-free episodes too, their actions inferred by a labeler: a Flow2Action trained first on
+    # the store's flow of the labeled training episodes (policy/pseudo_labels.py).
+    pseudo_label: bool = False
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128

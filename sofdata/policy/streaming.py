@@ -38,15 +38,17 @@ def stream_tokens(eps: list[Episode], version: str, flow: str, image_size: int, 
 
 
 def stream_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
-                   cache: ChunkCache | None = None, loader: LoaderConfig | None = None):
-    """``policy.train.load_actions`` without loading flow or frames (actions stay in memory)."""
+                   cache: ChunkCache | None = None, loader: LoaderConfig | None = None,
+                   actions: dict[str, np.ndarray] | None = None):
+    """``policy.train.load_actions`` without loading flow or frames (actions stay in memory; ``actions``: per
+    episode id, instead of the store's)."""
     from sofdata.policy.train import ActionData
 
     loader = loader or LoaderConfig.from_env()
     if not eps:
         return ActionData([], [], [], [], [], np.zeros((0, 2), np.int64))
     reader = _reader(eps[0].store, flow, cache, loader)
-    flows, frames, actions, index, tids, samples = [], [], [], [], [], []
+    flows, frames, acts, index, tids, samples = [], [], [], [], [], []
     for pos, ep in enumerate(eps):
         reader._episodes[ep.id] = ep
         if flow is not None:
@@ -60,9 +62,9 @@ def stream_actions(eps: list[Episode], flow: str | None, resolution: int, image_
         else:
             n = len(ep.actions())
         frames.append(LazyFrames(reader, ep.id, image_size, length=ep.num_frames))
-        actions.append(ep.actions())
+        acts.append(ep.actions() if actions is None else actions[ep.id])
         tids.append(tasks.index(ep.task or ep.language) if tasks else 0)
         samples.append(np.stack([np.full(n, pos), np.arange(n)], 1))
-    data = ActionData(flows, frames, actions, index, tids, np.concatenate(samples))
+    data = ActionData(flows, frames, acts, index, tids, np.concatenate(samples))
     data.reader = reader  # type: ignore[attr-defined]
     return data

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -14,6 +15,7 @@ from sofdata.errors import ConfigError, ProductError
 from sofdata.policy.augment import random_shift
 from sofdata.policy.bc import BCConfig, BCPolicyNet
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig, check_pool
+from sofdata.policy.pseudo_labels import join, label_episodes
 from sofdata.policy.recon_plans import (
     attach_policy_plans,
     attach_recon_on_the_fly,
@@ -33,7 +35,7 @@ from sofdata.skills.sampler import LoaderConfig, is_streamed, prefetching
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.store.frames import take_padded
-from sofdata.train.runs import load_checkpoint, load_trained, resolve_device
+from sofdata.train.runs import has_checkpoint, load_checkpoint, load_trained, resolve_device
 from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
 from sofdata.train.trainer import Cadence
 
@@ -152,8 +154,10 @@ class ActionData:
     planner: Any = None  # recon_plans.PlansOnTheFly: plans made per batch instead (streamed, too many to precompute)
 
 
-def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str]) -> ActionData:
-    flows, frames, actions, index, tids, samples = [], [], [], [], [], []
+def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
+                 actions: dict[str, np.ndarray] | None = None) -> ActionData:
+    """The episodes' flow, frames and actions in memory (``actions``: per episode id, instead of the store's)."""
+    flows, frames, acts, index, tids, samples = [], [], [], [], [], []
     for pos, ep in enumerate(eps):
         if flow is not None:
             idx = ep.flow_index(flow)
@@ -166,10 +170,10 @@ def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_si
         else:
             n = len(ep.actions())
         frames.append(ep.frames(size=image_size))
-        actions.append(ep.actions())
+        acts.append(ep.actions() if actions is None else actions[ep.id])
         tids.append(tasks.index(ep.task or ep.language) if tasks else 0)
         samples.append(np.stack([np.full(n, pos), np.arange(n)], 1))
-    return ActionData(flows, frames, actions, index, tids, np.concatenate(samples))
+    return ActionData(flows, frames, acts, index, tids, np.concatenate(samples))
 
 
 def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
@@ -242,6 +246,19 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
     if cfg.inputs not in ("flow", "recon", "policy"):
         raise ConfigError(f"Flow2Action inputs {cfg.inputs!r}: expected flow, recon or policy")
+    extra: dict[str, Any] = {}
+    unlabeled: list[Episode] = []
+    if cfg.pseudo_label:
+        labeler, extra = _pseudo_labeler(store_path, out_dir / "labeler", cfg, version, tokenizer, steps, seed,
+                                         device, precision, val_ids)
+        unlabeled = [ep for ep in store.episodes() if not ep.has_actions and ep.has_product("flow", version)]
+        labels = label_episodes(labeler, unlabeled, version)
+        load = stream_actions if is_streamed(train) else load_actions
+        train = join(train, load(unlabeled, version, cfg.resolution, cfg.frame_size or cfg.resolution, [],
+                                 actions=labels))
+        extra["pseudo_labeled_episodes"] = len(unlabeled)
+        log.info("Flow2Action: %d action-free episodes pseudo-labeled (labeler val MSE %.4f)", len(unlabeled),
+                 extra["labeler_val_mse"])
     plan_mode = None
     if cfg.inputs in ("recon", "policy"):
         if tokenizer is None:
@@ -253,8 +270,8 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         # whole plan's first steps): plan_steps 8 of 32 keeps a quarter of the plans' memory.
         plan_steps = cfg.plan_steps or None
         plan_mode = plans_mode(train, plan_bytes(tc, len(train.samples) + len(val.samples), plan_steps))
-        by_id = {e.id: e for e in eps}
-        for data, ids in ((train, train_ids), (val, val_ids or train_ids)):
+        by_id = {e.id: e for e in eps + unlabeled}
+        for data, ids in ((train, train_ids + [e.id for e in unlabeled]), (val, val_ids or train_ids)):
             episodes = [by_id[i] for i in ids]
             if cfg.inputs == "policy":
                 attach_policy_plans(tokenizer, policy_run, data, episodes, device, per_batch=plan_mode == "per_batch",
@@ -295,7 +312,23 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         "flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
         seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint,
         plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])],
-        report_extra={"labeled_episodes": len(eps), **({"plans": plan_mode} if plan_mode else {})})
+        report_extra={"labeled_episodes": len(eps), **extra, **({"plans": plan_mode} if plan_mode else {})})
+
+
+def _pseudo_labeler(store_path: Any, out: Path, cfg: Flow2ActionConfig, flow: str, tokenizer: Path | None,
+                    steps: int, seed: int, device: str, precision: str,
+                    val_ids: list[str]) -> tuple[Flow2Action, dict[str, Any]]:
+    """The labeler of ``pseudo_label``: Flow2Action on the store's flow, same sizes, steps, seed and split (its
+    validation episodes are Flow2Action's). A finished one in ``out`` is reused; an interrupted one resumed."""
+    if not (out / "report.json").is_file():
+        train_flow2action(store_path, out, replace(cfg, inputs="flow", pseudo_label=False), flow=flow,
+                          tokenizer=tokenizer, steps=steps, seed=seed, device=device, precision=precision,
+                          resume=has_checkpoint(out))
+    labeler, ckpt = load_flow2action(out, device)
+    if ckpt["data"]["val_episodes"] != val_ids:
+        raise ConfigError(f"{out}: the pseudo-labeler was trained on another split; delete it to retrain")
+    report = json.loads((out / "report.json").read_text())
+    return labeler, {"labeler_val_mse": report.get("val_mse")}
 
 
 def plans_mode(train: ActionData, need: int) -> str:

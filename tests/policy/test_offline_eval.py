@@ -74,8 +74,9 @@ def test_motion_masks_and_dis_flow_on_synthetic_translation():
     assert fig["above_floor_moving"] > 0.8
 
 
-def _square_store(root, episodes=6, t=48, seed=0):
-    """Labeled episodes of a square moving at a per-episode speed; the action is that speed (and its sign)."""
+def _square_store(root, episodes=6, t=48, seed=0, unlabeled=0):
+    """Labeled episodes of a square moving at a per-episode speed; the action is that speed (and its sign).
+    The last ``unlabeled`` episodes have no actions."""
     rng = np.random.default_rng(seed)
     store = sofdata.create_store(root)
     for e in range(episodes):
@@ -84,16 +85,17 @@ def _square_store(root, episodes=6, t=48, seed=0):
         actions = np.tile(np.float32([speed, 0.0, -speed, 0.5]), (t - 1, 1))
         with store.episode_writer(f"ep{e}", {"task": "slide", "language": "slide the square"}) as wr:
             wr.append_frames(frames, np.arange(t) / 20)
-            wr.set_actions(actions)
+            if e < episodes - unlabeled:
+                wr.set_actions(actions)
             wr.commit()
     return store
 
 
-def tokenized_square_store(tmp_path, cli, episodes=4, t=24):
+def tokenized_square_store(tmp_path, cli, episodes=4, t=24, unlabeled=0):
     """A small square store with DIS flow, a 2-step tiny tokenizer (horizon 8) and its skill tokens:
     (store, runs) with the tokenizer in ``runs / "tok"``."""
     store, runs = tmp_path / "sq.zarr", tmp_path / "runs"
-    _square_store(store, episodes=episodes, t=t)
+    _square_store(store, episodes=episodes, t=t, unlabeled=unlabeled)
     cli("flow", "--store", store, "--estimator", "dis", "--preset", "fast")
     cli("train-tokenizer", "--store", store, "--out", runs / "tok", "--preset", "tiny", "--steps", "2", "--horizon", "8")
     cli("tokenize", "--store", store, "--tokenizer", runs / "tok")
