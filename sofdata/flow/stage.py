@@ -96,6 +96,8 @@ class FlowConfig:
             raise ConfigError(f"--stride must be >= 1, got {self.stride}")
         if self.gap is not None and self.gap < 1:
             raise ConfigError(f"--gap must be >= 1, got {self.gap}")
+        if self.batch is not None and self.batch < 1:
+            raise ConfigError(f"--batch must be >= 1, got {self.batch}")
 
     @property
     def frame_gap(self) -> int:
@@ -110,8 +112,6 @@ class FlowConfig:
         if self.gap_seconds is None:
             return self.frame_gap
         return max(1, int(round(self.gap_seconds * float(fps)))) if fps else 1
-        if self.batch is not None and self.batch < 1:
-            raise ConfigError(f"--batch must be >= 1, got {self.batch}")
 
     def identity(self) -> dict[str, Any]:
         """The fields that change the numbers (batch size and device do not)."""

@@ -215,3 +215,15 @@ def test_threaded_cpu_estimators_equal_one_thread_and_restore_opencv_threads(nam
     finally:
         cv2.setNumThreads(before)
     np.testing.assert_array_equal(pooled, one)
+
+
+@pytest.mark.parametrize("field,value,message", [("batch", 0, "--batch must be >= 1, got 0"),
+                                                 ("gap", 0, "--gap must be >= 1, got 0"),
+                                                 ("stride", 0, "--stride must be >= 1, got 0")])
+def test_flow_config_rejects_sizes_below_one(field, value, message):
+    from sofdata.errors import ConfigError
+    from sofdata.flow.stage import FlowConfig
+
+    with pytest.raises(ConfigError, match=message):
+        FlowConfig(estimator="dis", **{field: value})
+    assert FlowConfig(estimator="dis", **{field: 1}).frame_gap == 1
