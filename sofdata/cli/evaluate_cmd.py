@@ -90,6 +90,7 @@ def evaluate(
         return _offline(store, tokenizer, policy_run, flow2action, bc_run, out_dir, every, execute_steps, device,
                         samples)
     from sofdata.eval.evaluate import evaluate as run_evaluation
+    from sofdata.eval.evaluate import task_line
 
     if env not in ("metaworld", "libero"):
         raise ConfigError(f"--env {env!r}: expected metaworld or libero")
@@ -105,7 +106,8 @@ def evaluate(
                         tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action, bc_run=bc_run,
                         device=device, execute_steps=execute_steps, decoding=decoding,
                         camera=camera or ("agentview" if libero else "corner"), size=size,
-                        max_steps=max_steps, videos=videos, on_policy=on_policy, env=env, suite=suite,
+                        max_steps=max_steps, videos=videos, on_policy=on_policy,
+                        on_task=lambda res: console.print(task_line(res), highlight=False), env=env, suite=suite,
                         init_states=init_states, libero_assets=libero_assets,
                         skill2action=skill2action, idm=idm, workers=workers,
                         libero_render=libero_render, samples=samples, visited=visited,

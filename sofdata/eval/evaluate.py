@@ -85,6 +85,7 @@ def evaluate(
     bc_run: Path | None = None, device: str = "auto", execute_steps: int | None = None, decoding: str = "topk",
     camera: str = "corner", size: int = 128, max_steps: int | None = 500, videos: int = 1,
     on_policy: Callable[[str, list[str]], None] | None = None,
+    on_task: Callable[[EvalResult], None] | None = None,
     skill2action: Path | None = None, idm: Path | None = None,
     env: str = "metaworld", suite: str = "libero_goal", init_states: int = 50, libero_assets: Path | None = None,
     workers: int = 1, libero_render: str = "official", samples: int = 1, visited: int = 0,
@@ -109,6 +110,9 @@ def evaluate(
 
     ``visited`` k > 0 (MetaWorld): the decomposition on the states the rollouts visit, from the
     scripted expert's future at every k-th replanning point (``eval.visited``): ``visited.md``.
+
+    ``on_task`` is called with each (policy, task)'s result as it finishes (in that order with one worker,
+    in order of completion with several): progress for long runs, in a terminal or a log.
     """
     out_dir = Path(out_dir)
     runs = {"tokenizer": tokenizer, "policy_run": policy_run, "flow2action": flow2action, "bc_run": bc_run,
@@ -141,14 +145,19 @@ def evaluate(
     if workers < 1:
         raise ConfigError(f"--workers {workers}: expected at least 1")
     if workers > 1:
-        results = _evaluate_in_processes(env, policies, task_list, runs, rollout, workers, on_policy)
+        results = _evaluate_in_processes(env, policies, task_list, runs, rollout, workers, on_policy, on_task)
     else:
         results = []
         for kind in policies:
             policy = _build(env, kind, runs)
             if on_policy:
                 on_policy(kind, task_list)
-            results.append(_merge(kind, [_rollout(env, policy, kind, task, rollout) for task in task_list]))
+            parts = []
+            for task in task_list:
+                parts.append(_rollout(env, policy, kind, task, rollout))
+                if on_task:
+                    on_task(parts[-1])
+            results.append(_merge(kind, parts))
     js, md = write_results(results, out_dir)
     if spec is not None:
         from sofdata.eval.visited import score_visited
@@ -156,6 +165,12 @@ def evaluate(
         score_visited(spec, out_dir, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action,
                       bc_run=bc_run, execute_steps=execute_steps, decoding=decoding, device=device)
     return Evaluation(results, js, md)
+
+
+def task_line(res: EvalResult) -> str:
+    """One finished (policy, task) as a progress line: ``sof door-open: 0.88 (22/25) in 41 s``."""
+    return "; ".join(f"{res.method} {t.task}: {t.rate:.2f} ({len(t.successes) - t.failures}/{len(t.successes)}) "
+                     f"in {res.seconds:.0f} s" for t in res.tasks)
 
 
 def _build(env: str, kind: str, runs: dict):
@@ -201,7 +216,8 @@ def _worker_rollout(env: str, kind: str, task: str, runs: dict, rollout: dict) -
 
 
 def _evaluate_in_processes(env: str, policies: Sequence[str], tasks: list[str], runs: dict, rollout: dict,
-                           workers: int, on_policy: Callable[[str, list[str]], None] | None) -> list[EvalResult]:
+                           workers: int, on_policy: Callable[[str, list[str]], None] | None,
+                           on_task: Callable[[EvalResult], None] | None = None) -> list[EvalResult]:
     """Every (policy, task) as one job over ``workers`` spawned processes, merged in the sequential order."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
@@ -217,6 +233,8 @@ def _evaluate_in_processes(env: str, policies: Sequence[str], tasks: list[str], 
                 on_policy(kind, tasks)
             for task in tasks:
                 jobs[kind, task] = pool.submit(_worker_rollout, env, kind, task, runs, rollout)
+                if on_task:
+                    jobs[kind, task].add_done_callback(lambda job: job.exception() or on_task(job.result()))
         try:
             return [_merge(kind, [jobs[kind, task].result() for task in tasks]) for kind in policies]
         except BrokenProcessPool as err:

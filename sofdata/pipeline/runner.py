@@ -412,7 +412,7 @@ def _train_idm(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) ->
 
 def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
     from sofdata.eval.bench import to_markdown
-    from sofdata.eval.evaluate import evaluate
+    from sofdata.eval.evaluate import evaluate, task_line
     from sofdata.sim.metaworld_env import PAPER_TASKS
 
     env = opts.get("env", "metaworld")
@@ -443,7 +443,8 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
                       samples=opts.get("samples", 1), visited=opts.get("visited", 0),
                       temporal_ensemble=opts.get("temporal_ensemble", False),
                       on_policy=lambda kind, ts: run.say(f"[evaluate] {kind}: {len(ts)} task(s) x "
-                                                         f"{episodes or opts.get('init_states', 50)} rollouts"))
+                                                         f"{episodes or opts.get('init_states', 50)} rollouts"),
+                      on_task=lambda res: run.say(f"[evaluate] {task_line(res)}"))
         run.say(to_markdown(ev.results))
         return {r.method: {"overall": r.overall, "control_hz": r.control_hz} for r in ev.results}
 

@@ -101,10 +101,16 @@ def test_evaluate_in_worker_processes_equals_one_process(tmp_path, cli):
     """--workers splits (policy, task) jobs over processes; the rollouts, results and order stay the same."""
     args = ["evaluate", "--policy", "random", "--policy", "scripted", "--tasks", "handle-press,door-open",
             "--episodes", "2", "--size", "64", "--max-steps", "30", "--videos", "0"]
-    cli(*args, "--out", tmp_path / "one")
+    first = cli(*args, "--out", tmp_path / "one")
     r = cli(*args, "--workers", "2", "--out", tmp_path / "two")
     assert "random" in r.output
     one, two = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("one", "two"))
+    # a progress line per finished (policy, task), with its figures, in either mode (also without a terminal)
+    for out in (first.output, r.output):
+        for m in one:
+            for task, row in m["tasks"].items():
+                k = sum(row["successes"])
+                assert f"{m['method']} {task}: {k / 2:.2f} ({k}/2) in " in out, (m["method"], task, out)
     assert [m["method"] for m in two] == ["random", "scripted"]
     for a, b in zip(one, two):
         assert list(a["tasks"]) == list(b["tasks"]) == ["handle-press", "door-open"]
