@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from sofdata.errors import ConfigError
 from sofdata.skills.sampler import ChunkCache, LazyFlow, LazyFrames, LoaderConfig, _reader
 from sofdata.store import Episode
 
@@ -42,29 +41,15 @@ def stream_actions(eps: list[Episode], flow: str | None, resolution: int, image_
                    actions: dict[str, np.ndarray] | None = None):
     """``policy.train.load_actions`` without loading flow or frames (actions stay in memory; ``actions``: per
     episode id, instead of the store's)."""
-    from sofdata.policy.train import ActionData
+    from sofdata.policy.train import ActionData, action_data
 
     loader = loader or LoaderConfig.from_env()
     if not eps:
         return ActionData([], [], [], [], [], np.zeros((0, 2), np.int64))
     reader = _reader(eps[0].store, flow, cache, loader)
-    flows, frames, acts, index, tids, samples = [], [], [], [], [], []
-    for pos, ep in enumerate(eps):
-        reader._episodes[ep.id] = ep
-        if flow is not None:
-            idx = ep.flow_index(flow)
-            if len(idx) > 1 and np.any(np.diff(idx[:, 0]) != 1):
-                raise ConfigError(f"flow {flow!r} has a stride > 1: Flow2Action needs a flow field starting at every "
-                                  "frame (a --gap is fine)")
-            flows.append(LazyFlow(reader, ep.id, len(idx), resolution))
-            index.append(idx)
-            n = len(idx)
-        else:
-            n = len(ep.actions())
-        frames.append(LazyFrames(reader, ep.id, image_size, length=ep.num_frames))
-        acts.append(ep.actions() if actions is None else actions[ep.id])
-        tids.append(tasks.index(ep.task or ep.language) if tasks else 0)
-        samples.append(np.stack([np.full(n, pos), np.arange(n)], 1))
-    data = ActionData(flows, frames, acts, index, tids, np.concatenate(samples))
+    reader._episodes.update({ep.id: ep for ep in eps})
+    data = action_data(eps, flow, tasks, flow_of=lambda ep, n: LazyFlow(reader, ep.id, n, resolution),
+                       frames_of=lambda ep: LazyFrames(reader, ep.id, image_size, length=ep.num_frames),
+                       actions=actions)
     data.reader = reader  # type: ignore[attr-defined]
     return data

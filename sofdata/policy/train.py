@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -154,9 +155,12 @@ class ActionData:
     planner: Any = None  # recon_plans.PlansOnTheFly: plans made per batch instead (streamed, too many to precompute)
 
 
-def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
-                 actions: dict[str, np.ndarray] | None = None) -> ActionData:
-    """The episodes' flow, frames and actions in memory (``actions``: per episode id, instead of the store's)."""
+def action_data(eps: list[Episode], flow: str | None, tasks: list[str], *,
+                flow_of: Callable[[Episode, int], Any], frames_of: Callable[[Episode], Any],
+                actions: dict[str, np.ndarray] | None = None) -> ActionData:
+    """The episodes as Flow2Action / BC data: a sample per flow start (per action without ``flow``), the flow
+    and frames as ``flow_of(ep, length)`` and ``frames_of(ep)`` give them (arrays, or lazy views when streamed),
+    the actions the store's or, per episode id, ``actions``."""
     flows, frames, acts, index, tids, samples = [], [], [], [], [], []
     for pos, ep in enumerate(eps):
         if flow is not None:
@@ -164,16 +168,24 @@ def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_si
             if len(idx) > 1 and np.any(np.diff(idx[:, 0]) != 1):
                 raise ConfigError(f"flow {flow!r} has a stride > 1: Flow2Action needs a flow field starting at every "
                                   "frame (a --gap is fine)")
-            flows.append(resize_flow(ep.flow(flow), resolution))
+            flows.append(flow_of(ep, len(idx)))
             index.append(idx)
             n = len(idx)
         else:
             n = len(ep.actions())
-        frames.append(ep.frames(size=image_size))
+        frames.append(frames_of(ep))
         acts.append(ep.actions() if actions is None else actions[ep.id])
         tids.append(tasks.index(ep.task or ep.language) if tasks else 0)
         samples.append(np.stack([np.full(n, pos), np.arange(n)], 1))
-    return ActionData(flows, frames, acts, index, tids, np.concatenate(samples))
+    return ActionData(flows, frames, acts, index, tids,
+                      np.concatenate(samples) if samples else np.zeros((0, 2), np.int64))
+
+
+def load_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
+                 actions: dict[str, np.ndarray] | None = None) -> ActionData:
+    """The episodes' flow, frames and actions in memory (``actions``: per episode id, instead of the store's)."""
+    return action_data(eps, flow, tasks, flow_of=lambda ep, _n: resize_flow(ep.flow(flow), resolution),
+                       frames_of=lambda ep: ep.frames(size=image_size), actions=actions)
 
 
 def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_size: int, tasks: list[str],
