@@ -129,6 +129,10 @@ def train_flow2action_cmd(
 def train_bc_cmd(
     store: StoreOpt, out: OutOpt, preset: PresetOpt = "paper", steps: StepsOpt = 1000, seed: SeedOpt = 0,
     shift: ShiftOpt = 0, dim: DimOpt = None, vision_width: VisionWidthOpt = None,
+    pseudo_labeler: Annotated[Path | None, typer.Option(
+        help="A Flow2Action run trained on the store's flow (such as a --pseudo-label run's OUT/labeler): BC "
+             "also learns from the action-free episodes, their actions inferred by it (VPT's recipe; no longer "
+             "BC on the labeled episodes alone).")] = None,
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
@@ -136,6 +140,10 @@ def train_bc_cmd(
     from sofdata.policy.bc import bc_preset
     from sofdata.policy.train import train_bc
 
-    run = train_bc(store, out, bc_preset(preset, shift=shift, **_sizes(dim=dim, vision_width=vision_width)), steps=steps, seed=seed, device=device, resume=resume,
-                   precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_mse", "val_mse"]))
-    console.print(f"bc trained: val MSE {run.report.get('val_mse', 0):.4f} -> {out}")
+    run = train_bc(store, out, bc_preset(preset, shift=shift, **_sizes(dim=dim, vision_width=vision_width)),
+                   steps=steps, seed=seed, device=device, resume=resume, precision=precision,
+                   checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_mse", "val_mse"]),
+                   pseudo_labeler=pseudo_labeler)
+    pseudo = run.report.get("pseudo_labeled_episodes")
+    console.print(f"bc trained{f' (with {pseudo} pseudo-labeled episodes)' if pseudo is not None else ''}: "
+                  f"val MSE {run.report.get('val_mse', 0):.4f} -> {out}")

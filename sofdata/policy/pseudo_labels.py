@@ -79,7 +79,7 @@ def join(a: ActionData, b: ActionData) -> ActionData:
     if a.plans is not None or b.plans is not None or a.planner is not None or b.planner is not None:
         raise ValueError("join the sets before attaching plans")
     shifted = b.samples.copy()
-    shifted[:, 0] += len(a.flows)
+    shifted[:, 0] += len(a.actions)  # one per episode (flows are empty without flow)
     out = ActionData(a.flows + b.flows, a.frames + b.frames, a.actions + b.actions, a.starts + b.starts,
                      a.task_ids + b.task_ids, np.concatenate([a.samples, shifted]))
     reader = getattr(a, "reader", None)

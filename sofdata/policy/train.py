@@ -171,10 +171,10 @@ def action_data(eps: list[Episode], flow: str | None, tasks: list[str], *,
             flows.append(flow_of(ep, len(idx)))
             index.append(idx)
             n = len(idx)
-        else:
-            n = len(ep.actions())
         frames.append(frames_of(ep))
         acts.append(ep.actions() if actions is None else actions[ep.id])
+        if flow is None:
+            n = len(acts[-1])
         tids.append(tasks.index(ep.task or ep.language) if tasks else 0)
         samples.append(np.stack([np.full(n, pos), np.arange(n)], 1))
     return ActionData(flows, frames, acts, index, tids,
@@ -370,7 +370,11 @@ def bc_batch(data: ActionData, rows: np.ndarray, chunk: int, device: torch.devic
 
 def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000, seed: int = 0,
              device: str = "auto", resume: bool = False, precision: str = "fp32",
-             on_log: LogFn | None = None, checkpoint: Cadence | None = None) -> RunResult:
+             on_log: LogFn | None = None, checkpoint: Cadence | None = None,
+             pseudo_labeler: Path | None = None) -> RunResult:
+    """BC on the action-labeled episodes; with ``pseudo_labeler`` (a Flow2Action run trained on the store's
+    flow, such as a ``pseudo_label`` run's ``labeler``) also on the action-free episodes with that flow, their
+    actions inferred by it (VPT's recipe; validation stays on held-out labeled episodes)."""
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume)
     store = open_store(store_path)
@@ -379,6 +383,23 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
     languages = [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
     train, val, train_ids, val_ids = split_actions(eps, None, 0, cfg.image_size, tasks, seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
+    extra: dict[str, Any] = {}
+    if pseudo_labeler is not None:
+        labeler, ckpt = load_flow2action(pseudo_labeler, device)
+        if ckpt["config"]["inputs"] != "flow":
+            raise ConfigError(f"{pseudo_labeler}: a pseudo-labeler is a Flow2Action trained on the store's flow "
+                              f"(inputs flow), not {ckpt['config']['inputs']!r}")
+        if set(ckpt["data"]["train_episodes"]) & set(val_ids):
+            raise ConfigError(f"{pseudo_labeler} was trained on BC's validation episodes (another seed's split)")
+        flow = ckpt["data"]["flow"]
+        unlabeled = [ep for ep in store.episodes() if not ep.has_actions and ep.has_product("flow", flow)]
+        unknown = sorted({e.task or e.language for e in unlabeled} - set(tasks))
+        if unknown:
+            raise ConfigError(f"action-free episodes of tasks no labeled episode has: {', '.join(unknown)}")
+        load = stream_actions if is_streamed(train) else load_actions
+        train = join(train, load(unlabeled, None, 0, cfg.image_size, tasks,
+                                 actions=label_episodes(labeler, unlabeled, flow)))
+        extra = {"pseudo_labeled_episodes": len(unlabeled), "pseudo_labeler": str(pseudo_labeler)}
     dev = resolve_device(device)
     torch.manual_seed(seed)
     model = BCPolicyNet(cfg, tasks, languages)
@@ -398,11 +419,11 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
         return {"mse": masked_mse(m(img, tid), act, mask).item()}
 
     lineage = {"store": str(store.root), "tasks": tasks, "languages": languages,
-               "train_episodes": train_ids, "val_episodes": val_ids}
+               "train_episodes": train_ids, "val_episodes": val_ids, **extra}
     return run_training_stage(
         "bc", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
         seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint,
-        plot_groups=[("action MSE", ["train_mse", "val_mse"])])
+        plot_groups=[("action MSE", ["train_mse", "val_mse"])], report_extra=extra)
 
 
 def load_bc(run_dir: Path, device: str = "cpu") -> tuple[BCPolicyNet, dict[str, Any]]:

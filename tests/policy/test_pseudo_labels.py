@@ -105,6 +105,13 @@ def test_pseudo_label_trains_on_the_action_free_episodes(tmp_path, cli):
     err = np.mean([np.mean((labels[i] - truth[i]) ** 2) for i in truth])
     zero = np.mean([np.mean(truth[i] ** 2) for i in truth])
     assert err < 0.2 * zero, (err, zero)
+    # BC with the same labeler: the action-free episodes' 29 actions each join its 8 labeled training episodes
+    out = cli("train-bc", "--store", tmp_path / "s.zarr", "--out", tmp_path / "bc", "--preset", "tiny", "--steps",
+              "3", "--pseudo-labeler", tmp_path / "pl" / "labeler").output
+    assert "with 6 pseudo-labeled episodes" in out
+    bc = json.loads((tmp_path / "bc" / "report.json").read_text())
+    assert bc["pseudo_labeled_episodes"] == 6 and bc["train_samples"] == (8 + 6) * 29
+    assert json.loads((tmp_path / "bc" / "config.json").read_text())["data"]["val_episodes"] == cfg["data"]["val_episodes"]
     # a finished labeler is reused by a resumed run (same weights, not retrained)
     before = (tmp_path / "pl" / "labeler" / "checkpoint.pt").stat().st_mtime_ns
     cli(*args, "--out", tmp_path / "pl", "--pseudo-label", "--resume")
@@ -148,3 +155,8 @@ def test_pseudo_labeled_episodes_get_plans_like_the_labeled_ones(tmp_path, cli, 
     frame = sofdata.open_store(store).episode("ep0").frames()[0]
     obs = Observation(image=frame, state=np.zeros(39, np.float32), task="slide", language="slide the square", step=0)
     assert pol(obs).shape == (3, 4)
+    if plans == "precomputed":  # BC takes only a labeler trained on flow, with a one-line error
+        r = cli("train-bc", "--store", store, "--out", runs / "bc", "--preset", "tiny", "--steps", "2",
+                "--pseudo-labeler", runs / "f2a", ok=False)
+        assert r.exit_code == 1 and f"a Flow2Action trained on the store's flow (inputs flow), not '{inputs}'" in r.output
+        assert "Traceback" not in r.output
