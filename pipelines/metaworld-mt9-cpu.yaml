@@ -100,6 +100,15 @@
 #   train-flow2action use_frame false (the plan alone): SOF 0.720 / 0.778 / 0.742, 41 / 45 (p = 0.75).
 # Oracle (evaluate --policy oracle: the scripted expert's own tokens, seed 0): 0.54 of 90 rollouts with this file's
 # Flow2Action (SOF 0.72 on them, p = 0.002); 0.76 of 45 with a Flow2Action trained on recon, equal to SOF there (34 / 34).
+# 2026-12-18 (night), on that fresh chain, 5 seeds, pooled paired sign tests over the same init states:
+#   train-flow2action pseudo_label: true (a labeler, Flow2Action on the store's flow of the labeled training
+#   episodes, val MSE 0.020 vs 0.043 on the policy's plans, labels the 20 action-free episodes per task; Flow2Action
+#   trains on both): SOF 0.77 +- 0.02 (0.716 / 0.769 / 0.804 / 0.764 / 0.804) vs 0.74, 100 / 63 (p = 0.005);
+#   against BC 123 / 91 (p = 0.03); assembly 0.21 -> 0.42, door-open 0.85 -> 0.98. On since then (this file).
+#   With codebook 256 as well: 0.75 +- 0.02, 109 / 115 against codebook 256 alone (p = 0.74): they do not stack.
+#   BC on the same pseudo-labels (train-bc --pseudo-labeler RUNS/flow2action/seed-K/labeler; VPT's recipe, not the
+#   paper's baseline, so not in this file's table): 0.81 +- 0.02 (0.836 / 0.804 / 0.782, seeds 0-2), 83 / 41 vs
+#   BC (p < 0.001) and 71 / 41 vs SOF with pseudo-labels (p = 0.006).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr

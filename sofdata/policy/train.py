@@ -319,6 +319,8 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
 
     lineage = {"store": str(store.root), "flow": version, "tokenizer": str(tokenizer) if tokenizer else None,
                **({"policy": str(policy_run)} if cfg.inputs == "policy" else {}),
+               **({"pseudo_labeler": str(out_dir / "labeler"), "pseudo_labeled_episodes": [e.id for e in unlabeled]}
+                  if cfg.pseudo_label else {}),
                "train_episodes": train_ids, "val_episodes": val_ids}
     return run_training_stage(
         "flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
@@ -332,14 +334,20 @@ def _pseudo_labeler(store_path: Any, out: Path, cfg: Flow2ActionConfig, flow: st
                     val_ids: list[str]) -> tuple[Flow2Action, dict[str, Any]]:
     """The labeler of ``pseudo_label``: Flow2Action on the store's flow, same sizes, steps, seed and split (its
     validation episodes are Flow2Action's). A finished one in ``out`` is reused; an interrupted one resumed."""
+    want = replace(cfg, inputs="flow", pseudo_label=False)
     if not (out / "report.json").is_file():
-        train_flow2action(store_path, out, replace(cfg, inputs="flow", pseudo_label=False), flow=flow,
-                          tokenizer=tokenizer, steps=steps, seed=seed, device=device, precision=precision,
-                          resume=has_checkpoint(out))
+        train_flow2action(store_path, out, want, flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
+                          device=device, precision=precision, resume=has_checkpoint(out))
     labeler, ckpt = load_flow2action(out, device)
-    if ckpt["data"]["val_episodes"] != val_ids:
-        raise ConfigError(f"{out}: the pseudo-labeler was trained on another split; delete it to retrain")
     report = json.loads((out / "report.json").read_text())
+    # a labeler left by an earlier run of other settings is not reused (flow_scale: set from the data without a
+    # tokenizer)
+    other = [k for k, v in want.to_dict().items() if k != "flow_scale" and ckpt["config"].get(k) != v]
+    other += ["steps"] if report.get("steps") != steps else []
+    other += ["split (seed)"] if ckpt["data"]["val_episodes"] != val_ids else []
+    other += ["flow"] if ckpt["data"]["flow"] != flow else []
+    if other:
+        raise ConfigError(f"{out}: a pseudo-labeler trained with other {', '.join(other)}; delete it to retrain")
     return labeler, {"labeler_val_mse": report.get("val_mse")}
 
 

@@ -96,6 +96,7 @@ def test_pseudo_label_trains_on_the_action_free_episodes(tmp_path, cli):
     # validation is on held-out labeled episodes only, the same for the labeler
     assert lab["data"]["val_episodes"] == cfg["data"]["val_episodes"]
     assert not set(cfg["data"]["val_episodes"]) & set(truth)
+    assert sorted(cfg["data"]["pseudo_labeled_episodes"]) == sorted(truth)  # the lineage names them
     assert rep["labeler_val_mse"] == pytest.approx(json.loads((tmp_path / "pl" / "labeler" / "report.json")
                                                               .read_text())["val_mse"])
     # the labeler's actions for the action-free episodes are close to their true ones
@@ -116,6 +117,13 @@ def test_pseudo_label_trains_on_the_action_free_episodes(tmp_path, cli):
     before = (tmp_path / "pl" / "labeler" / "checkpoint.pt").stat().st_mtime_ns
     cli(*args, "--out", tmp_path / "pl", "--pseudo-label", "--resume")
     assert (tmp_path / "pl" / "labeler" / "checkpoint.pt").stat().st_mtime_ns == before
+    # one left by a run of other settings is not: a one-line error, nothing trained
+    (tmp_path / "pl" / "checkpoint.pt").unlink()
+    r = cli(*_args(tmp_path, 299), "--out", tmp_path / "pl", "--pseudo-label", ok=False)
+    assert r.exit_code == 1 and "a pseudo-labeler trained with other steps; delete it to retrain" in r.output
+    r = cli(*args, "--out", tmp_path / "pl", "--pseudo-label", "--seed", "1", ok=False)
+    assert "trained with other split (seed)" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "pl" / "checkpoint.pt").exists()
 
 
 def test_pseudo_label_with_the_in_memory_loader(tmp_path, cli, monkeypatch):
