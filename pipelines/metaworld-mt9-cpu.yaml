@@ -1,5 +1,5 @@
-# The paper's MT9 split at a CPU-feasible scale (39.0 minutes on 2 cores from an empty folder, 3 seeds, on 2026-12-18;
-# 51.5 and 62.3 minutes on 2026-12-17 before the flow gap):
+# The paper's MT9 split at a CPU-feasible scale (39.4 minutes on 2 cores from an empty folder, 3 seeds, on 2026-12-18
+# with pseudo-labels; 39.0 without them; 51.5 and 62.3 minutes on 2026-12-17 before the flow gap):
 # per task 30 episodes of which 10 action-labeled, 64x64 frames, small presets,
 # 25 seeded evaluation rollouts per task for SOF and BC, 3 training seeds for the skill policy,
 # Flow2Action and BC (one shared tokenizer); eval/results.md has mean +- SE over seeds beside the paper.
@@ -109,6 +109,12 @@
 #   BC on the same pseudo-labels (train-bc --pseudo-labeler RUNS/flow2action/seed-K/labeler; VPT's recipe, not the
 #   paper's baseline, so not in this file's table): 0.81 +- 0.02 (0.836 / 0.804 / 0.782, seeds 0-2), 83 / 41 vs
 #   BC (p < 0.001) and 71 / 41 vs SOF with pseudo-labels (p = 0.006).
+# This file from an empty folder (fresh clone of c03b715; 2026-12-18, night): 39.4 minutes (2361 s: ingest 167, flow 8,
+# tokenizer 506, tokenize 13, policy 340, Flow2Action 441, BC 250, evaluate 634 s; a test ran beside it for ~5 min):
+# SOF 0.76 +- 0.02 (0.747 / 0.742 / 0.791) vs BC 0.75 +- 0.02 (0.751 / 0.702 / 0.782, the same as before bit for bit),
+# paired 66 / 56 (p = 0.42). Its skill policy retrained differently (token accuracy within 0.004), so this is a
+# second replicate of seeds 0-2: against the fresh chain's SOF without pseudo-labels 49 / 44 (p = 0.68). The gain of
+# the 5-seed test above came mostly from seeds 3-4 (0.764 / 0.804 vs 0.716 / 0.720).
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
