@@ -8,7 +8,8 @@ frame, which pins its actions down far better than a plan does: on MetaWorld MT9
 step's action the mean of the labeler's predictions that cover it (a start t predicts the actions of frames
 t .. t+K-1), and Flow2Action trains on the labeled and the pseudo-labeled episodes together. Validation stays on
 the held-out labeled episodes and their true actions. This is the inverse-dynamics labeling of VPT (Baker et
-al., 2022), applied to Flow2Action's training set only; the skill policy and BC are unchanged.
+al., 2022), applied to Flow2Action's training set; the skill policy is unchanged. ``train_bc(pseudo_labeler=...)``
+applies the same labels to BC (VPT's recipe proper), to measure SOF against.
 """
 
 from __future__ import annotations
@@ -41,8 +42,8 @@ def label_episode(labeler: Flow2Action, flow: np.ndarray, index: np.ndarray, fra
     counts = np.zeros(num_frames - 1, np.int64)
     for s in range(0, len(index), batch):
         starts = np.arange(s, min(s + batch, len(index)))
-        plans = np.stack([take_padded(flow, int(t), k)[0] for t in starts])
-        valid = np.stack([take_padded(flow, int(t), k)[1] for t in starts])
+        padded = [take_padded(flow, int(t), k) for t in starts]
+        plans, valid = np.stack([p for p, _ in padded]), np.stack([v for _, v in padded])
         first = index[starts, 0]
         pred = labeler(torch.from_numpy(plans).float().to(dev),
                        torch.from_numpy(np.ascontiguousarray(frames[first].transpose(0, 3, 1, 2))).to(dev))

@@ -263,11 +263,9 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     if cfg.pseudo_label:
         labeler, extra = _pseudo_labeler(store_path, out_dir / "labeler", cfg, version, tokenizer, steps, seed,
                                          device, precision, val_ids)
-        unlabeled = [ep for ep in store.episodes() if not ep.has_actions and ep.has_product("flow", version)]
-        labels = label_episodes(labeler, unlabeled, version)
-        load = stream_actions if is_streamed(train) else load_actions
-        train = join(train, load(unlabeled, version, cfg.resolution, cfg.frame_size or cfg.resolution, [],
-                                 actions=labels))
+        unlabeled = action_free(store, version)
+        train = with_pseudo_labeled(train, unlabeled, labeler, version, version, cfg.resolution,
+                                    cfg.frame_size or cfg.resolution, [])
         extra["pseudo_labeled_episodes"] = len(unlabeled)
         log.info("Flow2Action: %d action-free episodes pseudo-labeled (labeler val MSE %.4f)", len(unlabeled),
                  extra["labeler_val_mse"])
@@ -327,6 +325,20 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint,
         plot_groups=[("action MSE", ["train_mse", "val_mse", "val_zero_mse"])],
         report_extra={"labeled_episodes": len(eps), **extra, **({"plans": plan_mode} if plan_mode else {})})
+
+
+def action_free(store, flow: str) -> list[Episode]:
+    """The episodes without actions that have ``flow``: what a pseudo-labeler can label."""
+    return [ep for ep in store.episodes() if not ep.has_actions and ep.has_product("flow", flow)]
+
+
+def with_pseudo_labeled(train: ActionData, unlabeled: list[Episode], labeler: Flow2Action, label_flow: str,
+                        flow: str | None, resolution: int, image_size: int, tasks: list[str]) -> ActionData:
+    """``train`` joined by the ``unlabeled`` episodes, their actions from ``labeler`` on ``label_flow``, loaded as
+    ``train`` is (streamed or in memory; ``flow``: the flow version the data carries, None for BC)."""
+    load = stream_actions if is_streamed(train) else load_actions
+    pseudo = load(unlabeled, flow, resolution, image_size, tasks, actions=label_episodes(labeler, unlabeled, label_flow))
+    return join(train, pseudo)
 
 
 def _pseudo_labeler(store_path: Any, out: Path, cfg: Flow2ActionConfig, flow: str, tokenizer: Path | None,
@@ -400,13 +412,11 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
         if set(ckpt["data"]["train_episodes"]) & set(val_ids):
             raise ConfigError(f"{pseudo_labeler} was trained on BC's validation episodes (another seed's split)")
         flow = ckpt["data"]["flow"]
-        unlabeled = [ep for ep in store.episodes() if not ep.has_actions and ep.has_product("flow", flow)]
+        unlabeled = action_free(store, flow)
         unknown = sorted({e.task or e.language for e in unlabeled} - set(tasks))
         if unknown:
             raise ConfigError(f"action-free episodes of tasks no labeled episode has: {', '.join(unknown)}")
-        load = stream_actions if is_streamed(train) else load_actions
-        train = join(train, load(unlabeled, None, 0, cfg.image_size, tasks,
-                                 actions=label_episodes(labeler, unlabeled, flow)))
+        train = with_pseudo_labeled(train, unlabeled, labeler, flow, None, 0, cfg.image_size, tasks)
         extra = {"pseudo_labeled_episodes": len(unlabeled), "pseudo_labeler": str(pseudo_labeler)}
     dev = resolve_device(device)
     torch.manual_seed(seed)
