@@ -165,6 +165,8 @@ class AblationRun(PipelineRun):
 
     def stages(self) -> list[str]:
         need = {"ingest", "evaluate", *POLICY_STAGES[self.policy]}
+        if "train-flow2action" in self.parents("train-bc"):  # BC with pseudo-labels: Flow2Action's labeler
+            need |= set(POLICY_STAGES["sof"])
         return [s for s in super().stages() if s in need]
 
     def run_dir(self, name: str, seed: int | None = None) -> Path:

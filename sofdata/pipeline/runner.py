@@ -87,6 +87,12 @@ class PipelineRun:
         """Processes for ingest and evaluate (the pipeline's ``workers``, default 1)."""
         return int(self.spec.get("workers", 1))
 
+    def parents(self, stage: str) -> tuple[str, ...]:
+        """The stages whose products ``stage`` reads (default: the one before it)."""
+        if stage == "train-bc" and self.options(stage).get("pseudo_label"):
+            return ("train-flow2action",)  # BC with pseudo-labels reads Flow2Action's labeler
+        return PARENTS.get(stage, ())
+
     # fingerprints ----------------------------------------------------------
     def ingest_fingerprint(self) -> str:
         from sofdata.sources.base import get_source
@@ -106,7 +112,7 @@ class PipelineRun:
         out = {"ingest": self.ingest_fingerprint()}
         stages = self.stages()
         for before, stage in zip(stages, stages[1:]):
-            parents = [p for p in PARENTS.get(stage, ()) if p in out] or [before]
+            parents = [p for p in self.parents(stage) if p in out] or [before]
             upstream = out[parents[0]] if len(parents) == 1 else [out[p] for p in parents]
             out[stage] = config_hash({"stage": stage, "options": self.options(stage), "upstream": upstream,
                                       "code": code_version()})
@@ -373,9 +379,14 @@ def _train_bc(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         overrides = {**_shift(opts), **_given(opts, "dim", "vision_width")}
+        # pseudo_label (VPT's recipe): the labeler that train-flow2action's pseudo_label trained for this seed
+        labeler = run.run_dir("flow2action", seed) / "labeler" if opts.get("pseudo_label") else None
+        if labeler is not None and not (labeler / "report.json").is_file():
+            raise ConfigError(f"train-bc pseudo_label: no finished labeler in {labeler} (train-flow2action with "
+                              "pseudo_label: true trains it)")
         res = train_bc(run.store, _fresh_dir(out), bc_preset(opts.get("preset", "paper"), **overrides),
-                       **_training_common(opts, seed))
-        return {k: res.report.get(k) for k in ("steps", "val_mse", "seconds")}
+                       pseudo_labeler=labeler, **_training_common(opts, seed))
+        return {k: res.report[k] for k in ("steps", "val_mse", "pseudo_labeled_episodes", "seconds") if k in res.report}
 
     return run.per_seed("train-bc", "bc", state, work)
 

@@ -44,6 +44,11 @@ def validate(doc: Any, origin: str) -> dict[str, Any]:
             props = sorted(_allowed_keys(err.schema, schema))
             allowed = f"; allowed keys: {', '.join(props)}"
         raise ConfigError(f"{origin}: invalid pipeline at {_key_path(err)}: {err.message}{allowed}")
+    stages = doc.get("stages") or {}
+    if (stages.get("train-bc") or {}).get("pseudo_label") and not (stages.get("train-flow2action") or {}).get(
+            "pseudo_label"):
+        raise ConfigError(f"{origin}: stages.train-bc.pseudo_label reads the labeler of train-flow2action; set "
+                          "stages.train-flow2action.pseudo_label: true")
     return doc
 
 

@@ -345,3 +345,65 @@ def test_ablation_table_through_the_pipeline(tmp_path, cli):
     assert {row["state"] for row in status.values()} == {"done"} and "pixels/train-idm" in status
     r = cli("run", pipe)
     assert "running" not in r.output and r.output.count("up to date, skipped") >= 8
+
+
+def test_bc_pseudo_label_reads_flow2actions_labeler_and_is_validated(tmp_path):
+    """train-bc pseudo_label (VPT's recipe) needs Flow2Action's pseudo_label; it then goes stale with Flow2Action
+    (whose labeler it reads), and a variant with it runs Flow2Action's chain (shared with the pipeline)."""
+    from sofdata.pipeline.ablations import ablation_status
+
+    doc = _demo_doc(tmp_path)
+    doc["stages"]["train-bc"]["pseudo_label"] = True
+    with pytest.raises(ConfigError, match="train-bc.pseudo_label reads the labeler of train-flow2action; set "
+                                          "stages.train-flow2action.pseudo_label: true"):
+        validate(json.loads(json.dumps(doc)), "x")
+    doc["stages"]["train-bc"]["pseudo_label"] = "yes"
+    with pytest.raises(ConfigError, match="pseudo_label"):
+        validate(json.loads(json.dumps(doc)), "x")
+    doc["stages"]["train-bc"].pop("pseudo_label")
+    doc["stages"]["train-flow2action"]["pseudo_label"] = True
+
+    def prints(bc_pl: bool, f2a_steps: int) -> dict[str, str]:
+        d = json.loads(json.dumps(doc))
+        d["stages"]["train-bc"]["pseudo_label"] = bc_pl
+        d["stages"]["train-flow2action"]["steps"] = f2a_steps
+        return PipelineRun(validate(d, "x")).fingerprints()
+
+    plain, pl = prints(False, 5), prints(True, 5)
+    assert pl["train-bc"] != plain["train-bc"] and pl["evaluate"] != plain["evaluate"]
+    assert prints(False, 6)["train-bc"] == plain["train-bc"]  # the paper's BC does not read Flow2Action
+    assert prints(True, 6)["train-bc"] != pl["train-bc"]  # BC with pseudo-labels reads its labeler
+    doc["ablations"] = [{"name": "bc-pl", "policy": "bc", "set": ["train-bc.pseudo_label=true"]},
+                        {"name": "bc-wide", "policy": "bc", "set": ["train-bc.dim=64"]}]
+    status = [s.stage for s in ablation_status(PipelineRun(load_pipeline(_write(tmp_path, doc))))]
+    assert [s for s in status if s.startswith("bc-pl/")] == [
+        f"bc-pl/{s}" for s in ("ingest", "flow", "train-tokenizer", "tokenize", "train-policy", "train-flow2action",
+                               "train-bc", "evaluate")]
+    assert [s for s in status if s.startswith("bc-wide/")] == ["bc-wide/ingest", "bc-wide/train-bc", "bc-wide/evaluate"]
+
+
+def test_bc_pseudo_label_variant_through_the_pipeline(tmp_path, cli):
+    """The VPT row: a variant whose BC also learns from the action-free videos, labeled by the pipeline's own
+    Flow2Action labeler; only BC and its evaluation run, the paper's BC row stays as it was."""
+    pytest.importorskip("metaworld")
+    doc = _demo_doc(tmp_path)
+    doc["sources"][0]["options"].update({"tasks": ["handle-press"], "episodes": 3, "labeled": 2})
+    for stage in ("train-tokenizer", "train-policy", "train-flow2action", "train-bc"):
+        doc["stages"][stage]["steps"] = 2
+    doc["stages"]["train-tokenizer"]["horizon"] = 8
+    doc["stages"]["flow"]["preset"] = "fast"
+    doc["stages"]["train-flow2action"]["pseudo_label"] = True
+    doc["stages"]["evaluate"].update({"episodes": 1, "max_steps": 8, "videos": 0, "offline": False})
+    doc["ablations"] = [{"name": "bc-pl", "policy": "bc", "set": ["train-bc.pseudo_label=true"]}]
+    cli("run", _write(tmp_path, doc))
+    rows = {(r["variant"], r["policy"]): r for r in json.loads((tmp_path / "runs" / "ablations.json").read_text())["rows"]}
+    assert list(rows) == [("pipeline", "sof"), ("pipeline", "bc"), ("bc-pl", "bc")]
+    row = rows[("bc-pl", "bc")]
+    assert row["error"] is None and 0 <= row["overall"] <= 1 and row["trained"] == ["train-bc", "evaluate"]
+    assert row["shared"] == ["ingest", "flow", "train-tokenizer", "tokenize", "train-policy", "train-flow2action"]
+    vpt = json.loads((tmp_path / "runs" / "ablations" / "bc-pl" / "bc" / "report.json").read_text())
+    lineage = json.loads((tmp_path / "runs" / "ablations" / "bc-pl" / "bc" / "config.json").read_text())["data"]
+    assert vpt["pseudo_labeled_episodes"] == 1 and lineage["pseudo_labeler"] == str(tmp_path / "runs" / "flow2action"
+                                                                                    / "labeler")
+    base = json.loads((tmp_path / "runs" / "bc" / "report.json").read_text())
+    assert "pseudo_labeled_episodes" not in base and vpt["train_samples"] > base["train_samples"]
