@@ -115,6 +115,16 @@
 # paired 66 / 56 (p = 0.42). Its skill policy retrained differently (token accuracy within 0.004), so this is a
 # second replicate of seeds 0-2: against the fresh chain's SOF without pseudo-labels 49 / 44 (p = 0.68). The gain of
 # the 5-seed test above came mostly from seeds 3-4 (0.764 / 0.804 vs 0.716 / 0.720).
+# 2026-12-21: this file from an empty folder again (a test suite ran beside it for its first 12 minutes: 64.6 minutes,
+# tokenizer 1322 s instead of 506): SOF 0.747 / 0.742 / 0.791 and BC 0.751 / 0.702 / 0.782, the 2026-12-18 run's
+# figures seed for seed (paired 66 / 56, p = 0.42). On that chain (pooled paired sign tests, same init states):
+#   BC with pseudo-labels as an ablation row (ablations: [{name: bc-pseudo-label, policy: bc, set:
+#   [train-bc.pseudo_label=true]}]; VPT's recipe, the labelers of train-flow2action; 597 s more): 0.79 +- 0.01
+#   (0.813 / 0.773 / 0.773), 68 / 40 vs BC (p = 0.009), 59 / 41 vs SOF (p = 0.09). Not on by default (time budget).
+#   train-flow2action frame_size 32 with pool spatial_softmax (BC's view of the frame), with pseudo_label, 5 seeds
+#   (seeds 3-4 added to the chain): SOF 0.78 +- 0.01 (0.756 / 0.800 / 0.796 / 0.747 / 0.778) vs 0.76 +- 0.01
+#   (0.747 / 0.742 / 0.791 / 0.738 / 0.782), 78 / 61 (p = 0.18); val MSE lower on all 5 seeds (0.034-0.044 vs
+#   0.037-0.048); seeds 0-2 against BC 75 / 49 (p = 0.02), against BC with pseudo-labels 54 / 52. Not adopted.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr

@@ -305,9 +305,8 @@ def test_paper_ablations_expand_for_the_pipeline(tmp_path):
         load_pipeline(_write(tmp_path, doc))
 
 
-@pytest.mark.slow
-def test_ablation_table_through_the_pipeline(tmp_path, cli):
-    """One `sofdata run` writes the table with every row; a rerun runs nothing; shared stages are not rerun."""
+def _tiny_metaworld_doc(tmp_path):
+    """The demo pipeline at the smallest size that runs: one task, 3 episodes (2 labeled), 2 steps a stage."""
     pytest.importorskip("metaworld")
     doc = _demo_doc(tmp_path)
     doc["sources"][0]["options"].update({"tasks": ["handle-press"], "episodes": 3, "labeled": 2})
@@ -316,6 +315,13 @@ def test_ablation_table_through_the_pipeline(tmp_path, cli):
     doc["stages"]["train-tokenizer"]["horizon"] = 8
     doc["stages"]["flow"]["preset"] = "fast"
     doc["stages"]["evaluate"].update({"episodes": 1, "max_steps": 8, "videos": 0, "offline": False})
+    return doc
+
+
+@pytest.mark.slow
+def test_ablation_table_through_the_pipeline(tmp_path, cli):
+    """One `sofdata run` writes the table with every row; a rerun runs nothing; shared stages are not rerun."""
+    doc = _tiny_metaworld_doc(tmp_path)
     doc["ablations"] = "paper"
     pipe = _write(tmp_path, doc)
     r = cli("run", pipe)
@@ -385,15 +391,8 @@ def test_bc_pseudo_label_reads_flow2actions_labeler_and_is_validated(tmp_path):
 def test_bc_pseudo_label_variant_through_the_pipeline(tmp_path, cli):
     """The VPT row: a variant whose BC also learns from the action-free videos, labeled by the pipeline's own
     Flow2Action labeler; only BC and its evaluation run, the paper's BC row stays as it was."""
-    pytest.importorskip("metaworld")
-    doc = _demo_doc(tmp_path)
-    doc["sources"][0]["options"].update({"tasks": ["handle-press"], "episodes": 3, "labeled": 2})
-    for stage in ("train-tokenizer", "train-policy", "train-flow2action", "train-bc"):
-        doc["stages"][stage]["steps"] = 2
-    doc["stages"]["train-tokenizer"]["horizon"] = 8
-    doc["stages"]["flow"]["preset"] = "fast"
+    doc = _tiny_metaworld_doc(tmp_path)
     doc["stages"]["train-flow2action"]["pseudo_label"] = True
-    doc["stages"]["evaluate"].update({"episodes": 1, "max_steps": 8, "videos": 0, "offline": False})
     doc["ablations"] = [{"name": "bc-pl", "policy": "bc", "set": ["train-bc.pseudo_label=true"]}]
     cli("run", _write(tmp_path, doc))
     rows = {(r["variant"], r["policy"]): r for r in json.loads((tmp_path / "runs" / "ablations.json").read_text())["rows"]}
