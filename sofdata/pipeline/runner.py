@@ -4,7 +4,8 @@ Each stage has a fingerprint: the hash of its options, the code version and
 the fingerprints of the stages it reads (ingest: of its source files), so a
 change upstream makes everything downstream stale, and only that: a stage
 reads the stage before it, except those in ``PARENTS`` (BC reads only the
-ingested episodes, so a new Flow2Action option leaves its runs valid). The state of every stage
+ingested episodes, so a new Flow2Action option leaves its runs valid; with
+``pseudo_label`` it reads Flow2Action's labeler: ``PipelineRun.parents``). The state of every stage
 (fingerprint, when it ran, what it produced) is kept in
 ``<runs>/pipeline-state.json``. Inside a stage the work is incremental anyway
 (ingest and flow only touch new episodes).
