@@ -81,7 +81,7 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
     doc["store"], doc["runs"] = str(tmp_path / "s.zarr"), str(tmp_path / "runs")
     doc["stages"]["train-flow2action"].pop("inputs", None)
     base = PipelineRun(validate(json.loads(json.dumps(doc)), "x")).fingerprints()
-    for stage, key, value in (("flow", "gap", 5), ("flow", "gap_seconds", 0.3), ("train-tokenizer", "moving_weight", 3.5), ("train-tokenizer", "causal_decode", False),
+    for stage, key, value in (("flow", "gap", 5), ("flow", "gap_seconds", 0.3), ("train-tokenizer", "moving_weight", 3.5), ("train-tokenizer", "causal_decode", False), ("train-tokenizer", "downsample", 2),
                               ("train-flow2action", "inputs", "recon"), ("train-flow2action", "inputs", "policy"),
                               ("train-flow2action", "frame_size", 32), ("train-flow2action", "shift", 1), ("train-flow2action", "plan_steps", 16), ("train-flow2action", "pool", "spatial_softmax"),
                               ("train-policy", "shift", 2), ("train-policy", "lead_tokens", 2),
@@ -89,7 +89,8 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
                               ("train-policy", "dim", 256), ("train-policy", "layers", 4),
                               ("train-policy", "vision_width", 32), ("train-bc", "dim", 256),
                               ("train-bc", "vision_width", 32), ("train-flow2action", "use_frame", False),
-                              ("train-flow2action", "pseudo_label", True)):
+                              ("train-flow2action", "pseudo_label", True),
+                              ("train-flow2action", "task_embedding", "learned")):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value
@@ -101,7 +102,7 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
         bad = json.loads(json.dumps(doc))
         bad["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         bad["stages"][stage][key] = {"inputs": "pixels", "causal_decode": "yes", "pool": "max", "use_frame": "no",
-                                          "pseudo_label": "yes"}.get(key, -1)
+                                          "pseudo_label": "yes", "task_embedding": "onehot"}.get(key, -1)
         with pytest.raises(ConfigError, match=key if key != "inputs" else "allowed: flow, recon"):
             validate(bad, "x")
 
@@ -125,6 +126,29 @@ def test_moving_weight_loss_and_lineage(tmp_path, cli):
     saved = json.loads((tmp_path / "tok" / "config.json").read_text())["config"]
     assert saved["moving_weight"] == 2.0 and saved["flow_mean_abs"] > 0
     assert run.report["steps"] == 2
+
+
+def test_tokenizer_downsample_sets_steps_per_token_through_cli_tokens_and_closed_loop(tmp_path, cli):
+    store = _store(tmp_path / "s.zarr")
+    cli("flow", "--store", store.root, "--estimator", "dis", "--preset", "fast")
+    runs = tmp_path / "runs"
+    cli("train-tokenizer", "--store", store.root, "--out", runs / "tok", "--preset", "tiny", "--steps", "2",
+        "--horizon", "8", "--downsample", "2", "--causal-decode")
+    assert json.loads((runs / "tok" / "config.json").read_text())["config"]["downsample"] == 2
+    cli("tokenize", "--store", store.root, "--tokenizer", runs / "tok")
+    store = sofdata.open_store(store.root)
+    version = store.resolve_product("skills", None)
+    assert store.product_version("skills", version).record["num_tokens"] == 4  # 8 steps, 2 a token
+    codes, _ = next(iter(store.episodes())).skills(version)
+    assert codes.shape[1] == 4
+    from sofdata.eval.closed_loop import acting_tokens
+    from sofdata.skills.train import load_tokenizer
+
+    tok, _ = load_tokenizer(runs / "tok", "cpu")
+    assert acting_tokens(tok.cfg, 4, 4) == 2  # the first 4 plan steps read the first 2 of the 4 codes
+    bad = cli("train-tokenizer", "--store", store.root, "--out", runs / "tok3", "--preset", "tiny", "--steps", "2",
+              "--horizon", "12", "--downsample", "3", ok=False)
+    assert bad.exit_code != 0 and "downsample must be a power of two" in bad.output and "Traceback" not in bad.output
 
 
 def test_flow2action_trained_on_tokenizer_reconstructions(tmp_path, cli):

@@ -106,6 +106,10 @@ def train_flow2action_cmd(
                                                "on the store's flow of the labeled training episodes, in "
                                                "OUT/labeler) infers their actions first. Validation stays on "
                                                "held-out labeled episodes.")] = False,
+    task_embedding: Annotated[str, typer.Option(help="none: the paper's Flow2Action (plan and frame); learned: a "
+                                                "per-task embedding beside them, as BC reads; text: the "
+                                                "instruction's sentence embedding (extra 'text'). The "
+                                                "pseudo-labeler never reads the task.")] = "none",
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
@@ -114,7 +118,8 @@ def train_flow2action_cmd(
 
     run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow'), frame_size=frame_size,
                                                 shift=shift, plan_steps=plan_steps, pool=pool, use_frame=use_frame,
-                                                pseudo_label=pseudo_label), flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
+                                                pseudo_label=pseudo_label, task_embedding=task_embedding),
+                            flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision, policy_run=policy_run,
                             checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))

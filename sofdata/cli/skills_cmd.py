@@ -61,6 +61,8 @@ def train_tokenizer_cmd(
     epochs: EpochsOpt = None,
     resolution: Annotated[int | None, typer.Option(help="Flow working resolution RxR (preset default).", min=8, max=1024)] = None,
     horizon: Annotated[int | None, typer.Option(help="Skill block size H (flow steps per segment).", min=1, max=1024)] = None,
+    downsample: Annotated[int | None, typer.Option(help="Flow steps per skill token: 1, 2, 4 (the paper's), 8 or 16; "
+                                                   "H / downsample tokens per segment.", min=1, max=16)] = None,
     causal_decode: Annotated[bool, typer.Option(
         "--causal-decode/--full-decode",
         help="Decoder reads, for plan step t, only the codes of its own and earlier blocks (j <= t / downsample): "
@@ -81,7 +83,7 @@ def train_tokenizer_cmd(
     from sofdata.skills.model import preset as make_preset
     from sofdata.skills.train import train_tokenizer
 
-    overrides = {k: v for k, v in {"resolution": resolution, "horizon": horizon}.items() if v}
+    overrides = {k: v for k, v in {"resolution": resolution, "horizon": horizon, "downsample": downsample}.items() if v}
     if codebook is not None:
         overrides["fsq_levels"] = codebook_levels(codebook)
     cfg = make_preset(preset, **overrides, causal_decode=causal_decode)

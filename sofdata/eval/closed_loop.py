@@ -122,7 +122,8 @@ class SOFPolicy(TokenPlanner):
     def __call__(self, obs: Observation) -> np.ndarray:
         plans = self.acting_plans(obs.image, obs.task)
         actions = self.f2a(torch.from_numpy(plans).to(self.device),
-                           self._tensor(obs.image, self.f2a.image_size, len(plans))).mean(0)
+                           self._tensor(obs.image, self.f2a.image_size, len(plans)),
+                           self.f2a.task_ids([obs.task] * len(plans), self.device)).mean(0)
         return actions[: self.execute_steps].cpu().numpy()
 
 

@@ -88,7 +88,8 @@ class OracleSkillPolicy:
         tokens, _ = self.expert_tokens(obs)
         plan = decode_plan(self.tokenizer, tokens[None], obs.image[None], self.device, steps=self.f2a.steps)
         image = frame_tensor(obs.image, self.f2a.image_size, self.device)
-        actions = self.f2a(torch.from_numpy(plan).to(self.device), image)[0]
+        actions = self.f2a(torch.from_numpy(plan).to(self.device), image,
+                           self.f2a.task_ids([obs.task], self.device))[0]
         return actions[: self.execute_steps].cpu().numpy()
 
     def release(self) -> None:

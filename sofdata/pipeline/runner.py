@@ -301,7 +301,8 @@ def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, An
 
     if opts.get("target", "flow") == "pixels":  # the pixel ablation: skills of next-frame pixels
         return _train_pixel_tokenizer(run, opts, state)
-    overrides = {k: opts[k] for k in ("resolution", "horizon", "moving_weight", "causal_decode") if k in opts}
+    overrides = {k: opts[k] for k in ("resolution", "horizon", "downsample", "moving_weight", "causal_decode")
+                 if k in opts}
     if "codebook" in opts:
         overrides["fsq_levels"] = codebook_levels(opts["codebook"])
     res = train_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")), preset(opts.get("preset", "paper"), **overrides),
@@ -362,7 +363,8 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], state: dict[str, 
     overrides = {"inputs": opts.get("inputs", "recon"),  # measured (issue 15): recon beats flow in closed loop
                  "frame_size": opts.get("frame_size", 0), "plan_steps": opts.get("plan_steps", 0),
                  "pool": opts.get("pool", "avg"), "use_frame": opts.get("use_frame", True),
-                 "pseudo_label": opts.get("pseudo_label", False), **_shift(opts)}
+                 "pseudo_label": opts.get("pseudo_label", False),
+                 "task_embedding": opts.get("task_embedding", "none"), **_shift(opts)}
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         res = train_flow2action(run.store, _fresh_dir(out), f2a_preset(opts.get("preset", "paper"), **overrides),

@@ -2,7 +2,8 @@
 
 Input: the plan (H flow fields at the tokenizer's working resolution,
 normalised by its flow scale) stacked as 2H channels, plus the current frame
-(3 channels, same size). Output: H actions (or the first ``plan_steps`` of the plan in, as many actions out). Trained on ground-truth flow of the
+(3 channels, same size), and with ``task_embedding`` the task (as BC and the skill policy see it). Output: H
+actions (or the first ``plan_steps`` of the plan in, as many actions out). Trained on ground-truth flow of the
 action-labeled episodes; at run time it reads flow decoded from predicted tokens.
 """
 
@@ -16,6 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sofdata.errors import ConfigError
+from sofdata.policy.text import TaskEmbedding
 from sofdata.policy.vision import ResNet
 from sofdata.train.presets import from_preset
 
@@ -49,6 +51,10 @@ class Flow2ActionConfig:
     # Train on the action-free episodes too, their actions inferred by a labeler: a Flow2Action trained first on
     # the store's flow of the labeled training episodes (policy/pseudo_labels.py).
     pseudo_label: bool = False
+    # The task beside the plan: "none" (the paper's Flow2Action: flow and frame only), "learned" (a per-task
+    # embedding, as BC's) or "text" (the instruction's sentence embedding). Not the paper's; the pseudo-labeler
+    # never sees it (it labels from the flow an episode shows).
+    task_embedding: str = "none"
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128
@@ -58,11 +64,20 @@ class Flow2ActionConfig:
 
 
 POOLS = ("avg", "spatial_softmax")
+TASK_EMBEDDINGS = ("none", "learned", "text")
+TASK_DIM = 64  # width of the task vector joined to the backbone's features
 
 
 def check_pool(pool: str) -> None:
     if pool not in POOLS:
         raise ConfigError(f"Flow2Action pool {pool!r}: allowed: {', '.join(POOLS)}")
+
+
+def check_config(cfg: Flow2ActionConfig) -> None:
+    """The choices ``Flow2Action`` checks, before any data is read."""
+    check_pool(cfg.pool)
+    if cfg.task_embedding not in TASK_EMBEDDINGS:
+        raise ConfigError(f"Flow2Action task_embedding {cfg.task_embedding!r}: allowed: {', '.join(TASK_EMBEDDINGS)}")
 
 
 F2A_PRESETS = {"paper": {}, "tiny": {"width": 16, "stages": 3, "batch": 64, "lr": 1e-3}}
@@ -73,18 +88,33 @@ def f2a_preset(name: str, **overrides: Any) -> Flow2ActionConfig:
 
 
 class Flow2Action(nn.Module):
-    """flow (B,H,R,R,2) in pixels + frame (B,3,R,R) uint8-range -> actions (B,H,A)."""
+    """flow (B,H,R,R,2) in pixels + frame (B,3,R,R) uint8-range (+ task ids) -> actions (B,H,A).
 
-    def __init__(self, cfg: Flow2ActionConfig) -> None:
+    ``tasks`` (and their ``languages``) name the task ids; only a ``task_embedding`` other than "none" needs them.
+    """
+
+    def __init__(self, cfg: Flow2ActionConfig, tasks: list[str] | None = None,
+                 languages: list[str] | None = None) -> None:
         super().__init__()
         self.cfg = cfg
         if not 0 <= cfg.plan_steps <= cfg.horizon:
             raise ConfigError(f"Flow2Action plan_steps {cfg.plan_steps} must be in 0..horizon ({cfg.horizon})")
-        check_pool(cfg.pool)
+        check_config(cfg)
         in_ch = 2 * self.steps + (3 if cfg.use_frame else 0)
         self.backbone = ResNet(in_ch, cfg.width, cfg.stages, pool=cfg.pool)
-        self.head = nn.Sequential(nn.Linear(self.backbone.out_channels, 256), nn.ReLU(),
+        self.task = None
+        features = self.backbone.out_channels
+        if cfg.task_embedding != "none":
+            if not tasks:
+                raise ConfigError(f"Flow2Action task_embedding {cfg.task_embedding!r} needs the task names")
+            self.task = TaskEmbedding(tasks, TASK_DIM, cfg.task_embedding, languages)
+            features += TASK_DIM
+        self.head = nn.Sequential(nn.Linear(features, 256), nn.ReLU(),
                                   nn.Linear(256, self.steps * cfg.action_dim))
+
+    def task_ids(self, names: list[str], device: torch.device | str = "cpu") -> torch.Tensor | None:
+        """The ids ``forward`` takes for these task names (None when it reads no task)."""
+        return None if self.task is None else self.task.index(names).to(device)
 
     @property
     def steps(self) -> int:
@@ -96,7 +126,8 @@ class Flow2Action(nn.Module):
         """Side of the frame ``forward`` takes."""
         return self.cfg.frame_size or self.cfg.resolution
 
-    def forward(self, flow: torch.Tensor, frame: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, flow: torch.Tensor, frame: torch.Tensor | None = None,
+                task_ids: torch.Tensor | None = None) -> torch.Tensor:
         """(B,H,R,R,2) plan (only its first ``steps`` are read) -> (B,steps,A) actions."""
         b = flow.shape[0]
         flow = flow[:, : self.steps]
@@ -105,4 +136,10 @@ class Flow2Action(nn.Module):
             x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False)
         if self.cfg.use_frame:
             x = torch.cat([x, frame.float() / 127.5 - 1.0], 1)
-        return torch.tanh(self.head(self.backbone(x))).view(b, self.steps, self.cfg.action_dim)
+        z = self.backbone(x)
+        if self.task is not None:
+            if task_ids is None:
+                raise ConfigError("this Flow2Action reads the task (task_embedding "
+                                  f"{self.cfg.task_embedding!r}): pass its task ids")
+            z = torch.cat([z, self.task(task_ids)], 1)
+        return torch.tanh(self.head(z)).view(b, self.steps, self.cfg.action_dim)

@@ -326,9 +326,10 @@ def decompose(
             act = np.stack([take_padded(actions, int(t), h)[0] for t in f0])
             aval = np.stack([take_padded(actions, int(t), h)[1] for t in f0]) & valid
             frame_t = _to(f2a_frames[f0].transpose(0, 3, 1, 2), dev)
+            task_t = f2a.task_ids([ep.task or ep.language] * len(st), dev)
 
             def f2a_act(plan: np.ndarray) -> np.ndarray:
-                return f2a(_to(plan.astype(np.float32), dev), frame_t).cpu().numpy()
+                return f2a(_to(plan.astype(np.float32), dev), frame_t, task_t).cpu().numpy()
 
             def f2a_err(plan: np.ndarray, key: str, pred: np.ndarray | None = None) -> None:
                 pred = f2a_act(plan) if pred is None else pred
@@ -372,7 +373,8 @@ def decompose(
                 + (f" (policy trained on {len(pol_seen)} of these episodes)" if pol_seen else "") for d in decodings},
              "policy-mean": f"(c) Flow2Action on policy tokens (topk, mean action of {samples} samples)"
                 + (f" (policy trained on {len(pol_seen)} of these episodes)" if pol_seen else ""),
-             "f2a-zero": "(d) Flow2Action on zero flow (its frame input only)",
+             "f2a-zero": "(d) Flow2Action on zero flow (its frame " + ("and task inputs only)" if f2a.task is not None
+                                                                         else "input only)"),
              "bc": f"BC (trained on {len(bc_seen)} of these episodes)" if bc_seen else "BC",
              "zero": "zero action / zero flow"}
     rows = [accs[k].row(names[k]) for k in accs if accs[k].samples and (k != "bc" or bc is not None)]

@@ -30,11 +30,11 @@ if TYPE_CHECKING:
 
 @torch.no_grad()
 def label_episode(labeler: Flow2Action, flow: np.ndarray, index: np.ndarray, frames: np.ndarray,
-                  num_frames: int, batch: int = 256) -> np.ndarray:
+                  num_frames: int, batch: int = 256, task: str | None = None) -> np.ndarray:
     """(num_frames - 1, A) actions for one episode from its flow (T',R,R,2 px at the labeler's resolution, the
     field starting at frame ``index[t, 0]``) and its frames (T,s,s,3 at the labeler's image size): each frame's
     action is the mean of the predictions that cover it. Frames no prediction covers copy the nearest one
-    before them."""
+    before them. ``task``: the episode's, for a labeler that reads the task."""
     cfg = labeler.cfg
     k = labeler.steps
     dev = next(labeler.parameters()).device
@@ -46,7 +46,8 @@ def label_episode(labeler: Flow2Action, flow: np.ndarray, index: np.ndarray, fra
         plans, valid = np.stack([p for p, _ in padded]), np.stack([v for _, v in padded])
         first = index[starts, 0]
         pred = labeler(torch.from_numpy(plans).float().to(dev),
-                       torch.from_numpy(np.ascontiguousarray(frames[first].transpose(0, 3, 1, 2))).to(dev))
+                       torch.from_numpy(np.ascontiguousarray(frames[first].transpose(0, 3, 1, 2))).to(dev),
+                       labeler.task_ids([task] * len(starts), dev) if labeler.task is not None else None)
         pred = pred.cpu().numpy()
         for j, f0 in enumerate(first):
             frames_j = f0 + np.arange(k)
@@ -68,7 +69,7 @@ def label_episodes(labeler: Flow2Action, episodes: list[Episode], flow: str) -> 
     for ep in episodes:
         f = resize_flow(ep.flow(flow), labeler.cfg.resolution)
         out[ep.id] = label_episode(labeler, f, ep.flow_index(flow), ep.frames(size=labeler.image_size),
-                                   ep.num_frames)
+                                   ep.num_frames, task=ep.task or ep.language)
     return out
 
 

@@ -15,7 +15,7 @@ import torch
 from sofdata.errors import ConfigError, ProductError
 from sofdata.policy.augment import random_shift
 from sofdata.policy.bc import BCConfig, BCPolicyNet
-from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig, check_pool
+from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig, check_config
 from sofdata.policy.pseudo_labels import join, label_episodes
 from sofdata.policy.recon_plans import (
     attach_policy_plans,
@@ -201,7 +201,8 @@ def split_actions(eps: list[Episode], flow: str | None, resolution: int, image_s
 
 
 def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.device):
-    flows, frames, acts, masks = [], [], [], []
+    """-> (plans (B,H,R,R,2), frames (B,3,s,s), actions (B,H,A), action masks (B,H), task ids (B,))."""
+    flows, frames, acts, masks, tids = [], [], [], [], []
     made = data.planner.plans(data, rows) if data.planner is not None else None
     for j, (e, s) in enumerate(data.samples[rows]):
         if made is not None:
@@ -215,8 +216,9 @@ def f2a_batch(data: ActionData, rows: np.ndarray, horizon: int, device: torch.de
         frames.append(data.frames[e][data.starts[e][s, 0]])
         acts.append(a)
         masks.append(m)
+        tids.append(data.task_ids[e])
     to = lambda x: torch.from_numpy(np.stack(x)).to(device)  # noqa: E731
-    return to(flows), to(frames).permute(0, 3, 1, 2), to(acts).float(), to(masks).float()
+    return to(flows), to(frames).permute(0, 3, 1, 2), to(acts).float(), to(masks).float(), to(np.array(tids))
 
 
 def shift_plan(flow: torch.Tensor, frame: torch.Tensor, rows: np.ndarray, pad: int,
@@ -243,7 +245,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
                       resume: bool = False, precision: str = "fp32", on_log: LogFn | None = None,
                       checkpoint: Cadence | None = None, policy_run: Path | None = None) -> RunResult:
     out_dir = Path(out_dir)
-    check_pool(cfg.pool)  # before any data is read
+    check_config(cfg)  # before any data is read
     check_fresh(out_dir, resume)
     store = open_store(store_path)
     if tokenizer is not None:  # match the plans the tokenizer decodes: resolution, horizon, scale, flow
@@ -253,8 +255,12 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         flow = flow or tok["data"]["flow"]
     version = store.resolve_product("flow", flow)
     eps = labeled_episodes(store, version)
+    # the task ids of the samples, BC's way of naming them: only a task_embedding reads them (the paper's
+    # Flow2Action is task-agnostic: it may pseudo-label tasks no labeled episode shows)
+    tasks = sorted({e.task or e.language for e in eps}) if cfg.task_embedding != "none" else []
+    languages = [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
     train, val, train_ids, val_ids = split_actions(eps, version, cfg.resolution, cfg.frame_size or cfg.resolution,
-                                                   [], seed)
+                                                   tasks, seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
     if cfg.inputs not in ("flow", "recon", "policy"):
         raise ConfigError(f"Flow2Action inputs {cfg.inputs!r}: expected flow, recon or policy")
@@ -264,8 +270,10 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         labeler, extra = _pseudo_labeler(store_path, out_dir / "labeler", cfg, version, tokenizer, steps, seed,
                                          device, precision, val_ids)
         unlabeled = action_free(store, version)
+        if tasks:
+            check_tasks_known(unlabeled, tasks)
         train = with_pseudo_labeled(train, unlabeled, labeler, version, version, cfg.resolution,
-                                    cfg.frame_size or cfg.resolution, [])
+                                    cfg.frame_size or cfg.resolution, tasks)
         extra["pseudo_labeled_episodes"] = len(unlabeled)
         log.info("Flow2Action: %d action-free episodes pseudo-labeled (labeler val MSE %.4f)", len(unlabeled),
                  extra["labeler_val_mse"])
@@ -294,22 +302,22 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         cfg = replace(cfg, flow_scale=float(max(np.concatenate([f.reshape(-1) for f in train.flows]).std(), 1e-3)))
     dev = resolve_device(device)
     torch.manual_seed(seed)
-    model = Flow2Action(cfg)
+    model = Flow2Action(cfg, tasks or None, languages or None)
     vrows = np.arange(min(len(val.samples), 1024))
 
     batch = prefetching(lambda rows: f2a_batch(train, rows, cfg.horizon, torch.device("cpu")), train,
                         num_samples=len(train.samples), batch=cfg.batch, seed=seed, steps=steps)
 
     def loss(net, rows):
-        flow_t, frame, act, mask = (t.to(dev) for t in batch(rows))
+        flow_t, frame, act, mask, tid = (t.to(dev) for t in batch(rows))
         flow_t, frame = shift_plan(flow_t, frame, rows, cfg.shift, seed)
-        pred = net(flow_t, frame)
+        pred = net(flow_t, frame, tid)
         value = masked_mse(pred, act[:, : pred.shape[1]], mask[:, : pred.shape[1]])
         return value, {"mse": value.item()}
 
     def evaluate(m):
-        flow_t, frame, act, mask = f2a_batch(val, vrows, cfg.horizon, dev)
-        pred = m(flow_t, frame)
+        flow_t, frame, act, mask, tid = f2a_batch(val, vrows, cfg.horizon, dev)
+        pred = m(flow_t, frame, tid)
         act, mask = act[:, : pred.shape[1]], mask[:, : pred.shape[1]]
         mae = ((pred - act).abs().mean(-1) * mask).sum() / mask.sum()
         zero = masked_mse(torch.zeros_like(act), act, mask)
@@ -319,7 +327,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
                **({"policy": str(policy_run)} if cfg.inputs == "policy" else {}),
                **({"pseudo_labeler": str(out_dir / "labeler"), "pseudo_labeled_episodes": [e.id for e in unlabeled]}
                   if cfg.pseudo_label else {}),
-               "train_episodes": train_ids, "val_episodes": val_ids}
+               "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
     return run_training_stage(
         "flow2action", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
         seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint,
@@ -330,6 +338,13 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
 def action_free(store, flow: str) -> list[Episode]:
     """The episodes without actions that have ``flow``: what a pseudo-labeler can label."""
     return [ep for ep in store.episodes() if not ep.has_actions and ep.has_product("flow", flow)]
+
+
+def check_tasks_known(unlabeled: list[Episode], tasks: list[str]) -> None:
+    """Pseudo-labeled episodes join a training set whose task ids name only the labeled episodes' tasks."""
+    unknown = sorted({e.task or e.language for e in unlabeled} - set(tasks))
+    if unknown:
+        raise ConfigError(f"action-free episodes of tasks no labeled episode has: {', '.join(unknown)}")
 
 
 def with_pseudo_labeled(train: ActionData, unlabeled: list[Episode], labeler: Flow2Action, label_flow: str,
@@ -346,7 +361,7 @@ def _pseudo_labeler(store_path: Any, out: Path, cfg: Flow2ActionConfig, flow: st
                     val_ids: list[str]) -> tuple[Flow2Action, dict[str, Any]]:
     """The labeler of ``pseudo_label``: Flow2Action on the store's flow, same sizes, steps, seed and split (its
     validation episodes are Flow2Action's). A finished one in ``out`` is reused; an interrupted one resumed."""
-    want = replace(cfg, inputs="flow", pseudo_label=False)
+    want = replace(cfg, inputs="flow", pseudo_label=False, task_embedding="none")
     if not (out / "report.json").is_file():
         train_flow2action(store_path, out, want, flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                           device=device, precision=precision, resume=has_checkpoint(out))
@@ -354,7 +369,8 @@ def _pseudo_labeler(store_path: Any, out: Path, cfg: Flow2ActionConfig, flow: st
     report = json.loads((out / "report.json").read_text())
     # a labeler left by an earlier run of other settings is not reused (flow_scale: set from the data without a
     # tokenizer)
-    other = [k for k, v in want.to_dict().items() if k != "flow_scale" and ckpt["config"].get(k) != v]
+    had = labeler.cfg.to_dict()  # a checkpoint from before an option was added: its default
+    other = [k for k, v in want.to_dict().items() if k != "flow_scale" and had[k] != v]
     other += ["steps"] if report.get("steps") != steps else []
     other += ["split (seed)"] if ckpt["data"]["val_episodes"] != val_ids else []
     other += ["flow"] if ckpt["data"]["flow"] != flow else []
@@ -373,7 +389,9 @@ def plans_mode(train: ActionData, need: int) -> str:
 
 
 def load_flow2action(run_dir: Path, device: str = "cpu") -> tuple[Flow2Action, dict[str, Any]]:
-    return load_trained(run_dir, "flow2action", lambda c: Flow2Action(Flow2ActionConfig(**c["config"])), device)
+    return load_trained(run_dir, "flow2action", lambda c: Flow2Action(Flow2ActionConfig(**c["config"]),
+                                                                       c["data"].get("tasks"),
+                                                                       c["data"].get("languages")), device)
 
 
 def bc_batch(data: ActionData, rows: np.ndarray, chunk: int, device: torch.device):
@@ -413,9 +431,7 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
             raise ConfigError(f"{pseudo_labeler} was trained on BC's validation episodes (another seed's split)")
         flow = ckpt["data"]["flow"]
         unlabeled = action_free(store, flow)
-        unknown = sorted({e.task or e.language for e in unlabeled} - set(tasks))
-        if unknown:
-            raise ConfigError(f"action-free episodes of tasks no labeled episode has: {', '.join(unknown)}")
+        check_tasks_known(unlabeled, tasks)
         train = with_pseudo_labeled(train, unlabeled, labeler, flow, None, 0, cfg.image_size, tasks)
         extra = {"pseudo_labeled_episodes": len(unlabeled), "pseudo_labeler": str(pseudo_labeler)}
     dev = resolve_device(device)

@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -167,6 +168,67 @@ def test_flow2action_spatial_softmax_pool_reads_where_things_are(tmp_path, cli):
     bad = cli("train-flow2action", "--store", store, "--out", runs / "f2b", "--tokenizer", runs / "tok",
               "--preset", "tiny", "--steps", "3", "--pool", "max", ok=False)
     assert bad.exit_code != 0 and "pool 'max'" in bad.output and "Traceback" not in bad.output
+
+
+def test_flow2action_task_embedding_reads_the_task_through_training_closed_loop_and_decomposition(tmp_path, cli):
+    torch.manual_seed(0)
+    m = Flow2Action(f2a_preset("tiny", horizon=4, resolution=16, task_embedding="learned"), ["a", "b"]).eval()
+    plan, frame = torch.zeros(2, 4, 16, 16, 2), torch.zeros(2, 3, 16, 16)
+    with torch.no_grad():
+        a, b = m(plan, frame, m.task_ids(["a", "a"])), m(plan, frame, m.task_ids(["a", "b"]))
+    assert torch.equal(a[0], b[0]) and not torch.allclose(a[1], b[1])  # same plan and frame, another task
+    with pytest.raises(ConfigError, match="pass its task ids"):
+        m(plan, frame)
+    with pytest.raises(ConfigError, match="task not seen in training"):
+        m.task_ids(["c"])
+    with pytest.raises(ConfigError, match="needs the task names"):
+        Flow2Action(f2a_preset("tiny", task_embedding="learned"))
+    with pytest.raises(ConfigError, match="task_embedding 'onehot': allowed: none, learned, text"):
+        Flow2Action(f2a_preset("tiny", task_embedding="onehot"))
+    assert Flow2Action(f2a_preset("tiny")).task_ids(["a"]) is None  # the paper's: no task
+
+    from tests.policy.test_offline_eval import tokenized_square_store
+
+    store, runs = tokenized_square_store(tmp_path, cli, unlabeled=1)
+    cli("train-policy", "--store", store, "--out", runs / "pol", "--preset", "tiny", "--steps", "2")
+    cli("train-flow2action", "--store", store, "--out", runs / "f2a", "--tokenizer", runs / "tok", "--preset", "tiny",
+        "--steps", "3", "--plan-steps", "3", "--task-embedding", "learned", "--pseudo-label")
+    saved = json.loads((runs / "f2a" / "config.json").read_text())
+    assert saved["config"]["task_embedding"] == "learned"
+    # the labeler labels from the flow alone
+    assert json.loads((runs / "f2a" / "labeler" / "config.json").read_text())["config"]["task_embedding"] == "none"
+    from sofdata.eval.bench import Observation
+    from sofdata.eval.closed_loop import SOFPolicy
+    from sofdata.policy.offline_eval import decompose
+
+    pol = SOFPolicy.from_runs(runs / "tok", runs / "pol", runs / "f2a", execute_steps=8, decoding="greedy")
+    assert pol.f2a.task is not None and pol.f2a.task.tasks == ["slide"]
+    frame = sofdata.open_store(store).episode("ep0").frames()[0]
+    obs = Observation(image=frame, state=np.zeros(39, np.float32), task="slide", language="slide the square", step=0)
+    assert pol(obs).shape == (3, 4)
+    res = decompose(store, tokenizer=runs / "tok", policy_run=runs / "pol", flow2action=runs / "f2a", every=4,
+                    execute_steps=8, signal=False, decodings=("greedy",))
+    assert all(r.samples > 0 and r.exec_mse is not None for r in res.rows)
+    assert any(r.link == "(d) Flow2Action on zero flow (its frame and task inputs only)" for r in res.rows)
+    bad = cli("train-flow2action", "--store", store, "--out", runs / "f2b", "--tokenizer", runs / "tok",
+              "--preset", "tiny", "--steps", "3", "--task-embedding", "onehot", ok=False)
+    assert bad.exit_code != 0 and "task_embedding 'onehot'" in bad.output and "Traceback" not in bad.output
+
+
+def test_task_agnostic_flow2action_pseudo_labels_tasks_no_labeled_episode_shows(tmp_path, cli):
+    from tests.policy.test_offline_eval import _square_store, square_frames
+
+    store = _square_store(tmp_path / "sq.zarr", episodes=4, t=24)
+    frames, _ = square_frames(24, 0.3, np.random.default_rng(5), start=10.0)
+    with store.episode_writer("push0", {"task": "push", "language": "push the square"}) as wr:  # no actions
+        wr.append_frames(frames, np.arange(24) / 20)
+        wr.commit()
+    cli("flow", "--store", tmp_path / "sq.zarr", "--estimator", "dis", "--preset", "fast")
+    cfg = f2a_preset("tiny", horizon=8, resolution=16, pseudo_label=True)
+    run = train_flow2action(tmp_path / "sq.zarr", tmp_path / "f2a", cfg, steps=2, seed=0)
+    assert run.report["pseudo_labeled_episodes"] == 1  # the paper's Flow2Action reads no task
+    with pytest.raises(ConfigError, match="action-free episodes of tasks no labeled episode has: push"):
+        train_flow2action(tmp_path / "sq.zarr", tmp_path / "f2b", replace(cfg, task_embedding="learned"), steps=2)
 
 
 @pytest.mark.parametrize("causal", [True, False])
