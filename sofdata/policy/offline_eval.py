@@ -269,7 +269,8 @@ def decompose(
     seed: int = 0, device: str = "cpu", batch: int = 64, signal: bool = True, samples: int = 1,
 ) -> Decomposition:
     """Action error of Flow2Action fed (a) store flow, (b) its tokenizer reconstruction, (c) the flow decoded from
-    the skill policy's tokens, beside BC and the zero action, on held-out labeled episodes (segments every ``every``
+    the skill policy's tokens, beside BC and the zero action (and (a'), for a ``pseudo_label`` run, its labeler on
+    the store flow: the flow link scored by a model trained on flow), on held-out labeled episodes (segments every ``every``
     steps). ``episodes`` default to the labeled episodes held out from Flow2Action and the skill policy
     (``held_out_episodes``). ``samples`` > 1 adds the closed loop's ``--samples`` rule as a row: the mean of the
     actions (and plans) of that many top-k token sequences."""
@@ -282,6 +283,11 @@ def decompose(
     store = open_store(store_path)
     tok, tok_ckpt = load_tokenizer(tokenizer, device)
     f2a, f2a_ckpt = load_flow2action(flow2action, device)
+    # a pseudo_label run's labeler: a Flow2Action trained on the store's flow itself, so row (a') scores the flow
+    # link with a model made for it (Flow2Action proper is trained on plans and reads true flow off its inputs)
+    labeler = None
+    if (Path(flow2action) / "labeler" / "report.json").is_file():
+        labeler, _ = load_flow2action(Path(flow2action) / "labeler", device)
     dev = next(tok.parameters()).device
     pol, pol_ckpt = load_policy(policy_run, device) if policy_run else (None, None)
     bc, bc_ckpt = load_bc(bc_run, device) if bc_run else (None, None)
@@ -306,7 +312,8 @@ def decompose(
                      or (k.endswith("(stored)") and sig["size"] == [tc.resolution, tc.resolution]))
     gen = torch.Generator(device=dev).manual_seed(seed)
     h = tc.horizon
-    accs = {"flow": _Acc(), "recon": _Acc(), **{f"policy-{d}": _Acc() for d in decodings},
+    accs = {"flow": _Acc(), **({"labeler": _Acc()} if labeler is not None else {}), "recon": _Acc(),
+            **{f"policy-{d}": _Acc() for d in decodings},
             **({"policy-mean": _Acc()} if samples > 1 else {}), "f2a-zero": _Acc(),
             "bc": _Acc(), "zero": _Acc()}
     token_hits = {d: [0, 0] for d in decodings}
@@ -316,6 +323,7 @@ def decompose(
         frames = ep.frames()
         actions = ep.actions().astype(np.float32)
         f2a_frames = resize_frames(frames, f2a.image_size)
+        labeler_frames = resize_frames(frames, labeler.image_size) if labeler is not None else None
         tok_frames = resize_frames(frames, tc.image_size)
         starts = np.arange(0, len(flow), every)
         for s0 in range(0, len(starts), batch):
@@ -338,6 +346,11 @@ def decompose(
                 accs[key].add_flow(plan, seg, valid, floor)
 
             f2a_err(seg, "flow")
+            if labeler is not None:
+                f2a_err(seg, "labeler", labeler(_to(seg.astype(np.float32), dev),
+                                                _to(labeler_frames[f0].transpose(0, 3, 1, 2), dev),
+                                                labeler.task_ids([ep.task or ep.language] * len(st), dev)
+                                                ).cpu().numpy())
             f2a_err(np.zeros_like(seg), "f2a-zero")
             norm = _to(seg.transpose(0, 1, 4, 2, 3), dev).float() / tc.flow_scale
             recon, true_idx = tok(norm, _to(tok_frames[f0].transpose(0, 3, 1, 2), dev).float())
@@ -368,7 +381,9 @@ def decompose(
     if bc_seen:
         log.warning("BC was trained on %d of the %d held-out episodes (%s): its row is optimistic; train BC with "
                     "Flow2Action's seed for a clean comparison", len(bc_seen), len(eps), ", ".join(bc_seen))
-    names = {"flow": "(a) Flow2Action on store flow", "recon": "(b) Flow2Action on tokenizer reconstruction",
+    names = {"flow": "(a) Flow2Action on store flow",
+             "labeler": "(a') its pseudo-labeler (trained on store flow) on store flow",
+             "recon": "(b) Flow2Action on tokenizer reconstruction",
              **{f"policy-{d}": f"(c) Flow2Action on policy tokens ({d})"
                 + (f" (policy trained on {len(pol_seen)} of these episodes)" if pol_seen else "") for d in decodings},
              "policy-mean": f"(c) Flow2Action on policy tokens (topk, mean action of {samples} samples)"

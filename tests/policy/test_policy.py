@@ -210,6 +210,9 @@ def test_flow2action_task_embedding_reads_the_task_through_training_closed_loop_
                     execute_steps=8, signal=False, decodings=("greedy",))
     assert all(r.samples > 0 and r.exec_mse is not None for r in res.rows)
     assert any(r.link == "(d) Flow2Action on zero flow (its frame and task inputs only)" for r in res.rows)
+    # a pseudo_label run's labeler scores the flow link with a model trained on flow
+    labeler_row = next(r for r in res.rows if r.link.startswith("(a') its pseudo-labeler"))
+    assert labeler_row.samples > 0 and labeler_row.flow_l1_px == 0.0
     bad = cli("train-flow2action", "--store", store, "--out", runs / "f2b", "--tokenizer", runs / "tok",
               "--preset", "tiny", "--steps", "3", "--task-embedding", "onehot", ok=False)
     assert bad.exit_code != 0 and "task_embedding 'onehot'" in bad.output and "Traceback" not in bad.output
