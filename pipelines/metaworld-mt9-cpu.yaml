@@ -125,6 +125,16 @@
 #   (seeds 3-4 added to the chain): SOF 0.78 +- 0.01 (0.756 / 0.800 / 0.796 / 0.747 / 0.778) vs 0.76 +- 0.01
 #   (0.747 / 0.742 / 0.791 / 0.738 / 0.782), 78 / 61 (p = 0.18); val MSE lower on all 5 seeds (0.034-0.044 vs
 #   0.037-0.048); seeds 0-2 against BC 75 / 49 (p = 0.02), against BC with pseudo-labels 54 / 52. Not adopted.
+# 2026-12-21 (later), on that chain, 3 seeds, pooled paired sign tests against its SOF (0.747 / 0.742 / 0.791), none adopted:
+#   train-flow2action task_embedding learned (the task beside the plan, as BC reads it; not the paper's): 0.773 /
+#   0.733 / 0.738, 34 / 42 (p = 0.42), val MSE unchanged (0.042 / 0.038 / 0.038); with frame_size 32 and pool
+#   spatial_softmax: 0.751 / 0.756 / 0.791, 43 / 39 (p = 0.74).
+#   train-tokenizer horizon 16, downsample 2 (a token per 2 flow steps; the executed steps read 4 codes):
+#   0.747 / 0.733 / 0.800, 45 / 45; token accuracy 0.28 (was 0.35); tokenizer 0.52x its mean-flow baseline.
+#   train-flow2action frame_size 32, pool spatial_softmax, steps 3000 (labeler val MSE 0.014-0.015): 0.760 / 0.778 /
+#   0.782, 53 / 44 (p = 0.42), though its val MSE fell to 0.036 / 0.029 / 0.031.
+#   Val MSE per link on Flow2Action's validation episodes (seed 0): store flow 0.0195 (the labeler), the tokenizer's
+#   reconstruction 0.0265, the policy's plans 0.043 (this file's Flow2Action), BC 0.047: the skill policy loses most.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
