@@ -22,9 +22,11 @@ class _StartLabeler(nn.Module):
         super().__init__()
         self.steps, self.image_size = steps, 4
         self.cfg = SimpleNamespace(action_dim=4, resolution=2)
+        self.task = None  # reads no task, as a pseudo-labeler
         self.anchor = nn.Parameter(torch.zeros(1))
 
-    def forward(self, flow, frame):
+    def forward(self, flow, frame, task_ids=None):
+        assert task_ids is None
         t = flow[:, 0, 0, 0, 0]  # the test's flow carries its start frame in pixel (0, 0)
         k = torch.arange(self.steps, dtype=torch.float32)
         out = torch.zeros(len(t), self.steps, 4)
