@@ -135,6 +135,9 @@
 #   0.782, 53 / 44 (p = 0.42), though its val MSE fell to 0.036 / 0.029 / 0.031.
 #   Val MSE per link on Flow2Action's validation episodes (seed 0): store flow 0.0195 (the labeler), the tokenizer's
 #   reconstruction 0.0265, the policy's plans 0.043 (this file's Flow2Action), BC 0.047: the skill policy loses most.
+#   BC with pseudo-labels from those 3000-step labelers (train-bc.pseudo_label): 0.82 +- 0.01 (0.809 / 0.804 / 0.849),
+#   44 / 21 vs the 1500-step labelers' (p = 0.006), 59 / 27 vs SOF with the same labelers (p < 0.001); its val MSE
+#   (0.037 / 0.030 / 0.031) equals that Flow2Action's.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
