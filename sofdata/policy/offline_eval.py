@@ -334,7 +334,8 @@ def decompose(
             act = np.stack([take_padded(actions, int(t), h)[0] for t in f0])
             aval = np.stack([take_padded(actions, int(t), h)[1] for t in f0]) & valid
             frame_t = _to(f2a_frames[f0].transpose(0, 3, 1, 2), dev)
-            task_t = f2a.task_ids([ep.task or ep.language] * len(st), dev)
+            segment_tasks = [ep.task or ep.language] * len(st)
+            task_t = f2a.task_ids(segment_tasks, dev)
 
             def f2a_act(plan: np.ndarray) -> np.ndarray:
                 return f2a(_to(plan.astype(np.float32), dev), frame_t, task_t).cpu().numpy()
@@ -349,7 +350,7 @@ def decompose(
             if labeler is not None:
                 f2a_err(seg, "labeler", labeler(_to(seg.astype(np.float32), dev),
                                                 _to(labeler_frames[f0].transpose(0, 3, 1, 2), dev),
-                                                labeler.task_ids([ep.task or ep.language] * len(st), dev)
+                                                labeler.task_ids(segment_tasks, dev)
                                                 ).cpu().numpy())
             f2a_err(np.zeros_like(seg), "f2a-zero")
             norm = _to(seg.transpose(0, 1, 4, 2, 3), dev).float() / tc.flow_scale

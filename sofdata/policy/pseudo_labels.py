@@ -47,7 +47,7 @@ def label_episode(labeler: Flow2Action, flow: np.ndarray, index: np.ndarray, fra
         first = index[starts, 0]
         pred = labeler(torch.from_numpy(plans).float().to(dev),
                        torch.from_numpy(np.ascontiguousarray(frames[first].transpose(0, 3, 1, 2))).to(dev),
-                       labeler.task_ids([task] * len(starts), dev) if labeler.task is not None else None)
+                       labeler.task_ids([task] * len(starts), dev))
         pred = pred.cpu().numpy()
         for j, f0 in enumerate(first):
             frames_j = f0 + np.arange(k)

@@ -42,6 +42,13 @@ from sofdata.train.trainer import Cadence
 
 log = logging.getLogger(__name__)
 
+
+def task_names(eps: list[Episode]) -> tuple[list[str], list[str]]:
+    """(the sorted task names of ``eps``, each one's instruction): what a task embedding's ids index."""
+    tasks = sorted({ep.task or ep.language for ep in eps})
+    return tasks, [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
+
+
 # --- skill policy ---------------------------------------------------------------------------
 
 @dataclass
@@ -84,8 +91,7 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
     eps = [ep for ep in store.episodes() if ep.has_product("skills", version)]
     if not eps:
         raise ProductError(f"no episode has skill version {version!r}; run `sofdata tokenize`")
-    tasks = sorted({ep.task or ep.language for ep in eps})
-    languages = [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
+    tasks, languages = task_names(eps)
     train_ids, val_ids = split_episodes(eps, 0.1, seed)
     by_id = {e.id: e for e in eps}
     load = stream_tokens if LoaderConfig.from_env().streaming else load_tokens
@@ -257,8 +263,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     eps = labeled_episodes(store, version)
     # the task ids of the samples, BC's way of naming them: only a task_embedding reads them (the paper's
     # Flow2Action is task-agnostic: it may pseudo-label tasks no labeled episode shows)
-    tasks = sorted({e.task or e.language for e in eps}) if cfg.task_embedding != "none" else []
-    languages = [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
+    tasks, languages = task_names(eps) if cfg.task_embedding != "none" else ([], [])
     train, val, train_ids, val_ids = split_actions(eps, version, cfg.resolution, cfg.frame_size or cfg.resolution,
                                                    tasks, seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
@@ -417,8 +422,7 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
     check_fresh(out_dir, resume)
     store = open_store(store_path)
     eps = labeled_episodes(store, None)
-    tasks = sorted({e.task or e.language for e in eps})
-    languages = [next(e.language for e in eps if (e.task or e.language) == t) for t in tasks]
+    tasks, languages = task_names(eps)
     train, val, train_ids, val_ids = split_actions(eps, None, 0, cfg.image_size, tasks, seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
     extra: dict[str, Any] = {}

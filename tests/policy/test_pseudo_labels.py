@@ -22,8 +22,10 @@ class _StartLabeler(nn.Module):
         super().__init__()
         self.steps, self.image_size = steps, 4
         self.cfg = SimpleNamespace(action_dim=4, resolution=2)
-        self.task = None  # reads no task, as a pseudo-labeler
         self.anchor = nn.Parameter(torch.zeros(1))
+
+    def task_ids(self, names, device="cpu"):
+        return None  # reads no task, as a pseudo-labeler
 
     def forward(self, flow, frame, task_ids=None):
         assert task_ids is None
