@@ -90,7 +90,8 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
                               ("train-policy", "vision_width", 32), ("train-bc", "dim", 256),
                               ("train-bc", "vision_width", 32), ("train-flow2action", "use_frame", False),
                               ("train-flow2action", "pseudo_label", True),
-                              ("train-flow2action", "task_embedding", "learned")):
+                              ("train-flow2action", "task_embedding", "learned"),
+                              ("train-flow2action", "decoding", "expected"), ("evaluate", "decoding", "expected")):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value

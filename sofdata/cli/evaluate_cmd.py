@@ -48,7 +48,9 @@ def evaluate(
     skill2action: Annotated[Path | None, typer.Option(help="s2a: train-skill2action run dir.")] = None,
     idm: Annotated[Path | None, typer.Option(help="pixels: train-idm run dir (--tokenizer: a pixel tokenizer).")] = None,
     execute_steps: Annotated[int | None, typer.Option(help="Actions executed per plan before replanning.", min=1, max=10000)] = None,
-    decoding: Annotated[str, typer.Option(help="sof: greedy | topk (the paper's \"beam 5\") | beam.")] = "greedy",
+    decoding: Annotated[str, typer.Option(help="sof: greedy | topk (the paper's \"beam 5\") | beam | expected (each token's "
+                                          "probability-weighted code, along the greedy sequence; pair it with a "
+                                          "Flow2Action trained with --decoding expected).")] = "greedy",
     samples: Annotated[int, typer.Option(
         help="sof, s2a, pixels with --decoding topk: execute the mean action of N sampled token sequences per "
              "replanning step (the action expected under the policy's tokens; 1: one sequence).",

@@ -110,6 +110,9 @@ def train_flow2action_cmd(
                                                 "per-task embedding beside them, as BC reads; text: the "
                                                 "instruction's sentence embedding (extra 'text'). The "
                                                 "pseudo-labeler never reads the task.")] = "none",
+    decoding: Annotated[str, typer.Option(help="--inputs policy: how the policy's tokens become the plan, as "
+                                          "`sofdata evaluate --decoding` does: greedy (the arg-max codes) or "
+                                          "expected (each token's probability-weighted code).")] = "greedy",
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
@@ -118,7 +121,8 @@ def train_flow2action_cmd(
 
     run = train_flow2action(store, out, f2a_preset(preset, inputs=inputs or ('recon' if tokenizer else 'flow'), frame_size=frame_size,
                                                 shift=shift, plan_steps=plan_steps, pool=pool, use_frame=use_frame,
-                                                pseudo_label=pseudo_label, task_embedding=task_embedding),
+                                                pseudo_label=pseudo_label, task_embedding=task_embedding,
+                                                decoding=decoding),
                             flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision, policy_run=policy_run,
                             checkpoint=cadence(checkpoint_every, checkpoint_minutes),

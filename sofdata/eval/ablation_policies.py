@@ -60,8 +60,8 @@ class PixelSkillPolicy(TokenPlanner):
     @torch.no_grad()
     def plans(self, image: np.ndarray, task: str) -> np.ndarray:
         """-> predicted future frames (samples,H,R,R,3) uint8."""
-        tokens = self.tokens(image, task).cpu().numpy()
-        return decode_frames(self.tokenizer, tokens, np.repeat(image[None], len(tokens), 0), self.device)
+        codes = self.codes(image, task)
+        return decode_frames(self.tokenizer, codes, np.repeat(image[None], len(codes), 0), self.device)
 
     def plan(self, image: np.ndarray, task: str) -> np.ndarray:
         """-> predicted future frames (H,R,R,3) uint8 of the first sampled sequence."""

@@ -58,10 +58,22 @@ class TokenPlanner:
     def tokens(self, image: np.ndarray, task: str, count: int | None = None) -> torch.Tensor:
         """-> tokens (samples, n) for one frame (its observation encoded once, shared by the samples);
         ``count`` (greedy): only the first ``count`` (see ``SkillGPT.generate_from``)."""
+        mode = "greedy" if self.decoding == "expected" else self.decoding  # expected: its greedy sequence
+        return self.policy.generate_from(self._context(image, task), mode=mode, generator=self.generator,
+                                         count=count)
+
+    def _context(self, image: np.ndarray, task: str) -> torch.Tensor:
         tid = self.policy.task.index([task]).to(self.device)
         ctx = self.policy.context(self._tensor(image, self.policy.cfg.image_size), tid)
-        return self.policy.generate_from(ctx.expand(self.samples, -1, -1), mode=self.decoding,
-                                         generator=self.generator, count=count)
+        return ctx.expand(self.samples, -1, -1)
+
+    @torch.no_grad()
+    def codes(self, image: np.ndarray, task: str, count: int | None = None) -> np.ndarray:
+        """What the tokenizer decodes for one frame: the tokens (samples, n) or, ``expected`` decoding, each
+        token's code distribution along the greedy sequence (1, n, V); ``count``: only the first ``count``."""
+        if self.decoding == "expected":
+            return self.policy.expected_from(self._context(image, task), count=count).cpu().numpy()
+        return self.tokens(image, task, count).cpu().numpy()
 
 
 def acting_tokens(tokenizer_cfg, plan_steps: int, num_tokens: int) -> int | None:
@@ -81,7 +93,7 @@ class SOFPolicy(TokenPlanner):
         super().__init__(policy, execute_steps, decoding, seed, samples)
         self.tokenizer, self.f2a = tokenizer, flow2action
         self.acting_tokens = acting_tokens(tokenizer.cfg, flow2action.steps, policy.cfg.num_tokens) \
-            if decoding == "greedy" else None
+            if decoding in ("greedy", "expected") else None
 
     @classmethod
     def from_runs(cls, tokenizer: Path, policy_run: Path, flow2action: Path, *, device: str = "cpu",
@@ -93,9 +105,11 @@ class SOFPolicy(TokenPlanner):
 
     @torch.no_grad()
     def plans(self, image: np.ndarray, task: str) -> tuple[np.ndarray, np.ndarray]:
-        """-> (tokens (samples,n), flow plans (samples,H,R,R,2) px)."""
-        tokens = self.tokens(image, task).cpu().numpy()
-        return tokens, decode_plan(self.tokenizer, tokens, np.repeat(image[None], len(tokens), 0), self.device)
+        """-> (tokens (samples,n), flow plans (samples,H,R,R,2) px); ``expected`` decoding: the greedy tokens
+        beside the plan of their expected codes."""
+        codes = self.codes(image, task)
+        tokens = codes.argmax(-1) if codes.ndim == 3 else codes
+        return tokens, decode_plan(self.tokenizer, codes, np.repeat(image[None], len(codes), 0), self.device)
 
     def plan(self, image: np.ndarray, task: str) -> tuple[np.ndarray, np.ndarray]:
         """-> (tokens (n,), flow plan (H,R,R,2) px) of the first sampled sequence."""
@@ -110,12 +124,12 @@ class SOFPolicy(TokenPlanner):
         the decoder's mask hides from them). They equal the first steps of ``plans``, so the actions are
         those of the whole plan (``plans`` gives the whole plan)."""
         if self.acting_tokens is None:
-            tokens = self.tokens(image, task).cpu().numpy()
+            codes = self.codes(image, task)
         else:
-            head = self.tokens(image, task, count=self.acting_tokens).cpu().numpy()
+            head = self.codes(image, task, count=self.acting_tokens)
             n = self.policy.cfg.num_tokens
-            tokens = np.concatenate([head, np.repeat(head[:, -1:], n - head.shape[1], 1)], 1)
-        return decode_plan(self.tokenizer, tokens, np.repeat(image[None], len(tokens), 0), self.device,
+            codes = np.concatenate([head, np.repeat(head[:, -1:], n - head.shape[1], 1)], 1)
+        return decode_plan(self.tokenizer, codes, np.repeat(image[None], len(codes), 0), self.device,
                            steps=self.f2a.steps)
 
     @torch.no_grad()

@@ -364,7 +364,7 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], state: dict[str, 
                  "frame_size": opts.get("frame_size", 0), "plan_steps": opts.get("plan_steps", 0),
                  "pool": opts.get("pool", "avg"), "use_frame": opts.get("use_frame", True),
                  "pseudo_label": opts.get("pseudo_label", False),
-                 "task_embedding": opts.get("task_embedding", "none"), **_shift(opts)}
+                 "task_embedding": opts.get("task_embedding", "none"), **_shift(opts), **_given(opts, "decoding")}
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         res = train_flow2action(run.store, _fresh_dir(out), f2a_preset(opts.get("preset", "paper"), **overrides),

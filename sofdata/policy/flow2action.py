@@ -55,6 +55,9 @@ class Flow2ActionConfig:
     # embedding, as BC's) or "text" (the instruction's sentence embedding). Not the paper's; the pseudo-labeler
     # never sees it (it labels from the flow an episode shows).
     task_embedding: str = "none"
+    # ``inputs: policy``: how the policy's tokens become the plan, as the closed loop's ``decoding`` does:
+    # "greedy" (the arg-max code of each token) or "expected" (each token's probability-weighted code).
+    decoding: str = "greedy"
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128
@@ -65,6 +68,7 @@ class Flow2ActionConfig:
 
 POOLS = ("avg", "spatial_softmax")
 TASK_EMBEDDINGS = ("none", "learned", "text")
+PLAN_DECODINGS = ("greedy", "expected")
 TASK_DIM = 64  # width of the task vector joined to the backbone's features
 
 
@@ -78,6 +82,8 @@ def check_config(cfg: Flow2ActionConfig) -> None:
     check_pool(cfg.pool)
     if cfg.task_embedding not in TASK_EMBEDDINGS:
         raise ConfigError(f"Flow2Action task_embedding {cfg.task_embedding!r}: allowed: {', '.join(TASK_EMBEDDINGS)}")
+    if cfg.decoding not in PLAN_DECODINGS:
+        raise ConfigError(f"Flow2Action decoding {cfg.decoding!r}: allowed: {', '.join(PLAN_DECODINGS)}")
 
 
 F2A_PRESETS = {"paper": {}, "tiny": {"width": 16, "stages": 3, "batch": 64, "lr": 1e-3}}

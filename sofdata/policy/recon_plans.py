@@ -169,8 +169,12 @@ def policy_plan_batch(tokenizer_model, policy_model, seen: np.ndarray, first_fra
     dev = next(policy_model.parameters()).device
     images = resize_frames(seen, policy_model.cfg.image_size).transpose(0, 3, 1, 2)
     img = torch.from_numpy(np.ascontiguousarray(images)).float().to(dev)
-    tokens = policy_model.generate(img, policy_model.task.index(list(tasks)).to(dev), mode=decoding)
-    return decode_plan(tokenizer_model, tokens.cpu().numpy(), first_frames, dev, steps=steps)
+    tid = policy_model.task.index(list(tasks)).to(dev)
+    if decoding == "expected":  # each token's code distribution along the greedy sequence
+        codes = policy_model.expected_from(policy_model.context(img, tid))
+    else:
+        codes = policy_model.generate(img, tid, mode=decoding)
+    return decode_plan(tokenizer_model, codes.cpu().numpy(), first_frames, dev, steps=steps)
 
 
 def policy_segments(tokenizer_model, policy_model, first_frames: np.ndarray, task: str,
@@ -188,17 +192,19 @@ def policy_segments(tokenizer_model, policy_model, first_frames: np.ndarray, tas
 
 
 def attach_policy_plans(tokenizer: Path, policy_run: Path, data: ActionData, episodes: list,
-                        device: str = "cpu", per_batch: bool = False, steps: int | None = None) -> None:
-    """Fill ``data.plans`` with the plans the skill policy proposes (greedy tokens, decoded: their first ``steps``
-    steps, default all) at every flow step, or with ``per_batch`` set ``data.planner`` to make them per batch
-    instead (nothing precomputed)."""
+                        device: str = "cpu", per_batch: bool = False, steps: int | None = None,
+                        decoding: str = "greedy") -> None:
+    """Fill ``data.plans`` with the plans the skill policy proposes (its tokens by ``decoding``, decoded: their
+    first ``steps`` steps, default all) at every flow step, or with ``per_batch`` set ``data.planner`` to make
+    them per batch instead (nothing precomputed)."""
     from sofdata.policy.train import load_policy
     from sofdata.skills.train import load_tokenizer
 
     model, _ = load_tokenizer(tokenizer, device)
     policy, _ = load_policy(policy_run, device)
     if per_batch:
-        data.planner = PolicyPlansOnTheFly(model, policy, data, episodes, steps=steps)
+        data.planner = PolicyPlansOnTheFly(model, policy, data, episodes, decoding=decoding, steps=steps)
         return
-    data.plans = [policy_segments(model, policy, ep.frames()[index[:, 0]], ep.task or ep.language, steps=steps)
+    data.plans = [policy_segments(model, policy, ep.frames()[index[:, 0]], ep.task or ep.language,
+                                  decoding=decoding, steps=steps)
                   for ep, index in zip(episodes, data.starts)]

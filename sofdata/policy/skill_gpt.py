@@ -169,6 +169,21 @@ class SkillGPT(nn.Module):
             seq = torch.cat([seq, nxt[:, None]], 1)
         return seq[:, 1:]
 
+    @torch.no_grad()
+    def expected_from(self, ctx: torch.Tensor, count: int | None = None) -> torch.Tensor:
+        """The policy's distribution over each token's code (B,n,V), token by token along its greedy sequence
+        (token j's distribution given the arg-max tokens before it): ``expected`` decoding feeds the tokenizer
+        the expected code of each, where greedy commits to the arg-max. ``count``: the first ``count`` only."""
+        b, n = ctx.shape[0], self.cfg.num_tokens
+        n = n if count is None else max(1, min(int(count), n))
+        seq = torch.full((b, 1), self.sos, dtype=torch.long, device=ctx.device)
+        probs = []
+        for _ in range(n):
+            p = torch.softmax(self.logits(ctx, seq)[:, -1].float(), -1)
+            probs.append(p)
+            seq = torch.cat([seq, p.argmax(-1)[:, None]], 1)
+        return torch.stack(probs, 1)
+
     def _beam(self, ctx: torch.Tensor, beams: int) -> torch.Tensor:
         b, n, v = ctx.shape[0], self.cfg.num_tokens, self.cfg.vocab_size
         seq = torch.full((b, 1, 1), self.sos, dtype=torch.long, device=ctx.device)  # (B,beams,len)

@@ -298,7 +298,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
             episodes = [by_id[i] for i in ids]
             if cfg.inputs == "policy":
                 attach_policy_plans(tokenizer, policy_run, data, episodes, device, per_batch=plan_mode == "per_batch",
-                                    steps=plan_steps)
+                                    steps=plan_steps, decoding=cfg.decoding)
             elif plan_mode == "per_batch":
                 attach_recon_on_the_fly(tokenizer, data, episodes, device, steps=plan_steps)
             else:

@@ -257,6 +257,13 @@ class SkillTokenizer(nn.Module):
     def codes_from_indices(self, indices: torch.Tensor) -> torch.Tensor:
         return self.fsq.indices_to_codes(indices)
 
+    def codes_from_probs(self, probs: torch.Tensor) -> torch.Tensor:
+        """A distribution over the vocabulary per token (B,n,V) -> its expected code (B,n,dim): the
+        probability-weighted mean of the FSQ grid points, projected as ``codes_from_indices`` projects one
+        (the projection is linear, so a one-hot distribution gives exactly that token's code)."""
+        grid = self.fsq.implicit_codebook.to(probs.dtype)  # (V, len(levels)), the FSQ grid points
+        return self.fsq.project_out(probs @ grid)
+
     def decode(self, codes: torch.Tensor, image: torch.Tensor, steps: int | None = None) -> torch.Tensor:
         """(B,n,dim) codes + (B,3,S,S) first frame -> (B,H,2,R,R) normalised flow. ``steps``: only the
         plan's first ``steps`` steps (B,steps,2,R,R), exactly as in the whole plan: the decoder's queries

@@ -60,21 +60,27 @@ def encode_episode(model: SkillTokenizer, ep: Episode, flow_version: str, stride
 @torch.no_grad()
 def decode_codes(model, codes: np.ndarray | torch.Tensor, first_frames: np.ndarray,
                  device: torch.device | None = None, steps: int | None = None) -> torch.Tensor:
-    """A tokenizer's ``decode_indices`` of tokens (B,n) given the first frames (B,h,w,3) uint8, resized to
-    its ``image_size``: its raw output (B,H,C,R,R). Shared by the flow and the pixel tokenizers.
-    ``steps`` (flow tokenizer): only the first ``steps`` of the H, as they are in the whole plan."""
+    """A tokenizer's decoding of tokens (B,n) given the first frames (B,h,w,3) uint8, resized to its
+    ``image_size``: its raw output (B,H,C,R,R). Shared by the flow and the pixel tokenizers. ``codes`` may
+    instead be a distribution over the vocabulary per token (B,n,V) float (``expected`` decoding): the
+    expected code of each is decoded. ``steps`` (flow tokenizer): only the first ``steps`` of the H, as they
+    are in the whole plan."""
     device = device or next(model.parameters()).device
     images = resize_frames(np.asarray(first_frames), model.cfg.image_size).transpose(0, 3, 1, 2)
-    idx = torch.as_tensor(np.asarray(codes), dtype=torch.long, device=device)
     images = torch.from_numpy(np.ascontiguousarray(images)).float().to(device)
-    return model.decode_indices(idx, images) if steps is None else model.decode_indices(idx, images, steps)
+    codes = torch.as_tensor(codes, device=device)
+    if codes.ndim == 3:
+        emb = model.codes_from_probs(codes.float())
+    else:
+        emb = model.codes_from_indices(codes.long())
+    return model.decode(emb, images) if steps is None else model.decode(emb, images, steps)
 
 
 @torch.no_grad()
 def decode_plan(model: SkillTokenizer, codes: np.ndarray | torch.Tensor, first_frames: np.ndarray,
                 device: torch.device | None = None, steps: int | None = None) -> np.ndarray:
-    """Tokens (B,n) + first frames (B,h,w,3) uint8 -> flow plan (B,H,R,R,2) in working-res pixels
-    (``steps``: its first ``steps`` steps only, (B,steps,R,R,2), the same values as in the whole plan)."""
+    """Tokens (B,n) (or per-token code distributions (B,n,V), see ``decode_codes``) + first frames (B,h,w,3)
+    uint8 -> flow plan (B,H,R,R,2) in working-res pixels (``steps``: its first ``steps`` steps only, (B,steps,R,R,2), the same values as in the whole plan)."""
     flow = decode_codes(model, codes, first_frames, device, steps)
     return (flow * model.cfg.flow_scale).permute(0, 1, 3, 4, 2).cpu().numpy()
 
