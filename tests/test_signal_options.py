@@ -91,7 +91,8 @@ def test_pipeline_schema_and_fingerprints_take_the_new_options(tmp_path):
                               ("train-bc", "vision_width", 32), ("train-flow2action", "use_frame", False),
                               ("train-flow2action", "pseudo_label", True),
                               ("train-flow2action", "task_embedding", "learned"),
-                              ("train-flow2action", "decoding", "expected"), ("evaluate", "decoding", "expected")):
+                              ("train-flow2action", "decoding", "expected"), ("evaluate", "decoding", "expected"),
+                              ("train-policy", "plan_weight", 5.0), ("train-policy", "plan_steps", 8)):
         changed = json.loads(json.dumps(doc))
         changed["stages"][stage].pop("gap" if key == "gap_seconds" else "gap_seconds", None)
         changed["stages"][stage][key] = value

@@ -61,6 +61,13 @@ def train_policy_cmd(
     layers: Annotated[int | None, typer.Option(help="Transformer layers (default: the preset's; paper 6, tiny 2).",
                                                min=1)] = None,
     vision_width: VisionWidthOpt = None,
+    plan_weight: Annotated[float, typer.Option(
+        help="Weight of a plan loss beside the tokens' cross-entropy (0: none, the paper's policy): L1 between "
+             "the plan the tokenizer decodes from the policy's expected codes and the true tokens' plan, so a "
+             "wrong code that decodes to other motion costs more than one that decodes to the same. Pair it with "
+             "`evaluate --decoding expected`.", min=0)] = 0.0,
+    plan_steps: Annotated[int, typer.Option(help="--plan-weight: the plan steps compared (0: the whole horizon).",
+                                            min=0)] = 0,
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
@@ -69,7 +76,7 @@ def train_policy_cmd(
     from sofdata.policy.train import train_policy
 
     cfg = policy_preset(preset, task_embedding=task_embedding, shift=shift, lead_tokens=lead_tokens,
-                        tail_weight=tail_weight, **_sizes(dim=dim, layers=layers, vision_width=vision_width))
+                        tail_weight=tail_weight, plan_weight=plan_weight, plan_steps=plan_steps, **_sizes(dim=dim, layers=layers, vision_width=vision_width))
     skills = choose_product(store, "skills", skills)
     run = train_policy(store, out, cfg, skills=skills, steps=steps, seed=seed, device=device, resume=resume,
                        precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_nll", "val_nll", "train_token_acc", "val_token_acc"]))

@@ -346,11 +346,13 @@ def _train_policy(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any])
     from sofdata.policy.train import train_policy
 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
-        overrides = {**_shift(opts), **_given(opts, "lead_tokens", "tail_weight", "dim", "layers", "vision_width")}
+        overrides = {**_shift(opts), **_given(opts, "lead_tokens", "tail_weight", "dim", "layers", "vision_width",
+                                                     "plan_weight", "plan_steps")}
         res = train_policy(run.store, _fresh_dir(out), policy_preset(opts.get("preset", "paper"), **overrides),
                            skills=state.get("tokenize", {}).get("summary", {}).get("version"),
                            **_training_common(opts, seed))
-        return {k: res.report[k] for k in ("steps", "val_nll", "val_token_acc", "val_lead_token_acc", "seconds")
+        return {k: res.report[k] for k in ("steps", "val_nll", "val_token_acc", "val_lead_token_acc", "val_plan_l1",
+                                           "seconds")
                 if k in res.report}
 
     return run.per_seed("train-policy", "policy", state, work)

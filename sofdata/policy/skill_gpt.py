@@ -39,6 +39,12 @@ class PolicyConfig:
     # first plan_steps, those depend on the first codes alone (plan_steps 8 at 4 steps a code: 2).
     lead_tokens: int = 0
     tail_weight: float = 1.0
+    # Weight of a plan loss beside the tokens' cross-entropy (0: none, the paper's policy): the L1 distance, in
+    # the tokenizer's normalised flow, between the plan decoded from the policy's expected codes (``expected``
+    # decoding) and the plan of the true tokens, over the plan's first ``plan_steps`` steps (0: all). A wrong
+    # code that decodes to nearly the same motion then costs little, one that decodes to other motion much.
+    plan_weight: float = 0.0
+    plan_steps: int = 0
     lr: float = 1e-4
     weight_decay: float = 1e-4
     batch: int = 128

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from sofdata.errors import ConfigError, ProductError
 from sofdata.policy.augment import random_shift
@@ -108,13 +109,18 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
     weights = token_weights(cfg)
     weights = None if weights is None else weights.to(dev)
     lead = cfg.lead_tokens if weights is not None else 0
+    plan = PlanLoss(record["tokenizer"], cfg, dev) if cfg.plan_weight else None
 
     def loss(net, rows):
         images, task_ids, tokens = (t.to(dev) for t in batch(rows))
         (images,) = random_shift((images,), rows, cfg.shift, seed)
         logits = net(images, task_ids, tokens)  # through forward: DDP syncs gradients
         per, acc = token_losses(logits, tokens)  # one softmax for the weighted loss and the logged NLL
-        return weighted_mean(per, weights), {"nll": per.mean().item(), "token_acc": acc.item()}
+        value, logged = weighted_mean(per, weights), {"nll": per.mean().item(), "token_acc": acc.item()}
+        if plan is not None:
+            l1 = plan(logits, tokens, images)
+            value, logged["plan_l1"] = value + cfg.plan_weight * l1, l1.item()
+        return value, logged
 
     def evaluate(m):
         images, task_ids, tokens = val.batch(vrows, dev)
@@ -123,6 +129,8 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
         out = {"nll": nll.item(), "token_acc": acc.item()}
         if lead:  # teacher-forced accuracy of the tokens the closed loop acts on
             out["lead_token_acc"] = (logits[:, :lead].argmax(-1) == tokens[:, :lead]).float().mean().item()
+        if plan is not None:
+            out["plan_l1"] = plan(logits, tokens, images).item()
         return out
 
     lineage = {"store": str(store.root), "skills": version, "flow": record["flow"], "tokenizer": record["tokenizer"],
@@ -131,7 +139,41 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
         "policy", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
         seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint, stop_after=stop_after,
         plot_groups=[("NLL", ["train_nll", "val_nll"]),
-                     ("token accuracy", ["train_token_acc", "val_token_acc"] + (["val_lead_token_acc"] if lead else []))])
+                     ("token accuracy", ["train_token_acc", "val_token_acc"] + (["val_lead_token_acc"] if lead else []))]
+        + ([("plan L1 (normalised flow)", ["train_plan_l1", "val_plan_l1"])] if plan is not None else []))
+
+
+class PlanLoss:
+    """``plan_weight``'s loss: L1 between the plan the frozen tokenizer decodes from the policy's expected codes
+    (teacher-forced distributions) and the plan of the true tokens, over the first ``plan_steps`` steps."""
+
+    def __init__(self, tokenizer: Any, cfg: PolicyConfig, device: torch.device) -> None:
+        from sofdata.skills.pixels import is_pixel_tokenizer
+        from sofdata.skills.train import load_tokenizer
+
+        if cfg.plan_weight < 0:
+            raise ConfigError(f"policy plan_weight {cfg.plan_weight} must be >= 0")
+        path = Path(str(tokenizer)) if tokenizer else None
+        if path is None or not (path / "config.json").is_file():
+            raise ConfigError(f"policy plan_weight needs the tokenizer that made the skills; {path} is not a "
+                              "tokenizer run")
+        if is_pixel_tokenizer(path):
+            raise ConfigError(f"policy plan_weight: {path} is not a flow tokenizer (pixel skills have no flow plan)")
+        self.model, _ = load_tokenizer(path, str(device))
+        self.model.eval().requires_grad_(False)
+        horizon = self.model.cfg.horizon
+        if not 0 <= cfg.plan_steps <= horizon:
+            raise ConfigError(f"policy plan_steps {cfg.plan_steps} must be in 0..{horizon} (the tokenizer's horizon)")
+        self.steps, self.size = cfg.plan_steps or horizon, self.model.cfg.image_size
+
+    def __call__(self, logits: torch.Tensor, tokens: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
+        img = images.float()
+        if img.shape[-1] != self.size:
+            img = F.interpolate(img, size=(self.size, self.size), mode="area")
+        soft = self.model.decode(self.model.codes_from_probs(torch.softmax(logits.float(), -1)), img, self.steps)
+        with torch.no_grad():
+            target = self.model.decode(self.model.codes_from_indices(tokens), img, self.steps)
+        return (soft - target).abs().mean()
 
 
 def load_policy(run_dir: Path, device: str = "cpu") -> tuple[SkillGPT, dict[str, Any]]:

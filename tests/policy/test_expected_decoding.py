@@ -113,3 +113,40 @@ def test_flow2action_trains_on_the_expected_plans_through_the_cli(tmp_path, cli,
     assert "Traceback" not in bad.output
     with pytest.raises(ConfigError, match="allowed: greedy, expected"):
         Flow2Action(f2a_preset("tiny", decoding="mean"))
+
+
+def test_plan_loss_trains_the_policy_toward_the_true_tokens_plan_through_the_frozen_tokenizer(tmp_path, cli):
+    from sofdata.policy.train import PlanLoss, load_policy
+    from sofdata.skills.train import load_tokenizer
+    from tests.policy.test_offline_eval import tokenized_square_store
+
+    store, runs = tokenized_square_store(tmp_path, cli)
+    cli("train-policy", "--store", store, "--out", runs / "pol", "--preset", "tiny", "--steps", "3",
+        "--plan-weight", "5", "--plan-steps", "4")
+    report = json.loads((runs / "pol" / "report.json").read_text())
+    assert report["val_plan_l1"] > 0 and "train_plan_l1" in (runs / "pol" / "metrics.csv").read_text()
+    pol, ck = load_policy(runs / "pol")
+    assert pol.cfg.plan_weight == 5 and pol.cfg.plan_steps == 4
+    tok, _ = load_tokenizer(runs / "tok")
+    plan = PlanLoss(ck["data"]["tokenizer"], pol.cfg, torch.device("cpu"))
+    torch.manual_seed(0)
+    images = torch.randint(0, 255, (3, 3, pol.cfg.image_size, pol.cfg.image_size), dtype=torch.uint8)
+    tokens = torch.randint(0, pol.cfg.vocab_size, (3, pol.cfg.num_tokens))
+    logits = pol(images, torch.zeros(3, dtype=torch.long), tokens)
+    value = plan(logits, tokens, images)
+    with torch.no_grad():
+        img = torch.nn.functional.interpolate(images.float(), size=tok.cfg.image_size, mode="area")
+        soft = tok.decode(tok.codes_from_probs(torch.softmax(logits, -1)), img, 4)
+        want = (soft - tok.decode(tok.codes_from_indices(tokens), img, 4)).abs().mean()
+    torch.testing.assert_close(value, want)
+    sure = torch.nn.functional.one_hot(tokens, pol.cfg.vocab_size).float() * 1e4  # the true tokens, certain
+    assert plan(sure, tokens, images).item() < 1e-5
+    value.backward()  # the gradient reaches the policy, not the frozen tokenizer
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in pol.parameters())
+    assert all(p.grad is None for p in plan.model.parameters())
+    for args, why in ((["--plan-weight", "1", "--plan-steps", "99"], "plan_steps 99 must be in 0..8"),):
+        bad = cli("train-policy", "--store", store, "--out", runs / "bad", "--preset", "tiny", "--steps", "1", *args,
+                  ok=False)
+        assert bad.exit_code != 0 and why in bad.output and "Traceback" not in bad.output
+    with pytest.raises(ConfigError, match="needs the tokenizer that made the skills"):
+        PlanLoss(str(tmp_path / "gone"), pol.cfg, torch.device("cpu"))
