@@ -90,7 +90,7 @@ def evaluate(
     """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table."""
     if offline:
         return _offline(store, tokenizer, policy_run, flow2action, bc_run, out_dir, every, execute_steps, device,
-                        samples)
+                        samples, decoding)
     from sofdata.eval.evaluate import evaluate as run_evaluation
     from sofdata.eval.evaluate import task_line
 
@@ -123,13 +123,14 @@ def evaluate(
 
 def _offline(store: Path | None, tokenizer: Path | None, policy_run: Path | None, flow2action: Path | None,
              bc_run: Path | None, out_dir: Path, every: int, execute_steps: int | None, device: str,
-             samples: int) -> None:
-    from sofdata.policy.offline_eval import decompose, write_decomposition
+             samples: int, decoding: str = "greedy") -> None:
+    from sofdata.policy.offline_eval import decompose, offline_decodings, write_decomposition
 
     if not (store and tokenizer and flow2action):
         raise ConfigError("--offline needs --store, --tokenizer RUN and --flow2action RUN (and --policy-run, --bc-run)")
     result = decompose(store, tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action, bc_run=bc_run,
-                       every=every, execute_steps=execute_steps or 8, device=device, samples=samples)
+                       every=every, execute_steps=execute_steps or 8, device=device, samples=samples,
+                       decodings=offline_decodings(decoding))
     out.print(result.to_markdown())
     js, md = write_decomposition(result, out_dir)
     console.print(f"wrote {js} and {md}")

@@ -476,13 +476,14 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
             summary[res.method] = {"overall": mean, "overall_se": se, "per_seed": res.per_seed_overall}
     first = run.seeds[0] if run.seeds else None  # the decomposition is of the first seed's runs
     if opts.get("offline", True) and has_checkpoint(run.run_dir("flow2action", first)):
-        from sofdata.policy.offline_eval import decompose, write_decomposition
+        from sofdata.policy.offline_eval import decompose, offline_decodings, write_decomposition
 
         policy_run, bc_run = run.run_dir("policy", first), run.run_dir("bc", first)
         dec = decompose(run.store, tokenizer=run.run_dir("tokenizer"), flow2action=run.run_dir("flow2action", first),
                         policy_run=policy_run if has_checkpoint(policy_run) else None,
                         bc_run=bc_run if has_checkpoint(bc_run) else None,
-                        execute_steps=opts.get("execute_steps") or 8, samples=opts.get("samples", 1))
+                        execute_steps=opts.get("execute_steps") or 8, samples=opts.get("samples", 1),
+                        decodings=offline_decodings(opts.get("decoding", "greedy")))
         write_decomposition(dec, run.run_dir("eval"))
         run.say(dec.to_markdown())
         summary["offline"] = {r.link: r.exec_mse for r in dec.rows}

@@ -262,6 +262,11 @@ def _trained_on(ckpt: dict[str, Any], eps: list[Episode]) -> list[str]:
     return sorted(set(ckpt["data"].get("train_episodes") or []) & {ep.id for ep in eps})
 
 
+def offline_decodings(decoding: str) -> tuple[str, ...]:
+    """The decodings of row (c) for a closed loop that decodes with ``decoding``: topk and greedy, and it."""
+    return ("topk", "greedy") + ((decoding,) if decoding not in ("topk", "greedy") else ())
+
+
 @torch.no_grad()
 def decompose(
     store_path: Any, *, tokenizer: Path, policy_run: Path | None, flow2action: Path, bc_run: Path | None = None,
@@ -361,10 +366,14 @@ def decompose(
                 tid = pol.task.index([ep.task or ep.language] * len(st)).to(dev)
                 ctx = pol.context(img, tid)  # encoded once for every decoding and sample below
                 for d in decodings:
-                    tokens = pol.generate_from(ctx, mode=d, generator=gen)
+                    if d == "expected":  # the plan of each token's expected code, along the greedy sequence
+                        codes = pol.expected_from(ctx)
+                        tokens = codes.argmax(-1)
+                    else:
+                        codes = tokens = pol.generate_from(ctx, mode=d, generator=gen)
                     token_hits[d][0] += int((tokens == true_idx).sum())
                     token_hits[d][1] += int(tokens.numel())
-                    f2a_err(decode_plan(tok, tokens.cpu().numpy(), frames[f0], dev), f"policy-{d}")
+                    f2a_err(decode_plan(tok, codes.cpu().numpy(), frames[f0], dev), f"policy-{d}")
                 if samples > 1:  # the closed loop's --samples: the mean action of N sampled sequences
                     plans = [decode_plan(tok, pol.generate_from(ctx, mode="topk", generator=gen).cpu().numpy(),
                                          frames[f0], dev) for _ in range(samples)]

@@ -107,6 +107,17 @@ def test_flow2action_trains_on_the_expected_plans_through_the_cli(tmp_path, cli,
     with torch.no_grad():
         probs = pol.expected_from(pol.context(small, pol.task.index(["slide"] * 3)))
     np.testing.assert_allclose(plans, decode_plan(tok, probs.numpy(), frames), rtol=1e-5, atol=1e-6)
+    out = tmp_path / "offline"
+    cli("evaluate", "--offline", "--store", store, "--tokenizer", runs / "tok", "--policy-run", runs / "pol",
+        "--flow2action", runs / "f2a", "--every", "4", "--out", out, "--decoding", "expected")
+    doc = json.loads((out / "offline.json").read_text())
+    rows = {row["link"]: row for row in doc["rows"]}
+    assert rows["(c) Flow2Action on policy tokens (expected)"]["exec_mse"] >= 0
+    assert "(c) Flow2Action on policy tokens (greedy)" in rows
+    acc = doc["notes"]["token_accuracy"]
+    assert acc["expected"] == acc["greedy"]  # the same arg-max sequence; only the plan differs
+    assert rows["(c) Flow2Action on policy tokens (expected)"]["exec_mse"] != \
+        rows["(c) Flow2Action on policy tokens (greedy)"]["exec_mse"]
     bad = cli("train-flow2action", "--store", store, "--out", runs / "f2b", "--tokenizer", runs / "tok",
               "--inputs", "policy", "--policy-run", runs / "pol", "--decoding", "topk", ok=False)
     assert bad.exit_code != 0 and "decoding 'topk': allowed: greedy, expected" in bad.output
