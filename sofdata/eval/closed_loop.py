@@ -6,6 +6,7 @@ replans from the current frame.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,8 @@ from sofdata.policy.train import load_bc, load_flow2action, load_policy
 from sofdata.skills.tokenize import decode_plan
 from sofdata.skills.train import load_tokenizer
 from sofdata.store.frames import resize_frames
+
+log = logging.getLogger(__name__)
 
 
 def frame_tensor(image: np.ndarray, size: int, device: torch.device) -> torch.Tensor:
@@ -92,6 +95,10 @@ class SOFPolicy(TokenPlanner):
                  seed: int = 0, samples: int = 1) -> None:
         super().__init__(policy, execute_steps, decoding, seed, samples)
         self.tokenizer, self.f2a = tokenizer, flow2action
+        trained = getattr(flow2action.cfg, "decoding", "greedy")
+        if getattr(flow2action.cfg, "inputs", "flow") == "policy" and decoding != trained:
+            log.warning("Flow2Action was trained on the skill policy's %s plans; this closed loop decodes %s",
+                        trained, decoding)
         self.acting_tokens = acting_tokens(tokenizer.cfg, flow2action.steps, policy.cfg.num_tokens) \
             if decoding in ("greedy", "expected") else None
 

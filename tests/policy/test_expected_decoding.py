@@ -161,3 +161,16 @@ def test_plan_loss_trains_the_policy_toward_the_true_tokens_plan_through_the_fro
         assert bad.exit_code != 0 and why in bad.output and "Traceback" not in bad.output
     with pytest.raises(ConfigError, match="needs the tokenizer that made the skills"):
         PlanLoss(str(tmp_path / "gone"), pol.cfg, torch.device("cpu"))
+
+
+def test_closed_loop_warns_when_it_decodes_otherwise_than_flow2action_was_trained(caplog):
+    from sofdata.eval.closed_loop import SOFPolicy
+
+    tok, pol = _models()
+    f2a = Flow2Action(f2a_preset("tiny", horizon=16, resolution=8, plan_steps=5, inputs="policy",
+                                 decoding="expected")).eval()
+    with caplog.at_level("WARNING", logger="sofdata.eval.closed_loop"):
+        SOFPolicy(tok, pol, f2a, decoding="expected")
+        assert not caplog.records
+        SOFPolicy(tok, pol, f2a, decoding="greedy")
+    assert "trained on the skill policy's expected plans; this closed loop decodes greedy" in caplog.text
