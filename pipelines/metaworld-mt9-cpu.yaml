@@ -165,7 +165,7 @@ stages:
   train-tokenizer: {preset: tiny, steps: 1500, causal_decode: true}
   tokenize: {stride: 1}
   train-policy: {preset: tiny, steps: 1500}
-  train-flow2action: {preset: tiny, steps: 1500, inputs: policy, plan_steps: 8, pseudo_label: true}
+  train-flow2action: {preset: tiny, steps: 1500, inputs: policy, plan_steps: 8, pseudo_label: true, decoding: expected}
   train-bc: {preset: tiny, steps: 1500}
-  evaluate: {env: metaworld, policies: [sof, bc], episodes: 25, size: 64, max_steps: 500, videos: 1, decoding: greedy,
+  evaluate: {env: metaworld, policies: [sof, bc], episodes: 25, size: 64, max_steps: 500, videos: 1, decoding: expected,
              temporal_ensemble: true, execute_steps: 4}
