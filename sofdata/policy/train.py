@@ -408,7 +408,7 @@ def _pseudo_labeler(store_path: Any, out: Path, cfg: Flow2ActionConfig, flow: st
                     val_ids: list[str]) -> tuple[Flow2Action, dict[str, Any]]:
     """The labeler of ``pseudo_label``: Flow2Action on the store's flow, same sizes, steps, seed and split (its
     validation episodes are Flow2Action's). A finished one in ``out`` is reused; an interrupted one resumed."""
-    want = replace(cfg, inputs="flow", pseudo_label=False, task_embedding="none")
+    want = replace(cfg, inputs="flow", pseudo_label=False, task_embedding="none", decoding="greedy")
     if not (out / "report.json").is_file():
         train_flow2action(store_path, out, want, flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                           device=device, precision=precision, resume=has_checkpoint(out))

@@ -87,15 +87,19 @@ def test_flow2action_trains_on_the_expected_plans_through_the_cli(tmp_path, cli,
     from sofdata.store.frames import resize_frames
     from tests.policy.test_offline_eval import tokenized_square_store
 
-    store, runs = tokenized_square_store(tmp_path, cli)
+    store, runs = tokenized_square_store(tmp_path, cli, unlabeled=1)
     cli("train-policy", "--store", store, "--out", runs / "pol", "--preset", "tiny", "--steps", "2")
     seen = []
     real = recon_plans.policy_plan_batch
     monkeypatch.setattr(recon_plans, "policy_plan_batch",
                         lambda *a, **k: seen.append(a[5] if len(a) > 5 else k.get("decoding")) or real(*a, **k))
     cli("train-flow2action", "--store", store, "--out", runs / "f2a", "--tokenizer", runs / "tok", "--preset", "tiny",
-        "--steps", "2", "--inputs", "policy", "--policy-run", runs / "pol", "--decoding", "expected")
+        "--steps", "2", "--inputs", "policy", "--policy-run", runs / "pol", "--decoding", "expected",
+        "--pseudo-label")
     assert seen and set(seen) == {"expected"}  # every training and validation plan
+    # the labeler reads the store's flow, not plans: it is the same labeler a greedy run trains (and reuses)
+    labeler = json.loads((runs / "f2a" / "labeler" / "config.json").read_text())["config"]
+    assert labeler["inputs"] == "flow" and labeler["decoding"] == "greedy"
     f2a, _ = load_flow2action(runs / "f2a")
     assert f2a.cfg.decoding == "expected"
     assert json.loads((runs / "f2a" / "config.json").read_text())["config"]["decoding"] == "expected"
