@@ -1,5 +1,5 @@
-# The paper's MT9 split at a CPU-feasible scale (39.4 minutes on 2 cores from an empty folder, 3 seeds, on 2026-12-18
-# with pseudo-labels; 39.0 without them; 51.5 and 62.3 minutes on 2026-12-17 before the flow gap):
+# The paper's MT9 split at a CPU-feasible scale (35.5 minutes on 2 cores from an empty folder, 3 seeds, on 2026-12-22;
+# 39.4 on 2026-12-18 with pseudo-labels; 39.0 without them; 51.5 and 62.3 minutes on 2026-12-17 before the flow gap):
 # per task 30 episodes of which 10 action-labeled, 64x64 frames, small presets,
 # 25 seeded evaluation rollouts per task for SOF and BC, 3 training seeds for the skill policy,
 # Flow2Action and BC (one shared tokenizer); eval/results.md has mean +- SE over seeds beside the paper.
@@ -138,6 +138,16 @@
 #   BC with pseudo-labels from those 3000-step labelers (train-bc.pseudo_label): 0.82 +- 0.01 (0.809 / 0.804 / 0.849),
 #   44 / 21 vs the 1500-step labelers' (p = 0.006), 59 / 27 vs SOF with the same labelers (p < 0.001); its val MSE
 #   (0.037 / 0.030 / 0.031) equals that Flow2Action's.
+# 2026-12-22, on that chain (its tokenizer and skill policy; Flow2Action retrained), 3 seeds, pooled paired sign tests:
+#   decoding: expected in train-flow2action and evaluate (the plan of each token's expected code, the probability-
+#   weighted mean of the FSQ grid points, along the greedy sequence; Flow2Action trains on those plans): SOF 0.81 +-
+#   0.01 (0.787 / 0.813 / 0.831), 56 / 22 vs greedy (p < 0.001), 84 / 40 vs BC (p < 0.001), 61 / 45 vs BC with
+#   pseudo-labels (p = 0.15); Flow2Action val MSE 0.037 / 0.028 / 0.032 (was 0.043 / 0.037 / 0.038). On since then.
+#   With it, train-policy plan_weight 10, plan_steps 8 (an L1 plan loss through the frozen decoder; the policy and
+#   Flow2Action retrained): 0.76 +- 0.01 (0.76 / 0.75 / 0.77), 16 / 50 vs expected alone (p < 0.001, worse).
+# 2026-12-22: this file from an empty folder (fresh clone of 1bf3f7c): 35.5 minutes (2132 s: ingest 143, flow 8,
+# tokenizer 420, tokenize 13, policy 320, Flow2Action 416, BC 242, evaluate 567 s): SOF 0.81 +- 0.01 (0.787 / 0.813 /
+# 0.831) vs BC 0.75 +- 0.02 (0.751 / 0.702 / 0.782), paired 84 / 40 (p < 0.001), the rollouts above one for one.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
