@@ -148,6 +148,8 @@
 # 2026-12-22: this file from an empty folder (fresh clone of 1bf3f7c): 35.5 minutes (2132 s: ingest 143, flow 8,
 # tokenizer 420, tokenize 13, policy 320, Flow2Action 416, BC 242, evaluate 567 s): SOF 0.81 +- 0.01 (0.787 / 0.813 /
 # 0.831) vs BC 0.75 +- 0.02 (0.751 / 0.702 / 0.782), paired 84 / 40 (p < 0.001), the rollouts above one for one.
+# With seeds [0, 1, 2, 3, 4] (seeds 3-4 added, 17.5 minutes more): SOF 0.80 +- 0.01 (0.787 / 0.813 / 0.831 / 0.756 /
+# 0.791) vs BC 0.75 +- 0.01 (0.751 / 0.702 / 0.782 / 0.769 / 0.742), paired 128 / 76 (p < 0.001): +0.047 over 5 seeds.
 name: metaworld-mt9-cpu
 description: SOF vs BC on the 9 MetaWorld tasks at CPU scale
 store: data/metaworld-mt9-cpu.zarr
