@@ -14,6 +14,7 @@ import torch
 
 from sofdata.errors import ConfigError
 from sofdata.eval.bench import Observation, task_seed
+from sofdata.policy.skill_gpt import plan_tokens
 from sofdata.policy.train import load_bc, load_flow2action, load_policy
 from sofdata.skills.tokenize import decode_plan
 from sofdata.skills.train import load_tokenizer
@@ -74,9 +75,8 @@ class TokenPlanner:
     def codes(self, image: np.ndarray, task: str, count: int | None = None) -> np.ndarray:
         """What the tokenizer decodes for one frame: the tokens (samples, n) or, ``expected`` decoding, each
         token's code distribution along the greedy sequence (1, n, V); ``count``: only the first ``count``."""
-        if self.decoding == "expected":
-            return self.policy.expected_from(self._context(image, task), count=count).cpu().numpy()
-        return self.tokens(image, task, count).cpu().numpy()
+        return self.policy.plan_codes(self._context(image, task), self.decoding, self.generator,
+                                      count).cpu().numpy()
 
 
 def acting_tokens(tokenizer_cfg, plan_steps: int, num_tokens: int) -> int | None:
@@ -115,8 +115,7 @@ class SOFPolicy(TokenPlanner):
         """-> (tokens (samples,n), flow plans (samples,H,R,R,2) px); ``expected`` decoding: the greedy tokens
         beside the plan of their expected codes."""
         codes = self.codes(image, task)
-        tokens = codes.argmax(-1) if codes.ndim == 3 else codes
-        return tokens, decode_plan(self.tokenizer, codes, np.repeat(image[None], len(codes), 0), self.device)
+        return plan_tokens(codes), decode_plan(self.tokenizer, codes, np.repeat(image[None], len(codes), 0), self.device)
 
     def plan(self, image: np.ndarray, task: str) -> tuple[np.ndarray, np.ndarray]:
         """-> (tokens (n,), flow plan (H,R,R,2) px) of the first sampled sequence."""

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from sofdata.errors import ConfigError, ProductError
+from sofdata.policy.skill_gpt import plan_tokens
 from sofdata.skills.segments import resize_flow
 from sofdata.store import Episode, Store, open_store
 from sofdata.store.frames import resize_frames, take_padded
@@ -366,11 +367,8 @@ def decompose(
                 tid = pol.task.index([ep.task or ep.language] * len(st)).to(dev)
                 ctx = pol.context(img, tid)  # encoded once for every decoding and sample below
                 for d in decodings:
-                    if d == "expected":  # the plan of each token's expected code, along the greedy sequence
-                        codes = pol.expected_from(ctx)
-                        tokens = codes.argmax(-1)
-                    else:
-                        codes = tokens = pol.generate_from(ctx, mode=d, generator=gen)
+                    codes = pol.plan_codes(ctx, d, generator=gen)
+                    tokens = plan_tokens(codes)
                     token_hits[d][0] += int((tokens == true_idx).sum())
                     token_hits[d][1] += int(tokens.numel())
                     f2a_err(decode_plan(tok, codes.cpu().numpy(), frames[f0], dev), f"policy-{d}")

@@ -169,11 +169,8 @@ def policy_plan_batch(tokenizer_model, policy_model, seen: np.ndarray, first_fra
     dev = next(policy_model.parameters()).device
     images = resize_frames(seen, policy_model.cfg.image_size).transpose(0, 3, 1, 2)
     img = torch.from_numpy(np.ascontiguousarray(images)).float().to(dev)
-    tid = policy_model.task.index(list(tasks)).to(dev)
-    if decoding == "expected":  # each token's code distribution along the greedy sequence
-        codes = policy_model.expected_from(policy_model.context(img, tid))
-    else:
-        codes = policy_model.generate(img, tid, mode=decoding)
+    ctx = policy_model.context(img, policy_model.task.index(list(tasks)).to(dev))
+    codes = policy_model.plan_codes(ctx, decoding)
     return decode_plan(tokenizer_model, codes.cpu().numpy(), first_frames, dev, steps=steps)
 
 

@@ -68,6 +68,15 @@ def policy_preset(name: str, **overrides: Any) -> PolicyConfig:
     return from_preset(PolicyConfig, POLICY_PRESETS, name, **overrides)
 
 
+DECODINGS = ("greedy", "topk", "beam", "expected")
+
+
+def plan_tokens(codes):
+    """The tokens of ``SkillGPT.plan_codes``'s output (array or tensor): its tokens (B,n), or the arg-max of each
+    distribution (B,n,V), the greedy sequence ``expected`` decoding follows."""
+    return codes.argmax(-1) if codes.ndim == 3 else codes
+
+
 def token_nll(logits: torch.Tensor, tokens: torch.Tensor, weights: torch.Tensor | None = None
               ) -> tuple[torch.Tensor, torch.Tensor]:
     """(mean NLL, token accuracy) of logits (B,n,V) against tokens (B,n); ``weights`` (n,): each position's
@@ -189,6 +198,17 @@ class SkillGPT(nn.Module):
             probs.append(p)
             seq = torch.cat([seq, p.argmax(-1)[:, None]], 1)
         return torch.stack(probs, 1)
+
+    def plan_codes(self, ctx: torch.Tensor, mode: str, generator: torch.Generator | None = None,
+                   count: int | None = None) -> torch.Tensor:
+        """What the tokenizer decodes into a plan under decoding ``mode``: the tokens (B,n) of ``generate_from``
+        (greedy, topk, beam) or, ``expected``, each token's distribution (B,n,V) of ``expected_from``.
+        ``count`` (greedy and expected): the first ``count`` only. ``plan_tokens`` gives the tokens of either."""
+        if mode not in DECODINGS:
+            raise ConfigError(f"decoding {mode!r}: expected {', '.join(DECODINGS[:-1])} or {DECODINGS[-1]}")
+        if mode == "expected":
+            return self.expected_from(ctx, count)
+        return self.generate_from(ctx, mode=mode, generator=generator, count=count)
 
     def _beam(self, ctx: torch.Tensor, beams: int) -> torch.Tensor:
         b, n, v = ctx.shape[0], self.cfg.num_tokens, self.cfg.vocab_size

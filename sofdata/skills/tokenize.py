@@ -69,18 +69,16 @@ def decode_codes(model, codes: np.ndarray | torch.Tensor, first_frames: np.ndarr
     images = resize_frames(np.asarray(first_frames), model.cfg.image_size).transpose(0, 3, 1, 2)
     images = torch.from_numpy(np.ascontiguousarray(images)).float().to(device)
     codes = torch.as_tensor(codes, device=device)
-    if codes.ndim == 3:
-        emb = model.codes_from_probs(codes.float())
-    else:
-        emb = model.codes_from_indices(codes.long())
-    return model.decode(emb, images) if steps is None else model.decode(emb, images, steps)
+    emb = model.codes_from_probs(codes.float()) if codes.ndim == 3 else model.codes_from_indices(codes.long())
+    return model.decode(emb, images, steps)
 
 
 @torch.no_grad()
 def decode_plan(model: SkillTokenizer, codes: np.ndarray | torch.Tensor, first_frames: np.ndarray,
                 device: torch.device | None = None, steps: int | None = None) -> np.ndarray:
     """Tokens (B,n) (or per-token code distributions (B,n,V), see ``decode_codes``) + first frames (B,h,w,3)
-    uint8 -> flow plan (B,H,R,R,2) in working-res pixels (``steps``: its first ``steps`` steps only, (B,steps,R,R,2), the same values as in the whole plan)."""
+    uint8 -> flow plan (B,H,R,R,2) in working-res pixels (``steps``: its first ``steps`` steps only,
+    (B,steps,R,R,2), the same values as in the whole plan)."""
     flow = decode_codes(model, codes, first_frames, device, steps)
     return (flow * model.cfg.flow_scale).permute(0, 1, 3, 4, 2).cpu().numpy()
 
