@@ -39,7 +39,15 @@ def train_pixel_tokenizer_cmd(
     seed: SeedOpt = 0, device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
-    """Ablation: train the skill autoencoder on next-frame pixels instead of flow (then `sofdata tokenize`)."""
+    """Ablation: train the skill autoencoder on next-frame pixels instead of flow (then `sofdata tokenize`).
+
+    Skills from next-frame pixels need no flow and work on any source; `sofdata tokenize --tokenizer
+    RUN` encodes with it and `sofdata train-idm` maps its skills to actions (the paper's pixel-skills
+    ablation).
+
+    Example:
+        sofdata train-pixel-tokenizer --store data/mw.zarr --out runs/ptok --preset tiny
+    """
     from sofdata.skills.model import preset as make_preset
     from sofdata.skills.pixels import train_pixel_tokenizer
 
@@ -66,7 +74,15 @@ def train_skill2action_cmd(
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
-    """Ablation: Skill2Action, skill tokens straight to an action chunk (no flow), on the labeled episodes."""
+    """Ablation: Skill2Action, skill tokens straight to an action chunk (no flow), on the labeled episodes.
+
+    The paper's Skill2Action ablation: an FC or transformer head (`--head`) reads the skill tokens and
+    predicts the action chunk, with no flow plan in between. Evaluate it with `sofdata evaluate --policy
+    s2a`.
+
+    Example:
+        sofdata train-skill2action --store data/mw.zarr --out runs/s2a --head fc --preset tiny
+    """
     from sofdata.policy.skill2action import s2a_preset, train_skill2action
 
     skills = choose_product(store, "skills", skills)
@@ -89,7 +105,14 @@ def train_idm_cmd(
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
-    """Ablation: the inverse-dynamics model of pixel skills, (frame, next frame) -> action."""
+    """Ablation: the inverse-dynamics model of pixel skills, (frame, next frame) -> action.
+
+    With `train-pixel-tokenizer`, the pixel-skills ablation; evaluate it with `sofdata evaluate --policy
+    pixels --idm RUN`.
+
+    Example:
+        sofdata train-idm --store data/mw.zarr --tokenizer runs/ptok --out runs/idm --preset tiny
+    """
     from sofdata.policy.idm import idm_preset, train_idm
 
     run = train_idm(store, out, idm_preset(preset, inputs=inputs), tokenizer=tokenizer, steps=steps, seed=seed,

@@ -13,9 +13,10 @@ from sofdata.cli.ablation_cmd import (
     train_pixel_tokenizer_cmd,
     train_skill2action_cmd,
 )
-from sofdata.cli.common import ErrorMappingGroup, setup_logging
+from sofdata.cli.common import setup_logging
 from sofdata.cli.evaluate_cmd import evaluate
 from sofdata.cli.flow_cmd import flow, viz_app
+from sofdata.cli.help_text import ProseGroup
 from sofdata.cli.inspect_cmd import inspect
 from sofdata.cli.pipeline_cmd import demo_cmd, run_cmd, status_cmd
 from sofdata.cli.policy_cmd import train_bc_cmd, train_flow2action_cmd, train_policy_cmd
@@ -31,7 +32,10 @@ app = typer.Typer(
     "train-flow2action -> evaluate. Every stage is incremental: rerunning does only missing work.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
-    cls=ErrorMappingGroup,
+    # Help is prose: ProseGroup joins each docstring paragraph's line breaks (so --help rewraps it to the
+    # terminal), keeps "Example:" paragraphs line by line, and escapes brackets Rich would take for markup.
+    rich_markup_mode="rich",
+    cls=ProseGroup,
 )
 app.add_typer(ingest_cli.app, name="ingest")
 app.command("inspect")(inspect)

@@ -36,7 +36,15 @@ def bench_flow_cmd(
     as_json: JsonOpt = False,
 ) -> None:
     """Bare estimator (one thread and all threads; batched model on a GPU), store work alone (read +
-    write without estimation) and the stage store to store, in one run; which ceiling applies."""
+    write without estimation) and the stage store to store, in one run; which ceiling applies.
+
+    A benchmark of this machine, not a test: prints a table (`--json` for machines). On CPU estimators
+    the estimator and the store work share the cores, so the bound printed beside them is 1 / (1/bare +
+    1/store work).
+
+    Example:
+        sofdata bench flow --estimator dis --size 128x160 --seconds 10
+    """
     from sofdata.bench.flow_bench import bench_flow
     from sofdata.flow import estimator_options
 
@@ -75,7 +83,14 @@ def bench_neuflow_cpu_cmd(
     repeats: Annotated[int, typer.Option(help="Interleaved repeats; medians are compared.", min=1, max=100)] = 7,
     as_json: JsonOpt = False,
 ) -> None:
-    """NeuFlow on the CPU: eager torch vs ONNX Runtime (same weights, same frames), and their difference."""
+    """NeuFlow on the CPU: eager torch vs ONNX Runtime (same weights, same frames), and their difference.
+
+    Needs the NeuFlow v2 weights (`--weights`) and `pip install 'sofdata[onnx]'`; prints both backends'
+    rates and the largest flow difference between them.
+
+    Example:
+        sofdata bench neuflow-cpu --weights ~/.cache/sofdata/weights/neuflow_mixed.pth --size 128x160
+    """
     from sofdata.bench.flow_bench import bench_neuflow_backends
 
     r = bench_neuflow_backends(weights, parse_hw(size), batch, repeats, threads)
@@ -98,7 +113,14 @@ def bench_metaworld_cmd(
     episodes: Annotated[int, typer.Option(help="Episodes per task.", min=1, max=10000)] = 5,
     size: Annotated[int, typer.Option(help="Frame size.", min=16, max=4096)] = 128,
 ) -> None:
-    """Episodes/s and frames/s of the MetaWorld source (simulate, render, store), one process."""
+    """Episodes/s and frames/s of the MetaWorld source (simulate, render, store), one process.
+
+    A benchmark of this machine, not a test: it times the source that `sofdata ingest metaworld` runs
+    (needs the sim extra).
+
+    Example:
+        sofdata bench metaworld --tasks door-open --episodes 2 --size 64
+    """
     from sofdata.bench.metaworld_bench import bench_metaworld
 
     r = bench_metaworld([t for t in tasks.split(",") if t], episodes, size)
@@ -119,7 +141,15 @@ def bench_scale_cmd(
     as_json: JsonOpt = False,
 ) -> None:
     """The dis flow stage on one store: in-process with one thread, in-process (default threads) and on a
-    local Dask cluster of --workers processes; medians of interleaved repeats and their ratios."""
+    local Dask cluster of --workers processes; medians of interleaved repeats and their ratios.
+
+    Checks that the outputs are bit-identical and prints beside the rates the machine's own ceilings
+    (bare DIS, and the store work alone, in N processes over one) and the CPU steal of a virtual
+    machine.
+
+    Example:
+        sofdata bench scale --workers 2 --episodes 8
+    """
     from rich.table import Table
 
     from sofdata.bench.scale_bench import bench_scale
@@ -162,7 +192,13 @@ def bench_verify_cmd(
     size: Annotated[int, typer.Option(min=8, help="Synthetic store: frame size.")] = 128,
     as_json: JsonOpt = False,
 ) -> None:
-    """MB/s of `sofdata verify` vs reading the same arrays without checks and through the checked accessors."""
+    """MB/s of `sofdata verify` vs reading the same arrays without checks and through the checked accessors.
+
+    Without `--store` it builds a synthetic store first; prints the rates (`--json` for machines).
+
+    Example:
+        sofdata bench verify --episodes 4
+    """
     from sofdata.bench.verify_bench import bench_verify
 
     r = bench_verify(store, episodes=episodes, frames=frames, size=size)
@@ -195,7 +231,14 @@ def bench_store_cmd(
 ) -> None:
     """BridgeData-like JPEG trajectories >= RATIO x the memory budget: ingest, DIS flow, streamed tokenizer
     training without and with frame proxies; store vs source bytes, peak RSS per stage, steps/s streamed vs in
-    memory, random reads."""
+    memory, random reads.
+
+    Measures training from a store larger than the loader's cache (`--cache-mb`), with and without frame
+    proxies; takes minutes and writes its stores under `--workdir`.
+
+    Example:
+        sofdata bench store --cache-mb 25
+    """
     from sofdata.bench.store_bench import bench_store
 
     r = bench_store(cache_mb=cache_mb, ratio=ratio, frames_per_traj=frames, quality=quality,

@@ -87,7 +87,16 @@ def evaluate(
              "point the scripted expert's future from a copy of the state is scored like --offline, per window "
              "of steps (visited.md; needs --tokenizer and --flow2action). 0: off.", min=0, max=100000)] = 0,
 ) -> None:
-    """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table."""
+    """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table.
+
+    MetaWorld (`--env metaworld`) or LIBERO (`--env libero --suite`). Each `--policy` is rolled out from
+    the same seeded init states: `sof` needs `--tokenizer`, `--policy-run` and `--flow2action`, `bc`
+    needs `--bc-run`. Results go to `--out` as a table (terminal, JSON, markdown) with rollout videos.
+    `--offline --store S` instead scores each link of the SOF chain on held-out labeled episodes.
+
+    Example:
+        sofdata evaluate --env metaworld --tasks door-open --policy sof --policy bc --tokenizer runs/tok --policy-run runs/pol --flow2action runs/f2a --bc-run runs/bc --episodes 5 --out eval/
+    """
     if offline:
         return _offline(store, tokenizer, policy_run, flow2action, bc_run, out_dir, every, execute_steps, device,
                         samples, decoding)

@@ -29,7 +29,14 @@ def export_hf_cmd(
     flow_size: Annotated[int, typer.Option(help="Resolution RxR of exported flow segments.", min=4, max=1024)] = 32,
     with_frames: Annotated[bool, typer.Option("--with-frames", help="Include each segment's first frame.")] = False,
 ) -> None:
-    """One row per skill segment (codes, language, task; optionally frame, flow, actions), with a dataset card."""
+    """One row per skill segment (codes, language, task; optionally frame, flow, actions), with a dataset card.
+
+    Writes a Hugging Face `datasets` DatasetDict to `--out` (needs the hf extra); `--flow`,
+    `--with-frames` add the segment's flow and frames.
+
+    Example:
+        sofdata export hf --store data/ros.zarr --out hf/ --with-frames
+    """
     from sofdata.export.hf import export_hf
 
     errors: list[str] = []
@@ -56,7 +63,16 @@ def export_lerobot_cmd(
     file_size_mb: Annotated[float, typer.Option(help="Start new data/video files past this size.", min=0.01)] = 100.0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete an earlier export at --out first.")] = False,
 ) -> None:
-    """A LeRobot v3.0 dataset: frames as mp4, actions, states, tasks; optionally flow and skill tokens."""
+    """A LeRobot v3.0 dataset: frames as mp4, actions, states, tasks; optionally flow and skill tokens.
+
+    Frames become `observation.images.<camera>`, actions `action`, states `observation.<key>`, the
+    language the task. `--flow` adds the flow as a colour-wheel video and the raw field, `--skills` the
+    token ids of the segment starting at each frame. Episodes off the `--fps` grid are resampled to it.
+    Rerunning appends only episodes not yet exported; `sofdata ingest lerobot` reads the result back.
+
+    Example:
+        sofdata export lerobot --store data/ros.zarr --out ds/ --flow FLOW_VERSION --skills SKILL_VERSION
+    """
     from sofdata.cli.common import print_errors, print_warnings, progress
     from sofdata.export.lerobot import LeRobotExportConfig, export_lerobot
 

@@ -56,6 +56,10 @@ def flow(
 
     Incremental: episodes whose flow for this version is complete are skipped; an
     interrupted run resumes where it stopped. Several versions live side by side.
+
+    Example:
+        sofdata flow --store data/ros.zarr --estimator dis --size 128x160
+        sofdata flow --store data/mw.zarr --estimator dis --gap-seconds 0.05 --workers 2
     """
     from sofdata.flow.stage import FlowConfig, frame_pairs, run_flow
 
@@ -105,7 +109,14 @@ def viz_flow(
     out: Annotated[Path, typer.Option(help="Output .png (one field) or .mp4/.gif (all fields).")],
     flow_name: Annotated[str | None, typer.Option("--flow", help="Flow version (optional with one).")] = None,
 ) -> None:
-    """Frame | colour-wheel flow | arrow overlay, for one episode."""
+    """Frame | colour-wheel flow | arrow overlay, for one episode.
+
+    One PNG: each frame beside its flow as a colour wheel (hue the direction, saturation the magnitude)
+    and as arrows drawn over the frame.
+
+    Example:
+        sofdata viz flow data/ros.zarr --episode EPISODE_ID --out flow.png
+    """
     from sofdata.flow.viz import write_episode_viz
     from sofdata.store import open_store
 

@@ -95,6 +95,9 @@ def libero_cmd(
 
     Language comes from problem_info or the file name; images stored upside down
     (macros_image_convention = opengl) are flipped upright and the flip is recorded.
+
+    Example:
+        sofdata ingest libero /data/libero_goal --store data/libero-goal.zarr --resize 128x128
     """
     run_ingest("libero", paths, store, {"camera": camera, "fps": fps}, resize=resize, frame_codec=frame_codec,
                overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
@@ -114,7 +117,14 @@ def video_cmd(
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
 ) -> None:
-    """Plain videos (mp4, avi, webm, mkv, mov) or folders of them: one episode per file."""
+    """Plain videos (mp4, avi, webm, mkv, mov) or folders of them: one episode per file.
+
+    Timestamps come from the container; `--language` gives every episode its instruction, `--fps`
+    resamples. Frames decoded from lossy video are stored as JPEG q95 by default (`--frame-codec`).
+
+    Example:
+        sofdata ingest video clips/ --store data/clips.zarr --language "open the drawer" --resize 128x128
+    """
     run_ingest("video", paths, store, {"language": language, "fps": fps}, resize=resize, frame_codec=frame_codec,
                overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
 
@@ -143,6 +153,9 @@ def metaworld_cmd(
 
     Successful episodes only (simulated state-only first, then rendered). Actions of
     the unlabeled episodes are kept apart, for evaluation only.
+
+    Example:
+        sofdata ingest metaworld --store data/mw.zarr --tasks door-open,drawer-open --episodes 10 --labeled 4 --size 64
     """
     opts = {"tasks": [t for t in tasks.split(",") if t] or None, "episodes": episodes, "camera": camera,
             "size": size, "seed": seed, "labeled": labeled, "keep_failures": keep_failures,
@@ -181,6 +194,9 @@ def libero_sim_cmd(
     Successful episodes only: simulated state-only first, then rendered from the recorded states. The
     files go through the same reader as downloaded LIBERO files. Actions of the unlabeled episodes are
     kept apart, for evaluation only.
+
+    Example:
+        sofdata ingest libero-sim --store data/lg.zarr --suite libero_goal --episodes 30 --labeled 10 --size 64 --render fast
     """
     hdf5 = hdf5_dir or store.parent / f"{store.name.removesuffix('.zarr')}-hdf5"
     opts = {"hdf5_dir": str(hdf5), "suite": suite, "tasks": [t for t in tasks.split(",") if t] or None,
@@ -230,6 +246,9 @@ def rosbag_cmd(
     Frames are stored as RGB whatever the encoding; timestamps come from the header stamp
     (else the log time; which one is recorded). A truncated or damaged frame fails its episode
     (--on-corrupt-frame skip drops it instead, recorded and reported).
+
+    Example:
+        sofdata ingest rosbag bags/ --store data/ros.zarr --image-topic /camera/color/image_raw --fps 10
     """
     _recording_cmd("rosbag", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
                    overwrite, dry_run, workers, scheduler, frame_codec, on_corrupt_frame)
@@ -244,7 +263,16 @@ def mcap_cmd(
     overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None, on_corrupt_frame: CorruptFrameOpt = CorruptFrame.fail,
 ) -> None:
-    """MCAP files (mcap library): ROS 2 CDR channels and Foxglove CompressedImage / RawImage (JSON, protobuf)."""
+    """MCAP files (mcap library): ROS 2 CDR channels and Foxglove CompressedImage / RawImage (JSON, protobuf).
+
+    Frames are stored as RGB; timestamps come from the header stamp (else the log time). Without
+    `--image-topic` the image topics are listed (and the only one is used); `--split-gap-s` starts a new
+    episode where the recording pauses. A damaged frame fails its episode unless `--on-corrupt-frame
+    skip`.
+
+    Example:
+        sofdata ingest mcap rec.mcap --store data/rec.zarr --image-topic /camera/image_raw
+    """
     _recording_cmd("mcap", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
                    overwrite, dry_run, workers, scheduler, frame_codec, on_corrupt_frame)
 
@@ -268,6 +296,9 @@ def bridge_cmd(
 
     Pickles are read with a restricted unpickler (numpy arrays, scalars, dtypes and containers only;
     see the README). A truncated or damaged JPEG fails its trajectory (--on-corrupt-frame skip drops it).
+
+    Example:
+        sofdata ingest bridge /data/bridge_raw --store data/bridge.zarr --camera images0 --resize 128x160
     """
     run_ingest("bridge", paths, store, {"camera": camera, "fps": fps, "on_corrupt_frame": CorruptFrame(on_corrupt_frame).value},
                resize=resize, frame_codec=frame_codec, overwrite=overwrite,
@@ -289,6 +320,10 @@ def lerobot_cmd(
 ) -> None:
     """LeRobot datasets: parquet rows + mp4 frames decoded by timestamp; tasks become language.
 
-    The unit of work is one dataset folder: --workers spreads several datasets over processes."""
+    The unit of work is one dataset folder: --workers spreads several datasets over processes.
+
+    Example:
+        sofdata ingest lerobot ds/ --store data/lr.zarr
+    """
     run_ingest("lerobot", paths, store, {"camera": camera}, resize=resize, frame_codec=frame_codec, overwrite=overwrite, dry_run=dry_run,
                workers=workers, scheduler=scheduler)

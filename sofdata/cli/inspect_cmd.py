@@ -20,7 +20,16 @@ def _size(n: float) -> str:
 
 @handle_errors
 def inspect(store: StoreArg, as_json: JsonOpt = False) -> None:
-    """List episodes (frames, size, language, products) and the flow/skill versions."""
+    """List episodes (frames, size, language, products) and the flow/skill versions.
+
+    One line per episode (frames, size, fps, language, which products it has), then each flow and skill
+    version with how many episodes it covers. `--json` prints the same as one document
+    (schemas/inspect.schema.json), for scripts.
+
+    Example:
+        sofdata inspect data/ros.zarr
+        sofdata inspect data/ros.zarr --json
+    """
     st = open_store(store)
     summary = st.summary()
     if as_json:

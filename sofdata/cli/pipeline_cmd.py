@@ -26,7 +26,16 @@ def run_cmd(
     start: Annotated[str | None, typer.Option("--from", help="Rerun from this stage on (earlier ones must be done).")] = None,
     overrides: SetOpt = None,
 ) -> None:
-    """Run a pipeline's stages in order; stages whose inputs are unchanged are skipped."""
+    """Run a pipeline's stages in order; stages whose inputs are unchanged are skipped.
+
+    PIPELINE is a YAML file or the name of a shipped one (pipelines/*.yaml), checked against
+    schemas/pipeline.schema.json. Each stage's fingerprint (its options and its inputs) decides whether
+    it runs again. `--set key=value` overrides a key, `--from` / `--until` run a range of stages.
+
+    Example:
+        sofdata run pipelines/rosbag.yaml --set sources.0.paths=[/data/bags]
+        sofdata run metaworld-mt9-cpu --until flow
+    """
     from sofdata.pipeline.runner import PipelineRun
     from sofdata.pipeline.spec import load_pipeline
 
@@ -55,7 +64,15 @@ def status_cmd(
     as_json: JsonOpt = False,
     overrides: SetOpt = None,
 ) -> None:
-    """Stages (pipeline) or products (store) with done / stale / missing, counts and when each ran."""
+    """Stages (pipeline) or products (store) with done / stale / missing, counts and when each ran.
+
+    For a pipeline, each stage is done, stale (its inputs or options changed) or missing; for a store,
+    each product version with the episodes it covers.
+
+    Example:
+        sofdata status pipelines/demo.yaml
+        sofdata status data/ros.zarr --json
+    """
     from sofdata.store import is_store
     from sofdata.store.status import store_status
 
@@ -86,7 +103,16 @@ def demo_cmd(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for the store, runs and REPORT.md.")] = Path("sofdata-demo"),
     overrides: SetOpt = None,
 ) -> None:
-    """The main job: a small, real end-to-end SOF run on built-in MetaWorld data, with a report."""
+    """The main job: a small, real end-to-end SOF run on built-in MetaWorld data, with a report.
+
+    Ingest, optical flow, skill tokenizer, tokenize, skill policy, Flow2Action, a BC baseline and
+    closed-loop evaluation (pipelines/demo.yaml, tiny presets) end in OUT/REPORT.md: results table, flow
+    pictures, training curves, skill gallery. About 6 minutes on 2 CPU cores; a rerun reuses everything
+    already done.
+
+    Example:
+        sofdata demo --out sofdata-demo
+    """
     from sofdata.pipeline.demo import TARGET_S, run_demo
 
     t0 = time.perf_counter()

@@ -71,7 +71,14 @@ def train_policy_cmd(
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
-    """Train the skill policy (paper stage 2): frame + task -> skill tokens, NLL on action-free videos."""
+    """Train the skill policy (paper stage 2): frame + task -> skill tokens, NLL on action-free videos.
+
+    A small GPT over the tokens of one skill version, conditioned on an episode's frame and its
+    language; every episode counts, labeled or not. Checkpoints and `--resume` as every training stage.
+
+    Example:
+        sofdata train-policy --store data/mw.zarr --out runs/pol --preset tiny --steps 1500
+    """
     from sofdata.policy.skill_gpt import policy_preset
     from sofdata.policy.train import train_policy
 
@@ -122,7 +129,17 @@ def train_flow2action_cmd(
                                           "expected (each token's probability-weighted code).")] = "greedy",
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
-    """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk."""
+    """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk.
+
+    `--inputs` sets the plans it learns from: the store's flow, the tokenizer's reconstruction of it
+    (`recon`) or the skill policy's own plans (`policy`, with `--policy-run`), which is what it reads in
+    closed loop. `--plan-steps N` reads the plan's first N steps and predicts N actions;
+    `--pseudo-label` first trains a labeler on the store's flow and adds the action-free episodes it
+    labels.
+
+    Example:
+        sofdata train-flow2action --store data/mw.zarr --tokenizer runs/tok --out runs/f2a --preset tiny --inputs recon --plan-steps 8
+    """
     from sofdata.policy.flow2action import f2a_preset
     from sofdata.policy.train import train_flow2action
 
@@ -152,7 +169,14 @@ def train_bc_cmd(
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
-    """Train the BC baseline on the action-labeled episodes: frame + task -> action chunk."""
+    """Train the BC baseline on the action-labeled episodes: frame + task -> action chunk.
+
+    The paper's baseline learns from the labeled episodes only. `--pseudo-labeler RUN/labeler` adds the
+    action-free episodes labeled by a Flow2Action labeler (VPT's recipe, not the paper's baseline).
+
+    Example:
+        sofdata train-bc --store data/mw.zarr --out runs/bc --preset tiny --steps 1500
+    """
     from sofdata.policy.bc import bc_preset
     from sofdata.policy.train import train_bc
 

@@ -78,7 +78,17 @@ def train_tokenizer_cmd(
     checkpoint_every: CkptEveryOpt = None,
     checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
-    """Train the FSQ skill autoencoder (paper stage 1) on flow segments of a store."""
+    """Train the FSQ skill autoencoder (paper stage 1) on flow segments of a store.
+
+    Learns skill tokens from the store's flow (one flow version, `--flow`, optional when the store holds
+    one). The run folder gets the checkpoint, metrics.csv and curves.png; its report gives the code
+    usage, the code perplexity and the skill perplexity and warns when the codebook collapsed.
+    Checkpoints every `--checkpoint-every` steps; `--resume` continues from the last one with the same
+    final weights as an uninterrupted run.
+
+    Example:
+        sofdata train-tokenizer --store data/ros.zarr --out runs/tok --preset tiny --steps 1500 --causal-decode
+    """
     from sofdata.skills.model import codebook_levels
     from sofdata.skills.model import preset as make_preset
     from sofdata.skills.train import train_tokenizer
@@ -110,7 +120,15 @@ def tokenize_cmd(
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
 ) -> None:
-    """Encode every episode's flow into skill tokens, stored as a skill version with its lineage."""
+    """Encode every episode's flow into skill tokens, stored as a skill version with its lineage.
+
+    Incremental: episodes this skill version already holds are skipped; a run that commits nothing
+    registers no version. Works with a flow tokenizer (`train-tokenizer`) or a pixel one
+    (`train-pixel-tokenizer`).
+
+    Example:
+        sofdata tokenize --store data/ros.zarr --tokenizer runs/tok
+    """
     from sofdata.skills.tokenize import run_tokenize
 
     with progress() as bar:
@@ -144,7 +162,15 @@ def report_cmd(
     skills: SkillsVersionOpt = None,
     groups: Annotated[int, typer.Option(help="K-means groups.", min=1, max=4096)] = 16,
 ) -> None:
-    """Codebook usage histogram, K-means over code embeddings, and a gallery of decoded flow plans."""
+    """Codebook usage histogram, K-means over code embeddings, and a gallery of decoded flow plans.
+
+    Writes codebook_usage.png, gallery.png and skills_report.json into `--out`: how often each code is
+    used, K-means groups of the code embeddings (`--groups`) and the flow plans the tokenizer decodes
+    for them.
+
+    Example:
+        sofdata skills report --store data/ros.zarr --out report/
+    """
     from sofdata.skills.report import skills_report
 
     summary = skills_report(store, out, skills=choose_product(store, "skills", skills), groups=groups)

@@ -19,7 +19,17 @@ def verify(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Also list what could not be fully checked.")]
     = False,
 ) -> None:
-    """Check every episode and product: metadata readable, no chunk missing, every chunk's crc32c matches."""
+    """Check every episode and product: metadata readable, no chunk missing, every chunk's crc32c matches.
+
+    Reads no pixels: it checks that every chunk recorded at commit is there and that its crc32c checksum
+    matches, and names each damaged episode or product (exit code 1). `--repair` removes the damaged
+    ones, the source records of removed episodes and stale staging folders, so the next `ingest` (where
+    the source is still at hand), `flow` and `tokenize` recompute exactly what was removed.
+
+    Example:
+        sofdata verify data/ros.zarr
+        sofdata verify data/ros.zarr --repair
+    """
     report = verify_store(store, repair=repair)
     for d in report.damaged:
         what = f"{d.kind} {d.name}"

@@ -17,7 +17,16 @@ def view(
     out: Annotated[Path | None, typer.Option(help="Write the viewer as static files here instead of serving.")] = None,
     episodes: Annotated[list[str] | None, typer.Option("--episodes", help="Only these episode ids (repeat or comma-separate).")] = None,
 ) -> None:
-    """Browse a store: episodes, frames with a time slider, flow (colour wheel, arrows), skill tokens, actions."""
+    """Browse a store: episodes, frames with a time slider, flow (colour wheel, arrows), skill tokens, actions.
+
+    Serves the viewer on http://127.0.0.1:8765/ (`--port`); `--out DIR` writes it as static files that
+    open offline from DIR/index.html. Nothing is fetched from the network. `--out` writes every frame
+    and flow field as a JPEG, so for a large store serve it, or copy a few episodes with `--episodes`.
+
+    Example:
+        sofdata view data/ros.zarr
+        sofdata view data/ros.zarr --out view/
+    """
     from sofdata.view.server import make_server, write_static
 
     ids = [i for e in episodes for i in e.split(",") if i] if episodes else None
