@@ -327,3 +327,54 @@ def lerobot_cmd(
     """
     run_ingest("lerobot", paths, store, {"camera": camera}, resize=resize, frame_codec=frame_codec, overwrite=overwrite, dry_run=dry_run,
                workers=workers, scheduler=scheduler)
+
+
+@app.command("rlds")
+@handle_errors
+def rlds_cmd(
+    paths: Annotated[list[Path], typer.Argument(help="TFDS dataset folders (<name>/<version>/, <name>/ or a folder of "
+                                                     "datasets), e.g. ~/tensorflow_datasets/bridge_dataset/1.0.0.")],
+    store: Annotated[Path | None, typer.Option("--store", "-s", help="Store to write (required unless --list).")] = None,
+    split: Annotated[str, typer.Option(help="TFDS split: train, val, test, ...")] = "train",
+    camera: Annotated[str | None, typer.Option(help="Image feature flow uses, e.g. image_0 or observation/wrist_image "
+                                                    "(default: the layout's, else observation/image).")] = None,
+    cameras: Annotated[str, typer.Option(help="main: the flow camera only; all: every other camera too, as companion "
+                                              "episodes <episode>.<camera>.")] = "main",
+    action: Annotated[str | None, typer.Option(help="Step feature holding the actions (default action; a dict is "
+                                                    "flattened, RT-1 order first).")] = None,
+    layout: Annotated[str, typer.Option(help="auto | bridge | droid | fractal | openx (default camera, fps, "
+                                             "instruction feature).")] = "auto",
+    fps: Annotated[float | None, typer.Option(help="Control rate (RLDS records none; default per layout: bridge 5, "
+                                                   "droid 15, fractal 3, other 10).", min=0.001, max=10000.0)] = None,
+    list_features: Annotated[bool, typer.Option("--list", help="Print each dataset's splits, cameras and features; "
+                                                               "ingest nothing.")] = False,
+    resize: ResizeOpt = None,
+    frame_codec: FrameCodecOpt = "source",
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+    on_corrupt_frame: CorruptFrameOpt = CorruptFrame.fail,
+) -> None:
+    """RLDS / TFDS datasets (Open X-Embodiment, DROID, BridgeData V2 RLDS, RT-1 fractal) without TensorFlow.
+
+    One episode per record; each (shard, record) is one unit of work, so reruns read only what is
+    missing and --workers spreads the records. CRCs are checked; a damaged record, shard or image is
+    one line naming shard, record and feature, and the rest lands. See docs/tutorials/rlds.md.
+    """
+    from sofdata.cli.common import out
+    from sofdata.errors import ConfigError
+    from sofdata.sources import get_source
+
+    opts = {"split": split, "camera": camera, "fps": fps, "cameras": cameras, "action": action, "layout": layout,
+            "on_corrupt_frame": CorruptFrame(on_corrupt_frame).value}
+    if list_features:
+        source = get_source("rlds", **opts)
+        for p in paths:
+            for line in source.describe(p):
+                out.print(line, markup=False, highlight=False)
+        return
+    if store is None:
+        raise ConfigError("--store is required (or --list to see the datasets' features)")
+    run_ingest("rlds", paths, store, opts, resize=resize, frame_codec=frame_codec, overwrite=overwrite,
+               dry_run=dry_run, workers=workers, scheduler=scheduler)
