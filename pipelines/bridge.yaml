@@ -1,5 +1,6 @@
 # BridgeData V2 raw folders: skill discovery on real-robot video (the paper's analysis).
 #   sofdata run bridge --set sources.0.paths=[/data/bridge_raw]
+# Tutorial: docs/tutorials/bridge-gallery.md.
 name: bridge
 description: flow and skill tokens for BridgeData V2
 store: data/bridge.zarr

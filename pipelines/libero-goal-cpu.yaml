@@ -1,17 +1,9 @@
 # LIBERO-GOAL at a CPU-feasible scale, SOF vs BC, on scripted demonstrations made here (extra sofdata[libero]):
-# the 6 LIBERO-GOAL tasks the scripted generator covers, per task 30 successful episodes of which 10
-# action-labeled (the paper: 50 action-free videos + 10 labeled), 64x64 agentview frames, tiny presets;
-# evaluation from the suite's first 10 init states per task (LIBERO's check_success, 300-step limit).
+# 6 LIBERO-GOAL tasks, 30 episodes per task of which 10 action-labeled, 64x64 agentview frames, tiny presets,
+# evaluated from the suite's first 10 init states per task (LIBERO's check_success, 300-step limit).
 # The demos are written as LIBERO-layout HDF5 files under hdf5_dir, then read like downloaded ones.
-# Cost on 2 loaded cores: see the issue-19 report (state-only simulation ~4-8 s per episode,
-# rendering ~0.1-0.3 s per 64x64 frame, episodes ~130-240 steps). render: fast drops MuJoCo's mirror
-# reflections in generation and evaluation alike (107 -> 53 ms per 64x64 frame, measured); workers: 2
-# generates two tasks at a time and runs the rollouts in two processes.
-# Measured on 2026-12-16 (issue 19) with this file and --set sources.0.options.episodes=20 (10 action-free +
-# 10 labeled per task), 2 cores shared with one other job: scripted success 20/22 and 20/20 on the other five
-# tasks; SOF 0.18 +- 0.05 vs BC 0.28 +- 0.05 over 6 tasks x 10 init states (the paper, 10 tasks, 50 + 10
-# demos: SOF 0.25, BC 0.23); stages ingest 968 s, flow 9, tokenizer 612, tokenize 15, policy 145,
-# Flow2Action 134, BC 112, evaluate 422 (811 s of rollouts in 2 processes): 40 minutes, 2.0 GB peak RSS.
+#   sofdata run libero-goal-cpu
+# Results, cost and rendering notes: docs/results/libero.md.
 name: libero-goal-cpu
 description: SOF vs BC on 6 scripted LIBERO-GOAL tasks at CPU scale
 store: data/libero-goal-cpu.zarr

@@ -1,9 +1,7 @@
-# LIBERO-GOAL HDF5 files from a folder you downloaded (one file per task, the official datasets):
+# LIBERO-GOAL HDF5 files from a folder you downloaded (one file per task, the official datasets),
+# evaluated in LIBERO from all 50 init states of the 10 tasks (7-14 hours on 2 CPU cores):
 #   sofdata run libero-goal --set sources.0.paths=[/data/libero_goal]
-# The evaluate stage runs the trained policies in LIBERO (extra sofdata[libero] and its scene assets,
-# see scripts/setup.sh): the 10 tasks from all 50 init states each (LIBERO's protocol; 7-14 hours on
-# 2 CPU cores). The bench renders the agentview camera as the datasets store it, flipped upright like
-# `ingest libero` does, at the size the frames were resized to here.
+# Tutorial: docs/tutorials/libero-benchmark.md; results: docs/results/libero.md.
 name: libero-goal
 description: SOF vs BC on the LIBERO-GOAL demonstrations, evaluated in LIBERO
 store: data/libero-goal.zarr

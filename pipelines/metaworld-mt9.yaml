@@ -1,6 +1,7 @@
 # The paper's multi-task MetaWorld setting (MT9): per task 50 action-free videos
 # and 10 action-labeled trajectories, corner camera, 25 seeded evaluation rollouts.
-# CPU-feasible presets; on a GPU set e.g. --set train-tokenizer.preset=paper.
+# CPU-feasible presets; on a GPU set e.g. --set train-tokenizer.preset=paper. Unmeasured so far;
+# the CPU-scale file's results: docs/results/metaworld.md.
 name: metaworld-mt9
 description: SOF on 9 MetaWorld tasks, the paper's headline table
 store: data/metaworld-mt9.zarr
@@ -14,8 +15,8 @@ sources:
       size: 128
       camera: corner
 stages:
-  # Flow over frames 0.05 s apart (4 at MetaWorld's 80 Hz): measured on MT9-cpu (see that file), consecutive
-  # frames' motion is below the estimator's noise floor.
+  # Flow over frames 0.05 s apart (4 at MetaWorld's 80 Hz): measured on MT9-cpu (docs/results/metaworld.md),
+  # consecutive frames' motion is below the estimator's noise floor.
   flow: {estimator: auto, preset: medium, gap_seconds: 0.05}
   train-tokenizer: {preset: cpu, steps: 2400, precision: bf16}
   tokenize: {stride: 1}

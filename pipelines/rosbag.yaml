@@ -1,5 +1,6 @@
 # A folder of ROS 1 / ROS 2 bags recorded on your robot.
 #   sofdata run rosbag --set sources.0.paths=[/data/bags] --set sources.0.options.image_topic=/camera/color/image_raw
+# Tutorial: docs/tutorials/ros-to-lerobot.md.
 name: rosbag
 description: flow and skill tokens from ROS recordings
 store: data/rosbag.zarr
