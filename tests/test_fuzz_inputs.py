@@ -202,6 +202,33 @@ def test_damaged_lerobot_dataset(lerobot_template, runner, how, name):
         shutil.rmtree(work, ignore_errors=True)
 
 
+@pytest.fixture(scope="module")
+def rlds_template(tmp_path_factory):
+    pytest.importorskip("tfrecord", reason="the tfrecord package (dev extra) writes the RLDS fixture")
+    from sources.test_rlds import write_dataset
+
+    base = tmp_path_factory.mktemp("rlds")
+    write_dataset(base, "openx", shards=(2, 2), steps=(4, 3))
+    return base
+
+
+@FUZZ
+@given(how=mutations(), name=st.sampled_from(["toy_openx_dataset-train.tfrecord-00000-of-00002", "dataset_info.json"]))
+def test_damaged_rlds_shard(rlds_template, runner, how, name):
+    from sofdata.cli.app import app
+
+    work = _fresh(rlds_template)
+    try:
+        version = work / "in" / "toy_openx_dataset" / "1.0.0"
+        target = version / name
+        target.write_bytes(mutate(target.read_bytes(), how))
+        store = work / "s.zarr"
+        result = runner.invoke(app, ["ingest", "rlds", str(version), "--store", str(store)])
+        _check("rlds", result, 2, store, "1.0.0")  # shard 1's two records land whatever shard 0 holds
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
 # --- the store: one damaged episode, the others still get their flow ---------------------------------
 
 @pytest.fixture(scope="module")
