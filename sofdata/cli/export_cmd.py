@@ -62,32 +62,53 @@ def export_lerobot_cmd(
     codec: Annotated[str | None, typer.Option(help="Video codec: h264 (default) or av1 (SVT-AV1).")] = None,
     file_size_mb: Annotated[float, typer.Option(help="Start new data/video files past this size.", min=0.01)] = 100.0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Delete an earlier export at --out first.")] = False,
+    timing: Annotated[str, typer.Option(help="auto: one dataset frame per source frame where every frame fits its "
+                                        "own 1/fps slot (true times in sofdata.timestamp), else nearest-frame "
+                                        "resampling; resample: always resample to the grid.")] = "auto",
+    action_free: Annotated[str, typer.Option(help="Episodes without actions: separate (a second dataset "
+                                             "OUT-action-free), placeholder (in OUT, zero actions and "
+                                             "sofdata.has_action false) or skip.")] = "separate",
 ) -> None:
     """A LeRobot v3.0 dataset: frames as mp4, actions, states, tasks; optionally flow and skill tokens.
 
-    Frames become `observation.images.<camera>`, actions `action`, states `observation.<key>`, the
-    language the task. `--flow` adds the flow as a colour-wheel video and the raw field, `--skills` the
-    token ids of the segment starting at each frame. Episodes off the `--fps` grid are resampled to it.
-    Rerunning appends only episodes not yet exported; `sofdata ingest lerobot` reads the result back.
+    Frames become `observation.images.<camera>`, actions `action`, the main state `observation.state` (others
+    `observation.<key>`), the language the task. `--flow` adds the flow as a colour-wheel video and the raw
+    field, `--skills` the token ids of the segment starting at each frame. With `--timing auto` an episode
+    whose frames each fit their own 1/fps slot keeps every frame; others are resampled to the `--fps` grid.
+    Action-free episodes go to OUT-action-free (`--action-free`). Rerunning appends only episodes not yet
+    exported; `sofdata ingest lerobot` reads the result back.
 
     Example:
         sofdata export lerobot --store data/ros.zarr --out ds/ --flow FLOW_VERSION --skills SKILL_VERSION
     """
     from sofdata.cli.common import print_errors, print_warnings, progress
     from sofdata.export.lerobot import LeRobotExportConfig, export_lerobot
+    from sofdata.export.lerobot_meta import ACT_CHUNK
 
     ids = [i for e in episodes for i in e.split(",") if i] if episodes else None
     config = LeRobotExportConfig(fps=fps, flow=flow, skills=skills, flow_size=flow_size, codec=codec,  # type: ignore[arg-type]
-                                 file_size_mb=file_size_mb)
+                                 file_size_mb=file_size_mb, timing=timing, action_free=action_free)
     with progress() as bar:
         task = bar.add_task("export lerobot", total=None)
         r = export_lerobot(store, out, config, episodes=ids, overwrite=overwrite,
                            on_episode=lambda _id, _err: bar.advance(task))
-    print_errors(r.errors)
-    if r.stale:
-        print_warnings([(f"{len(r.stale)} episode(s) changed in the store since their export (kept as exported; "
-                        f"--overwrite re-exports all): {', '.join(r.stale[:5])}")])
-    console.print(f"exported {len(r.exported)} episode(s), {r.frames} frames at {r.fps:g} fps "
-                  f"({len(r.resampled)} resampled), skipped {len(r.skipped)} already exported -> {out}")
-    if r.errors:
+    reports = [r] + ([r.action_free] if r.action_free else [])
+    for rep in reports:
+        print_errors(rep.errors)
+        if rep.stale:
+            print_warnings([(f"{len(rep.stale)} episode(s) changed in the store since their export (kept as "
+                             f"exported; --overwrite re-exports all): {', '.join(rep.stale[:5])}")])
+        console.print(f"exported {len(rep.exported)} episode(s), {rep.frames} frames at {rep.fps:g} fps "
+                      f"({len(rep.resampled)} resampled, {len(rep.one_to_one)} one-to-one), skipped "
+                      f"{len(rep.skipped)} already exported -> {rep.out}"
+                      + (" (the action-free episodes)" if rep is r.action_free else ""))
+    short = [s for rep in reports for s in rep.short]
+    if short:
+        shortest = min(short, key=lambda s: s[1])
+        console.print(f"note: {len(short)} episode(s) shorter than ACT's default chunk of {ACT_CHUNK} frames "
+                      f"(shortest {shortest[0]}: {shortest[1]}); LeRobot pads their action chunks (action_is_pad), "
+                      f"`lerobot-doctor gate --policy act` blocks them: lower --policy.chunk_size to train on them")
+    if r.left_out:
+        console.print(f"left out {len(r.left_out)} action-free episode(s) (--action-free skip)")
+    if any(rep.errors for rep in reports):
         raise typer.Exit(1)

@@ -1,14 +1,27 @@
 """`sofdata export lerobot`: any store as a LeRobot v3.0 dataset, episode by episode, appending on rerun.
 
 Per episode: the frames as video (``observation.images.<camera>``), ``action``
-and states where present (NaN rows where an episode has none, and
-``sofdata/has_actions`` false in its episodes row), the language as its task,
-and on request a flow version (an HSV colour-wheel video
-``observation.flow.color``, the raw field ``observation.flow.field`` at
-``flow_size`` x ``flow_size`` working pixels, ``observation.flow.valid``) and a
-skill version (``skill.codes``: per frame the token ids of the segment starting
-there, -1 elsewhere). The layout is drawn in ``lerobot_meta``; the per-episode
-work (resampling to a constant rate, two chunked passes) is in ``lerobot_episode``.
+and states (the store's main state as ``observation.state``, others as
+``observation.<key>``), the language as its task, and on request a flow version
+(an HSV colour-wheel video ``observation.flow.color``, the raw field
+``flow.field`` at ``flow_size`` x ``flow_size`` working pixels as an
+``Array3D``, ``flow.valid``) and a skill version (``skill.codes``:
+per frame the token ids of the segment starting there, -1 elsewhere). Every
+feature has stats (``meta/stats.json``), so LeRobot's normalisation and its
+ImageNet-stats default find an entry per camera.
+
+No NaN anywhere: LeRobot has no missing value, and its policies train on
+whatever ``action`` holds. A frame without an action (the last of T frames
+with T-1 actions) holds the previous action with ``sofdata.has_action``
+false. Action-free episodes (``--action-free``): ``separate`` (default) puts
+them in a second dataset ``<out>-action-free`` with zero placeholder actions
+and ``sofdata.has_action`` false throughout, so ``lerobot-train`` on ``<out>``
+learns only recorded actions while the action-free episodes keep their flow
+and skills; ``placeholder`` keeps them in ``<out>`` the same way (then train
+with ``--dataset.episodes`` on the labeled ones); ``skip`` leaves them out.
+
+The layout is drawn in ``lerobot_meta``; the per-episode work (the timing plan,
+two chunked passes) is in ``lerobot_episode``.
 
 So ``sofdata ingest mcap rec.mcap --store s.zarr && sofdata export lerobot
 --store s.zarr --out ds/`` turns a ROS 2 recording into a LeRobot v3 dataset.
@@ -23,15 +36,19 @@ import time
 import uuid
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
+
+import numpy as np
 
 from sofdata.errors import ConfigError, SofdataError, StoreError
 from sofdata.export import lerobot_meta as M
 from sofdata.export.lerobot_episode import (
+    LAYOUT,
     READ_ERRORS,
     RESAMPLE_METHOD,
+    TIMINGS,
     _Payload,
     _Spec,
     encode,
@@ -45,6 +62,11 @@ from sofdata.store.lineage import code_version, config_hash
 
 log = logging.getLogger(__name__)
 
+ACTION_FREE = ("separate", "placeholder", "skip")
+# robot_type by source kind where the episodes do not name their robot (meta or extra ``robot_type``)
+ROBOT_TYPES = {"metaworld": "sawyer", "bridge": "widowx", "libero": "panda", "libero-sim": "panda"}
+# The store state that becomes LeRobot's observation.state when none is called that (first present wins).
+MAIN_STATES = ("observation.state", "state", "obs", "full_state", "qpos", "joint_positions", "joint_states")
 
 
 @dataclass(frozen=True)
@@ -57,8 +79,14 @@ class LeRobotExportConfig:
     crf: int = 18
     gop: int = 2
     file_size_mb: float = 100.0
+    timing: str = "auto"  # auto: one dataset frame per source frame where the timing allows; resample: always
+    action_free: str = "separate"
 
     def __post_init__(self) -> None:
+        if self.timing not in TIMINGS:
+            raise ConfigError(f"--timing must be one of {', '.join(TIMINGS)}, got {self.timing!r}")
+        if self.action_free not in ACTION_FREE:
+            raise ConfigError(f"--action-free must be one of {', '.join(ACTION_FREE)}, got {self.action_free!r}")
         if self.fps is not None and not self.fps > 0:
             raise ConfigError(f"--fps must be > 0, got {self.fps}")
         if self.flow_size is not None and self.flow_size < 2:
@@ -79,6 +107,10 @@ class LeRobotExportReport:
     stale: list[str] = field(default_factory=list)  # changed in the store since they were exported
     errors: list[str] = field(default_factory=list)
     resampled: list[str] = field(default_factory=list)
+    one_to_one: list[str] = field(default_factory=list)  # kept frame for frame off the grid (method one-to-one)
+    short: list[tuple[str, int]] = field(default_factory=list)  # (id, frames) under ACT's default chunk
+    left_out: list[str] = field(default_factory=list)  # action-free episodes, --action-free skip
+    action_free: LeRobotExportReport | None = None  # the action-free dataset's report (--action-free separate)
     frames: int = 0
     seconds: float = 0.0
 
@@ -91,8 +123,36 @@ def _one_line(err: BaseException) -> str:
 def _common_fps(eps: list[Episode]) -> float:
     rates = Counter(max(1, round(float(e.fps))) for e in eps if e.fps)
     if not rates:
-        raise ConfigError("no episode records its fps: pass --fps")
+        gaps = np.concatenate([np.diff(e.timestamps()) for e in eps[:50]])
+        gaps = gaps[gaps > 0]
+        if not len(gaps):
+            raise ConfigError("no episode records its fps and none has two frames to measure it from: pass --fps")
+        median = float(np.median(gaps))
+        raise ConfigError(f"no episode records its fps; its frames come every {median:.4g} s (median of "
+                          f"{len(gaps)} intervals, {1 / median:.4g} Hz): pass --fps {max(1, round(1 / median))}")
     return float(max(rates.items(), key=lambda kv: (kv[1], kv[0]))[0])
+
+
+def robot_type(eps: list[Episode]) -> str | None:
+    """The robot the episodes name (``robot_type`` in their metadata or its extra), else their source kind's."""
+    for e in eps:
+        name = e.meta.get("robot_type") or (e.meta.get("extra") or {}).get("robot_type")
+        if name:
+            return str(name)
+    kinds = {e.meta.get("source_kind") for e in eps}
+    return ROBOT_TYPES.get(kinds.pop()) if len(kinds) == 1 else None  # type: ignore[arg-type]
+
+
+def state_features(eps: list[Episode]) -> tuple[dict[str, int], dict[str, str]]:
+    """(feature -> dim, feature -> store key): the main store state becomes ``observation.state``."""
+    dims: dict[str, int] = {}
+    for e in eps:
+        if any(k not in dims for k in e.meta.get("state_keys", [])):
+            for k, v in e.states().items():
+                dims.setdefault(k, int(v.shape[1]))
+    main = next((k for k in MAIN_STATES if k in dims), next(iter(dims), None))
+    keys = {(M.STATE if k == main else M.state_feature(k)): k for k in dims}
+    return {f: dims[k] for f, k in sorted(keys.items())}, dict(sorted(keys.items()))
 
 
 def new_spec(store: Store, eps: list[Episode], config: LeRobotExportConfig) -> _Spec:
@@ -102,27 +162,27 @@ def new_spec(store: Store, eps: list[Episode], config: LeRobotExportConfig) -> _
     cams = {e.meta.get("camera", "") for e in eps}
     h, w = even_size(eps[0].height, eps[0].width)
     action_dim = next((int(e.meta.get("action_dim") or e.actions().shape[1]) for e in eps if e.has_actions), None)
-    states: dict[str, int] = {}
-    for e in eps:
-        missing = [k for k in e.meta.get("state_keys", []) if M.state_feature(k) not in states]
-        if missing:
-            for k, v in e.states().items():
-                states.setdefault(M.state_feature(k), int(v.shape[1]))
+    states, state_keys = state_features(eps)
     num_tokens = 0
     flow = store.resolve_product("flow", config.flow) if config.flow else None
     skills = store.resolve_product("skills", config.skills) if config.skills else None
     if skills:
         num_tokens = int(store.product_version("skills", skills).record["num_tokens"])
     return _Spec(fps=config.fps or _common_fps(eps), camera=M.camera_feature(cams.pop() if len(cams) == 1 else ""),
-                 height=h, width=w, action_dim=action_dim, states=dict(sorted(states.items())), flow=flow,
+                 height=h, width=w, action_dim=action_dim, states=states, flow=flow,
                  flow_size=config.flow_size or 32, skills=skills, num_tokens=num_tokens, codec=config.codec or "h264",
-                 crf=config.crf, gop=config.gop)
+                 crf=config.crf, gop=config.gop, state_keys=state_keys, timing=config.timing,
+                 robot_type=robot_type(eps), layout=LAYOUT)
 
 
 def existing_spec(out: Path, record: dict[str, Any], config: LeRobotExportConfig) -> _Spec:
     """The spec a previous run fixed; options that would change it are an error, not a silent mix."""
     spec = _Spec(**record["spec"])
-    asked = {"fps": config.fps, "flow": config.flow, "skills": config.skills, "codec": config.codec}
+    if spec.layout != LAYOUT:
+        raise ConfigError(f"{out} was exported by an older sofdata (layout {spec.layout}: NaN action rows, no "
+                          f"sofdata.* columns); rerun with --overwrite to export it again in layout {LAYOUT}")
+    asked = {"fps": config.fps, "flow": config.flow, "skills": config.skills, "codec": config.codec,
+             "timing": config.timing}
     if spec.flow:
         asked["flow_size"] = config.flow_size
     diff = [f"{k} {getattr(spec, k)!r} (asked {v!r})" for k, v in asked.items()
@@ -153,6 +213,8 @@ class _Batch:
 
         encode(p, self.spec, self.videos)
         table = frame_table(p, self.spec, episode_index, index0, task_index)
+        for name in ("episode_index", "index", "task_index"):  # LeRobot keeps stats of these too
+            p.stats[name] = M.array_stats(table.column(name).to_numpy())
         if self.writer is None:
             path = self.dir / self.data_rel
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -211,7 +273,7 @@ def _write_dataset_meta(out: Path, spec: _Spec, config: LeRobotExportConfig) -> 
     rows = M.read_episode_rows(out)
     frames = sum(int(r["length"]) for r in rows)
     M.write_json_atomic(out / M.STATS, M.aggregate_stats(rows))
-    info = {"codebase_version": M.CODEBASE_VERSION, "robot_type": None, "total_episodes": len(rows),
+    info = {"codebase_version": M.CODEBASE_VERSION, "robot_type": spec.robot_type, "total_episodes": len(rows),
             "total_frames": frames, "total_tasks": len(M.read_tasks(out)), "chunks_size": M.CHUNKS_SIZE,
             "data_files_size_in_mb": config.file_size_mb, "video_files_size_in_mb": config.file_size_mb,
             "fps": int(spec.fps) if float(spec.fps).is_integer() else spec.fps,
@@ -279,8 +341,12 @@ class _Run:
         self.episodes, self.frames = self.episodes + 1, self.frames + len(p.src)
         self.report.exported.append(p.ep.id)
         self.report.frames += len(p.src)
-        if p.method != "none":
+        if p.method == "nearest":
             self.report.resampled.append(p.ep.id)
+        elif p.method == "one-to-one":
+            self.report.one_to_one.append(p.ep.id)
+        if len(p.src) < M.ACT_CHUNK:
+            self.report.short.append((p.ep.id, len(p.src)))
         if self.batch.size_bytes() >= self.config.file_size_mb * 2**20:
             self.commit()
 
@@ -296,19 +362,47 @@ class _Run:
             self.batch = None
 
 
+def action_free_dir(out: Path) -> Path:
+    """Where ``--action-free separate`` puts the action-free episodes: a sibling dataset ``<out>-action-free``."""
+    return out.with_name(f"{out.name}-action-free")
+
+
 def export_lerobot(store_path: Any, out_dir: Any, config: LeRobotExportConfig = LeRobotExportConfig(), *,
                    episodes: list[str] | None = None, overwrite: bool = False,
                    on_episode: Callable[[str, str | None], None] | None = None) -> LeRobotExportReport:
     """Append the store's not yet exported episodes to the LeRobot v3.0 dataset at ``out_dir``.
 
-    An episode that cannot be read becomes one line in ``report.errors`` and the others go on.
+    An episode that cannot be read becomes one line in ``report.errors`` and the others go on. With actions in
+    some episodes only, ``config.action_free`` says where the others go (``report.action_free`` for a second
+    dataset).
     """
-    t0 = time.perf_counter()
     store = open_store(store_path)
     out = Path(out_dir).expanduser().resolve()
-    record = _prepare_out(out, overwrite)
     eps = store.episodes(episodes)
-    spec = existing_spec(out, record, config) if record else new_spec(store, eps, config)
+    labeled, free = [e for e in eps if e.has_actions], [e for e in eps if not e.has_actions]
+    if not (labeled and free) or config.action_free == "placeholder":
+        return _export(store, out, eps, eps, config, overwrite, on_episode)
+    if config.action_free == "skip":
+        report = _export(store, out, labeled, eps, config, overwrite, on_episode)
+        report.left_out = [e.id for e in free]
+        return report
+    report = _export(store, out, labeled, eps, config, overwrite, on_episode)
+    side = action_free_dir(out)
+    record = M.read_json(out / M.SOFDATA)  # the same spec for both (same features, mergeable)
+    report.action_free = _export(store, side, free, eps, replace(config, fps=report.fps), overwrite, on_episode,
+                                 spec=_Spec(**record["spec"]) if record else None)
+    return report
+
+
+def _export(store: Store, out: Path, eps: list[Episode], all_eps: list[Episode], config: LeRobotExportConfig,
+            overwrite: bool, on_episode: Callable[[str, str | None], None] | None,
+            spec: _Spec | None = None) -> LeRobotExportReport:
+    t0 = time.perf_counter()
+    record = _prepare_out(out, overwrite)
+    if record:
+        spec = existing_spec(out, record, config)
+    elif spec is None:
+        spec = new_spec(store, all_eps, config)
     record = record or _lineage(store, spec)
     rows = M.read_episode_rows(out)
     report = LeRobotExportReport(out, spec.fps)

@@ -1,10 +1,21 @@
-"""One episode of the LeRobot export: the resampling plan, the checked first pass, the encoding pass.
+"""One episode of the LeRobot export: the timing plan, the checked first pass, the encoding pass.
 
-Timestamps are honest: LeRobot decodes frame k at k/fps, so an episode whose
-timestamps are not already on that grid (another rate, dropped frames, jitter
-over a quarter frame) is resampled to it by taking the source frame nearest in
-time; frames, actions, states, flow and tokens follow the same choice. The
-method, the source rate and the largest time error go into the episode's row.
+LeRobot decodes dataset frame k at k/fps, so each dataset frame needs a slot on
+that grid. Two plans (``--timing``):
+
+- ``auto`` (default): where every source frame fits its own slot, that is where
+  the spread of ``t_k - k/fps`` is under one period (some grid offset puts every
+  frame within half a period of its slot), dataset frame k is source frame k
+  (method ``one-to-one``, or ``none`` when already within a quarter frame of the
+  grid): no frame is dropped or repeated and actions keep their frames. Other
+  episodes (another rate, dropped frames) are resampled as below.
+- ``resample``: output frame k takes the source frame nearest in time
+  (method ``nearest``), dropping and repeating frames to keep the grid.
+
+Either way the true time of each dataset frame (seconds from the episode's first
+frame) is kept in ``sofdata.timestamp`` and its source frame in
+``sofdata.source_frame``; the method and the largest time error go into the
+episode's row.
 
 Memory: an episode is read twice, in chunks of at most 64 source frames: once
 to check every array it contributes and gather the small per-frame columns,
@@ -16,7 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -27,9 +38,12 @@ from sofdata.export.lerobot_video import VideoWriter, fit_frames
 from sofdata.store import Episode, Store
 from sofdata.store.lineage import config_hash
 
-RESAMPLE_METHOD = ("nearest: output frame k (time k/fps) takes the source frame nearest in time; frames, actions, "
-                   "states, flow and skill tokens follow it. Episodes already on the grid (|t - k/fps| <= "
-                   "0.25/fps for every frame) are copied 1:1 (method 'none').")
+RESAMPLE_METHOD = ("auto: one dataset frame per source frame (method 'one-to-one', or 'none' within a quarter frame "
+                   "of the grid) where the spread of t_k - k/fps is under one period, else 'nearest'; nearest: "
+                   "output frame k (time k/fps) takes the source frame nearest in time; frames, actions, states, "
+                   "flow and skill tokens follow it. sofdata.timestamp keeps each frame's true time.")
+TIMINGS = ("auto", "resample")
+LAYOUT = 2  # 1: NaN actions, no sofdata.* columns (sofdata before issue 41)
 _SPAN = 64  # source frames read at once
 # What reading a damaged store array can raise (zarr, numcodecs and numpy share no error root).
 READ_ERRORS = (SofdataError, OSError, ValueError, RuntimeError, KeyError, IndexError, TypeError)
@@ -47,13 +61,16 @@ def reading(what: str) -> Iterator[None]:
         raise ProductError(f"cannot read {what} ({type(err).__name__}: {detail})") from err
 
 
-def resample_plan(timestamps: np.ndarray, fps: float) -> tuple[np.ndarray, str, float]:
+def resample_plan(timestamps: np.ndarray, fps: float, timing: str = "resample") -> tuple[np.ndarray, str, float]:
     """Source frame for each output frame k (time k/fps), the method, and the largest time error (s)."""
     ts = np.asarray(timestamps, np.float64) - float(timestamps[0])
     n = len(ts)
-    err = float(np.abs(ts - np.arange(n) / fps).max()) if n else 0.0
+    d = ts - np.arange(n) / fps
+    err = float(np.abs(d).max()) if n else 0.0
     if err <= 0.25 / fps:
         return np.arange(n), "none", err
+    if timing == "auto" and float(d.max() - d.min()) < (1 - 1e-6) / fps:
+        return np.arange(n), "one-to-one", err
     grid = np.arange(int(np.floor(ts[-1] * fps + 1e-6)) + 1) / fps
     hi = np.clip(np.searchsorted(ts, grid), 1, n - 1)
     src = np.where(np.abs(ts[hi - 1] - grid) <= np.abs(ts[hi] - grid), hi - 1, hi)
@@ -77,6 +94,11 @@ class _Spec:
     codec: str
     crf: int
     gop: int
+    # Fields added with layout 2 (defaults: what a layout-1 sofdata.json implies).
+    state_keys: dict[str, str] = field(default_factory=dict)  # feature -> store state key
+    timing: str = "resample"
+    robot_type: str | None = None
+    layout: int = 1
 
     def identity(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if k not in ("crf", "gop")}
@@ -96,6 +118,10 @@ class _Spec:
             cols[M.FLOW_VALID] = ("bool", [1])
         if self.skills:
             cols[M.SKILL_CODES] = ("int64", [self.num_tokens])
+        if self.action_dim:
+            cols[M.HAS_ACTION] = ("bool", [1])
+        cols[M.SOURCE_TIME] = ("float64", [1])
+        cols[M.SOURCE_FRAME] = ("int64", [1])
         return cols
 
     def features(self) -> dict[str, Any]:
@@ -110,17 +136,39 @@ class _Spec:
             feats[name] = {"dtype": "float32" if name == "timestamp" else "int64", "shape": [1], "names": None}
         return feats
 
-    def schema(self):
-        import pyarrow as pa
+    def hf_features(self):
+        """The columns as Hugging Face ``datasets`` features, mapped as LeRobot's ``create()`` maps them:
+        shape [1] a Value, [n] a fixed-length List, 2-D to 5-D an Array2D..Array5D (not nested lists)."""
+        import datasets
 
-        fields = [pa.field("timestamp", pa.float32())] + [pa.field(n, pa.int64()) for n in M.INDEX_COLUMNS[1:]]
+        arrays = {2: datasets.Array2D, 3: datasets.Array3D, 4: datasets.Array4D, 5: datasets.Array5D}
+        feats: dict[str, Any] = {"timestamp": datasets.Value("float32")}
+        feats.update({n: datasets.Value("int64") for n in M.INDEX_COLUMNS[1:]})
         for name, (dtype, shape) in self.columns().items():
-            t = pa.bool_() if dtype == "bool" else pa.from_numpy_dtype(np.dtype(dtype))
-            if shape != [1] or dtype != "bool":
-                for d in reversed(shape):
-                    t = pa.list_(t, d)
-            fields.append(pa.field(name, t))
-        return pa.schema(fields)
+            if shape == [1]:
+                feats[name] = datasets.Value(dtype)
+            elif len(shape) == 1:
+                feats[name] = datasets.List(datasets.Value(dtype), length=shape[0])
+            else:
+                feats[name] = arrays[len(shape)](shape=tuple(shape), dtype=dtype)
+        return datasets.Features(feats)
+
+    def schema(self):
+        return self.hf_features().arrow_schema
+
+
+def _column(x: np.ndarray, t):
+    """(m, ...) numpy -> an Arrow column of type ``t`` (a Value, a fixed-size list, or an ArrayND extension)."""
+    import pyarrow as pa
+
+    if isinstance(t, pa.ExtensionType):
+        storage = pa.array(np.ascontiguousarray(x).reshape(-1))
+        for d in reversed(x.shape[1:]):
+            storage = pa.ListArray.from_arrays(np.arange(0, len(storage) + 1, d, dtype=np.int32), storage)
+        return pa.ExtensionArray.from_storage(t, storage.cast(t.storage_type))
+    if pa.types.is_fixed_size_list(t) or pa.types.is_list(t):
+        return _fixed_list(x).cast(t)
+    return pa.array(x.reshape(len(x)), t)
 
 
 def _fixed_list(x: np.ndarray):
@@ -201,10 +249,18 @@ def _skill_pass(ep: Episode, store: Store, spec: _Spec, src: np.ndarray) -> tupl
     return out, sum(1 for f in start_frames.tolist() if int(f) not in kept)
 
 
+def episode_task(ep: Episode) -> str:
+    """The episode's LeRobot task: its language, else its task, else a name for it (LeRobot's language-conditioned
+    policies tokenize the task; an empty one reads as no instruction). The store's own language goes in
+    ``sofdata/language`` so a round trip restores an empty one."""
+    return ep.language or ep.task or f"{ep.meta.get('source_kind') or 'unlabeled'} episode"
+
+
 def gather(ep: Episode, store: Store, spec: _Spec) -> _Payload:
     """First pass over an episode: plan, columns, stats; raises on anything unreadable."""
     with reading("timestamps"):
-        src, method, err = resample_plan(ep.timestamps(), spec.fps)
+        ts = ep.timestamps()
+        src, method, err = resample_plan(ts, spec.fps, spec.timing)
     m = len(src)
     cols: dict[str, np.ndarray] = {}
     with reading("actions"):
@@ -213,24 +269,32 @@ def gather(ep: Episode, store: Store, spec: _Spec) -> _Payload:
         if actions is not None and actions.shape[1] != spec.action_dim:
             raise ConfigError(f"action dim {actions.shape[1]} but the dataset has {spec.action_dim}; "
                               "export it to another --out")
-        full = np.full((m, spec.action_dim), np.nan, np.float32)
-        if actions is not None:
-            ok = src < len(actions)  # T-1 actions: the last frame has none
+        # LeRobot has no missing value: frames without an action (an action-free episode, the last of T frames
+        # with T-1 actions) hold a placeholder, the previous action (zeros where there is none), and
+        # sofdata.has_action false.
+        full = np.zeros((m, spec.action_dim), np.float32)
+        ok = src < (len(actions) if actions is not None else 0)
+        if actions is not None and len(actions):
             full[ok] = actions[src[ok]]
+            full[~ok] = actions[-1]
         cols[M.ACTION] = full
+        cols[M.HAS_ACTION] = ok
     with reading("states"):
-        states = {M.state_feature(k): v for k, v in ep.states().items()}
-    extra = sorted(set(states) - set(spec.states))
+        raw_states = ep.states()
+    keys = spec.state_keys or {M.state_feature(k): k for k in raw_states}
+    extra = sorted(k for k in raw_states if k not in keys.values())
     if extra:
         raise ConfigError(f"state {extra[0]!r} is not a feature of the dataset; export it to another --out")
     for name, dim in spec.states.items():
-        full = np.full((m, dim), np.nan, np.float32)
-        if name in states:
-            v = states[name]
+        full = np.zeros((m, dim), np.float32)  # a state the episode lacks: zeros (LeRobot has no missing value)
+        v = raw_states.get(keys.get(name, ""))
+        if v is not None:
             if v.shape[1] != dim:
                 raise ConfigError(f"state {name!r} has dim {v.shape[1]} but the dataset has {dim}")
             ok = src < len(v)
             full[ok] = v[src[ok]]
+            if len(v):
+                full[~ok] = v[-1]
         cols[name] = full
     flow_rows, scale, dropped = None, 1.0, 0
     if spec.flow:
@@ -239,22 +303,26 @@ def gather(ep: Episode, store: Store, spec: _Spec) -> _Payload:
     if spec.skills:
         with reading(f"skills version {spec.skills!r}"):
             cols[M.SKILL_CODES], dropped = _skill_pass(ep, store, spec, src)
+    rel = np.asarray(ts, np.float64) - float(ts[0])
+    cols[M.SOURCE_TIME] = rel[src]
+    cols[M.SOURCE_FRAME] = src.astype(np.int64)
     img = M.ImageStats()
     with reading("frames"):
         for k0, k1 in _spans(src):
             img.add(_read_frames(ep, src, k0, k1))  # checks every frame chunk before anything is encoded
     stats = {spec.camera: img.result(m)}
-    for name in [M.ACTION, *spec.states]:
-        if name in cols:
-            s = M.array_stats(cols[name])
-            if s:
-                stats[name] = s
+    k = np.arange(m)
+    index_cols = {"timestamp": (k / spec.fps).astype(np.float32), "frame_index": k}  # episode_index, index and
+    # task_index depend on where the episode lands: _Batch.add adds theirs
+    for name, x in {**cols, **index_cols}.items():
+        stats[name] = M.array_stats(x)
     prov = {"episode_id": ep.id, "source": ep.source, "source_fps": float(ep.fps or 0.0),
             "source_frames": ep.num_frames, "resample": method, "max_time_error_s": err,
-            "has_actions": actions is not None, "skill_segments_dropped": int(dropped),
+            "has_actions": actions is not None, "language": ep.language,
+            "skill_segments_dropped": int(dropped),
             "resized_from": "" if (ep.height, ep.width) == (spec.height, spec.width) else f"{ep.height}x{ep.width}",
             "fingerprint": episode_fingerprint(ep, spec)}
-    return _Payload(ep, src, method, err, ep.language or ep.task, cols, flow_rows, scale, stats, prov)
+    return _Payload(ep, src, method, err, episode_task(ep), cols, flow_rows, scale, stats, prov)
 
 
 def episode_fingerprint(ep: Episode, spec: _Spec) -> str:
@@ -266,42 +334,47 @@ def episode_fingerprint(ep: Episode, spec: _Spec) -> str:
     return config_hash(parts)
 
 
-def _flow_colors(ep: Episode, spec: _Spec, p: _Payload, k0: int, k1: int) -> np.ndarray:
+def _flow_colors(ep: Episode, spec: _Spec, flow_rows: np.ndarray, scale: float, k0: int, k1: int) -> np.ndarray:
     """(k1-k0,H,W,3) colour-wheel renderings of the flow at output frames k0..k1 (white where none)."""
     import cv2
 
     from sofdata.flow.viz import flow_to_color
 
     out = np.full((k1 - k0, spec.height, spec.width, 3), 255, np.uint8)
-    rows = p.flow_rows[k0:k1]  # type: ignore[index]
+    rows = flow_rows[k0:k1]
     ks = np.flatnonzero(rows >= 0)
     if len(ks):
         lo, hi = int(rows[ks].min()), int(rows[ks].max()) + 1
         chunk = ep.flow(spec.flow, lo, hi)
         for k in ks:
-            color = flow_to_color(chunk[rows[k] - lo], max_magnitude=p.flow_scale)
+            color = flow_to_color(chunk[rows[k] - lo], max_magnitude=scale)
             out[k] = cv2.resize(color, (spec.width, spec.height), interpolation=cv2.INTER_LINEAR)
     return out
 
 
 def encode(p: _Payload, spec: _Spec, videos: dict[str, VideoWriter]) -> None:
-    """Second pass: the episode's frames (and flow renderings) appended to the open video files."""
+    """Second pass: the episode's frames (and flow renderings, whose stats it adds) appended to the video files."""
+    flow_img = M.ImageStats()
     for k0, k1 in _spans(p.src):
         videos[spec.camera].write(fit_frames(_read_frames(p.ep, p.src, k0, k1), (spec.height, spec.width)))
         if spec.flow:
-            videos[M.FLOW_COLOR].write(_flow_colors(p.ep, spec, p, k0, k1))
+            colors = _flow_colors(p.ep, spec, p.flow_rows, p.flow_scale, k0, k1)  # type: ignore[arg-type]
+            flow_img.add(colors)
+            videos[M.FLOW_COLOR].write(colors)
+    if spec.flow:
+        p.stats[M.FLOW_COLOR] = flow_img.result(len(p.src))
 
 
 def frame_table(p: _Payload, spec: _Spec, episode_index: int, index0: int, task_index: int):
-    """The episode's rows of the data parquet."""
+    """The episode's rows of the data parquet, typed and annotated as LeRobot's writer types them."""
     import pyarrow as pa
 
+    schema = spec.schema()
     m = len(p.src)
     k = np.arange(m)
-    arrays = [pa.array((k / spec.fps).astype(np.float32)), pa.array(k, pa.int64()),
-              pa.array(np.full(m, episode_index), pa.int64()), pa.array(index0 + k, pa.int64()),
-              pa.array(np.full(m, task_index), pa.int64())]
-    for name, (dtype, shape) in spec.columns().items():
-        x = p.columns[name]
-        arrays.append(pa.array(x.astype(bool)) if dtype == "bool" and shape == [1] else _fixed_list(x.astype(dtype)))
-    return pa.Table.from_arrays(arrays, schema=spec.schema())
+    values = {"timestamp": (k / spec.fps).astype(np.float32), "frame_index": k,
+              "episode_index": np.full(m, episode_index), "index": index0 + k, "task_index": np.full(m, task_index)}
+    for name, (dtype, _shape) in spec.columns().items():
+        values[name] = np.asarray(p.columns[name]).astype(dtype)
+    arrays = [_column(values[f.name], f.type) for f in schema]
+    return pa.Table.from_arrays(arrays, schema=schema)

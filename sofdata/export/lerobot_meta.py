@@ -49,9 +49,18 @@ STAGING = ".staging"
 ACTION = "action"
 STATE = "observation.state"
 FLOW_COLOR = "observation.flow.color"
-FLOW_FIELD = "observation.flow.field"
-FLOW_VALID = "observation.flow.valid"
+# The flow field and its flag are no observations (a field needs the next frame), so they carry no `observation.`
+# prefix: LeRobot's policies take every `observation.*` feature as a state input and normalise it (a bool one
+# fails). The colour video is a video feature, which LeRobot's policies take as a camera whatever its name.
+FLOW_FIELD = "flow.field"
+FLOW_VALID = "flow.valid"
 SKILL_CODES = "skill.codes"
+# sofdata's own per-frame columns: no `observation.` or `action` prefix, so LeRobot's policies leave them alone.
+HAS_ACTION = "sofdata.has_action"  # false where `action` holds a placeholder (no action recorded for the frame)
+SOURCE_TIME = "sofdata.timestamp"  # the frame's true time, seconds from its episode's first frame
+SOURCE_FRAME = "sofdata.source_frame"  # the store frame it shows
+# ACT's default chunk: LeRobot pads shorter episodes (action_is_pad); `lerobot-doctor gate --policy act` flags them.
+ACT_CHUNK = 100
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 _FILE_RE = re.compile(r"file-(\d+)\.(parquet|mp4)$")
@@ -151,25 +160,31 @@ def write_tasks(root: Path, tasks: dict[str, int]) -> None:
 
 
 # statistics ---------------------------------------------------------------
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}  # as LeRobot 0.6 writes them
 STAT_NAMES = ("min", "max", "mean", "std", "count")
 
 
 def array_stats(x: np.ndarray) -> dict[str, list]:
-    """Stats over axis 0 of (N, ...) values, NaN rows left out; images pass per-channel sums instead."""
+    """Stats over axis 0 of (N, ...) values, shaped as the feature ((N,) values give shape [1]), NaN rows left out."""
     x = np.asarray(x, np.float64)
+    if x.ndim == 1:
+        x = x[:, None]
     keep = ~np.isnan(x.reshape(len(x), -1)).any(1) if len(x) else np.zeros(0, bool)
     x = x[keep]
     if not len(x):
         return {}
-    return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
-            "std": x.std(0).tolist(), "count": [len(x)]}
+    out = {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
+           "std": x.std(0).tolist(), "count": [len(x)]}
+    qs = np.quantile(x, list(QUANTILES.values()), axis=0)
+    out.update({name: q.tolist() for name, q in zip(QUANTILES, qs)})
+    return out
 
 
 class ImageStats:
     """Running per-channel stats of uint8 RGB frames in [0, 1], shaped (3,1,1) as LeRobot writes them.
 
-    Kept as one 256-bin histogram per channel: exact, and 13x faster than summing float copies of the
-    pixels (64 frames of 128x128: 32 ms against 419 ms), which was 40% of an export's time.
+    Kept as one 256-bin histogram per channel: exact (quantiles too), and 13x faster than summing float copies of
+    the pixels (64 frames of 128x128: 32 ms against 419 ms), which was 40% of an export's time.
     """
 
     _LEVELS = np.arange(256) / 255.0
@@ -190,12 +205,16 @@ class ImageStats:
         std = np.sqrt(np.maximum((self.hist * v**2).sum(1) / n - mean**2, 0))
         lo = np.array([v[np.flatnonzero(h)[0]] for h in self.hist])
         hi = np.array([v[np.flatnonzero(h)[-1]] for h in self.hist])
+        cum = np.cumsum(self.hist, 1) / n[:, None]
 
         def shaped(x: np.ndarray) -> list:
             return x.reshape(3, 1, 1).tolist()
 
-        return {"min": shaped(lo), "max": shaped(hi), "mean": shaped(mean), "std": shaped(std),
-                "count": [int(frames)]}
+        out = {"min": shaped(lo), "max": shaped(hi), "mean": shaped(mean), "std": shaped(std),
+               "count": [int(frames)]}
+        for name, q in QUANTILES.items():  # the lowest level whose cumulative share reaches q
+            out[name] = shaped(v[np.argmax(cum >= q - 1e-12, axis=1)])
+        return out
 
 
 def stats_columns(stats: dict[str, dict[str, list]]) -> dict[str, list]:
@@ -226,6 +245,9 @@ def aggregate_stats(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         out[feat_name] = {"min": np.min([p["min"] for p in parts], 0).tolist(),
                           "max": np.max([p["max"] for p in parts], 0).tolist(),
                           "mean": mean.tolist(), "std": np.sqrt(var).tolist(), "count": [int(n.sum())]}
+        for q in QUANTILES:  # LeRobot's rule: the count-weighted mean of the episodes' quantiles
+            if all(q in p for p in parts):
+                out[feat_name][q] = (w * np.stack([p[q] for p in parts])).sum(0).tolist()
     return out
 
 

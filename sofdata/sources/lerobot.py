@@ -3,7 +3,14 @@
 Frames are decoded from the mp4 files with PyAV by timestamp: each parquet
 row's ``timestamp`` (plus, in v3.0, the episode's ``from_timestamp`` in the
 shared video file) picks the nearest decoded frame. Tasks become the language;
-``action`` and ``observation.state`` are carried over.
+``action``, ``observation.state`` and the other vector ``observation.*``
+features are carried over, ``robot_type`` goes into the episode's extra. One
+camera per store episode: ``--camera``, else the first ``observation.images.*``
+video in info.json's order (the others are named in extra ``other_cameras``).
+
+A sofdata export (``meta/sofdata.json``) is read back as it was written: the
+true frame times of ``sofdata.timestamp``, the actions ``sofdata.has_action``
+marks (the placeholders dropped), the store's own language and state names.
 """
 
 from __future__ import annotations
@@ -89,10 +96,11 @@ class LeRobotSource:
 
     def _camera(self, info: dict[str, Any]) -> str:
         feats = info.get("features", {})
-        cams = sorted(k for k, v in feats.items() if v.get("dtype") == "video")
-        key = self.camera or (cams[0] if len(cams) == 1 else None)
+        cams = [k for k, v in feats.items() if v.get("dtype") == "video"]
+        main = [k for k in cams if k.startswith("observation.images.")] or cams
+        key = self.camera or (main[0] if main else None)
         if key is None:
-            raise SourceError(f"several cameras ({', '.join(cams)}): pass --camera")
+            raise SourceError("no video feature: sofdata reads LeRobot datasets whose frames are videos")
         if key not in feats:
             raise SourceError(f"no feature {key!r} (cameras: {', '.join(cams) or 'none'})")
         if feats[key].get("dtype") != "video":
@@ -105,26 +113,43 @@ class LeRobotSource:
         info = self._info(root)
         cam = self._camera(info)
         fps = float(info["fps"])
+        self._origin = _sofdata_origin(root)
+        feats = info.get("features", {})
+        self._extra = {"robot_type": info.get("robot_type"),
+                       "other_cameras": [k for k, v in feats.items() if v.get("dtype") == "video" and k != cam]}
+        self._states = [k for k, v in feats.items() if k.startswith("observation.") and v.get("dtype") in
+                        ("float32", "float64", "int64", "int32") and len(v.get("shape") or ()) == 1]
         if info["codebase_version"] == "v3.0":
             yield from self._read_v3(root, info, cam, fps)
         else:
             yield from self._read_v2(root, info, cam, fps)
 
     def _record(self, key: str, frames: np.ndarray, table: dict[str, list], rows: np.ndarray, task: str,
-                fps: float, cam: str, extra: dict) -> EpisodeRecord:
-        ts = np.asarray(table["timestamp"], dtype=np.float64)[rows]
+                fps: float, cam: str, extra: dict, ep_row: dict | None = None) -> EpisodeRecord:
+        origin = getattr(self, "_origin", {})
+        true_ts = "sofdata.timestamp" in table
+        ts = np.asarray(table["sofdata.timestamp" if true_ts else "timestamp"], dtype=np.float64)[rows]
         actions = np.asarray([table["action"][i] for i in rows], np.float32) if "action" in table else None
-        if actions is not None:  # sofdata's export writes NaN where an episode has no action
+        if actions is not None and "sofdata.has_action" in table:  # a sofdata export: placeholders marked
+            has = np.asarray(table["sofdata.has_action"], bool)[rows]
+            n = int(has.sum())
+            actions = None if not n else actions[:n] if has[:n].all() and n >= len(has) - 1 else actions
+        elif actions is not None:  # sofdata exports before layout 2 wrote NaN where an episode had no action
             missing = np.isnan(actions).all(1)
             if missing.all():
                 actions = None
             elif missing[-1] and not missing[:-1].any():  # T frames, T-1 actions (BridgeData)
                 actions = actions[:-1]
         states = {}
-        if "observation.state" in table:
-            states["observation.state"] = np.asarray([table["observation.state"][i] for i in rows], np.float32)
-        return EpisodeRecord.from_arrays(key, frames, ts - ts[0], language=task, task=task, fps=fps, camera=cam,
-                                         actions=actions, states=states, extra=extra, lossy_source=True)
+        names = origin.get("state_keys", {})
+        for feat in [k for k in getattr(self, "_states", ["observation.state"]) if k in table]:
+            states[names.get(feat, feat)] = np.asarray([table[feat][i] for i in rows], np.float32)
+        language = task
+        if ep_row is not None and isinstance(ep_row.get("sofdata/language"), str):
+            language = ep_row["sofdata/language"]  # the store's own (a task was made up for an empty one)
+        extra = {**getattr(self, "_extra", {}), **extra}
+        return EpisodeRecord.from_arrays(key, frames, ts - ts[0], language=language, task=language, fps=fps,
+                                         camera=cam, actions=actions, states=states, extra=extra, lossy_source=True)
 
     def _read_v2(self, root: Path, info: dict, cam: str, fps: float) -> Iterator[EpisodeRecord | EpisodeFailure]:
         chunk_size = int(info.get("chunks_size", 1000))
@@ -172,9 +197,21 @@ class LeRobotSource:
                 frames = decode_by_timestamp(vpath, offset + np.asarray(table["timestamp"])[rows], fps)
                 names = ep.get("tasks") or [tasks.get(table["task_index"][rows[0]], "")]
                 yield self._record(key, frames, table, rows, str(names[0]), fps, cam,
-                                   {"lerobot": "v3.0", "episode_index": e})
+                                   {"lerobot": "v3.0", "episode_index": e}, ep)
             except (SourceError, KeyError) as err:
                 yield EpisodeFailure(key, str(err))
+
+
+def _sofdata_origin(root: Path) -> dict[str, Any]:
+    """What a sofdata export's meta/sofdata.json says about the store it came from (empty for other datasets)."""
+    path = root / "meta" / "sofdata.json"
+    try:
+        doc = json.loads(path.read_text()) if path.exists() else {}
+    except (OSError, json.JSONDecodeError):
+        return {}
+    spec = doc.get("spec") if isinstance(doc, dict) else None
+    keys = spec.get("state_keys") if isinstance(spec, dict) else None
+    return {"state_keys": {str(k): str(v) for k, v in keys.items()} if isinstance(keys, dict) else {}}
 
 
 register("lerobot")(LeRobotSource)

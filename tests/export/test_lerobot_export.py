@@ -30,6 +30,11 @@ def _export(cli, tmp_path, *extra, ok=True):
                "--flow", FLOW, "--skills", SKILLS, *extra, ok=ok)
 
 
+def _export_one(cli, tmp_path, *extra, ok=True):
+    """One dataset, the action-free episodes in it with placeholder actions."""
+    return _export(cli, tmp_path, "--action-free", "placeholder", *extra, ok=ok)
+
+
 def test_resample_plan():
     src, method, err = resample_plan(np.arange(10) / 10, 10)
     assert method == "none" and src.tolist() == list(range(10)) and err < 1e-9
@@ -40,28 +45,42 @@ def test_resample_plan():
     gap = np.array([0, 0.1, 0.2, 0.5, 0.6])  # two dropped frames: the grid repeats the nearest ones
     src, method, err = resample_plan(gap, 10)
     assert method == "nearest" and src.tolist() == [0, 1, 2, 2, 3, 3, 4] and err == pytest.approx(0.1)
+    assert resample_plan(gap, 10, "auto")[1] == "nearest"  # spread 0.2 s of a 0.1 s period: no 1:1 fit
+    # BridgeData-like: 5 Hz after a late second frame (0.39 s): every frame fits its own slot once the grid is
+    # shifted by ~0.1 s, so auto keeps all of them in order; resample repeats frame 1 and drops the last
+    late = np.concatenate([[0.0], 0.39 + np.arange(9) * 0.2 + np.tile([0.004, -0.003], 5)[:9]])
+    src, method, err = resample_plan(late, 5, "auto")
+    assert method == "one-to-one" and src.tolist() == list(range(10)) and err == pytest.approx(0.194)
+    src, method, _ = resample_plan(late, 5, "resample")
+    assert method == "nearest" and src.tolist()[:3] == [0, 1, 1] and 9 not in src
 
 
 def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
     store = build_store(tmp_path / "s.zarr")
     r = _export(cli, tmp_path)
-    assert "exported 4 episode(s), 39 frames at 10 fps (1 resampled)" in r.output
-    ds = tmp_path / "ds"
-    assert validate_layout(ds) == []
+    ds, free = tmp_path / "ds", tmp_path / "ds-action-free"
+    assert f"exported 3 episode(s), 31 frames at 10 fps (1 resampled, 0 one-to-one), skipped 0 already exported -> {ds}" \
+        in " ".join(r.output.split())
+    assert "exported 1 episode(s), 8 frames" in r.output and "(the action-free episodes)" in r.output
+    assert "4 episode(s) shorter than ACT's default chunk of 100 frames (shortest c-0: 8)" in " ".join(r.output.split())
+    assert validate_layout(ds) == [] and validate_layout(free) == []
     info = json.loads((ds / "meta" / "info.json").read_text())
-    assert info["total_episodes"] == 4 and info["total_frames"] == 12 + 9 + 10 + 8 and info["fps"] == 10
+    assert info["total_episodes"] == 3 and info["total_frames"] == 12 + 9 + 10 and info["fps"] == 10
     assert info["features"]["skill.codes"]["shape"] == [2]
-    assert info["features"]["observation.flow.field"]["shape"] == [32, 32, 2]
+    assert info["features"]["flow.field"]["shape"] == [32, 32, 2]
+    assert json.loads((free / "meta" / "info.json").read_text())["features"] == info["features"]  # mergeable
 
-    cli("ingest", "lerobot", ds, "--store", tmp_path / "back.zarr", "--camera", CAM)
+    cli("ingest", "lerobot", ds, free, "--store", tmp_path / "back.zarr", "--camera", CAM)
     back = sofdata.open_store(tmp_path / "back.zarr").episodes()
     assert len(back) == 4
-    for b, eid in zip(back, sorted(EPISODES)):
+    order = ["a-0", "a-1", "b-0", "c-0"]  # the labeled dataset's episodes, then the action-free one
+    back = sorted(back, key=lambda b: (b.id.startswith("ds-action-free"), b.id))
+    for b, eid in zip(back, order):
         src_ep = store.episode(eid)
         keep = np.arange(0, src_ep.num_frames, 2) if src_ep.fps == 20 else np.arange(src_ep.num_frames)
         assert b.num_frames == len(keep)
         assert np.abs(b.frames().astype(int) - src_ep.frames()[keep]).mean() < 4  # h264 tolerance
-        np.testing.assert_allclose(b.timestamps(), np.arange(len(keep)) / 10, atol=1e-5)
+        np.testing.assert_allclose(b.timestamps(), src_ep.timestamps()[keep], atol=1e-9)  # sofdata.timestamp
         assert b.language == src_ep.language
         np.testing.assert_array_equal(b.states()["observation.state"], src_ep.states()["observation.state"][keep])
         if src_ep.has_actions:
@@ -69,53 +88,66 @@ def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
         else:
             assert b.actions() is None
 
-    rows = {r["sofdata/episode_id"]: r for r in read_episode_rows(ds)}
+    rows = {r["sofdata/episode_id"]: r for r in read_episode_rows(ds) + read_episode_rows(free)}
     assert rows["b-0"]["sofdata/resample"] == "nearest" and rows["b-0"]["sofdata/source_fps"] == 20
     assert rows["a-0"]["sofdata/resample"] == "none" and rows["c-0"]["sofdata/has_actions"] is False
+    # no NaN anywhere: the action-free episode holds zero actions, marked in sofdata.has_action
+    side = pq.read_table(free / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    assert np.asarray(side["action"]).tolist() == [[0.0] * 3] * 8 and not any(side["sofdata.has_action"])
+    assert rows["c-0"]["tasks"] == ["unlabeled episode"]  # LeRobot gets a task, the store's "" comes back
     data = pq.read_table(ds / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    assert all(data["sofdata.has_action"]) and not np.isnan(np.asarray(data["action"])).any()
     idx = np.asarray(data["episode_index"])
     # skill tokens: segments start at every 2nd frame with codes (start, start+1); -1 elsewhere
     codes_a0 = np.asarray(data["skill.codes"])[idx == rows["a-0"]["episode_index"]]
     assert codes_a0[0].tolist() == [0, 1] and codes_a0[1].tolist() == [-1, -1] and codes_a0[4].tolist() == [4, 5]
     # flow field at 32x32: the stored 8x8 field upsampled, displacements scaled by 4
-    field = np.asarray(data["observation.flow.field"], np.float32)[idx == rows["a-1"]["episode_index"]]
-    valid = np.asarray(data["observation.flow.valid"])[idx == rows["a-1"]["episode_index"]]
+    field = np.asarray(data["flow.field"], np.float32)[idx == rows["a-1"]["episode_index"]]
+    valid = np.asarray(data["flow.valid"])[idx == rows["a-1"]["episode_index"]]
     assert valid[:-1].all() and not valid[-1]
     want = flow_field(8, seed=1)[3]
     assert field[3][..., 0].mean() == pytest.approx(4 * want[..., 0].mean(), rel=0.02)
     # LeRobot loads the data files with `datasets` and formats them as torch tensors
     import datasets
 
-    hf = datasets.Dataset.from_parquet(str(ds / "data" / "chunk-000" / "file-000.parquet")).with_format("torch")
-    assert len(hf) == 39 and hf[0]["action"].shape == (3,) and hf[0]["observation.flow.field"].shape == (32, 32, 2)
+    path = str(ds / "data" / "chunk-000" / "file-000.parquet")
+    hf = datasets.Dataset.from_parquet(path).with_format("torch")
+    assert hf.features["flow.field"] == datasets.Array3D(shape=(32, 32, 2), dtype="float32")  # as LeRobot writes it
+    assert len(hf) == 31 and hf[0]["action"].shape == (3,) and hf[0]["flow.field"].shape == (32, 32, 2)
+    # an episode subset, as LeRobotDataset(episodes=...) loads it (this filter crashed on nested fixed-size lists)
+    sub = datasets.Dataset.from_parquet(path, filters=[("episode_index", "in", [0, 2])])
+    assert len(sub) == 12 + 10
     stats = json.loads((ds / "meta" / "stats.json").read_text())
-    assert stats["action"]["count"] == [12 + 9 + 10]  # the action-free episode does not count
-    assert np.asarray(stats[CAM]["mean"]).shape == (3, 1, 1)
+    assert stats["action"]["count"] == [12 + 9 + 10]
+    assert np.asarray(stats[CAM]["mean"]).shape == (3, 1, 1) and np.asarray(stats[CAM]["q50"]).shape == (3, 1, 1)
+    features = [k for k in info["features"]]
+    assert sorted(stats) == sorted(features)  # every feature, flow and skills included
+    assert np.asarray(stats["flow.field"]["mean"]).shape == (32, 32, 2) and stats["flow.valid"]["count"] == [31]
     import pandas as pd
 
     tasks = pd.read_parquet(ds / "meta" / "tasks.parquet")  # LeRobot looks tasks up by their text
     a1_task = np.asarray(data["task_index"])[idx == rows["a-1"]["episode_index"]][0]
     assert tasks.loc["push the cube", "task_index"] == a1_task and rows["a-1"]["tasks"] == ["push the cube"]
-    assert sorted(tasks.index) == ["", "pick the cube", "push the cube"]
+    assert sorted(tasks.index) == ["pick the cube", "push the cube"]
     assert tasks.loc["pick the cube", "task_index"] == data["task_index"][0]
     lineage = json.loads((ds / "meta" / "sofdata.json").read_text())
     jsonschema.validate(lineage, load_schema("lerobot-export"))
     jsonschema.validate(info, load_schema("lerobot-info"))
-    assert lineage["products"]["skills"]["flow"] == FLOW and lineage["resample_method"].startswith("nearest")
+    assert lineage["products"]["skills"]["flow"] == FLOW and lineage["resample_method"].startswith("auto: one dataset frame per source frame")
 
 
 def test_rerun_appends_only_new_episodes(tmp_path, cli):
     store = build_store(tmp_path / "s.zarr", {k: EPISODES[k] for k in ("a-0", "c-0")})
-    assert "exported 1 episode(s)" in _export(cli, tmp_path, "--episodes", "a-0").output
-    r = _export(cli, tmp_path)
+    assert "exported 1 episode(s)" in _export_one(cli, tmp_path, "--episodes", "a-0").output
+    r = _export_one(cli, tmp_path)
     assert "exported 1 episode(s)" in r.output and "skipped 1" in r.output
     before = _files(tmp_path / "ds")
-    r = _export(cli, tmp_path)
+    r = _export_one(cli, tmp_path)
     assert "exported 0 episode(s)" in r.output and "skipped 2" in r.output
     assert _files(tmp_path / "ds") == before  # nothing rewritten
     add_episode(store, "d-0", "gamma", 10, 6, True, "stack", seed=7)
     add_products(store, "d-0", 7)
-    r = _export(cli, tmp_path)
+    r = _export_one(cli, tmp_path)
     assert "exported 1 episode(s)" in r.output and "skipped 2" in r.output
     after = _files(tmp_path / "ds")
     assert {k: after[k] for k in before} == before and "data/chunk-000/file-002.parquet" in after
@@ -135,7 +167,7 @@ def test_corrupt_product_fails_its_episode_only(tmp_path, cli):
     chunks = sorted((tmp_path / "s.zarr" / "episodes" / "a-1" / "flow" / FLOW / "flow" / "c").rglob("*"))
     chunk = next(c for c in chunks if c.is_file())
     chunk.write_bytes(b"not a blosc chunk" * 8)
-    r = _export(cli, tmp_path, ok=False)
+    r = _export_one(cli, tmp_path, ok=False)
     assert r.exit_code == 1
     errors = [line for line in r.output.splitlines() if line.startswith("ERROR")]
     assert len(errors) == 1 and "episode a-1:" in errors[0]
@@ -147,7 +179,8 @@ def test_corrupt_product_fails_its_episode_only(tmp_path, cli):
 
 def test_export_without_products_and_default_fps(tmp_path, cli):
     build_store(tmp_path / "s.zarr", {k: EPISODES[k] for k in ("a-0", "b-0", "c-0")})
-    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--codec", "av1")
+    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--codec", "av1",
+            "--action-free", "placeholder")
     assert "at 10 fps" in r.output  # two of three episodes run at 10 fps
     info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
     assert sorted(k for k, v in info["features"].items() if v["dtype"] == "video") == [CAM]
@@ -155,7 +188,8 @@ def test_export_without_products_and_default_fps(tmp_path, cli):
     cli("ingest", "lerobot", tmp_path / "ds", "--store", tmp_path / "back.zarr")
     back = sofdata.open_store(tmp_path / "back.zarr").episodes()
     assert [b.num_frames for b in back] == [12, 10, 8]
-    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds")  # codec: the dataset's
+    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--action-free",
+            "placeholder")  # codec: the dataset's
     assert "exported 0 episode(s)" in r.output and "skipped 3" in r.output
     r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "s.zarr", ok=False)
     assert "is not a sofdata LeRobot export" in r.output
@@ -169,7 +203,7 @@ def test_ros2_mcap_to_lerobot_v3(tmp_path, cli):
     write_mcap_ros2(tmp_path / "rec.mcap", times)
     cli("ingest", "mcap", tmp_path / "rec.mcap", "--store", tmp_path / "s.zarr", "--image-topic", "/raw")
     r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--fps", "10")
-    assert "exported 1 episode(s), 7 frames at 10 fps (1 resampled)" in r.output
+    assert "exported 1 episode(s), 7 frames at 10 fps (1 resampled, 0 one-to-one)" in r.output
     assert validate_layout(tmp_path / "ds") == []
     row = read_episode_rows(tmp_path / "ds")[0]
     assert row["sofdata/resample"] == "nearest" and row["sofdata/source_frames"] == 6
@@ -188,7 +222,7 @@ def test_bridge_trajectory_flow_export_ingest(tmp_path, cli):
     cli("ingest", "bridge", raw_root(tmp_path), "--store", tmp_path / "s.zarr")
     cli("flow", "--store", tmp_path / "s.zarr", "--estimator", "dis", "--name", "dis")
     r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds", "--flow", "dis")
-    assert "exported 3 episode(s)" in r.output and "at 5 fps (0 resampled)" in r.output
+    assert "exported 3 episode(s)" in r.output and "at 5 fps (0 resampled, 0 one-to-one)" in r.output
     cli("ingest", "lerobot", tmp_path / "ds", "--store", tmp_path / "back.zarr", "--camera",
         "observation.images.images0")
     src = sofdata.open_store(tmp_path / "s.zarr").episodes()
