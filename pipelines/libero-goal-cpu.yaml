@@ -20,7 +20,7 @@ sources:
       episodes: 30
       labeled: 10
       size: 64
-      render: fast
+      render: lean  # was fast (the 0.18 / 0.28 above): lean renders other pixels, same scene (bench libero-sim)
 stages:
   flow: {estimator: dis, preset: medium}
   train-tokenizer: {preset: tiny, steps: 1500}

@@ -130,6 +130,41 @@ def bench_metaworld_cmd(
               f"~{540 / r.episodes_per_s / 60:.1f} min")
 
 
+@app.command("libero-sim")
+@handle_errors
+def bench_libero_sim_cmd(
+    task: Annotated[str, typer.Option(help="LIBERO task (as LIBERO spells it).")] = "put_the_bowl_on_the_stove",
+    suite: Annotated[str, typer.Option(help="LIBERO suite.")] = "libero_goal",
+    size: Annotated[int, typer.Option(help="Frame size.", min=16, max=1024)] = 64,
+    frames: Annotated[int, typer.Option(help="Frames timed per variant and round.", min=1, max=10000)] = 20,
+    steps: Annotated[int, typer.Option(help="Control steps timed per loop and round.", min=1, max=10000)] = 20,
+    rounds: Annotated[int, typer.Option(help="Interleaved rounds; medians are printed.", min=1, max=100)] = 3,
+    episode: Annotated[bool, typer.Option(help="Also generate one scripted episode both ways.")] = True,
+    libero_assets: Annotated[Path | None, typer.Option(help="LIBERO scene assets folder.")] = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Where a LIBERO step and frame spend their time: robosuite's step vs ours, each render quality
+    and lever (ms a frame, pixel difference to the official image), one scripted episode generated
+    the baseline way (robosuite step, official render) and the fast way (our step, lean render).
+
+    A benchmark of this machine, not a test (needs the libero extra).
+
+    Example:
+        sofdata bench libero-sim --size 64 --rounds 2
+    """
+    from sofdata.bench.libero_sim_bench import bench_libero_sim
+
+    r = bench_libero_sim(task, suite, size, frames=frames, steps=steps, rounds=rounds, episode=episode,
+                         assets=libero_assets, on_progress=None if as_json else out.print)
+    doc = r.as_dict()
+    if as_json:
+        out.print_json(json.dumps(doc))
+        return
+    out.print(f"render {size}x{size}: official / lean = {doc['render_speedup']}x, fast / lean = "
+              f"{doc['render_speedup_vs_fast']}x; control step robosuite / ours = {doc['step_speedup']}x; "
+              f"scripted episode baseline / fast = {doc['episode_speedup']}x")
+
+
 @app.command("scale")
 @handle_errors
 def bench_scale_cmd(
@@ -280,3 +315,32 @@ def bench_store_cmd(
         out.print(f"  {label:22s} {r.reads[key]:7.0f} {r.reads_median[key]:7.0f} {r.reads_cpu[key]:7.0f}")
     out.print(f"  store (source) / bare: {d['read_source_over_bare']:.3f} wall, {d['read_source_over_bare_median']:.3f} "
               f"median, {d['read_source_over_bare_cpu']:.3f} CPU; store (raw) / bare: {d['read_raw_over_bare']:.3f} wall")
+
+
+@app.command("rlds")
+@handle_errors
+def bench_rlds_cmd(
+    episodes: Annotated[int, typer.Option(help="Records (episodes) in the synthetic dataset.", min=2, max=100000)] = 24,
+    steps: Annotated[int, typer.Option(help="Steps (frames) per episode.", min=2, max=100000)] = 40,
+    size: Annotated[int, typer.Option(help="Camera frame size (square JPEG).", min=16, max=4096)] = 256,
+    shards: Annotated[int, typer.Option(help="TFRecord shards.", min=1, max=1024)] = 4,
+    workers: Annotated[int, typer.Option(help="Workers of the parallel runs.", min=2, max=1024)] = 2,
+    repeats: Annotated[int, typer.Option(help="Interleaved repeats; medians are compared.", min=1, max=100)] = 3,
+    as_json: JsonOpt = False,
+) -> None:
+    """Frames/s of `ingest rlds --frame-codec source` vs a bare loop that reads the same records (CRCs
+    checked), parses the Examples and decodes the same JPEGs: on one core, and with --workers workers."""
+    from sofdata.bench.rlds_bench import bench_rlds
+
+    r = bench_rlds(episodes, steps, size, shards, workers, repeats)
+    if as_json:
+        out.print_json(json.dumps(r.as_dict()))
+        return
+    out.print(f"rlds bench: {r.episodes} episodes, {r.frames} frames of {r.size}x{r.size} JPEG, median of {repeats}")
+    for mode, label in (("bare_one_core", "bare loop, one core"), ("ingest_one_core", "ingest rlds, one core"),
+                        ("bare_workers", f"bare loop, {r.workers} processes"),
+                        ("ingest_workers", f"ingest rlds, {r.workers} Dask workers")):
+        out.print(f"  {label:32s} {r.fps(mode):8.0f} frames/s  (runs {' '.join(f'{t:.2f}' for t in r.times[mode])} s)")
+    out.print(f"ingest / bare: {r.ratio('ingest_one_core', 'bare_one_core'):.2f} on one core, "
+              f"{r.ratio('ingest_workers', 'bare_workers'):.2f} with {r.workers} workers "
+              f"(cluster start {r.cluster_start_s:.1f} s, not in the times)")

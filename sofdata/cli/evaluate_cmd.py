@@ -73,8 +73,9 @@ def evaluate(
     libero_assets: Annotated[Path | None, typer.Option(
         help="libero: scene assets folder (default $SOFDATA_LIBERO_ASSETS, else the asset wheels).")] = None,
     libero_render: Annotated[str, typer.Option(
-        help="libero: official | fast (no mirror reflections: half the CPU rendering time; evaluate with the "
-             "quality the training frames were rendered with).")] = "official",
+        help="libero: official | fast (no mirror reflections: half the CPU rendering time) | lean (also "
+             "simplified visual meshes, 2x2 supersampled); evaluate with the quality the training frames were "
+             "rendered with.")] = "official",
     workers: Annotated[int, typer.Option(
         help="Processes for the rollouts, one (policy, task) per job; same results as 1 (e.g. 2 on 2 cores).",
         min=1, max=256)] = 1,

@@ -33,14 +33,22 @@ ResizeOpt = Annotated[str | None, typer.Option("--resize", help="Resize frames t
 FrameCodecOpt = Annotated[str, typer.Option(
     "--frame-codec", help="How frames are stored: source (keep the source's JPEG/PNG bytes; JPEG q95 for lossy "
     "video; raw otherwise), raw (lossless Blosc), png (lossless), jpeg[:QUALITY] (lossy, default 95).")]
+MaxPixelsOpt = Annotated[str | None, typer.Option(
+    "--max-frame-pixels", help="Refuse frames larger than this, read from the image or video header before any "
+    "decode (a pixel count or HxW; default 4096x4096 = 16.8 Mpx): a file claiming more is one error line, the "
+    "rest of the batch goes on.")]
 
 
 def run_ingest(
     source: str, paths: list[Path], store: Path, source_options: dict[str, Any], *,
     resize: str | None, overwrite: bool, dry_run: bool,
     workers: int | None = None, scheduler: str | None = None, frame_codec: str = "source",
+    max_frame_pixels: str | None = None,
 ) -> IngestReport:
-    options = IngestOptions(resize_hw=parse_hw(resize), overwrite=overwrite, frame_codec=frame_codec)
+    from sofdata.sources.images import parse_pixels
+
+    options = IngestOptions(resize_hw=parse_hw(resize), overwrite=overwrite, frame_codec=frame_codec,
+                            max_frame_pixels=parse_pixels(max_frame_pixels) if max_frame_pixels else None)
     with progress() as bar:
         units_task = bar.add_task("files", total=None)
         frames_task = bar.add_task("frames", total=None)
@@ -86,6 +94,7 @@ def libero_cmd(
     fps: Annotated[float | None, typer.Option(help="Frame rate of the demos (default 20).", min=0.001, max=10000.0)] = None,
     resize: ResizeOpt = None,
     frame_codec: FrameCodecOpt = "source",
+    max_frame_pixels: MaxPixelsOpt = None,
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
@@ -100,7 +109,8 @@ def libero_cmd(
         sofdata ingest libero /data/libero_goal --store data/libero-goal.zarr --resize 128x128
     """
     run_ingest("libero", paths, store, {"camera": camera, "fps": fps}, resize=resize, frame_codec=frame_codec,
-               overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
+               overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler,
+               max_frame_pixels=max_frame_pixels)
 
 
 @app.command("video")
@@ -112,6 +122,7 @@ def video_cmd(
     fps: Annotated[float | None, typer.Option(help="Resample to this frame rate.", min=0.001, max=10000.0)] = None,
     resize: ResizeOpt = None,
     frame_codec: FrameCodecOpt = "source",
+    max_frame_pixels: MaxPixelsOpt = None,
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
@@ -126,7 +137,8 @@ def video_cmd(
         sofdata ingest video clips/ --store data/clips.zarr --language "open the drawer" --resize 128x128
     """
     run_ingest("video", paths, store, {"language": language, "fps": fps}, resize=resize, frame_codec=frame_codec,
-               overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler)
+               overwrite=overwrite, dry_run=dry_run, workers=workers, scheduler=scheduler,
+               max_frame_pixels=max_frame_pixels)
 
 
 @app.command("metaworld")
@@ -181,8 +193,9 @@ def libero_sim_cmd(
     libero_assets: Annotated[Path | None, typer.Option(
         help="LIBERO scene assets folder (default $SOFDATA_LIBERO_ASSETS, else the asset wheels).")] = None,
     render: Annotated[str, typer.Option(
-        help="official | fast (no mirror reflections: half the CPU rendering time; evaluate with "
-             "--libero-render fast then).")] = "official",
+        help="official | fast (no mirror reflections: half the CPU rendering time) | lean (also visual "
+             "meshes simplified below a pixel, 2x2 supersampled: ~1/10 of official's time at 64 px); evaluate "
+             "with the same --libero-render.")] = "official",
     frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
@@ -225,11 +238,12 @@ GapOpt = Annotated[float | None, typer.Option("--split-gap-s", help="Start a new
 
 
 def _recording_cmd(kind: str, paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
-                   overwrite, dry_run, workers, scheduler, frame_codec, on_corrupt_frame: str = "fail") -> None:
+                   overwrite, dry_run, workers, scheduler, frame_codec, on_corrupt_frame: str = "fail",
+                   max_frame_pixels: str | None = None) -> None:
     opts = {"image_topic": image_topic, "action_topic": action_topic, "language": language, "fps": fps,
             "split_gap_s": split_gap_s, "on_corrupt_frame": CorruptFrame(on_corrupt_frame).value}
     run_ingest(kind, paths, store, opts, resize=resize, frame_codec=frame_codec, overwrite=overwrite, dry_run=dry_run,
-               workers=workers, scheduler=scheduler)
+               workers=workers, scheduler=scheduler, max_frame_pixels=max_frame_pixels)
 
 
 @app.command("rosbag")
@@ -240,6 +254,7 @@ def rosbag_cmd(
     frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None, on_corrupt_frame: CorruptFrameOpt = CorruptFrame.fail,
+    max_frame_pixels: MaxPixelsOpt = None,
 ) -> None:
     """ROS 1 .bag files, ROS 2 bag folders (sqlite3 or mcap storage) and bare .mcap files (rosbags).
 
@@ -251,7 +266,7 @@ def rosbag_cmd(
         sofdata ingest rosbag bags/ --store data/ros.zarr --image-topic /camera/color/image_raw --fps 10
     """
     _recording_cmd("rosbag", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
-                   overwrite, dry_run, workers, scheduler, frame_codec, on_corrupt_frame)
+                   overwrite, dry_run, workers, scheduler, frame_codec, on_corrupt_frame, max_frame_pixels)
 
 
 @app.command("mcap")
@@ -262,6 +277,7 @@ def mcap_cmd(
     frame_codec: FrameCodecOpt = "source",
     overwrite: OverwriteOpt = False, dry_run: DryRunOpt = False, workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None, on_corrupt_frame: CorruptFrameOpt = CorruptFrame.fail,
+    max_frame_pixels: MaxPixelsOpt = None,
 ) -> None:
     """MCAP files (mcap library): ROS 2 CDR channels and Foxglove CompressedImage / RawImage (JSON, protobuf).
 
@@ -274,7 +290,7 @@ def mcap_cmd(
         sofdata ingest mcap rec.mcap --store data/rec.zarr --image-topic /camera/image_raw
     """
     _recording_cmd("mcap", paths, store, image_topic, action_topic, language, fps, split_gap_s, resize,
-                   overwrite, dry_run, workers, scheduler, frame_codec, on_corrupt_frame)
+                   overwrite, dry_run, workers, scheduler, frame_codec, on_corrupt_frame, max_frame_pixels)
 
 
 @app.command("bridge")
@@ -291,6 +307,7 @@ def bridge_cmd(
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
     on_corrupt_frame: CorruptFrameOpt = CorruptFrame.fail,
+    max_frame_pixels: MaxPixelsOpt = None,
 ) -> None:
     """BridgeData V2: raw traj<j> folders (JPEGs + pickles) and the preprocessed out.npy layout.
 
@@ -302,7 +319,7 @@ def bridge_cmd(
     """
     run_ingest("bridge", paths, store, {"camera": camera, "fps": fps, "on_corrupt_frame": CorruptFrame(on_corrupt_frame).value},
                resize=resize, frame_codec=frame_codec, overwrite=overwrite,
-               dry_run=dry_run, workers=workers, scheduler=scheduler)
+               dry_run=dry_run, workers=workers, scheduler=scheduler, max_frame_pixels=max_frame_pixels)
 
 
 @app.command("lerobot")
@@ -313,6 +330,7 @@ def lerobot_cmd(
     camera: Annotated[str | None, typer.Option(help="Video feature, e.g. observation.images.top.")] = None,
     resize: ResizeOpt = None,
     frame_codec: FrameCodecOpt = "source",
+    max_frame_pixels: MaxPixelsOpt = None,
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
@@ -326,7 +344,7 @@ def lerobot_cmd(
         sofdata ingest lerobot ds/ --store data/lr.zarr
     """
     run_ingest("lerobot", paths, store, {"camera": camera}, resize=resize, frame_codec=frame_codec, overwrite=overwrite, dry_run=dry_run,
-               workers=workers, scheduler=scheduler)
+               workers=workers, scheduler=scheduler, max_frame_pixels=max_frame_pixels)
 
 
 @app.command("rlds")

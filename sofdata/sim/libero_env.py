@@ -24,11 +24,12 @@ import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
 from sofdata.errors import ConfigError
+from sofdata.sim.libero_render import RENDER_QUALITIES, box_downsample
 
 log = logging.getLogger(__name__)
 
@@ -191,11 +192,10 @@ def resolve_tasks(suite: str, tasks: list[str] | None, assets: str | Path | None
 
 # "official": the renderer as LIBERO's datasets were made (use it for policies trained on official files).
 # "fast": the same scene without mirror reflections (MuJoCo draws a reflective scene twice): half the
-# software-rendering time on CPU (64x64 agentview: 107 -> 53 ms a frame, measured here); pixels on the
-# reflective floor and table change (mean 1.9 of 255), so generate and evaluate with the same quality.
-RENDER_QUALITIES = ("official", "fast")
-
-
+# software-rendering time on CPU; pixels on the reflective floor and table change (mean 1.9 of 255).
+# "lean": "fast" plus a framebuffer of the image's size and visual meshes simplified below a pixel's
+# footprint (sofdata.sim.libero_render; `sofdata bench libero-sim` measures each). Generate and evaluate
+# with the same quality: the generator and the bench render through the same ``render_raw``.
 class LiberoTask:
     """One LIBERO task: its environment (OSC_POSE, 20 Hz), init states, success check and cameras.
 
@@ -227,9 +227,13 @@ class LiberoTask:
                                   horizon=10_000, ignore_done=True, camera_heights=size, camera_widths=size)
         self.raw = self.env.env
         self.dt = 1.0 / CONTROL_HZ
+        self._substeps = int(self.raw.control_timestep / self.raw.model_timestep)  # as robosuite counts
         self.rendering = render
         self.quality = quality
-        self._quality_set = quality == "official"
+        from sofdata.sim.libero_render import RenderOptions, RenderSettings
+
+        self.render_options = RenderOptions.of(quality, size)
+        self._render_settings = RenderSettings(self.raw.sim) if render else None
         self.steps = 0
 
     # simulation -------------------------------------------------------
@@ -239,6 +243,12 @@ class LiberoTask:
         suite's init states)."""
         self.env.seed(0 if seed is None else seed)
         obs = self.env.reset()
+        # robosuite's soft reset keeps the gripper's command ramp (PandaGripper.current_action) of the
+        # last episode: start every episode from the fresh environment's zero command, so that an
+        # episode depends on its init state only (not on the episode before it, nor on the worker).
+        for robot in self.raw.robots:
+            if getattr(robot, "gripper", None) is not None and hasattr(robot.gripper, "current_action"):
+                robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         if init_index is not None:
             obs = self.set_state(self.init_states[init_index % len(self.init_states)])
         self.steps = 0
@@ -252,6 +262,26 @@ class LiberoTask:
         return self.env.regenerate_obs_from_state(np.asarray(state, dtype=np.float64))
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
+        """One control step (25 physics steps of OSC_POSE at 500 Hz); -> (observation, success).
+
+        robosuite's ``MujocoEnv.step`` without its ``sim.forward()`` before each physics step: the
+        controller's update runs the same forward right after it (nothing reads the state between the
+        two), so the states are the same bit for bit (tested) and a control step costs a third fewer
+        forward passes. ``robosuite_step`` is robosuite's own loop (the bench's baseline)."""
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
+        raw = self.raw
+        raw.timestep += 1
+        for i in range(self._substeps):
+            raw._pre_action(action, i == 0)
+            raw.sim.step()
+            raw._update_observables()
+        raw.cur_time += raw.control_timestep
+        raw._post_action(action)
+        self.steps += 1
+        return raw._get_observations(), self.check_success()
+
+    def robosuite_step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
+        """The same control step through robosuite's ``env.step`` (the reference ``step`` is tested on)."""
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
         obs, _, _, _ = self.env.step(action)
         self.steps += 1
@@ -276,14 +306,10 @@ class LiberoTask:
         if not self.rendering:
             raise ConfigError("this LIBERO environment was made without a renderer (render=False)")
         self.raw.sim.forward()
-        if not self._quality_set:  # the renderer's scene exists once it has drawn
-            self.raw.sim.render(camera_name=camera or self.camera, width=self.size, height=self.size)
-            import mujoco
-
-            self.raw.sim._render_context_offscreen.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-            self._quality_set = True
-        img = self.raw.sim.render(camera_name=camera or self.camera, width=self.size, height=self.size)
-        return np.ascontiguousarray(img[..., :3])
+        self._render_settings.apply(self.render_options)  # once per render context
+        ss = self.render_options.supersample
+        img = self.raw.sim.render(camera_name=camera or self.camera, width=self.size * ss, height=self.size * ss)
+        return np.ascontiguousarray(box_downsample(img[..., :3], ss))
 
     def render(self, camera: str | None = None) -> np.ndarray:
         """Upright image: the raw rows flipped vertically (what ``ingest libero`` stores)."""
@@ -295,7 +321,7 @@ class LiberoTask:
         except Exception as err:  # noqa: BLE001  (robosuite's renderer may be gone at interpreter exit)
             log.debug("closing LIBERO env: %s", err)
 
-    def __enter__(self) -> LiberoTask:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

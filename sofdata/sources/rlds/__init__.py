@@ -44,11 +44,12 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from sofdata.errors import ConfigError, SourceError
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, register
-from sofdata.sources.images import check_policy, decode_image_bytes, decode_with_policy
+from sofdata.sources.images import check_policy, decode_checked, decode_with_policy
 from sofdata.sources.rlds.features import Features, Leaf, load_features
 from sofdata.sources.rlds.tfrecord import (
     RecordError,
@@ -64,7 +65,8 @@ ACTION_ORDER = ("world_vector", "rotation_delta", "gripper_closedness_action")
 FLAGS = ("is_first", "is_last", "is_terminal")
 _SHARD_RE = re.compile(r"^(?P<name>.+)-(?P<split>[^-]+)\.(?P<fmt>tfrecord|array_record|riegeli)-(?P<i>\d+)-of-(?P<n>\d+)$")
 _MAX_METADATA_VALUES = 4096
-CHUNK = 32
+CHUNK = 32  # frames per chunk, fewer where 32 frames would exceed CHUNK_BYTES
+CHUNK_BYTES = 64 << 20
 
 
 @dataclass(frozen=True)
@@ -474,28 +476,37 @@ class RLDSSource:
         policy = self.on_corrupt_frame
 
         def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
-            shape = None
-            for s in range(0, n, CHUNK):
-                block, kept, encoded = [], [], []
-                for t in range(s, min(n, s + CHUNK)):
-                    data = images[t]
+            # each frame is checked and decoded by the shared decoder (sources.images: structure, pixel
+            # budget, decoder warnings), then converted to RGB straight into the chunk's block
+            shape: tuple | None = None
+            block: np.ndarray | None = None
+            kept: list[int] = []
+            encoded: list[bytes] = []
+            for t in range(n):
+                data = images[t]
 
-                    def decode(data: bytes = data, t: int = t, want: tuple | None = shape) -> np.ndarray:
-                        img = decode_image_bytes(data, f"step {first_step + t}")
-                        if want is not None and img.shape != want:
-                            raise SourceError(f"{img.shape[0]}x{img.shape[1]} image, the episode's first is "
-                                              f"{want[0]}x{want[1]}")
-                        return img
+                def decode(data: bytes = data, t: int = t, want: tuple | None = shape) -> np.ndarray:
+                    bgr = decode_checked(data, cv2.IMREAD_COLOR, f"step {first_step + t}")
+                    if want is not None and bgr.shape != want:
+                        raise SourceError(f"{bgr.shape[0]}x{bgr.shape[1]} image, the episode's first is "
+                                          f"{want[0]}x{want[1]}")
+                    return bgr
 
-                    img = decode_with_policy(decode, f"{where} step {first_step + t}", policy, t, skipped,
-                                             frame_warnings)
-                    if img is not None:
-                        shape = shape or img.shape
-                        block.append(img)
-                        kept.append(t)
-                        encoded.append(data)
-                if block:
-                    yield EncodedFrames.wrap(np.ascontiguousarray(np.stack(block)), encoded), stamps[kept]
+                bgr = decode_with_policy(decode, f"{where} step {first_step + t}", policy, t, skipped,
+                                         frame_warnings)
+                if bgr is None:
+                    continue
+                if block is None:
+                    shape = bgr.shape
+                    block = np.empty((max(1, min(CHUNK, CHUNK_BYTES // bgr.nbytes)), *bgr.shape), np.uint8)
+                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=block[len(kept)])
+                kept.append(t)
+                encoded.append(data)
+                if len(kept) == len(block):
+                    yield EncodedFrames.wrap(block, encoded), stamps[kept]
+                    block, kept, encoded = np.empty_like(block), [], []
+            if kept and block is not None:
+                yield EncodedFrames.wrap(block[: len(kept)], encoded), stamps[kept]
             if n and len(skipped) == n:
                 raise SourceError(f"{where}: no decodable image ({n} damaged)")
 

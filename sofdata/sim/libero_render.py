@@ -1,0 +1,151 @@
+"""What a LIBERO camera draws, and how much of it: the render qualities of ``LiberoTask``.
+
+MuJoCo on a machine without a GPU renders in software (Mesa llvmpipe through EGL or OSMesa), where
+the cost is the triangles, not the pixels: LIBERO-GOAL's scene draws ~240k visual triangles (the
+black bowl alone 43k, the Panda's links ~200k) for a 64x64 image where one pixel covers about 1.3 cm
+of the table. Measured here (``sofdata bench libero-sim``), the levers are:
+
+- mirror reflections: MuJoCo draws a reflective scene twice (floor and table): off in ``fast``/``lean``;
+- the offscreen framebuffer: robosuite allocates 640x480 with 4x multisampling and clears all of it
+  for every frame; ``lean`` allocates the image's size (same pixels, same multisampling);
+- visual meshes: ``lean`` simplifies the meshes that only draw (no collision geom uses them, so
+  physics is untouched) by vertex clustering on a grid of ``cell`` metres, a fraction of a pixel's
+  footprint on the table: every triangle keeps its own normals and texture coordinates, its corners
+  move by less than ``cell``; triangles that collapse or repeat are dropped;
+- shadows: LIBERO's lights cast none, so there is nothing to switch off;
+- antialiasing: at 64 px it shows (edges turn to stairs without it), but llvmpipe's 4x multisampling
+  doubles the frame's cost; ``lean`` draws without it at twice the side and averages each 2x2 block
+  (supersampling: the same four samples a pixel, in integers, for a fraction of the cost, because
+  the cost is the triangles and they are the same).
+
+``official`` is robosuite's renderer untouched (the datasets' images). Generator and bench render
+through the same ``LiberoTask.render_raw``, so with the same quality they see the same image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+RENDER_QUALITIES = ("official", "fast", "lean")
+# Mesh simplification grid of ``lean`` in metres for a size-pixel image: 0.4 m / size is ~0.5 of the
+# agentview camera's pixel footprint at the table (6 mm at 64 px, 3 mm at 128 px).
+LEAN_CELL_METRES_PX = 0.4
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    reflections: bool = True
+    buffer: int | None = None  # offscreen framebuffer side in pixels (None: robosuite's 640x480)
+    samples: int | None = None  # multisampling (None: the model's, 4 in LIBERO)
+    mesh_cell: float = 0.0  # metres; 0: meshes as loaded
+    supersample: int = 1  # draw at this many times the side, then average each block (integers)
+
+    @staticmethod
+    def of(quality: str, size: int) -> RenderOptions:
+        if quality == "official":
+            return RenderOptions()
+        if quality == "fast":
+            return RenderOptions(reflections=False)
+        if quality == "lean":
+            return RenderOptions(reflections=False, buffer=2 * size, samples=0, mesh_cell=LEAN_CELL_METRES_PX / size,
+                                 supersample=2)
+        raise ValueError(quality)
+
+
+def render_only_meshes(model) -> list[int]:
+    """Meshes that no colliding geom uses (drawing is all they do)."""
+    import mujoco
+
+    users: dict[int, list[int]] = {}
+    for g in range(model.ngeom):
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            users.setdefault(int(model.geom_dataid[g]), []).append(g)
+    return sorted(i for i, geoms in users.items()
+                  if not any(model.geom_contype[g] or model.geom_conaffinity[g] for g in geoms))
+
+
+def cluster_faces(vert: np.ndarray, face: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex clustering: each vertex moves to the first vertex of its ``cell`` grid box; -> (kept face
+    indices in their order, their new vertex triples). Degenerate and repeated triangles are dropped."""
+    key = np.floor(vert / cell).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    rep = first[inverse.reshape(-1)]
+    new = rep[face]
+    keep = np.flatnonzero((new[:, 0] != new[:, 1]) & (new[:, 1] != new[:, 2]) & (new[:, 0] != new[:, 2]))
+    _, uniq = np.unique(np.sort(new[keep], axis=1), axis=0, return_index=True)
+    keep = keep[np.sort(uniq)]
+    return keep, new[keep]
+
+
+class RenderSettings:
+    """Applies RenderOptions to one robosuite MjSim's offscreen renderer (and can undo them)."""
+
+    def __init__(self, sim) -> None:
+        self.sim = sim
+        m = sim.model._model
+        self._faces = (m.mesh_face.copy(), m.mesh_facenormal.copy(), m.mesh_facetexcoord.copy(),
+                       m.mesh_facenum.copy())
+        self._samples0 = int(m.vis.quality.offsamples)
+        self._buffer0 = (int(m.vis.global_.offwidth), int(m.vis.global_.offheight))
+        self._meshes = render_only_meshes(m)
+        self.applied: RenderOptions | None = None
+        self._context = None
+        self.faces = int(m.mesh_facenum[self._meshes].sum()) if self._meshes else 0
+        self.faces0 = self.faces
+
+    def _set_meshes(self, cell: float) -> None:
+        m = self.sim.model._model
+        face, fnormal, ftex, fnum = self._faces
+        total = 0
+        for i in self._meshes:
+            a, n = int(m.mesh_faceadr[i]), int(fnum[i])
+            if cell > 0:
+                va, vn = int(m.mesh_vertadr[i]), int(m.mesh_vertnum[i])
+                keep, new = cluster_faces(m.mesh_vert[va:va + vn], face[a:a + n], cell)
+                k = len(keep)
+                m.mesh_face[a:a + k] = new
+                m.mesh_facenormal[a:a + k] = fnormal[a + keep]
+                m.mesh_facetexcoord[a:a + k] = ftex[a + keep]
+                m.mesh_facenum[i] = k
+            else:
+                m.mesh_face[a:a + n], m.mesh_facenormal[a:a + n] = face[a:a + n], fnormal[a:a + n]
+                m.mesh_facetexcoord[a:a + n], m.mesh_facenum[i] = ftex[a:a + n], n
+                k = n
+            total += k
+        self.faces = total
+
+    def apply(self, opts: RenderOptions) -> None:
+        """Set the options on the current render context (created by robosuite at reset); a new
+        context (robosuite rebuilt its renderer) gets them again. Mesh and buffer changes rebuild the
+        MuJoCo render context (uploads meshes, allocates the framebuffer): ~0.1-1 s, once."""
+        import mujoco
+
+        ctx = self.sim._render_context_offscreen
+        if ctx is None or (opts == self.applied and ctx is self._context):
+            return
+        m = self.sim.model._model
+        rebuild = ctx is not self._context or self.applied is None or (
+            (opts.mesh_cell, opts.buffer, opts.samples) != (self.applied.mesh_cell, self.applied.buffer,
+                                                            self.applied.samples))
+        if rebuild:
+            self._set_meshes(opts.mesh_cell)
+            m.vis.quality.offsamples = self._samples0 if opts.samples is None else opts.samples
+            w, h = (opts.buffer, opts.buffer) if opts.buffer else self._buffer0
+            m.vis.global_.offwidth, m.vis.global_.offheight = w, h
+            ctx.gl_ctx.make_current()
+            ctx.con.free()
+            ctx._set_mujoco_context_and_buffers()
+        ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(opts.reflections)
+        self.applied, self._context = opts, ctx
+
+
+def box_downsample(img: np.ndarray, factor: int) -> np.ndarray:
+    """Average each ``factor`` x ``factor`` block of a uint8 (H,W,C) image, rounded half up, in integers."""
+    if factor == 1:
+        return img
+    h, w, c = img.shape
+    blocks = img.reshape(h // factor, factor, w // factor, factor, c).astype(np.uint32).sum((1, 3))
+    n = factor * factor
+    return ((blocks + n // 2) // n).astype(np.uint8)

@@ -1,0 +1,82 @@
+"""The lean LIBERO renderer and the fast control step: same scene, same state, one render path."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from sofdata.sim.libero_render import box_downsample, cluster_faces
+
+HAVE_LIBERO = all(importlib.util.find_spec(m) is not None for m in ("libero", "robosuite", "bddl"))
+needs_libero = pytest.mark.skipif(not HAVE_LIBERO, reason="the sofdata[libero] extra (libero, robosuite, bddl) "
+                                                          "is not installed; see scripts/setup.sh")
+TASK = "put_the_bowl_on_the_stove"
+
+
+def test_cluster_faces_merges_close_vertices_and_drops_collapsed_triangles():
+    # A unit square split in two triangles, plus a sliver triangle whose corners all fall in one cell.
+    vert = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.001, 0.001, 0], [0.002, 0, 0]], float)
+    face = np.array([[0, 1, 2], [0, 2, 3], [0, 4, 5], [4, 1, 2]])
+    keep, new = cluster_faces(vert, face, cell=0.1)
+    # vertex 4 and 5 fall in vertex 0's cell: the sliver collapses, face 3 becomes a repeat of face 0
+    assert keep.tolist() == [0, 1] and new.tolist() == [[0, 1, 2], [0, 2, 3]]
+    keep, new = cluster_faces(vert, face, cell=1e-4)
+    assert keep.tolist() == [0, 1, 2, 3] and np.array_equal(new, face)
+
+
+def test_box_downsample_is_the_rounded_block_mean():
+    img = np.arange(4 * 4 * 3, dtype=np.uint8).reshape(4, 4, 3) * 5
+    out = box_downsample(img, 2)
+    want = np.floor(img.astype(float).reshape(2, 2, 2, 2, 3).mean((1, 3)) + 0.5).astype(np.uint8)
+    assert out.shape == (2, 2, 3) and np.array_equal(out, want)
+    assert box_downsample(img, 1) is img
+
+
+@pytest.fixture(scope="module")
+def lean_env():
+    from sofdata.sim.libero_env import LiberoTask
+
+    with LiberoTask("libero_goal", TASK, size=32, quality="lean") as env:
+        yield env
+
+
+@needs_libero
+def test_lean_render_is_reproducible_and_the_same_scene(lean_env):
+    from sofdata.sim.libero_render import RenderOptions
+
+    env = lean_env
+    env.reset(init_index=0)
+    lean = env.render()
+    settings = env._render_settings
+    assert lean.shape == (32, 32, 3) and lean.std() > 10
+    assert settings.faces < settings.faces0 / 2  # the visual meshes were simplified
+    # The official renderer on the same state: the same scene (small mean difference), other pixels.
+    env.render_options = RenderOptions.of("official", 32)
+    official = env.render().astype(np.int16)
+    assert settings.faces == settings.faces0
+    env.render_options = RenderOptions.of("lean", 32)
+    again = env.render()
+    np.testing.assert_array_equal(again, lean)  # rebuilt from the kept meshes: the same bytes
+    diff = np.abs(official - lean.astype(np.int16))
+    assert 0 < diff.mean() < 10
+    # What the generator stores (raw rows) is what the bench hands a policy, flipped.
+    np.testing.assert_array_equal(env.render_raw()[::-1], lean)
+
+
+@needs_libero
+def test_fast_step_matches_robosuite_step_and_resets_are_reproducible(lean_env):
+    env = lean_env
+    acts = np.random.default_rng(0).uniform(-1, 1, (8, 7))
+    runs = {}
+    for name in ("robosuite_step", "step", "step"):
+        env.reset(init_index=1)
+        states = []
+        for a in acts:
+            getattr(env, name)(a)
+            states.append(env.get_state())
+        runs.setdefault(name, []).append(np.stack(states))
+    # The same episode from the same init state whatever ran before it (the gripper command is reset).
+    np.testing.assert_array_equal(runs["step"][0], runs["step"][1])
+    # robosuite's loop forwards once more before each physics step: only the solver's warm start differs.
+    np.testing.assert_allclose(runs["step"][0], runs["robosuite_step"][0], rtol=0, atol=1e-8)
+    assert np.abs(runs["step"][0][-1] - runs["step"][0][0]).max() > 1e-3  # the arm moved
