@@ -5,8 +5,11 @@ is written with the reader's own protobuf schema and framing. Timed, interleaved
 
 - ``bare``: read every record (both CRCs checked), parse the Example, ``cv2.imdecode`` every JPEG of
   the camera and convert it to RGB: what any reader of these files must do, nothing else;
+- ``reader``: the rlds source alone (list units, fingerprint, read, check and decode every frame into
+  its chunks), no store: what the reader adds over the bare loop;
 - ``ingest``: ``ingest rlds`` into a fresh store with ``--frame-codec source`` (the JPEG bytes are
-  kept; each one is also structurally checked and decoded, as the ingest always does);
+  kept; each one is also structurally checked and decoded, as the ingest always does): what the
+  store adds (one chunk file per frame, the episode's arrays and commit, the unit's source record);
 
 each on one core (every thread pinned, OpenCV's pool off), then with 2 workers: the bare loop in 2
 processes over the shards, the ingest on a local Dask cluster of 2 workers (started once, timed apart).
@@ -102,6 +105,20 @@ def bare_shard(path: str) -> int:
     return frames
 
 
+def reader_pass(version: Path) -> int:
+    """The rlds source without a store: every unit fingerprinted and read, every frame decoded."""
+    from sofdata.sources import get_source
+
+    src = get_source("rlds")
+    frames = 0
+    for unit in src.units([version]):
+        src.fingerprint(unit)
+        for rec in src.read(unit):
+            for block, _ in rec.chunks:
+                frames += len(block)
+    return frames
+
+
 def _bare_worker(path: str) -> int:
     cv2.setNumThreads(1)
     return bare_shard(path)
@@ -127,6 +144,7 @@ class RLDSBenchResult:
                 "cluster_start_s": round(self.cluster_start_s, 2),
                 "frames_per_s": {m: round(self.fps(m), 1) for m in self.times},
                 "ingest_over_bare_one_core": round(self.ratio("ingest_one_core", "bare_one_core"), 3),
+                "reader_over_bare_one_core": round(self.ratio("reader_one_core", "bare_one_core"), 3),
                 f"ingest_over_bare_{self.workers}_workers": round(self.ratio("ingest_workers", "bare_workers"), 3),
                 "runs_s": {m: [round(t, 3) for t in ts] for m, ts in self.times.items()}}
 
@@ -142,8 +160,8 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
         version = write_bench_dataset(tmp / "tfds", episodes, steps, size, shards)
         shard_paths = sorted(str(p) for p in version.glob("*.tfrecord-*"))
         options = IngestOptions(frame_codec="source")
-        times: dict[str, list[float]] = {m: [] for m in ("bare_one_core", "ingest_one_core", "bare_workers",
-                                                          "ingest_workers")}
+        times: dict[str, list[float]] = {m: [] for m in ("bare_one_core", "reader_one_core", "ingest_one_core",
+                                                          "bare_workers", "ingest_workers")}
         frames = 0
         t0 = time.perf_counter()
         with dask_client(workers, None) as client, \
@@ -155,6 +173,10 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
                     t = time.perf_counter()
                     frames = sum(bare_shard(p) for p in shard_paths)
                     times["bare_one_core"].append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    if reader_pass(version) != frames:
+                        raise RuntimeError("bench reader: frames differ from the bare loop's")
+                    times["reader_one_core"].append(time.perf_counter() - t)
                     store = tmp / f"one-{r}.zarr"
                     t = time.perf_counter()
                     report = ingest("rlds", [version], store, options=options)
