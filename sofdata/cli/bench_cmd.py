@@ -337,35 +337,6 @@ def bench_rlds_cmd(
         out.print_json(json.dumps(r.as_dict()))
         return
     out.print(f"rlds bench: {r.episodes} episodes, {r.frames} frames of {r.size}x{r.size} JPEG, median of {repeats}")
-    for mode, label in (("bare_one_core", "bare loop, one core"), ("ingest_one_core", "ingest rlds, one core"),
-                        ("bare_workers", f"bare loop, {r.workers} processes"),
-                        ("ingest_workers", f"ingest rlds, {r.workers} Dask workers")):
-        out.print(f"  {label:32s} {r.fps(mode):8.0f} frames/s  (runs {' '.join(f'{t:.2f}' for t in r.times[mode])} s)")
-    out.print(f"ingest / bare: {r.ratio('ingest_one_core', 'bare_one_core'):.2f} on one core, "
-              f"{r.ratio('ingest_workers', 'bare_workers'):.2f} with {r.workers} workers "
-              f"(cluster start {r.cluster_start_s:.1f} s, not in the times)")
-
-
-@app.command("rlds")
-@handle_errors
-def bench_rlds_cmd(
-    episodes: Annotated[int, typer.Option(help="Records (episodes) in the synthetic dataset.", min=2, max=100000)] = 24,
-    steps: Annotated[int, typer.Option(help="Steps (frames) per episode.", min=2, max=100000)] = 40,
-    size: Annotated[int, typer.Option(help="Camera frame size (square JPEG).", min=16, max=4096)] = 256,
-    shards: Annotated[int, typer.Option(help="TFRecord shards.", min=1, max=1024)] = 4,
-    workers: Annotated[int, typer.Option(help="Workers of the parallel runs.", min=2, max=1024)] = 2,
-    repeats: Annotated[int, typer.Option(help="Interleaved repeats; medians are compared.", min=1, max=100)] = 3,
-    as_json: JsonOpt = False,
-) -> None:
-    """Frames/s of `ingest rlds --frame-codec source` vs a bare loop that reads the same records (CRCs
-    checked), parses the Examples and decodes the same JPEGs: on one core, and with --workers workers."""
-    from sofdata.bench.rlds_bench import bench_rlds
-
-    r = bench_rlds(episodes, steps, size, shards, workers, repeats)
-    if as_json:
-        out.print_json(json.dumps(r.as_dict()))
-        return
-    out.print(f"rlds bench: {r.episodes} episodes, {r.frames} frames of {r.size}x{r.size} JPEG, median of {repeats}")
     for mode, label in (("bare_one_core", "bare loop, one core"), ("reader_one_core", "rlds reader, no store, one core"),
                         ("ingest_one_core", "ingest rlds, one core"),
                         ("bare_workers", f"bare loop, {r.workers} processes"),
