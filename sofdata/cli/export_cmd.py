@@ -110,5 +110,9 @@ def export_lerobot_cmd(
                       f"`lerobot-doctor gate --policy act` blocks them: lower --policy.chunk_size to train on them")
     if r.left_out:
         console.print(f"left out {len(r.left_out)} action-free episode(s) (--action-free skip)")
+    off = [f for f in r.source_rates if abs(f - r.fps) > 1e-3]
+    if off and fps is None:
+        console.print(f"note: the episodes record {', '.join(f'{f:g}' for f in off[:4])} fps; exported at {r.fps:g} "
+                      "fps (pass --fps to choose)")
     if any(rep.errors for rep in reports):
         raise typer.Exit(1)

@@ -111,6 +111,7 @@ class LeRobotExportReport:
     short: list[tuple[str, int]] = field(default_factory=list)  # (id, frames) under ACT's default chunk
     left_out: list[str] = field(default_factory=list)  # action-free episodes, --action-free skip
     action_free: LeRobotExportReport | None = None  # the action-free dataset's report (--action-free separate)
+    source_rates: list[float] = field(default_factory=list)  # the rates the episodes record (Hz)
     frames: int = 0
     seconds: float = 0.0
 
@@ -406,6 +407,7 @@ def _export(store: Store, out: Path, eps: list[Episode], all_eps: list[Episode],
     record = record or _lineage(store, spec)
     rows = M.read_episode_rows(out)
     report = LeRobotExportReport(out, spec.fps)
+    report.source_rates = sorted({round(float(e.fps), 3) for e in eps if e.fps})
     todo = _not_exported(eps, rows, spec, report)
     out.mkdir(parents=True, exist_ok=True)
     M.write_json_atomic(out / M.SOFDATA, record)

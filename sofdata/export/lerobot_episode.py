@@ -3,12 +3,16 @@
 LeRobot decodes dataset frame k at k/fps, so each dataset frame needs a slot on
 that grid. Two plans (``--timing``):
 
-- ``auto`` (default): where every source frame fits its own slot, that is where
-  the spread of ``t_k - k/fps`` is under one period (some grid offset puts every
-  frame within half a period of its slot), dataset frame k is source frame k
-  (method ``one-to-one``, or ``none`` when already within a quarter frame of the
-  grid): no frame is dropped or repeated and actions keep their frames. Other
-  episodes (another rate, dropped frames) are resampled as below.
+- ``auto`` (default): where the episode runs at the dataset's rate (median
+  frame interval within 10% of 1/fps), no two frames fall into one slot (no
+  interval under half a period) and no frame is missing (no interval of two
+  periods or more), dataset frame k is source frame k (method ``one-to-one``,
+  or ``none`` when already within a quarter frame of the grid): nothing is
+  dropped or repeated and every action keeps its frame, as LeRobot's own
+  recorder writes steps (``add_frame`` stamps frame k at k/fps whatever the
+  clock said). BridgeData's late second frame (0.39 s at 5 Hz) stays a single
+  frame. Other episodes (another rate, dropped frames, bursts) are resampled as
+  below.
 - ``resample``: output frame k takes the source frame nearest in time
   (method ``nearest``), dropping and repeating frames to keep the grid.
 
@@ -39,9 +43,10 @@ from sofdata.store import Episode, Store
 from sofdata.store.lineage import config_hash
 
 RESAMPLE_METHOD = ("auto: one dataset frame per source frame (method 'one-to-one', or 'none' within a quarter frame "
-                   "of the grid) where the spread of t_k - k/fps is under one period, else 'nearest'; nearest: "
-                   "output frame k (time k/fps) takes the source frame nearest in time; frames, actions, states, "
-                   "flow and skill tokens follow it. sofdata.timestamp keeps each frame's true time.")
+                   "of the grid) where the median frame interval is within 10% of 1/fps and every interval lies in "
+                   "[0.5, 2) periods, else 'nearest'; nearest: output frame k (time k/fps) takes the source frame "
+                   "nearest in time; frames, actions, states, flow and skill tokens follow it. sofdata.timestamp "
+                   "keeps each frame's true time.")
 TIMINGS = ("auto", "resample")
 LAYOUT = 2  # 1: NaN actions, no sofdata.* columns (sofdata before issue 41)
 _SPAN = 64  # source frames read at once
@@ -61,6 +66,13 @@ def reading(what: str) -> Iterator[None]:
         raise ProductError(f"cannot read {what} ({type(err).__name__}: {detail})") from err
 
 
+def one_to_one(ts: np.ndarray, fps: float) -> bool:
+    """Whether frame k can be dataset frame k: the dataset's rate, no burst, no dropped frame (see the module)."""
+    gaps = np.diff(ts) * fps  # in periods
+    return bool(len(gaps) and abs(float(np.median(gaps)) - 1) <= 0.1 and gaps.min() >= 0.5
+                and gaps.max() < 2 - 1e-3)
+
+
 def resample_plan(timestamps: np.ndarray, fps: float, timing: str = "resample") -> tuple[np.ndarray, str, float]:
     """Source frame for each output frame k (time k/fps), the method, and the largest time error (s)."""
     ts = np.asarray(timestamps, np.float64) - float(timestamps[0])
@@ -69,7 +81,7 @@ def resample_plan(timestamps: np.ndarray, fps: float, timing: str = "resample") 
     err = float(np.abs(d).max()) if n else 0.0
     if err <= 0.25 / fps:
         return np.arange(n), "none", err
-    if timing == "auto" and float(d.max() - d.min()) < (1 - 1e-6) / fps:
+    if timing == "auto" and one_to_one(ts, fps):
         return np.arange(n), "one-to-one", err
     grid = np.arange(int(np.floor(ts[-1] * fps + 1e-6)) + 1) / fps
     hi = np.clip(np.searchsorted(ts, grid), 1, n - 1)

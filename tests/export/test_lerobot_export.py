@@ -45,12 +45,15 @@ def test_resample_plan():
     gap = np.array([0, 0.1, 0.2, 0.5, 0.6])  # two dropped frames: the grid repeats the nearest ones
     src, method, err = resample_plan(gap, 10)
     assert method == "nearest" and src.tolist() == [0, 1, 2, 2, 3, 3, 4] and err == pytest.approx(0.1)
-    assert resample_plan(gap, 10, "auto")[1] == "nearest"  # spread 0.2 s of a 0.1 s period: no 1:1 fit
-    # BridgeData-like: 5 Hz after a late second frame (0.39 s): every frame fits its own slot once the grid is
-    # shifted by ~0.1 s, so auto keeps all of them in order; resample repeats frame 1 and drops the last
-    late = np.concatenate([[0.0], 0.39 + np.arange(9) * 0.2 + np.tile([0.004, -0.003], 5)[:9]])
+    assert resample_plan(gap, 10, "auto")[1] == "nearest"  # a 0.3 s gap: two frames missing, resampled
+    # BridgeData-like: 5 Hz after a late second frame (0.39 s) and 20 ms of jitter: auto keeps every frame in its
+    # own slot, in order; resample repeats frame 1 and drops the last
+    late = np.concatenate([[0.0], 0.39 + np.arange(9) * 0.2 + np.tile([0.0, 0.02, -0.02], 3)])
     src, method, err = resample_plan(late, 5, "auto")
-    assert method == "one-to-one" and src.tolist() == list(range(10)) and err == pytest.approx(0.194)
+    assert method == "one-to-one" and src.tolist() == list(range(10)) and err == pytest.approx(0.21)
+    assert resample_plan(np.arange(10) / 20, 10, "auto")[1] == "nearest"  # another rate
+    burst = np.array([0, 0.1, 0.14, 0.3, 0.4])  # two frames in one slot
+    assert resample_plan(burst, 10, "auto")[1] == "nearest"
     src, method, _ = resample_plan(late, 5, "resample")
     assert method == "nearest" and src.tolist()[:3] == [0, 1, 1] and 9 not in src
 
