@@ -368,6 +368,7 @@ def rlds_cmd(
                                                                "ingest nothing.")] = False,
     resize: ResizeOpt = None,
     frame_codec: FrameCodecOpt = "source",
+    max_frame_pixels: MaxPixelsOpt = None,
     overwrite: OverwriteOpt = False,
     dry_run: DryRunOpt = False,
     workers: WorkersOpt = None,
@@ -395,4 +396,4 @@ def rlds_cmd(
     if store is None:
         raise ConfigError("--store is required (or --list to see the datasets' features)")
     run_ingest("rlds", paths, store, opts, resize=resize, frame_codec=frame_codec, overwrite=overwrite,
-               dry_run=dry_run, workers=workers, scheduler=scheduler)
+               dry_run=dry_run, workers=workers, scheduler=scheduler, max_frame_pixels=max_frame_pixels)
