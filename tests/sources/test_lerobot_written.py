@@ -12,7 +12,7 @@ import sofdata
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "lerobot"
 sys.path.insert(0, str(DATA))
-import make  # noqa: E402  (the generator: frames, actions and states it wrote)
+import make  # the generator: frames, actions and states it wrote
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
