@@ -9,6 +9,8 @@ from rich.table import Table
 from sofdata.cli.common import JsonOpt, StoreArg, handle_errors, out
 from sofdata.store import open_store
 
+VERIFY_HINT = "chunks were not read; run `sofdata verify {}` to check every chunk (--repair removes damaged items)"
+
 
 def _size(n: float) -> str:
     for unit in ("B", "KB", "MB", "GB"):
@@ -26,6 +28,9 @@ def inspect(store: StoreArg, as_json: JsonOpt = False) -> None:
     version with how many episodes it covers. `--json` prints the same as one document
     (schemas/inspect.schema.json), for scripts.
 
+    Metadata only: no chunk is read or checked, so a missing or damaged chunk does not show here
+    (`data_verified: false` in --json); `sofdata verify STORE` checks every chunk.
+
     Example:
         sofdata inspect data/ros.zarr
         sofdata inspect data/ros.zarr --json
@@ -33,7 +38,8 @@ def inspect(store: StoreArg, as_json: JsonOpt = False) -> None:
     st = open_store(store)
     summary = st.summary()
     if as_json:
-        out.print_json(json.dumps(summary, default=str))
+        out.print_json(json.dumps({**summary, "data_verified": False, "verify_hint": VERIFY_HINT.format(st.root)},
+                                  default=str))
         return
     table = Table(title=f"{st.root}  (schema v{summary['schema_version']}, {_size(st.disk_bytes())})")
     for col in ("episode", "frames", "HxW", "stored as", "fps", "actions", "language", "flow", "skills"):
@@ -51,3 +57,4 @@ def inspect(store: StoreArg, as_json: JsonOpt = False) -> None:
         for v in versions:
             done = sum(v["name"] in e[{"flow": "flows"}.get(kind, kind)] for e in summary["episodes"])
             out.print(f"{kind} version [bold]{v['name']}[/]: {done}/{len(summary['episodes'])} episodes")
+    out.print(f"Metadata only, data not verified: {VERIFY_HINT.format(st.root)}", markup=False, highlight=False)
