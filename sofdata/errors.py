@@ -26,6 +26,20 @@ class ConfigError(SofdataError):
     """A configuration value or pipeline file is invalid."""
 
 
+class BudgetError(SourceError):
+    """An input claims more than the memory budget allows (a frame's pixels, an array's bytes): refused before
+    anything is decoded or allocated. An error of that one item: the batch goes on."""
+
+    @classmethod
+    def pixels(cls, what: str, height: int, width: int, limit: int) -> "BudgetError":
+        """The one wording of a frame over ``--max-frame-pixels`` (images, raw messages, video streams)."""
+        def px(n: int) -> str:
+            return f"{n / 1e6:.1f} Mpx" if n >= 100_000 else f"{n} px"
+
+        return cls(f"{what}: claims {width}x{height} pixels ({px(height * width)}), above the limit of {px(limit)} "
+                   "(--max-frame-pixels); not decoded")
+
+
 class UnsafeInputError(SofdataError):
     """An untrusted file asked for something we refuse to do (e.g. a pickle importing code)."""
 
@@ -62,10 +76,46 @@ def reason(err: BaseException) -> str:
     return first if len(first) <= MAX_REASON else first[: MAX_REASON - 3] + "..."
 
 
+def item_label(path: str, key: str = "") -> str:
+    """How an item is named in its line: the file, and the episode inside it when it has a key
+    (``data.hdf5 [demo_3]``); never an empty ``[]``."""
+    return f"{path} [{key}]" if key else str(path)
+
+
+def item_line(label: str, why: str) -> str:
+    """THE formatter of an item's one line: ``"<label>: <why>"``, each thing said once.
+
+    A ``why`` that already starts with the label is not prefixed again; one that names a file under the
+    label's path leads with that file's path (relative to the label where the label names an episode); a segment repeated from the one before it (``episode e1: episode
+    e1: ...``, ``im_1.jpg (frame 1): im_1.jpg: ...``) is dropped; the line is cut at ``MAX_REASON`` more
+    characters than the label.
+    """
+    label, why = str(label), " ".join(str(why).split())
+    base = label.split(" [", 1)[0]
+    if why.startswith(f"{label}:"):
+        why = why[len(label) + 1 :].lstrip()
+    elif base and why.startswith(base.rstrip("/") + "/"):
+        if label == base:  # the reason names a file inside the item: that path leads the line
+            label, _, why = why.partition(": ")
+            base = label
+        else:
+            why = why[len(base.rstrip("/")) + 1 :]
+    kept = [label]
+    for part in why.split(": "):
+        prev = kept[-1]
+        if part == prev or part in (label, base) or (part and " " not in part and len(part) < 120 and part in prev
+                                                      and ("." in part or "/" in part)):
+            continue
+        kept.append(part)
+    why = ": ".join(kept[1:]) or "failed"
+    if len(why) > MAX_REASON:
+        why = why[: MAX_REASON - 3] + "..."
+    return f"{label}: {why}"
+
+
 def item_error(label: str, err: BaseException) -> str:
-    """``"<label>: <reason>"``; a reason that already names the item ("episode e1: ...") is not prefixed twice."""
-    why = reason(err)
-    return why if why.startswith(f"{label}:") else f"{label}: {why}"
+    """``item_line(label, reason(err))``: an item's error as its one line."""
+    return item_line(label, reason(err))
 
 
 class isolate:

@@ -282,3 +282,29 @@ def test_damaged_store_episode_fails_alone(store_template, runner, how, pick):
         shutil.rmtree(work, ignore_errors=True)
 
 
+
+
+# --- bombs (issue 43): small files whose headers claim huge sizes, next to good files ------------------
+
+@pytest.mark.parametrize("case", list(__import__("bombs").CASES))
+def test_bomb_is_one_line_and_memory_stays_flat(tmp_path, runner, case):
+    """A decompression bomb or huge claimed size (bombs.CASES: JPEG / PNG in BridgeData, a pickle repeating
+    one image, ROS and MCAP CompressedImage, a video, a LeRobot video, HDF5 frames) is refused before
+    decoding: exit 1, one line naming the file and the claimed size, the good items land, and the
+    process's peak RSS grows by less than 1 GB (test_bombs measures it in a fresh interpreter)."""
+    import resource
+
+    from bombs import build_case
+
+    from sofdata.cli.app import app
+
+    args, bad, good = build_case(case, tmp_path / "in")
+    store = tmp_path / "s.zarr"
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    result = runner.invoke(app, [*args, "--store", str(store)])
+    rise_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    _check(f"bomb {case}", result, good, store, bad)
+    errors = [ln for ln in result.output.splitlines() if ln.startswith("ERROR")]
+    assert result.exit_code == 1 and len(errors) == 1 and "claims" in errors[0], result.output
+    assert len(sofdata.open_store(store).episodes()) == good
+    assert rise_mb < 1024, rise_mb

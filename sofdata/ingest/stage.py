@@ -15,7 +15,15 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from sofdata.errors import DamagedDataError, SofdataError, SourceError, StoreError, isolate
+from sofdata.errors import (
+    DamagedDataError,
+    SofdataError,
+    SourceError,
+    StoreError,
+    isolate,
+    item_label,
+    item_line,
+)
 from sofdata.errors import reason as _reason
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Source, Unit, get_source
 from sofdata.store import Store, is_store, open_store
@@ -32,6 +40,9 @@ class IngestOptions:
     resize_hw: tuple[int, int] | None = None
     overwrite: bool = False
     frame_codec: str = "source"  # raw | png | jpeg[:Q] | source (see sofdata.store.frame_codec)
+    # the memory budget of every reader (sofdata.sources.images.frame_budget); None: the defaults
+    max_frame_pixels: int | None = None
+    max_episode_bytes: int | None = None
 
     def __post_init__(self) -> None:
         parse_frame_codec(self.frame_codec)
@@ -142,7 +153,17 @@ def ingest_unit(
     store: Store, source: Source, unit: Unit, options: IngestOptions,
     on_frames: Callable[[int], None] | None = None,
 ) -> UnitResult:
-    """Ingest one unit; never raises for bad input (errors are collected, one line each)."""
+    """Ingest one unit; never raises for bad input (errors are collected, one line each). Reading and
+    writing run inside the options' memory budget (``frame_budget``): a frame or array over it fails its
+    episode (or the unit), in this process or on the Dask worker running the unit."""
+    from sofdata.sources.images import frame_budget
+
+    with frame_budget(options.max_frame_pixels, options.max_episode_bytes):
+        return _ingest_unit(store, source, unit, options, on_frames)
+
+
+def _ingest_unit(store: Store, source: Source, unit: Unit, options: IngestOptions,
+                 on_frames: Callable[[int], None] | None) -> UnitResult:
     result = UnitResult(unit)
     with isolate(result.errors, unit.path) as guard:
         result.fingerprint = source.fingerprint(unit)
@@ -165,7 +186,7 @@ def ingest_unit(
     with isolate(result.errors, unit.path):  # the reader itself failed: the episodes before it are kept
         for item in source.read(unit):
             if isinstance(item, EpisodeFailure):
-                result.errors.append(f"{unit.path} [{item.key}]: {item.reason}")
+                result.errors.append(item_line(item_label(unit.path, item.key), item.reason))
                 continue
             eid = episode_id(unit, item)
             if not options.overwrite and store.has_episode(eid):
@@ -181,7 +202,7 @@ def ingest_unit(
                 item_options = replace(options, overwrite=True)
             else:
                 item_options = options
-            with isolate(result.errors, f"{unit.path} [{item.key}]") as guard:
+            with isolate(result.errors, item_label(unit.path, item.key)) as guard:
                 frames, committed = _write_record(store, unit, result.fingerprint, item, item_options, on_frames)
             if guard.error is None:
                 if not committed:  # another process committed it while we read it: present, not written by us
@@ -190,7 +211,7 @@ def ingest_unit(
                     continue
                 result.frames += frames
                 result.written.append(eid)
-                result.warnings += [f"{unit.path} [{eid}]: {w}" for w in item.warnings]
+                result.warnings += [item_line(item_label(unit.path, eid), w) for w in item.warnings]
     return result
 
 

@@ -7,6 +7,13 @@ optional ``lang.txt`` (instruction lines, then a ``confidence:`` line that is
 dropped). Numpy: a pickled list of trajectory dicts (``observations`` with
 ``images0``, ``actions``, ``language``). Every pickle goes through the
 restricted unpickler: these files are data, never code.
+
+Held in memory at once -- raw layout: one chunk of decoded frames (32, fewer past
+``images.CHUNK_BYTES``) with their encoded bytes, plus the trajectory's pickles; every image's size is
+read from its header and checked against ``--max-frame-pixels`` before it is decoded. Numpy layout:
+the whole ``out.npy`` (a pickle is read whole) and one trajectory's stacked frames, whose claimed
+size (a pickle can repeat one array by reference thousands of times) is checked against the budget
+before stacking.
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sofdata.errors import SourceError
+from sofdata.errors import BudgetError, SourceError
 from sofdata.sources.base import (
     EpisodeFailure,
     EpisodeRecord,
@@ -26,7 +33,14 @@ from sofdata.sources.base import (
     file_unit,
     register,
 )
-from sofdata.sources.images import check_policy, decode_image_bytes, decode_with_policy
+from sofdata.sources.images import (
+    CHUNK_BYTES,
+    check_bytes,
+    check_pixels,
+    check_policy,
+    decode_image_bytes,
+    decode_with_policy,
+)
 from sofdata.sources.safe_pickle import safe_load
 from sofdata.store.frame_codec import EncodedFrames
 from sofdata.store.layout import sanitize_id
@@ -67,6 +81,7 @@ def read_states(f: Path, n: int) -> tuple[dict[str, np.ndarray], np.ndarray | No
         raise SourceError(f"{f}: holds {_kind(obs)}, expected a dict of per-frame arrays")
     states, stamps = {}, None
     for key, value in obs.items():
+        _check_claimed(value, f"{f}: {key!r}")
         try:
             arr = np.asarray(value)
         except (TypeError, ValueError):  # ragged lists and other non-array values: not a state
@@ -76,6 +91,16 @@ def read_states(f: Path, n: int) -> tuple[dict[str, np.ndarray], np.ndarray | No
         elif isinstance(key, str) and arr.dtype.kind in "fiu" and arr.ndim == 2 and len(arr) == n:
             states[key] = arr.astype(np.float32)
     return states, stamps
+
+
+def _check_claimed(value: object, what: str) -> None:
+    """A pickled list of arrays (or of lists) claims len x the first item's size once made one array: refused
+    above the episode budget before numpy allocates it."""
+    if isinstance(value, (list, tuple)) and value:
+        first = value[0]
+        size = first.nbytes if isinstance(first, np.ndarray) else 8 * (len(first) if isinstance(first, (list, tuple))
+                                                                       else 1)
+        check_bytes(len(value) * size, what)
 
 
 def _kind(value: object) -> str:
@@ -153,21 +178,22 @@ class BridgeSource(FileSource):
         warnings: list[str] = []
 
         def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
-            for s in range(0, n, 32):
-                block, kept, encoded = [], [], []
-                for t in range(s, min(n, s + 32)):
-                    f = images[t]
-                    data = f.read_bytes()
-                    img = decode_with_policy(lambda data=data, f=f: decode_image_bytes(data, f.name),
-                                             f"{f} (frame {t})", self.on_corrupt_frame, t, skipped, warnings)
-                    if img is not None:
-                        block.append(img)
-                        kept.append(t)
-                        encoded.append(data)
-                if block:
+            block, kept, encoded, held = [], [], [], 0
+            for t in range(n):
+                f = images[t]
+                data = f.read_bytes()
+                img = decode_with_policy(lambda data=data, f=f: decode_image_bytes(data, f.name),
+                                         f"{f} (frame {t})", self.on_corrupt_frame, t, skipped, warnings)
+                if img is not None:
+                    block.append(img)
+                    kept.append(t)
+                    encoded.append(data)
+                    held += img.nbytes
+                if block and (len(block) == 32 or held >= CHUNK_BYTES or t == n - 1):
                     # The JPEG/PNG bytes travel with the frames: the store keeps them as they are
                     # (--frame-codec source).
                     yield EncodedFrames.wrap(np.ascontiguousarray(np.stack(block)), encoded), stamps[kept]
+                    block, kept, encoded, held = [], [], [], 0
             if len(skipped) == n:
                 raise SourceError(f"{cam}: no decodable image ({n} corrupt)")
 
@@ -195,7 +221,11 @@ class BridgeSource(FileSource):
             key = f"traj{i:04d}"
             try:
                 obs = traj["observations"]
-                frames = np.stack([np.asarray(o[self.camera], dtype=np.uint8) for o in obs])
+                images = [np.asarray(o[self.camera]) for o in obs]
+                if images and images[0].ndim == 3:
+                    check_pixels(images[0].shape[0], images[0].shape[1], f"{self.camera} frame 0")
+                check_bytes(sum(im.size for im in images), f"{len(images)} {self.camera} frames")
+                frames = np.stack([im.astype(np.uint8, copy=False) for im in images])
                 if frames.ndim != 4 or frames.shape[-1] != 3:
                     raise SourceError(f"{self.camera} frames have shape {frames.shape}")
                 actions = np.asarray(traj.get("actions", []), dtype=np.float32)
@@ -209,6 +239,8 @@ class BridgeSource(FileSource):
                     key, frames, np.arange(len(frames)) / self.fps, language=language, task=language, fps=self.fps,
                     camera=self.camera, actions=actions if actions.size else None, states=states,
                     extra={"layout": "numpy", "index": i})
+            except BudgetError as err:
+                yield EpisodeFailure(key, str(err))
             except (KeyError, TypeError, ValueError, AttributeError, IndexError, SourceError) as err:
                 yield EpisodeFailure(key, f"malformed trajectory ({type(err).__name__}: {err})")
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, file_unit, register
+from sofdata.sources.images import check_decoded_frames, open_video
 from sofdata.store.lineage import file_fingerprint
 
 SUPPORTED = ("v2.0", "v2.1", "v3.0")
@@ -50,8 +51,9 @@ def decode_by_timestamp(video: Path, times_s: np.ndarray, fps: float) -> np.ndar
     out: list[np.ndarray | None] = [None] * len(times_s)
     want = np.asarray(times_s, dtype=np.float64)
     try:
-        with av.open(str(video)) as c:
+        with open_video(video) as c:  # frames over --max-frame-pixels are refused before any decode
             stream = c.streams.video[0]
+            check_decoded_frames(len(want), stream, str(video))  # the episode is held whole: its budget
             start = max(0.0, float(want.min()) - 1.0)
             if start > 0:
                 c.seek(int(start / stream.time_base), stream=stream, backward=True, any_frame=False)

@@ -6,6 +6,10 @@ Facts (see the robomimic dataset docs and LIBERO's released files):
 ``language_instruction``; ``data.attrs['macros_image_convention']`` "opengl"
 means rows are stored bottom-up (robosuite's default), so we flip them upright
 and record the flip.
+
+Held in memory at once: one chunk of frames (64, fewer past ``images.CHUNK_BYTES``) and the demo's
+actions and low-dim states. The shapes the file claims are checked before anything is read: a camera
+dataset's frame size against ``--max-frame-pixels``, every array against the episode budget.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from sofdata.sources.base import (
     file_unit,
     register,
 )
+from sofdata.sources.images import check_shape, chunk_frames
 
 DEFAULT_CAMERA = "agentview_rgb"
 # robomimic's own datasets call the same camera agentview_image.
@@ -128,6 +133,7 @@ class LiberoSource(FileSource):
         t = images.shape[0]
         if images.ndim != 4 or images.shape[-1] != 3:
             raise SourceError(f"obs/{cam} has shape {images.shape}, expected (T,H,W,3)")
+        check_shape(images.shape, images.dtype.itemsize, f"obs/{cam}", frames=True)
         if "num_samples" in demo.attrs:
             try:
                 n = int(_text(demo.attrs["num_samples"]))
@@ -137,18 +143,22 @@ class LiberoSource(FileSource):
                 raise SourceError(f"num_samples={n} but obs/{cam} has {t} frames")
         actions = None
         if "actions" in demo:
+            check_shape(demo["actions"].shape, 4, "actions")
             actions = np.asarray(demo["actions"], dtype=np.float32)
             if len(actions) != t:
                 raise SourceError(f"{t} frames but {len(actions)} actions")
         states = {}
         for key, ds in obs.items():
             if isinstance(ds, h5py.Dataset) and ds.ndim <= 2 and ds.dtype.kind == "f" and ds.shape[0] == t:
+                check_shape(ds.shape, 4, f"obs/{key}")
                 states[key] = np.asarray(ds, dtype=np.float32)
         fps = self.fps or LIBERO_FPS
 
+        step = chunk_frames(images.shape[1], images.shape[2], images.shape[3], 64)
+
         def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
-            for s in range(0, t, 64):
-                block = np.asarray(images[s : s + 64], dtype=np.uint8)
+            for s in range(0, t, step):
+                block = np.asarray(images[s : s + step], dtype=np.uint8)
                 if flip:
                     block = np.ascontiguousarray(block[:, ::-1])
                 yield block, np.arange(s, s + len(block)) / fps

@@ -4,7 +4,9 @@ Readers (``rosbag``, ``mcap``) turn a file into a time-ordered stream of
 ``ImageMessage`` (timestamp + a thunk that decodes the frame) and a list of
 ``ActionSample``. This module splits the stream at gaps (``--split-gap-s``),
 resamples to ``--fps``, decodes frames in chunks (memory stays bounded by a
-chunk, whatever the recording size) and aligns actions to frames by nearest
+chunk -- 32 frames, fewer past ``images.CHUNK_BYTES`` -- with the chunk's encoded bytes and one message,
+whatever the recording size; each frame's size is checked against ``--max-frame-pixels`` before it is
+decoded) and aligns actions to frames by nearest
 timestamp, recording the tolerance that was needed.
 
 Corrupt frames follow the one policy of ``images.decode_with_policy``
@@ -23,7 +25,7 @@ import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeRecord
-from sofdata.sources.images import decode_with_policy
+from sofdata.sources.images import CHUNK_BYTES, decode_with_policy
 from sofdata.store.frame_codec import EncodedFrames
 
 CHUNK = 32
@@ -120,7 +122,7 @@ def _chunks(messages: Iterator[ImageMessage], record: EpisodeRecord,
     skipped: list[int] = []
     t0 = None
     sources = set()
-    decoded = 0
+    decoded = held = 0
     for msg in messages:
         img = decode_with_policy(msg.decode, f"message {msg.index} at t={msg.t:.3f}s", on_corrupt_frame,
                                  msg.index, skipped, record.warnings)
@@ -134,9 +136,10 @@ def _chunks(messages: Iterator[ImageMessage], record: EpisodeRecord,
         encoded.append(msg.encoded() if msg.encoded is not None else None)
         stamps.append(msg.t - t0)
         decoded += 1
-        if len(frames) == CHUNK:
+        held += img.nbytes
+        if len(frames) == CHUNK or held >= CHUNK_BYTES:
             yield _with_bytes(frames, encoded), np.array(stamps)
-            frames, encoded, stamps = [], [], []
+            frames, encoded, stamps, held = [], [], [], 0
     if frames:
         yield _with_bytes(frames, encoded), np.array(stamps)
     if decoded == 0:

@@ -1,4 +1,8 @@
-"""Plain video files (mp4, avi, webm, mkv, mov) decoded with PyAV, streamed in chunks."""
+"""Plain video files (mp4, avi, webm, mkv, mov) decoded with PyAV, streamed in chunks.
+
+Held in memory at once: FFmpeg's decoded frame and one chunk of RGB frames (``CHUNK`` frames, fewer
+where they would pass ``images.CHUNK_BYTES``); frames above ``--max-frame-pixels`` are refused by
+``open_video`` before any is decoded."""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ import numpy as np
 
 from sofdata.errors import SourceError
 from sofdata.sources.base import EpisodeRecord, FileSource, Unit, expand_paths, file_unit, register
+from sofdata.sources.images import open_video
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".webm", ".mkv", ".mov", ".m4v")
 CHUNK = 32
@@ -32,7 +37,7 @@ class VideoSource(FileSource):
     def read(self, unit: Unit) -> Iterator[EpisodeRecord]:
         path = Path(unit.path)
         try:
-            container = av.open(str(path))
+            container = open_video(path)
         except (av.error.FFmpegError, OSError) as err:
             raise SourceError(f"cannot open as video ({err})") from err
         if not container.streams.video:
@@ -51,6 +56,9 @@ class VideoSource(FileSource):
         )
 
     def _chunks(self, container, stream, path: Path) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        from sofdata.sources.images import chunk_frames
+
+        per_chunk = chunk_frames(stream.codec_context.height or 1, stream.codec_context.width or 1, 3, CHUNK)
         frames: list[np.ndarray] = []
         stamps: list[float] = []
         next_tick = None
@@ -66,7 +74,7 @@ class VideoSource(FileSource):
                     next_tick = (0.0 if next_tick is None else next_tick) + 1.0 / self.fps
                 frames.append(frame.to_ndarray(format="rgb24"))
                 stamps.append(t)
-                if len(frames) == CHUNK:
+                if len(frames) >= per_chunk:
                     yield np.stack(frames), np.array(stamps)
                     frames, stamps = [], []
         except av.error.FFmpegError as err:

@@ -282,6 +282,13 @@ def open_checked(array_dir: Path, label: str, record: dict[str, Any] | None) -> 
             raise DamagedDataError(f"{label}: array is missing ({array_dir})") from None
         raise DamagedDataError(f"{label}: unreadable array metadata ({type(err).__name__}: {_one_line(err)})") \
             from None
+    if record and "chunks" in record:  # metadata claiming another shape than was committed (a zarr.json edited
+        # to claim a huge shape decodes each small chunk into a huge one): damage, before any chunk is read
+        claimed = ArrayMeta(tuple(array.shape), tuple(array.chunks), (), True).num_chunks
+        if claimed != record["chunks"]:
+            raise DamagedDataError(f"{label}: zarr.json claims shape {tuple(array.shape)} in chunks of "
+                                   f"{tuple(array.chunks)} ({claimed} chunks), {record['chunks']} were committed "
+                                   "(run `sofdata verify --repair`)")
     return CheckedArray(array, array_dir, label, record)
 
 
