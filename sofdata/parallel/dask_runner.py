@@ -6,17 +6,29 @@ file for ingest, one episode for flow); this module knows no stage. A worker
 writes only its own episode's arrays under ``.staging`` and commits them with
 one atomic rename; the coordinator (this process) writes the store-level
 records. A worker that dies mid-task loses nothing: Dask reruns the task
-elsewhere, the rerun skips what was already committed, and the dead worker's
-staging folder is removed at the end. The store must be on a filesystem every
-worker sees.
+elsewhere and the rerun skips what was already committed. Nothing it wrote
+outlives the run: every staging folder a task creates is owned by the run and
+the task (``staging_owner``: a run id and a task id in the folder's name), so the
+retry of a task first reclaims what its earlier attempt left, the run reclaims
+everything its tasks left once they are all done, and a later run reclaims the
+folders of a run that is no longer registered (its coordinator was killed) --
+none of which asks whether a worker's pid is still alive. A task that fails on
+bad input (a frame over the memory budget, say) fails its item, not the worker.
+The store must be on a filesystem every worker sees.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
-from collections.abc import Callable, Sequence
+import socket
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -92,7 +104,7 @@ def local_worker_config():
 def dashboard_line(client) -> str:
     try:
         return f"Dask dashboard: {client.dashboard_link}"
-    except Exception:  # no dashboard (bokeh missing)
+    except Exception:  # noqa: BLE001 - no dashboard (bokeh missing)
         return "Dask dashboard: none (install bokeh for one)"
 
 
@@ -104,6 +116,40 @@ def check_store_visible(client, root: Path) -> None:
     if blind:
         raise ConfigError(f"{len(blind)} Dask worker(s) cannot see the store {root} (e.g. {blind[0]}): "
                           "put it on a filesystem shared by all workers")
+
+
+def task_id(key: str) -> str:
+    """A task's id in staging folder names: a short hash of its Dask key (keys may hold dots)."""
+    return hashlib.sha256(key.encode()).hexdigest()[:10]
+
+
+def run_owned(run: str, task_key: str, root: str, task: Callable[[Any], Any], unit: Any) -> Any:
+    """On a worker: reclaim what an earlier attempt of this task left (a killed worker), then run the task
+    with every staging folder it creates owned by ``run`` and this task."""
+    from sofdata.store.writer import reclaim_staging, staging_owner
+
+    tid = task_id(task_key)
+    reclaim_staging(Path(root), run, tid)
+    with staging_owner(run, tid):
+        return task(unit)
+
+
+@contextmanager
+def registered_run(root: Path) -> Iterator[str]:
+    """A new run id, registered in ``.writers`` while the block runs (``live_runs`` sees it); at the end the
+    staging folders its tasks left are reclaimed."""
+    from sofdata.store.writer import RUNS, reclaim_staging
+
+    run = uuid.uuid4().hex[:12]
+    wdir = Path(root) / RUNS
+    wdir.mkdir(exist_ok=True)
+    marker = wdir / f"run.{socket.gethostname().replace('.', '_')}.{os.getpid()}.{run}"
+    marker.write_text(json.dumps({"stage": "dask run", "run": run, "pid": os.getpid(), "started_at": time.time()}))
+    try:
+        yield run
+    finally:
+        reclaim_staging(Path(root), run)
+        marker.unlink(missing_ok=True)
 
 
 def run_units(store, units: Sequence[Any], task: Callable[[Any], Any], *, key: Callable[[Any], str],
@@ -119,9 +165,11 @@ def run_units(store, units: Sequence[Any], task: Callable[[Any], Any], *, key: C
     """
     from distributed import as_completed
 
-    with dask_client(workers, scheduler, resources if not scheduler else None) as client:
+    with dask_client(workers, scheduler, resources if not scheduler else None) as client, \
+            registered_run(store.root) as run:
         check_store_visible(client, store.root)
-        futures = {client.submit(task, unit, key=key(unit), pure=False, retries=2, resources=resources): unit
+        futures = {client.submit(partial(run_owned, run, key(unit), str(store.root), task), unit, key=key(unit),
+                                 pure=False, retries=2, resources=resources): unit
                    for unit in units}
         for fut in as_completed(futures):
             unit = futures[fut]

@@ -14,6 +14,9 @@ import shutil
 import socket
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +45,64 @@ _HOST = socket.gethostname().replace(".", "_")
 STALE_FOREIGN_S = 24 * 3600
 
 
+# The run that owns the staging folders this task creates (``staging_owner``): a Dask run sets it around
+# each task, so that what a killed worker left is reclaimed by the owner's retry or the run's end, or by
+# the next run once the owning run is gone -- never by whether the worker's pid still answers.
+_OWNER: ContextVar[str | None] = ContextVar("sofdata_staging_owner", default=None)
+RUNS = ".writers"  # where a run registers ``run.<host>.<pid>.<run id>`` for its lifetime (see writers.py)
+
+
 def _staging_name(name: str) -> str:
-    return f"{name}.{_HOST}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
+    owner = _OWNER.get()
+    token = uuid.uuid4().hex[:8]
+    return f"{name}.{_HOST}.{os.getpid()}.{f'{owner}-{token}' if owner else token}"
+
+
+@contextmanager
+def staging_owner(run: str, task: str = "") -> Iterator[None]:
+    """Staging folders created inside the block belong to ``run`` (and its ``task``): ``reclaim_staging``
+    removes them by owner. ``run`` and ``task`` are short ids without dots or dashes."""
+    reset = _OWNER.set(f"{run}_{task}" if task else run)
+    try:
+        yield
+    finally:
+        _OWNER.reset(reset)
+
+
+def _owner_of(entry_name: str) -> str | None:
+    parts = entry_name.rsplit(".", 3)
+    if len(parts) == 4 and "-" in parts[3]:
+        return parts[3].split("-", 1)[0]
+    return None
+
+
+def reclaim_staging(root: Path, run: str, task: str | None = None) -> list[str]:
+    """Remove the staging (and trash) folders owned by ``run`` -- only by its ``task`` when given: what an
+    earlier attempt of that task left (its worker died), or, at the end of a run, everything its tasks left."""
+    removed = []
+    for base in (root / layout.STAGING, root / layout.TRASH):
+        for entry in list(base.iterdir()) if base.is_dir() else []:
+            owner = _owner_of(entry.name)
+            if owner is None or owner.split("_", 1)[0] != run or (task is not None and owner != f"{run}_{task}"):
+                continue
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry.name)
+    if removed:
+        log.info("reclaimed %d staging folder(s) of run %s in %s", len(removed), run, root)
+    return removed
+
+
+def live_runs(root: Path) -> set[str]:
+    """Ids of the runs registered in ``.writers`` whose coordinator is alive."""
+    from sofdata.store.writers import _alive
+
+    out = set()
+    wdir = root / RUNS
+    for f in wdir.iterdir() if wdir.is_dir() else []:
+        parts = f.name.split(".")
+        if len(parts) == 4 and parts[0] == "run" and parts[2].isdigit() and _alive(parts[1], int(parts[2]), f):
+            out.add(parts[3])
+    return out
 
 
 def _pid_alive(pid: int) -> bool:
@@ -59,17 +118,23 @@ def _pid_alive(pid: int) -> bool:
 def clean_stale_staging(root: Path) -> list[str]:
     """Remove staging folders whose writer is gone; returns the names removed.
 
-    A folder from this host is stale when its pid is dead; one from another
-    host (a cluster worker) when it is older than a day.
+    A folder owned by a run (``staging_owner``: the tasks of a Dask run) is stale when that run is no
+    longer registered as live; any other folder from this host when its pid is dead, one from another
+    host when it is older than a day.
     """
     removed = []
+    runs: set[str] | None = None
     for base in (root / layout.STAGING, root / layout.TRASH):
         if not base.is_dir():
             continue
         for entry in base.iterdir():
             parts = entry.name.rsplit(".", 3)
             stale = True
-            if len(parts) == 4 and parts[2].isdigit():
+            owner = _owner_of(entry.name)
+            if owner is not None:  # owned by a run: stale once that run is over, whoever wrote it
+                runs = live_runs(root) if runs is None else runs
+                stale = owner.split("_", 1)[0] not in runs
+            elif len(parts) == 4 and parts[2].isdigit():
                 host, pid = parts[1], int(parts[2])
                 if host == _HOST:
                     stale = not _pid_alive(pid)

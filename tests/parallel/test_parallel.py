@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -29,57 +30,109 @@ def _kill(proc):
     proc.wait()
 
 
-@pytest.fixture
-def dask_cluster(tmp_path):
-    sched_file = tmp_path / "scheduler.json"
+@contextmanager
+def _cluster(where: Path):
+    """A real Dask scheduler and two single-thread workers, each its own process group (so that one can be
+    SIGKILLed with its nanny)."""
+    sched_file = where / "scheduler.json"
+    sched_file.unlink(missing_ok=True)
     sched = _spawn([BIN / "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                     "--scheduler-file", sched_file])
     workers = [_spawn([BIN / "dask", "worker", "--scheduler-file", sched_file, "--nthreads", "1", "--nworkers", "1",
                        "--no-dashboard", "--host", "127.0.0.1"]) for _ in range(2)]
-    deadline = time.time() + 60
-    while not sched_file.exists() and time.time() < deadline:
-        time.sleep(0.1)
-    import json
+    try:
+        deadline = time.time() + 60
+        while not sched_file.exists() and time.time() < deadline:
+            time.sleep(0.1)
+        import json
 
-    address = json.loads(sched_file.read_text())["address"]
-    from distributed import Client
+        address = json.loads(sched_file.read_text())["address"]
+        from distributed import Client
 
-    with Client(address, timeout="30s") as c:
-        c.wait_for_workers(2, timeout=60)
-    yield address, workers
-    for p in [*workers, sched]:
-        _kill(p)
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=60)
+        yield address, workers
+    finally:
+        for p in [*workers, sched]:
+            _kill(p)
 
 
-@pytest.mark.slow  # flaky on a loaded 2-core box: the killed worker's staging folder sometimes outlives the run
-def test_ingest_and_flow_on_a_cluster_survive_a_dead_worker(tmp_path, dask_cluster):
-    address, workers = dask_cluster
-    data = tmp_path / "data"
+@pytest.fixture
+def dask_cluster(tmp_path):
+    with _cluster(tmp_path) as cluster:
+        yield cluster
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """Input files and the store they make in one process (ingest + farneback flow): what a cluster run
+    that loses a worker must reproduce bit for bit."""
+    from typer.testing import CliRunner
+
+    from sofdata.cli.app import app
+
+    base = tmp_path_factory.mktemp("dead-worker")
+    data = base / "data"
     data.mkdir()
-    for k in range(3):
-        write_libero(data / f"t{k}_demo.hdf5", {i: 50 for i in range(4)}, h=96, w=96)
-    local, remote = tmp_path / "local.zarr", tmp_path / "remote.zarr"
-    cmd = [str(BIN / "sofdata")]
-    subprocess.run([*cmd, "ingest", "libero", data, "--store", local], check=True, capture_output=True)
-    subprocess.run([*cmd, "flow", "--store", local, "--estimator", "farneback"], check=True, capture_output=True)
+    for k in range(2):
+        write_libero(data / f"t{k}_demo.hdf5", {i: 40 for i in range(3)}, h=64, w=64)
+    local = base / "local.zarr"
+    for args in (["ingest", "libero", data, "--store", local], ["flow", "--store", local, "--estimator", "farneback"]):
+        r = CliRunner().invoke(app, [str(a) for a in args])
+        assert r.exit_code == 0, r.output
+    return data, local
 
-    subprocess.run([*cmd, "ingest", "libero", data, "--store", remote, "--scheduler", address], check=True,
-                   capture_output=True)
-    flow = subprocess.Popen([*cmd, "flow", "--store", remote, "--estimator", "farneback", "--scheduler", address],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+def _dead_worker_round(tmp_path: Path, address: str, workers: list, reference) -> int:
+    """Ingest on the cluster, then flow with worker 0 SIGKILLed as soon as the first episode's flow is
+    committed; the store must equal the one-process reference and hold nothing else (no staging folder,
+    no run marker). Returns how many episodes had their flow when the worker died."""
+    from typer.testing import CliRunner
+
+    from sofdata.cli.app import app
+
+    data, local = reference
+    remote = tmp_path / "remote.zarr"
+    r = CliRunner().invoke(app, ["ingest", "libero", str(data), "--store", str(remote), "--scheduler", address])
+    assert r.exit_code == 0, r.output
+    flow = subprocess.Popen([str(BIN / "sofdata"), "flow", "--store", remote, "--estimator", "farneback",
+                             "--scheduler", address], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     st = sofdata.open_store(remote)
     deadline = time.time() + 120
-    while time.time() < deadline and not any(e.product_names("flow") for e in st.episodes()):
+    done = 0
+    while time.time() < deadline and flow.poll() is None:
+        done = sum(bool(e.product_names("flow")) for e in st.episodes())
+        if done:
+            break
         time.sleep(0.02)
     _kill(workers[0])  # dies mid-run, with an episode in flight
     output, _ = flow.communicate(timeout=300)
     assert flow.returncode == 0, output
     a, b = sofdata.open_store(local), sofdata.open_store(remote)
-    assert a.episode_ids() == b.episode_ids() and len(a.episode_ids()) == 12
+    assert a.episode_ids() == b.episode_ids() and len(a.episode_ids()) == 6
     for ea, eb in zip(a.episodes(), b.episodes()):
         np.testing.assert_array_equal(ea.frames(), eb.frames())
         np.testing.assert_array_equal(ea.flow(), eb.flow())  # bit for bit
     assert not list((remote / ".staging").iterdir())
+    assert not list((remote / ".writers").glob("run.*"))
+    return done
+
+
+def test_ingest_and_flow_on_a_cluster_survive_a_dead_worker(tmp_path, dask_cluster, reference):
+    address, workers = dask_cluster
+    _dead_worker_round(tmp_path, address, workers, reference)
+
+
+@pytest.mark.slow
+def test_dead_worker_twenty_runs_in_a_row(tmp_path, reference):
+    """The dead-worker round 20 times, each on a fresh cluster: no staging folder outlives any run."""
+    killed_mid_run = 0
+    for k in range(20):
+        where = tmp_path / f"round{k}"
+        where.mkdir()
+        with _cluster(where) as (address, workers):
+            killed_mid_run += _dead_worker_round(where, address, workers, reference) < 6
+    print(f"\ndead-worker rounds: 20 of 20 passed, {killed_mid_run} with the kill before the last episode's flow")
 
 
 def test_store_must_be_visible_to_workers(tmp_path, dask_cluster):
@@ -102,7 +155,7 @@ def test_torchrun_two_ranks_identical_weights_one_checkpoint(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     r = subprocess.run([BIN / "torchrun", "--standalone", "--nproc_per_node", "2",
                         Path(__file__).parent / "ddp_script.py", tmp_path / "s.zarr", out],
-                       capture_output=True, text=True, env=env, timeout=300)
+                       check=False, capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "world 2" in r.stdout
     assert (out / "rank0.sha").read_text() == (out / "rank1.sha").read_text()
