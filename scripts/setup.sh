@@ -23,7 +23,7 @@ PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 . .venv/bin/activate
 python -m pip install -q --upgrade pip
-python -m pip install -q "torch==${SOFDATA_TORCH_VERSION:-2.13.0}" -e '.[all,dev,libero]'
+python -m pip install -q "torch==${SOFDATA_TORCH_VERSION:-2.13.0}" -e '.[all,dev,libero,docs]'
 # LIBERO without its declared dependencies (they would swap torch for a CUDA build and add opencv-python,
 # wandb, transformers; see pyproject's libero extra), plus its scene assets (five wheels, 585 LIBERO files).
 # SOFDATA_SKIP_LIBERO=1 leaves them out (the LIBERO tests then skip).

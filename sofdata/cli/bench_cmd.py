@@ -329,7 +329,14 @@ def bench_rlds_cmd(
     as_json: JsonOpt = False,
 ) -> None:
     """Frames/s of `ingest rlds --frame-codec source` vs a bare loop that reads the same records (CRCs
-    checked), parses the Examples and decodes the same JPEGs: on one core, and with --workers workers."""
+    checked), parses the Examples and decodes the same JPEGs: on one core, and with --workers workers.
+
+    A benchmark of this machine, not a test: it writes a synthetic RLDS dataset of --episodes records
+    in --shards TFRecord shards, times both, and prints a table (`--json` for machines).
+
+    Example:
+        sofdata bench rlds --episodes 24 --workers 2
+    """
     from sofdata.bench.rlds_bench import bench_rlds
 
     r = bench_rlds(episodes, steps, size, shards, workers, repeats)

@@ -380,6 +380,9 @@ def rlds_cmd(
     One episode per record; each (shard, record) is one unit of work, so reruns read only what is
     missing and --workers spreads the records. CRCs are checked; a damaged record, shard or image is
     one line naming shard, record and feature, and the rest lands. See docs/tutorials/rlds.md.
+
+    Example:
+        sofdata ingest rlds /data/bridge_dataset/1.0.0 --store data/bridge-rlds.zarr
     """
     from sofdata.cli.common import out
     from sofdata.errors import ConfigError

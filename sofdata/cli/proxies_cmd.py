@@ -26,8 +26,9 @@ def proxies_cmd(
     it has not kept. A proxy holds exactly the pixels that read gives (same
     decode, same INTER_AREA resize) and is read in its place: nothing trained
     changes, only the time spent reading. Incremental; a re-ingested episode
-    drops its proxies; `sofdata verify` checks them. Example:
+    drops its proxies; `sofdata verify` checks them.
 
+    Example:
         sofdata proxies --store data/bridge.zarr --size 32 --size 128x128
     """
     from sofdata.ingest.proxies import make_proxies
