@@ -437,3 +437,40 @@ def test_parallel_ingest_spreads_records(tmp_path, cli):
     cli("ingest", "rlds", version, "--store", store, "--workers", "2")
     eps = sofdata.open_store(store).episodes()
     assert len(eps) == 4 and sorted(e.language for e in eps) == [f"task {e}" for e in range(4)]
+
+
+# --- the tutorial page, run as written ---------------------------------------------------------------------
+
+def test_rlds_tutorial_runs_as_written(tmp_path, runner, monkeypatch):
+    """docs/tutorials/rlds.md: every ```bash line, in order, on a BridgeData-layout dataset (training
+    shortened to 2 steps, horizon 4, as the other tutorials' test does)."""
+    import re
+    import shlex
+
+    from sofdata.cli.app import app
+
+    page = Path(__file__).resolve().parents[2] / "docs" / "tutorials" / "rlds.md"
+    blocks = re.findall(r"^```bash\n(.*?)^```", page.read_text(), re.MULTILINE | re.DOTALL)
+    assert blocks
+    monkeypatch.chdir(tmp_path)
+    write_dataset(tmp_path / "tensorflow_datasets", "bridge", shards=(2, 1), steps=(12, 10, 11))
+    outputs = []
+    for body in blocks:
+        for line in (ln.strip() for ln in body.replace("\\\n", " ").splitlines()):
+            if not line or line.startswith("#"):
+                continue
+            words = shlex.split(line)
+            assert words[0] == "sofdata", line
+            args = words[1:]
+            if "--steps" in args:
+                args[args.index("--steps") + 1] = "2"
+                args += ["--horizon", "4"]
+            result = runner.invoke(app, args, catch_exceptions=False)
+            assert result.exit_code == 0, f"{line}\n{result.output}"
+            outputs.append(result.output)
+    assert "camera observation/image_0: image 24x32x3 jpeg  <- flow camera" in outputs[0]
+    st = sofdata.open_store(tmp_path / "data" / "bridge.zarr")
+    eps = st.episodes()
+    assert len(eps) == 3 and all(e.meta["camera"] == "observation/image_0" and e.fps == 5.0 for e in eps)
+    assert [v.name for v in st.product_versions("flow")] == ["dis"]
+    assert [v.name for v in st.product_versions("skills")] == ["skills"]

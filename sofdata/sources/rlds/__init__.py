@@ -450,7 +450,7 @@ class RLDSSource:
             if alternatives:
                 extra["language_alternatives"] = alternatives
             seg_states = {name: v[a:b] for name, v in states.items()}
-            yield self._record(key, images[a:b], cam, f"{u.path} feature {sk}/{cam.path}", a, fps, language, extra,
+            yield self._record(key, images[a:b], cam, f"feature {sk}/{cam.path}", a, fps, language, extra,
                                actions[a:b] if actions is not None else None, seg_states, warnings if k == 0 else [])
             if self.cameras == "all":
                 for other in ds.features.cameras:
@@ -464,7 +464,7 @@ class RLDSSource:
                     view = {**extra, "camera_key": f"{sk}/{other.path}", "view_of": key or "(the record's episode)"}
                     view.pop("action_layout", None)
                     yield self._record(_join(key, _key(other.path)), data[a:b], other,
-                                       f"{u.path} feature {sk}/{other.path}", a, fps, language, view, None, {}, [])
+                                       f"feature {sk}/{other.path}", a, fps, language, view, None, {}, [])
 
     def _record(self, key: str, images: list[bytes], cam: Leaf, where: str, first_step: int, fps: float,
                 language: str, extra: dict[str, Any], actions: np.ndarray | None, states: dict[str, np.ndarray],
@@ -486,7 +486,7 @@ class RLDSSource:
                 data = images[t]
 
                 def decode(data: bytes = data, t: int = t, want: tuple | None = shape) -> np.ndarray:
-                    bgr = decode_checked(data, cv2.IMREAD_COLOR, f"step {first_step + t}")
+                    bgr = decode_checked(data, cv2.IMREAD_COLOR, f"{cam.encoding or 'encoded'} image")
                     if want is not None and bgr.shape != want:
                         raise SourceError(f"{bgr.shape[0]}x{bgr.shape[1]} image, the episode's first is "
                                           f"{want[0]}x{want[1]}")

@@ -42,6 +42,7 @@ FOOTER = 4  # uint32 masked crc of the data
 _MASK_DELTA = 0xA282EAD8
 _RESYNC_WINDOW = 1 << 20
 RESYNC_LIMIT = 256 << 20  # bytes searched for the next intact header after damaged framing
+MAX_RECORD = (2 << 30) - 1  # protobuf parses no message of 2 GiB or more: a larger record is refused unread
 
 
 class RecordError(SourceError):
@@ -137,6 +138,9 @@ def read_record(f: BinaryIO, offset: int, size: int) -> bytes:
     if length > size - offset - HEADER - FOOTER:
         raise RecordError(f"truncated shard: the record at offset {offset} claims {length} bytes, "
                           f"{max(0, size - offset - HEADER - FOOTER)} are left")
+    if length > MAX_RECORD:
+        raise RecordError(f"the record at offset {offset} claims {length} bytes, more than a tf.train.Example can "
+                          f"hold ({MAX_RECORD} bytes); not read")
     data = f.read(length)
     footer = f.read(FOOTER)
     if len(data) < length or len(footer) < FOOTER:
