@@ -11,6 +11,10 @@ video in info.json's order (the others are named in extra ``other_cameras``).
 A sofdata export (``meta/sofdata.json``) is read back as it was written: the
 true frame times of ``sofdata.timestamp``, the actions ``sofdata.has_action``
 marks (the placeholders dropped), the store's own language and state names.
+
+Held in memory at once: one episode's decoded frames and one data parquet file; a video whose
+frames are over ``--max-frame-pixels``, or an episode over the episode budget, is refused before
+decoding (``images.open_video``, ``images.check_decoded_frames``).
 """
 
 from __future__ import annotations
