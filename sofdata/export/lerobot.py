@@ -151,6 +151,8 @@ def state_features(eps: list[Episode]) -> tuple[dict[str, int], dict[str, str]]:
         if any(k not in dims for k in e.meta.get("state_keys", [])):
             for k, v in e.states().items():
                 dims.setdefault(k, int(v.shape[1]))
+    if not dims:  # LeRobot's ACT reads observation.state whether or not the dataset has one (0.6.1,
+        return {M.STATE: 1}, {}  # modeling_act.py:433): a store without states gets a constant zero one
     main = next((k for k in MAIN_STATES if k in dims), next(iter(dims), None))
     keys = {(M.STATE if k == main else M.state_feature(k)): k for k in dims}
     return {f: dims[k] for f, k in sorted(keys.items())}, dict(sorted(keys.items()))

@@ -233,7 +233,7 @@ def train(py: Path, ds: Path, out: Path, policy: str = "act") -> dict[str, Any]:
             f"--dataset.root={ds}", "--dataset.video_backend=pyav", "--steps=3", "--batch_size=2", "--policy.device=cpu",
             "--policy.push_to_hub=false", f"--output_dir={out}", "--wandb.enable=false", "--num_workers=0",
             "--save_checkpoint=false"]
-    if policy == "act":
+    if policy in ("act", "diffusion"):  # both default to ImageNet ResNet-18 weights from the network
         args.append("--policy.pretrained_backbone_weights=null")
     log = out.with_suffix(".log")
     rc, secs = _run(args, log)

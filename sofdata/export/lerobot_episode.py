@@ -293,7 +293,7 @@ def gather(ep: Episode, store: Store, spec: _Spec) -> _Payload:
         cols[M.HAS_ACTION] = ok
     with reading("states"):
         raw_states = ep.states()
-    keys = spec.state_keys or {M.state_feature(k): k for k in raw_states}
+    keys = spec.state_keys or {M.state_feature(k): k for k in raw_states if M.state_feature(k) in spec.states}
     extra = sorted(k for k in raw_states if k not in keys.values())
     if extra:
         raise ConfigError(f"state {extra[0]!r} is not a feature of the dataset; export it to another --out")

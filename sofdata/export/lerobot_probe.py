@@ -16,6 +16,9 @@ import sys
 import time
 from pathlib import Path
 
+# Run as a file, this folder heads sys.path, and its lerobot.py would shadow the lerobot package.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
 
 def main() -> int:
     ap = argparse.ArgumentParser()

@@ -147,9 +147,11 @@ class LeRobotSource:
             elif missing[-1] and not missing[:-1].any():  # T frames, T-1 actions (BridgeData)
                 actions = actions[:-1]
         states = {}
-        names = origin.get("state_keys", {})
+        names = origin.get("state_keys")
         for feat in [k for k in getattr(self, "_states", ["observation.state"]) if k in table]:
-            states[names.get(feat, feat)] = np.asarray([table[feat][i] for i in rows], np.float32)
+            if names is not None and feat not in names:
+                continue  # a sofdata export's stand-in (a store without states gets a zero observation.state)
+            states[(names or {}).get(feat, feat)] = np.asarray([table[feat][i] for i in rows], np.float32)
         language = task
         if ep_row is not None and isinstance(ep_row.get("sofdata/language"), str):
             language = ep_row["sofdata/language"]  # the store's own (a task was made up for an empty one)
@@ -217,7 +219,7 @@ def _sofdata_origin(root: Path) -> dict[str, Any]:
         return {}
     spec = doc.get("spec") if isinstance(doc, dict) else None
     keys = spec.get("state_keys") if isinstance(spec, dict) else None
-    return {"state_keys": {str(k): str(v) for k, v in keys.items()} if isinstance(keys, dict) else {}}
+    return {"state_keys": {str(k): str(v) for k, v in keys.items()} if isinstance(keys, dict) else None}
 
 
 register("lerobot")(LeRobotSource)

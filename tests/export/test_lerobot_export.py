@@ -215,6 +215,12 @@ def test_ros2_mcap_to_lerobot_v3(tmp_path, cli):
     back = sofdata.open_store(tmp_path / "back.zarr").episodes()[0].frames()
     nearest = [0, 1, 2, 2, 3, 4, 5]  # 0.3 s is as near to 0.2 s as to 0.4 s: the earlier frame wins
     assert np.abs(back.astype(int) - src[nearest]).mean() < 4
+    # no state in the recording: a constant observation.state for ACT (which reads it unconditionally), dropped
+    # again on ingest; an empty language becomes a task LeRobot can tokenize, and comes back empty
+    info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
+    assert info["features"]["observation.state"]["shape"] == [1] and row["tasks"] == ["mcap episode"]
+    ep = sofdata.open_store(tmp_path / "back.zarr").episodes()[0]
+    assert ep.states() == {} and ep.language == ""
 
 
 def test_bridge_trajectory_flow_export_ingest(tmp_path, cli):
