@@ -150,12 +150,13 @@ class RLDSBenchResult:
 
 
 def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int = 4, workers: int = 2,
-               repeats: int = 3) -> RLDSBenchResult:
+               repeats: int = 3, workdir: Path | None = None) -> RLDSBenchResult:
+    """``workdir``: where the dataset and the stores are written (default the system's temp folder)."""
     from sofdata.ingest.stage import IngestOptions, ingest
     from sofdata.parallel.dask_runner import dask_client
 
     logging.getLogger("sofdata.parallel").setLevel(logging.WARNING)
-    tmp = Path(tempfile.mkdtemp(prefix="sofdata-bench-rlds-"))
+    tmp = Path(tempfile.mkdtemp(prefix="sofdata-bench-rlds-", dir=workdir))
     try:
         version = write_bench_dataset(tmp / "tfds", episodes, steps, size, shards)
         shard_paths = sorted(str(p) for p in version.glob("*.tfrecord-*"))

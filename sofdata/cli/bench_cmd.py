@@ -326,6 +326,8 @@ def bench_rlds_cmd(
     shards: Annotated[int, typer.Option(help="TFRecord shards.", min=1, max=1024)] = 4,
     workers: Annotated[int, typer.Option(help="Workers of the parallel runs.", min=2, max=1024)] = 2,
     repeats: Annotated[int, typer.Option(help="Interleaved repeats; medians are compared.", min=1, max=100)] = 3,
+    workdir: Annotated[Path | None, typer.Option("--dir", help="Where the dataset and stores are written (the "
+                                                              "disk you will ingest to; default: temp folder).")] = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Frames/s of `ingest rlds --frame-codec source` vs a bare loop that reads the same records (CRCs
@@ -339,7 +341,7 @@ def bench_rlds_cmd(
     """
     from sofdata.bench.rlds_bench import bench_rlds
 
-    r = bench_rlds(episodes, steps, size, shards, workers, repeats)
+    r = bench_rlds(episodes, steps, size, shards, workers, repeats, workdir)
     if as_json:
         out.print_json(json.dumps(r.as_dict()))
         return
