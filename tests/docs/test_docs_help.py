@@ -34,8 +34,12 @@ def test_paragraphs_rewrap_and_brackets_survive(runner, width):
     assert r.exit_code == 0, r.output
     text = r.output
     assert "sofdata[libero]" in re.sub(r"\s+", "", text)  # not eaten as Rich markup
-    # The source wraps "... from the recorded states. The" / "files go through ...": no break is left there.
-    assert not re.search(r"states\. The\s*\n\s*files", text)
+    # The source breaks its lines after "... from the recorded states. The": at any width the paragraph
+    # is rewrapped, so no line of it ends short of the width before its last line.
+    lines = [ln.strip() for ln in text.splitlines()]
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("Successful episodes only"))
+    para = lines[start:lines.index("", start)]
+    assert len(para) >= 2 and all(len(ln) > width - 15 for ln in para[:-1]), para
     if width == 200:
         assert "from the recorded states. The files go through the same reader" in text
 
