@@ -312,7 +312,7 @@ def bridge_cmd(
     """BridgeData V2: raw traj<j> folders (JPEGs + pickles) and the preprocessed out.npy layout.
 
     Pickles are read with a restricted unpickler (numpy arrays, scalars, dtypes and containers only;
-    see the README). A truncated or damaged JPEG fails its trajectory (--on-corrupt-frame skip drops it).
+    see docs/concepts/security.md). A truncated or damaged JPEG fails its trajectory (--on-corrupt-frame skip drops it).
 
     Example:
         sofdata ingest bridge /data/bridge_raw --store data/bridge.zarr --camera images0 --resize 128x160
