@@ -17,6 +17,8 @@ theme:
     - content.code.copy
 hooks:
   - docs/hooks/reference.py
+extra_css:
+  - stylesheets/extra.css
 plugins:
   - search
   - mkdocstrings:
