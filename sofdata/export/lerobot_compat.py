@@ -11,7 +11,7 @@ sofdata's CLI:
 - ``ros``: a ROS 1 bag (sensor_msgs/Image at about 10 Hz with jitter, geometry_msgs/Twist actions).
 
 Each export (and its ``-action-free`` sibling) is opened with ``LeRobotDataset`` in a Python 3.12 venv holding
-``lerobot[dataset,training]==0.6.1`` (made on first use, about 2 GB, outside the repository): every frame decoded,
+``lerobot[dataset,training,diffusion]==0.6.1`` (made on first use, about 2 GB, outside the repository): every frame decoded,
 an episode subset loaded, an ACT-style action chunk batched (lerobot_probe.py); checked with ``lerobot-doctor
 check``; trained on with ``lerobot-train --policy.type=act --steps=3`` on the CPU. For the Bridge trajectory the
 round trip sofdata -> LeRobot -> sofdata is compared: frame count and order, actions bit for bit, PSNR of the
@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-LEROBOT = "lerobot[dataset,training]==0.6.1"
+LEROBOT = "lerobot[dataset,training,diffusion]==0.6.1"
 DEFAULT_VENV = Path(os.environ.get("SOFDATA_LEROBOT_VENV", "~/.cache/sofdata/lerobot-0.6.1-venv")).expanduser()
 PROBE = Path(__file__).with_name("lerobot_probe.py")
 BRIDGE_FRAMES, BRIDGE_SIZE = 108, (480, 640)
@@ -60,7 +60,7 @@ def ensure_venv(venv: Path = DEFAULT_VENV) -> Path:
     py = venv / "bin" / "python"
     if not py.exists():
         subprocess.run([find_python312(), "-m", "venv", str(venv)], check=True)
-    if subprocess.run([str(py), "-c", "import lerobot, accelerate"], check=False, capture_output=True).returncode:
+    if subprocess.run([str(py), "-c", "import lerobot, accelerate, diffusers"], check=False, capture_output=True).returncode:
         subprocess.run([str(py), "-m", "pip", "install", "-q", LEROBOT], check=True)
     return py
 

@@ -262,3 +262,16 @@ def test_stats_exact_and_pooled():
     np.testing.assert_allclose(pooled["mean"], allv.mean(0))
     np.testing.assert_allclose(pooled["std"], allv.std(0))
     assert pooled["count"] == [13] and np.allclose(pooled["min"], allv.min(0))
+
+
+def test_the_report_says_the_recorded_rate(tmp_path, cli):
+    from fixtures import gradient_frames
+
+    store = sofdata.create_store(tmp_path / "s.zarr")
+    with store.episode_writer("r-0", {"source": "rec", "language": "", "fps": None, "camera": "cam"}) as w:
+        w.append_frames(gradient_frames(12, 16, 16), 100 + np.arange(12) * 0.0333)
+        w.commit()
+    r = cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "ds")
+    out = " ".join(r.output.split())
+    assert "12 frames at 30 fps (0 resampled, 0 one-to-one)" in out  # 0.1 ms a frame off the grid: on it
+    assert "note: the episodes record 30.03 fps; exported at 30 fps (pass --fps to choose)" in out
