@@ -11,6 +11,11 @@ It also adds any ``docs/tutorials/*.md`` missing from the nav to the Tutorials s
 tutorial another change adds is never left out. ``tests/docs`` import the same functions to check
 that every command, option and pipeline key is in the output. Run it alone to print a page:
 ``python docs/hooks/reference.py cli``.
+
+Why not mkdocs-typer2 (evaluated): it runs ``typer <module> utils docs`` in a subprocess for each
+block, so every build imports sofdata (torch) once more per page and depends on the ``typer`` CLI's
+Markdown, with no control over the options table and nothing the tests could import; walking the
+click tree in-process is a hundred lines and renders exactly what ``--help`` prints.
 """
 
 from __future__ import annotations
