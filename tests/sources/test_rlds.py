@@ -83,6 +83,11 @@ LAYOUTS = {
                          base_displacement_vector=tensor("float32", 2),
                          base_displacement_vertical_rotation=tensor("float32", 1)),
          **FLAGS})),
+    "bridge-openx": ("bridge", rlds(  # the Open-X copy of BridgeData: one camera, an RT-1 style action dict
+        {"observation": fdict(image=image(), state=tensor("float32", 7), natural_language_instruction=tensor("string")),
+         "action": fdict(world_vector=tensor("float32", 3), rotation_delta=tensor("float32", 3),
+                         open_gripper=tensor("bool", scalar=True), terminate_episode=tensor("float32", scalar=True)),
+         **FLAGS})),
     "openx": ("toy_openx_dataset", rlds(
         {"observation": fdict(image=image(), wrist_image=image(), state=tensor("float32", 8)),
          "action": tensor("float32", 7), "language_instruction": text(), **FLAGS},
@@ -128,7 +133,9 @@ def episode_values(features: dict, e: int, n: int) -> dict[str, tuple[list | np.
         else:
             dims = [int(d) for d in leaf["tensor"]["shape"].get("dimensions", [])]
             size = int(np.prod(dims)) if dims else 1
-            if leaf["tensor"]["dtype"].startswith("int"):
+            if leaf["tensor"]["dtype"] == "bool":  # TFDS writes bools as int64 0 / 1
+                out[key] = (rng.integers(0, 2, n * size).tolist(), "int")
+            elif leaf["tensor"]["dtype"].startswith("int"):
                 out[key] = (rng.integers(0, 3, n * size).tolist(), "int")
             else:
                 out[key] = (rng.normal(size=n * size).astype(np.float32), "float")
@@ -219,6 +226,8 @@ EXPECT = {  # layout -> (flow camera, fps, language feature, action parts in fla
                  "action/base_displacement_vector", "action/base_displacement_vertical_rotation",
                  "action/terminate_episode"]),
     "openx": ("observation/image", 10.0, "language_instruction", ["action"]),
+    "bridge-openx": ("observation/image", 5.0, "observation/natural_language_instruction",
+                     ["action/world_vector", "action/rotation_delta", "action/open_gripper", "action/terminate_episode"]),
 }
 
 
@@ -227,7 +236,7 @@ def test_known_layout_ingests_every_record(tmp_path, cli, layout):
     version, written = write_dataset(tmp_path / "tfds", layout)
     camera, fps, _lang_key, parts = EXPECT[layout]
     listing = cli("ingest", "rlds", version, "--list").output
-    assert f"layout {layout}" in listing and f"camera {camera}: image {H}x{W}x3 jpeg  <- flow camera" in listing
+    assert f"layout {layout.split('-')[0]}" in listing and f"camera {camera}: image {H}x{W}x3 jpeg  <- flow camera" in listing
     store = tmp_path / "s.zarr"
     cli("ingest", "rlds", version, "--store", store)
     eps = sofdata.open_store(store).episodes()

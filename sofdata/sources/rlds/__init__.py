@@ -81,8 +81,10 @@ class Layout:
 
 
 LAYOUTS = {
-    "bridge": Layout("bridge", ("observation/image_0",), 5.0, ("language_instruction",),
-                     "BridgeData V2 RLDS release: observation/image_0..3, observation/state, action [7]"),
+    "bridge": Layout("bridge", ("observation/image_0", "observation/image"), 5.0,
+                     ("language_instruction", "observation/natural_language_instruction"),
+                     "BridgeData V2 (RLDS release: observation/image_0..3, observation/state, action [7]; "
+                     "Open-X copy: observation/image, RT-1 style action dict)"),
     "droid": Layout("droid", ("observation/exterior_image_1_left",), 15.0,
                     ("language_instruction", "language_instruction_2", "language_instruction_3"),
                     "DROID: exterior_image_{1,2}_left, wrist_image_left, action [7], action_dict"),
@@ -99,11 +101,11 @@ def detect_layout(name: str, features: Features) -> Layout:
     low = name.lower()
     if "droid" in low or "r2d2" in low or "observation/exterior_image_1_left" in paths:
         return LAYOUTS["droid"]
-    if "fractal" in low or "action/world_vector" in paths:
+    if "fractal" in low:
         return LAYOUTS["fractal"]
-    if "bridge" in low and "observation/image_0" in paths:
+    if "bridge" in low:
         return LAYOUTS["bridge"]
-    return LAYOUTS["openx"]
+    return LAYOUTS["openx"]  # RT-1 style action dicts of other Open-X datasets flatten the same way
 
 
 @dataclass(frozen=True)
