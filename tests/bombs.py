@@ -157,20 +157,27 @@ def pickle_bomb_npy(path: Path, n: int = 4000, side: int = 512) -> None:
 
 
 PROBE = r"""
-import json, resource, sys
+import json, sys
 from typer.testing import CliRunner
 from sofdata.cli.app import app
 import sofdata.ingest.stage, sofdata.sources, cv2, av, h5py, zarr  # noqa: F401  (what the ingest would import)
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+def hwm_kb():  # this process's own peak RSS (ru_maxrss would also count the parent's, folded in at exec)
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+
+base = hwm_kb()
 r = CliRunner().invoke(app, sys.argv[1:])
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+peak = hwm_kb()
 print("@@PROBE@@" + json.dumps({"exit_code": r.exit_code, "output": r.output, "base_kb": base, "peak_kb": peak,
                                  "exception": repr(r.exception) if r.exception and not isinstance(r.exception, SystemExit) else None}))
 """
 
 
 def peak_rss(args: list[str], timeout: float = 300) -> dict:
-    """Run ``sofdata <args>`` in a fresh interpreter: exit code, output and peak RSS above the baseline (MB)."""
+    """Run ``sofdata <args>`` in a fresh interpreter: exit code, output and peak RSS (VmHWM) above its
+    baseline after the imports (MB)."""
     proc = subprocess.run([sys.executable, "-c", PROBE, *map(str, args)], check=False, capture_output=True, text=True,
                           timeout=timeout, cwd=Path(__file__).parent)
     line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("@@PROBE@@")), None)
@@ -251,3 +258,48 @@ def build_case(name: str, base: Path) -> tuple[list[str], str, int]:
 
 CASES = ("bridge-jpeg", "bridge-png", "bridge-pickle", "ros-compressed", "mcap-compressed", "video", "lerobot-video",
          "hdf5-pixels", "hdf5-frames")
+
+
+def patch_record_length(name: str, path: Path) -> None:
+    """A container record whose length field claims far more than the file holds: ROS 1 bag chunk data length
+    0xFFFFFFF0 (4 GB), MCAP chunk record length and uncompressed size 2**62 / 2**40."""
+    data = bytearray(path.read_bytes())
+    if name == "ros1-record-length":
+        i = 13  # after "#ROSBAG V2.0\n": records of (header_len u32, header, data_len u32, data)
+        while i + 4 <= len(data):
+            hl = struct.unpack("<I", data[i : i + 4])[0]
+            hdr, j = bytes(data[i + 4 : i + 4 + hl]), i + 4 + hl
+            if b"op=\x05" in hdr:  # a chunk
+                data[j : j + 4] = struct.pack("<I", 0xFFFFFFF0)
+                break
+            i = j + 4 + struct.unpack("<I", data[j : j + 4])[0]
+    else:
+        i = 8  # after the MCAP magic: records of (opcode u8, length u64, body)
+        while i + 9 <= len(data):
+            op, length = data[i], struct.unpack("<Q", data[i + 1 : i + 9])[0]
+            if op == 0x06:  # a chunk: its record length, then its uncompressed size
+                data[i + 1 : i + 9] = struct.pack("<Q", 2**62)
+                data[i + 25 : i + 33] = struct.pack("<Q", 2**40)
+                break
+            i += 9 + length
+    path.write_bytes(bytes(data))
+
+
+def build_length_case(name: str, base: Path) -> tuple[list[str], str, int]:
+    """``ros1-record-length`` / ``mcap-chunk-length``: two good recordings and one whose record length
+    claims gigabytes (``build_case``'s contract)."""
+    from ros_fixtures import write_mcap_ros2, write_ros1
+
+    d = base / "rec"
+    d.mkdir(parents=True)
+    times = [100.0 + 0.1 * k for k in range(5)]
+    write = write_ros1 if name == "ros1-record-length" else write_mcap_ros2
+    ext = ".bag" if name == "ros1-record-length" else ".mcap"
+    for i in range(3):
+        write(d / f"{'bad' if i == 2 else f'ok{i}'}{ext}", times)
+    patch_record_length(name, d / f"bad{ext}")
+    cmd = "rosbag" if ext == ".bag" else "mcap"
+    return ["ingest", cmd, str(d), *(["--image-topic", "/raw"] if cmd == "mcap" else [])], f"bad{ext}", 2
+
+
+LENGTH_CASES = ("ros1-record-length", "mcap-chunk-length")

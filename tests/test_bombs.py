@@ -18,7 +18,9 @@ import numpy as np
 import pytest
 from bombs import (
     CASES,
+    LENGTH_CASES,
     build_case,
+    build_length_case,
     jpeg_bomb,
     patch_sof,
     peak_rss,
@@ -186,16 +188,23 @@ def test_bomb_table_peak_rss_in_a_fresh_process(tmp_path):
     """Every bomb in its own interpreter: one line, the good items land, peak RSS < 1 GB above the baseline.
     Prints the table (run with -s)."""
     rows = []
-    for name in CASES:
-        args, bad, good = build_case(name, tmp_path / name)
+    for name in (*CASES, *LENGTH_CASES):
+        build = build_length_case if name in LENGTH_CASES else build_case
+        args, bad, good = build(name, tmp_path / name)
         store = tmp_path / name / "s.zarr"
         r = peak_rss([*args, "--store", store])
         errors = [ln for ln in r["output"].splitlines() if ln.startswith("ERROR")]
         landed = len(sofdata.open_store(store).episodes()) if store.exists() else 0
-        rows.append((name, args[1], "one line" if len(errors) == 1 and bad in errors[0] else "FAIL", r["rise_mb"],
-                     landed, good, errors[0] if errors else r["output"][-300:]))
-    print("\n| input | reader | outcome | peak RSS above baseline | good items landed |")
-    for name, reader, outcome, rise, landed, good, _line in rows:
-        print(f"| {name} | {reader} | {outcome} | {rise:.0f} MB | {landed}/{good} |")
-    for name, _reader, outcome, rise, landed, good, line in rows:
-        assert outcome == "one line" and rise < 1024 and landed == good, (name, rise, landed, line)
+        if len(errors) == 1 and bad in errors[0] and r["exit_code"] == 1:
+            outcome = "one line"
+        elif not errors and r["exit_code"] == 0 and name in LENGTH_CASES:  # the reader never trusts that field
+            outcome, good = "accepted (claim not used)", good + 1
+        else:
+            outcome = "FAIL"
+        rows.append((name, args[1], outcome, r["rise_mb"], landed, good, errors[0] if errors else r["output"][-300:],
+                     r.get("peak_kb", 0) / 1024, r.get("base_kb", 0) / 1024))
+    print("\n| input | reader | outcome | peak RSS above baseline (peak / baseline after imports) | good items landed |")
+    for name, reader, outcome, rise, landed, good, _line, peak, base in rows:
+        print(f"| {name} | {reader} | {outcome} | {rise:.0f} MB ({peak:.0f} / {base:.0f} MB) | {landed}/{good} |")
+    for name, _reader, outcome, rise, landed, good, line, _peak, _base in rows:
+        assert outcome != "FAIL" and rise < 1024 and landed == good, (name, rise, landed, line)
