@@ -209,11 +209,13 @@ def rlds_template(tmp_path_factory):
 
     base = tmp_path_factory.mktemp("rlds")
     write_dataset(base, "openx", shards=(2, 2), steps=(4, 3))
+    write_dataset(base, "bridge", shards=(2,), steps=(3,))
     return base
 
 
 @FUZZ
-@given(how=mutations(), name=st.sampled_from(["toy_openx_dataset-train.tfrecord-00000-of-00002", "dataset_info.json"]))
+@given(how=mutations(), name=st.sampled_from(["toy_openx_dataset-train.tfrecord-00000-of-00002", "dataset_info.json",
+                                               "features.json"]))
 def test_damaged_rlds_shard(rlds_template, runner, how, name):
     from sofdata.cli.app import app
 
@@ -223,8 +225,9 @@ def test_damaged_rlds_shard(rlds_template, runner, how, name):
         target = version / name
         target.write_bytes(mutate(target.read_bytes(), how))
         store = work / "s.zarr"
-        result = runner.invoke(app, ["ingest", "rlds", str(version), "--store", str(store)])
-        _check("rlds", result, 2, store, "1.0.0")  # shard 1's two records land whatever shard 0 holds
+        result = runner.invoke(app, ["ingest", "rlds", str(version), str(work / "in" / "bridge_dataset" / "1.0.0"),
+                                     "--store", str(store)])
+        _check("rlds", result, 2, store, "toy_openx_dataset")  # the other dataset's records land whatever this one holds
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
