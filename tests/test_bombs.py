@@ -208,3 +208,17 @@ def test_bomb_table_peak_rss_in_a_fresh_process(tmp_path):
         print(f"| {name} | {reader} | {outcome} | {rise:.0f} MB ({peak:.0f} / {base:.0f} MB) | {landed}/{good} |")
     for name, _reader, outcome, rise, landed, good, line, _peak, _base in rows:
         assert outcome != "FAIL" and rise < 1024 and landed == good, (name, rise, landed, line)
+
+
+def test_a_damaged_episode_is_named_once(tmp_path, cli):
+    from fixtures import write_libero
+
+    write_libero(tmp_path / "a_demo.hdf5", {0: 4, 1: 4}, h=16, w=16)
+    store = tmp_path / "s.zarr"
+    cli("ingest", "libero", tmp_path / "a_demo.hdf5", "--store", store)
+    bad = sofdata.open_store(store).episode_ids()[0]
+    meta = next(p for p in (store / "episodes").rglob("zarr.json") if p.parent.name == bad)
+    meta.write_text("{not json")
+    r = cli("flow", "--store", store, "--estimator", "farneback", ok=False)
+    errors = [ln for ln in r.output.splitlines() if ln.startswith("ERROR")]
+    assert len(errors) == 1 and f"episode {bad}: episode" not in errors[0] and "corrupt metadata" in errors[0], r.output

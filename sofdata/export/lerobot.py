@@ -42,7 +42,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from sofdata.errors import ConfigError, SofdataError, StoreError
+from sofdata.errors import ConfigError, SofdataError, StoreError, item_line
 from sofdata.export import lerobot_meta as M
 from sofdata.export.lerobot_episode import (
     LAYOUT,
@@ -419,7 +419,7 @@ def _export(store: Store, out: Path, eps: list[Episode], all_eps: list[Episode],
             try:
                 payload = gather(ep, store, spec)
             except READ_ERRORS as err:
-                msg = f"episode {ep.id}: {_one_line(err)}"
+                msg = item_line(f"episode {ep.id}", _one_line(err))
                 log.debug("%s", msg)
                 report.errors.append(msg)
                 if on_episode:

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import zarr
 
-from sofdata.errors import DamagedDataError, ProductError, StoreError
+from sofdata.errors import DamagedDataError, ProductError, StoreError, item_line
 from sofdata.store import layout
 from sofdata.store.frame_codec import FrameCodec, read_frames
 from sofdata.store.frames import as_hw, resize_frames
@@ -242,7 +242,7 @@ class Store:
                 meta = _read_attrs(layout.episode_dir(self.root, eid))
             except StoreError as err:
                 if errors is not None:
-                    errors.append(f"episode {eid}: {err}")
+                    errors.append(item_line(f"episode {eid}", str(err)))
                 elif ids is not None or not isinstance(err, DamagedDataError):
                     raise
                 else:
