@@ -403,6 +403,32 @@ def test_image_that_does_not_decode(tmp_path, cli):
     assert eps[1].actions().shape == (3, 7) and eps[1].states()["observation.state"].shape == (3, 8)
 
 
+def test_bombs_are_refused_before_decoding(tmp_path, cli, monkeypatch):
+    """A JPEG whose header claims 30000x30000 pixels goes through the shared decoder's budget (one line, not
+    decoded); a record larger than the episode budget is refused unread."""
+    import struct
+
+    def bomb(e, values):
+        if e == 1:
+            jpeg = bytearray(values["steps/observation/image"][0][1])
+            sof = jpeg.find(b"\xff\xc0")
+            jpeg[sof + 5 : sof + 9] = struct.pack(">HH", 30000, 30000)
+            values["steps/observation/image"][0][1] = bytes(jpeg)
+
+    version, _ = write_dataset(tmp_path / "tfds", "openx", shards=(3,), edit=bomb)
+    result = cli("ingest", "rlds", version, "--store", tmp_path / "s.zarr", ok=False)
+    (err,) = _errors(result.output)
+    assert "#record1" in err and "feature steps/observation/image step 1" in err and "30000x30000" in err
+    assert len(sofdata.open_store(tmp_path / "s.zarr").episodes()) == 2
+    monkeypatch.setenv("SOFDATA_MAX_EPISODE_GB", "0.000008")  # about 8.6 KB: the largest record is over it
+    from sofdata.sources.rlds.tfrecord import scan
+
+    lengths = [n for _, n in scan(next(version.glob("*.tfrecord-*"))).records]
+    result = cli("ingest", "rlds", version, "--store", tmp_path / "t.zarr", ok=False)
+    over = [ln for ln in _errors(result.output) if "above the budget of one episode" in ln]
+    assert len(over) == sum(n > 0.000008 * (1 << 30) for n in lengths) > 0
+
+
 def test_features_json_problems(tmp_path, cli):
     good, _ = write_dataset(tmp_path / "a", "openx", shards=(1,))
     missing, _ = write_dataset(tmp_path / "b", "openx", shards=(1,))

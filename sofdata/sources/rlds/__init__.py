@@ -49,7 +49,13 @@ import numpy as np
 
 from sofdata.errors import ConfigError, SourceError
 from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, register
-from sofdata.sources.images import check_policy, decode_checked, decode_with_policy
+from sofdata.sources.images import (
+    check_bytes,
+    check_policy,
+    chunk_frames,
+    decode_checked,
+    decode_with_policy,
+)
 from sofdata.sources.rlds.features import Features, Leaf, load_features
 from sofdata.sources.rlds.tfrecord import (
     RecordError,
@@ -65,8 +71,7 @@ ACTION_ORDER = ("world_vector", "rotation_delta", "gripper_closedness_action")
 FLAGS = ("is_first", "is_last", "is_terminal")
 _SHARD_RE = re.compile(r"^(?P<name>.+)-(?P<split>[^-]+)\.(?P<fmt>tfrecord|array_record|riegeli)-(?P<i>\d+)-of-(?P<n>\d+)$")
 _MAX_METADATA_VALUES = 4096
-CHUNK = 32  # frames per chunk, fewer where 32 frames would exceed CHUNK_BYTES
-CHUNK_BYTES = 64 << 20
+CHUNK = 32  # frames per chunk, fewer where they would pass the shared decoder's chunk budget
 
 
 @dataclass(frozen=True)
@@ -372,7 +377,9 @@ class RLDSSource:
             raise SourceError(u.problem)
         ds = load_dataset(Path(u.dataset))
         with open(u.shard, "rb") as f:
-            data = read_record(f, u.offset, os.fstat(f.fileno()).st_size)
+            # the record is held whole while its episode is written: it counts against the episode budget
+            data = read_record(f, u.offset, os.fstat(f.fileno()).st_size,
+                               check=lambda n: check_bytes(n, f"record of {n} bytes at offset {u.offset}"))
         example = parse_example(data)
         del data
         yield from self._episodes(u, ds, example)
@@ -500,7 +507,7 @@ class RLDSSource:
                     continue
                 if block is None:
                     shape = bgr.shape
-                    block = np.empty((max(1, min(CHUNK, CHUNK_BYTES // bgr.nbytes)), *bgr.shape), np.uint8)
+                    block = np.empty((chunk_frames(bgr.shape[0], bgr.shape[1], 3, most=CHUNK), *bgr.shape), np.uint8)
                 cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=block[len(kept)])
                 kept.append(t)
                 encoded.append(data)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import os
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -126,8 +126,8 @@ def scan(path: Path) -> Framing:
     return Framing(tuple(records), tuple(problems), size)
 
 
-def read_record(f: BinaryIO, offset: int, size: int) -> bytes:
-    """The payload of the record at ``offset``, both CRCs verified."""
+def read_record(f: BinaryIO, offset: int, size: int, check: Callable[[int], None] | None = None) -> bytes:
+    """The payload of the record at ``offset``, both CRCs verified; ``check(length)`` may refuse it unread."""
     f.seek(offset)
     header = f.read(HEADER)
     if len(header) < HEADER:
@@ -138,6 +138,8 @@ def read_record(f: BinaryIO, offset: int, size: int) -> bytes:
     if length > size - offset - HEADER - FOOTER:
         raise RecordError(f"truncated shard: the record at offset {offset} claims {length} bytes, "
                           f"{max(0, size - offset - HEADER - FOOTER)} are left")
+    if check is not None:
+        check(int(length))
     if length > MAX_RECORD:
         raise RecordError(f"the record at offset {offset} claims {length} bytes, more than a tf.train.Example can "
                           f"hold ({MAX_RECORD} bytes); not read")
