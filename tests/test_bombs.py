@@ -222,3 +222,18 @@ def test_a_damaged_episode_is_named_once(tmp_path, cli):
     r = cli("flow", "--store", store, "--estimator", "farneback", ok=False)
     errors = [ln for ln in r.output.splitlines() if ln.startswith("ERROR")]
     assert len(errors) == 1 and f"episode {bad}: episode" not in errors[0] and "corrupt metadata" in errors[0], r.output
+
+
+def test_a_video_claiming_more_frames_than_bytes_is_refused(tmp_path, cli):
+    from fixtures import gradient_frames, write_video
+
+    write_video(tmp_path / "ok.mp4", gradient_frames(6, 32, 32), codec="libx264")
+    data = bytearray((tmp_path / "ok.mp4").read_bytes())
+    k = data.find(b"stts")  # time-to-sample box: version/flags, entry count, then (sample count, delta)
+    data[k + 12 : k + 16] = struct.pack(">I", 10**9)
+    (tmp_path / "bad.mp4").write_bytes(bytes(data))
+    r = cli("ingest", "video", tmp_path / "ok.mp4", tmp_path / "bad.mp4", "--store", tmp_path / "s.zarr", ok=False)
+    errors = [ln for ln in r.output.splitlines() if ln.startswith("ERROR")]
+    assert len(errors) == 1 and "bad.mp4" in errors[0] and "claims 1000000000 frames in a file of" in errors[0], \
+        r.output
+    assert [e.num_frames for e in sofdata.open_store(tmp_path / "s.zarr").episodes()] == [6]
