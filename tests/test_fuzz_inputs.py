@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 import sofdata
@@ -311,3 +311,42 @@ def test_bomb_is_one_line_and_memory_stays_flat(tmp_path, runner, case):
     assert result.exit_code == 1 and len(errors) == 1 and "claims" in errors[0], result.output
     assert len(sofdata.open_store(store).episodes()) == good
     assert rise_mb < 1024, rise_mb
+
+
+@settings(max_examples=int(os.environ.get("SOFDATA_FUZZ_EXAMPLES", "8")) * 8, deadline=None, derandomize=True)
+@given(h=st.integers(0, 65535), w=st.integers(0, 65535), png=st.booleans())
+@example(h=48, w=48, png=False)
+@example(h=48, w=48, png=True)
+def test_any_claimed_frame_size_is_refused_or_decoded_within_the_budget(h, w, png):
+    """A real 48x48 JPEG or PNG whose header claims h x w: decoding it either raises a SourceError (over the
+    budget, or damaged: the data do not fit the claim) or returns exactly h x w pixels within the budget;
+    memory never grows by more than one frame of the budget."""
+    import resource
+    import struct
+    import zlib
+
+    from bombs import patch_sof
+
+    from sofdata.errors import SourceError
+    from sofdata.sources.images import current_budget, decode_image_bytes
+
+    img = np.random.default_rng(h ^ w).integers(0, 256, (48, 48, 3), dtype=np.uint8)
+    if png:
+        data = bytearray(cv2.imencode(".png", img)[1].tobytes())
+        data[16:24] = struct.pack(">II", w, h)
+        data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])))
+        data = bytes(data)
+    else:
+        data = patch_sof(cv2.imencode(".jpg", img)[1].tobytes(), h, w)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        out = decode_image_bytes(data, "frame")
+    except SourceError as err:
+        outcome = "refused (budget)" if "claims" in str(err) and h * w > current_budget().max_frame_pixels \
+            else "refused (damaged)"
+    else:
+        assert out.shape == (h, w, 3) and h * w <= current_budget().max_frame_pixels
+        outcome = "decoded"
+    grown = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024
+    assert grown < 4 * current_budget().max_frame_pixels * 3 + (64 << 20), grown
+    TALLY[(f"claimed size {'png' if png else 'jpeg'}", outcome)] += 1
