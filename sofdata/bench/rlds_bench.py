@@ -132,12 +132,19 @@ class RLDSBenchResult:
     workers: int
     cluster_start_s: float
     times: dict[str, list[float]] = field(default_factory=dict)
+    # one-core modes: this process's CPU seconds (user + system, every thread): on a shared machine the wall
+    # time also holds the waits for a core, the CPU time does not
+    cpu: dict[str, list[float]] = field(default_factory=dict)
 
     def fps(self, mode: str) -> float:
         return self.frames / statistics.median(self.times[mode])
 
     def ratio(self, a: str, b: str) -> float:
         return self.fps(a) / self.fps(b)
+
+    def cpu_ratio(self, a: str, b: str) -> float:
+        """Frames per CPU second of ``a`` over ``b``."""
+        return statistics.median(self.cpu[b]) / statistics.median(self.cpu[a])
 
     def as_dict(self) -> dict:
         return {"frames": self.frames, "episodes": self.episodes, "size": self.size, "workers": self.workers,
@@ -146,7 +153,10 @@ class RLDSBenchResult:
                 "ingest_over_bare_one_core": round(self.ratio("ingest_one_core", "bare_one_core"), 3),
                 "reader_over_bare_one_core": round(self.ratio("reader_one_core", "bare_one_core"), 3),
                 f"ingest_over_bare_{self.workers}_workers": round(self.ratio("ingest_workers", "bare_workers"), 3),
-                "runs_s": {m: [round(t, 3) for t in ts] for m, ts in self.times.items()}}
+                "ingest_over_bare_one_core_cpu": round(self.cpu_ratio("ingest_one_core", "bare_one_core"), 3),
+                "reader_over_bare_one_core_cpu": round(self.cpu_ratio("reader_one_core", "bare_one_core"), 3),
+                "runs_s": {m: [round(t, 3) for t in ts] for m, ts in self.times.items()},
+                "cpu_s": {m: [round(t, 3) for t in ts] for m, ts in self.cpu.items()}}
 
 
 def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int = 4, workers: int = 2,
@@ -163,6 +173,7 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
         options = IngestOptions(frame_codec="source")
         times: dict[str, list[float]] = {m: [] for m in ("bare_one_core", "reader_one_core", "ingest_one_core",
                                                           "bare_workers", "ingest_workers")}
+        cpu: dict[str, list[float]] = {m: [] for m in ("bare_one_core", "reader_one_core", "ingest_one_core")}
         frames = 0
         t0 = time.perf_counter()
         with dask_client(workers, None) as client, \
@@ -171,17 +182,20 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
             list(pool.map(_bare_worker, shard_paths))  # the pool's processes are up before timing
             for r in range(repeats):
                 with one_core():
-                    t = time.perf_counter()
+                    t, c = time.perf_counter(), time.process_time()
                     frames = sum(bare_shard(p) for p in shard_paths)
                     times["bare_one_core"].append(time.perf_counter() - t)
-                    t = time.perf_counter()
+                    cpu["bare_one_core"].append(time.process_time() - c)
+                    t, c = time.perf_counter(), time.process_time()
                     if reader_pass(version) != frames:
                         raise RuntimeError("bench reader: frames differ from the bare loop's")
                     times["reader_one_core"].append(time.perf_counter() - t)
+                    cpu["reader_one_core"].append(time.process_time() - c)
                     store = tmp / f"one-{r}.zarr"
-                    t = time.perf_counter()
+                    t, c = time.perf_counter(), time.process_time()
                     report = ingest("rlds", [version], store, options=options)
                     times["ingest_one_core"].append(time.perf_counter() - t)
+                    cpu["ingest_one_core"].append(time.process_time() - c)
                 if report.errors or report.frames != frames:
                     raise RuntimeError(f"bench ingest: {report.frames} of {frames} frames, {report.errors[:1]}")
                 shutil.rmtree(store, ignore_errors=True)
@@ -195,6 +209,6 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
                 if report.errors or report.frames != frames:
                     raise RuntimeError(f"bench ingest (cluster): {report.frames} of {frames} frames")
                 shutil.rmtree(store, ignore_errors=True)
-        return RLDSBenchResult(frames, episodes, size, workers, cluster_start, times)
+        return RLDSBenchResult(frames, episodes, size, workers, cluster_start, times, cpu)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

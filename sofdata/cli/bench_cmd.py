@@ -350,8 +350,11 @@ def bench_rlds_cmd(
                         ("ingest_one_core", "ingest rlds, one core"),
                         ("bare_workers", f"bare loop, {r.workers} processes"),
                         ("ingest_workers", f"ingest rlds, {r.workers} Dask workers")):
-        out.print(f"  {label:32s} {r.fps(mode):8.0f} frames/s  (runs {' '.join(f'{t:.2f}' for t in r.times[mode])} s)")
-    out.print(f"reader / bare: {r.ratio('reader_one_core', 'bare_one_core'):.2f} on one core (no store)")
+        cpu = f", CPU {' '.join(f'{t:.2f}' for t in r.cpu[mode])} s" if mode in r.cpu else ""
+        out.print(f"  {label:32s} {r.fps(mode):8.0f} frames/s  (runs {' '.join(f'{t:.2f}' for t in r.times[mode])} s{cpu})")
+    out.print(f"reader / bare: {r.ratio('reader_one_core', 'bare_one_core'):.2f} on one core (no store); per CPU "
+              f"second: reader {r.cpu_ratio('reader_one_core', 'bare_one_core'):.2f}, ingest "
+              f"{r.cpu_ratio('ingest_one_core', 'bare_one_core'):.2f}")
     out.print(f"ingest / bare: {r.ratio('ingest_one_core', 'bare_one_core'):.2f} on one core, "
               f"{r.ratio('ingest_workers', 'bare_workers'):.2f} with {r.workers} workers "
               f"(cluster start {r.cluster_start_s:.1f} s, not in the times)")
