@@ -5,7 +5,7 @@ and states (the store's main state as ``observation.state``, others as
 ``observation.<key>``), the language as its task, and on request a flow version
 (an HSV colour-wheel video ``observation.flow.color``, the raw field
 ``flow.field`` at ``flow_size`` x ``flow_size`` working pixels as an
-``Array3D``, ``flow.valid``) and a skill version (``skill.codes``:
+``Array3D`` of (dx, dy) planes (2, R, R), ``flow.valid``) and a skill version (``skill.codes``:
 per frame the token ids of the segment starting there, -1 elsewhere). Every
 feature has stats (``meta/stats.json``), so LeRobot's normalisation and its
 ImageNet-stats default find an entry per camera.

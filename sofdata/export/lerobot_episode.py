@@ -126,7 +126,9 @@ class _Spec:
         for name, dim in self.states.items():
             cols[name] = ("float32", [dim])
         if self.flow:
-            cols[M.FLOW_FIELD] = ("float32", [self.flow_size, self.flow_size, 2])
+            # (dx, dy) planes first, as torch's flow models lay a field out; also keeps lerobot-doctor 0.2.0 from
+            # crashing on a field row that is zero in every frame (it takes [:, i] of a feature as one dimension)
+            cols[M.FLOW_FIELD] = ("float32", [2, self.flow_size, self.flow_size])
             cols[M.FLOW_VALID] = ("bool", [1])
         if self.skills:
             cols[M.SKILL_CODES] = ("int64", [self.num_tokens])
@@ -224,7 +226,7 @@ def _read_frames(ep: Episode, src: np.ndarray, k0: int, k1: int) -> np.ndarray:
 
 
 def _flow_pass(ep: Episode, spec: _Spec, src: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Reads the whole flow version once: (field (m,R,R,2), valid (m,), rows (m,), colour scale)."""
+    """Reads the whole flow version once: (field (m,2,R,R), valid (m,), rows (m,), colour scale)."""
     from sofdata.skills.segments import resize_flow
 
     index = ep.flow_index(spec.flow)
@@ -232,7 +234,7 @@ def _flow_pass(ep: Episode, spec: _Spec, src: np.ndarray) -> tuple[np.ndarray, n
     for j, a in enumerate(index[:, 0].tolist()):
         first.setdefault(a, j)
     rows = np.array([first.get(int(s), -1) for s in src], np.int64)
-    field_ = np.zeros((len(src), spec.flow_size, spec.flow_size, 2), np.float32)
+    field_ = np.zeros((len(src), 2, spec.flow_size, spec.flow_size), np.float32)
     scales = [1e-6]
     for start in range(0, len(index), _SPAN):
         chunk = ep.flow(spec.flow, start, start + _SPAN)  # reads (and so checks) every chunk
@@ -241,7 +243,7 @@ def _flow_pass(ep: Episode, spec: _Spec, src: np.ndarray) -> tuple[np.ndarray, n
         scales.append(float(np.percentile(np.linalg.norm(chunk, axis=-1), 99)))
         ks = np.flatnonzero((rows >= start) & (rows < start + len(chunk)))
         if len(ks):
-            field_[ks] = resize_flow(chunk[rows[ks] - start], spec.flow_size)
+            field_[ks] = resize_flow(chunk[rows[ks] - start], spec.flow_size).transpose(0, 3, 1, 2)
     return field_, rows >= 0, rows, max(scales)
 
 

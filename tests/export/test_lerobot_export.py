@@ -70,7 +70,7 @@ def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
     info = json.loads((ds / "meta" / "info.json").read_text())
     assert info["total_episodes"] == 3 and info["total_frames"] == 12 + 9 + 10 and info["fps"] == 10
     assert info["features"]["skill.codes"]["shape"] == [2]
-    assert info["features"]["flow.field"]["shape"] == [32, 32, 2]
+    assert info["features"]["flow.field"]["shape"] == [2, 32, 32]  # (dx, dy) planes first
     assert json.loads((free / "meta" / "info.json").read_text())["features"] == info["features"]  # mergeable
 
     cli("ingest", "lerobot", ds, free, "--store", tmp_path / "back.zarr", "--camera", CAM)
@@ -109,14 +109,14 @@ def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
     valid = np.asarray(data["flow.valid"])[idx == rows["a-1"]["episode_index"]]
     assert valid[:-1].all() and not valid[-1]
     want = flow_field(8, seed=1)[3]
-    assert field[3][..., 0].mean() == pytest.approx(4 * want[..., 0].mean(), rel=0.02)
+    assert field[3][0].mean() == pytest.approx(4 * want[..., 0].mean(), rel=0.02)
     # LeRobot loads the data files with `datasets` and formats them as torch tensors
     import datasets
 
     path = str(ds / "data" / "chunk-000" / "file-000.parquet")
     hf = datasets.Dataset.from_parquet(path).with_format("torch")
-    assert hf.features["flow.field"] == datasets.Array3D(shape=(32, 32, 2), dtype="float32")  # as LeRobot writes it
-    assert len(hf) == 31 and hf[0]["action"].shape == (3,) and hf[0]["flow.field"].shape == (32, 32, 2)
+    assert hf.features["flow.field"] == datasets.Array3D(shape=(2, 32, 32), dtype="float32")  # as LeRobot writes it
+    assert len(hf) == 31 and hf[0]["action"].shape == (3,) and hf[0]["flow.field"].shape == (2, 32, 32)
     # an episode subset, as LeRobotDataset(episodes=...) loads it (this filter crashed on nested fixed-size lists)
     sub = datasets.Dataset.from_parquet(path, filters=[("episode_index", "in", [0, 2])])
     assert len(sub) == 12 + 10
@@ -125,7 +125,7 @@ def test_roundtrip_two_rates_and_no_actions(tmp_path, cli):
     assert np.asarray(stats[CAM]["mean"]).shape == (3, 1, 1) and np.asarray(stats[CAM]["q50"]).shape == (3, 1, 1)
     features = [k for k in info["features"]]
     assert sorted(stats) == sorted(features)  # every feature, flow and skills included
-    assert np.asarray(stats["flow.field"]["mean"]).shape == (32, 32, 2) and stats["flow.valid"]["count"] == [31]
+    assert np.asarray(stats["flow.field"]["mean"]).shape == (2, 32, 32) and stats["flow.valid"]["count"] == [31]
     import pandas as pd
 
     tasks = pd.read_parquet(ds / "meta" / "tasks.parquet")  # LeRobot looks tasks up by their text
