@@ -452,6 +452,10 @@ def test_features_json_problems(tmp_path, cli):
     assert "observation/depth_video: unknown feature type 'Video'" in result.output
     assert len(sofdata.open_store(store).episodes()) == 2  # the good dataset and the one with an unknown feature
     assert "no video streams" in cli("ingest", "rlds", no_video, "--list").output
+    for option, wrong in (("--camera", "top_image"), ("--action", "action_dict")):  # said once for the dataset
+        result = cli("ingest", "rlds", good, "--store", tmp_path / "t.zarr", option, wrong, ok=False)
+        (err,) = _errors(result.output)
+        assert str(good) in err and repr(wrong) in err
 
 
 def test_other_split_and_missing_shard(tmp_path, cli):

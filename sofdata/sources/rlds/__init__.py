@@ -259,6 +259,7 @@ class RLDSSource:
                                         f"(step features: {have[:300]})")]
         try:
             self.pick_camera(ds)
+            self.action_leaves(ds)
         except SourceError as err:
             return [self._problem(root, str(err))]
         fmt = str(ds.info.get("fileFormat", "tfrecord") or "tfrecord")
