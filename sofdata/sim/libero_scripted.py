@@ -51,6 +51,9 @@ class Phase:
     hold: bool = False
     yaw: Callable[[Ctx], float] | None = None
     speed: float = 1.0
+    # Gripper orientation (world 3x3: columns = the gripper's x, y (finger closing), z (tool) axes),
+    # evaluated at the phase's first step and kept by later phases until one sets it or a yaw again.
+    ori: Callable[[Ctx], np.ndarray] | None = None
 
 
 @dataclass
@@ -69,6 +72,25 @@ class Ctx:
     def eef(self) -> np.ndarray:
         return self.env.eef_pos()
 
+    def model(self):
+        return self.env.raw.sim.model._model
+
+    def data(self):
+        return self.env.raw.sim.data._data
+
+    def body_xmat(self, body: str) -> np.ndarray:
+        return np.asarray(self.data().body(body).xmat).reshape(3, 3).copy()
+
+    def geom(self, name: str) -> np.ndarray:
+        return np.asarray(self.data().geom(name).xpos, dtype=np.float64).copy()
+
+    def joint_qpos(self, joint: str) -> float:
+        return float(self.data().joint(joint).qpos[0])
+
+    def joint_axis(self, joint: str) -> np.ndarray:
+        """The joint's axis in world coordinates."""
+        return np.asarray(self.data().joint(joint).xaxis, dtype=np.float64).copy()
+
 
 class ScriptedLibero:
     """Runs a plan phase by phase; ``__call__(env) -> action (7,)``, ``done`` once the plan is over."""
@@ -76,9 +98,11 @@ class ScriptedLibero:
     def __init__(self, env, plan: list[Phase]) -> None:
         self.env, self.plan = env, plan
         self.ctx = Ctx(env)
-        self.i, self.t, self._target, self._yaw = 0, 0, None, 0.0
+        self.i, self.t, self._target, self._yaw, self._ori = 0, 0, None, 0.0, None
         self.base_ori = np.asarray(env.raw.sim.data.get_site_xmat("gripper0_grip_site")).reshape(3, 3).copy()
         self.base_ori = self._downward(self.base_ori)
+        # the fingers close along the grip site's x axis: its heading at yaw 0, for plans that aim it
+        self.ctx.memo["closing0"] = float(np.arctan2(self.base_ori[1, 0], self.base_ori[0, 0]))
 
     @staticmethod
     def _downward(m: np.ndarray) -> np.ndarray:
@@ -98,14 +122,16 @@ class ScriptedLibero:
         if self.t == 0:
             self._target = ph.target(self.ctx) if ph.target is not None else self.ctx.eef()
             if ph.yaw is not None:
-                self._yaw = float(ph.yaw(self.ctx))
+                self._yaw, self._ori = float(ph.yaw(self.ctx)), None
+            if ph.ori is not None:
+                self._ori = np.asarray(ph.ori(self.ctx), dtype=np.float64)
         self.t += 1
         eef = self.ctx.eef()
         err = self._target - eef
         action = np.zeros(7)
         action[:3] = np.clip(err * POS_GAIN * ph.speed, -ph.speed, ph.speed)
         cur = np.asarray(self.env.raw.sim.data.get_site_xmat("gripper0_grip_site")).reshape(3, 3)
-        want = _yaw_mat(self._yaw) @ self.base_ori
+        want = self._ori if self._ori is not None else _yaw_mat(self._yaw) @ self.base_ori
         action[3:6] = np.clip(_mat_to_rotvec(want @ cur.T) * ROT_GAIN, -1, 1)
         action[6] = ph.grip
         if (not ph.hold and np.linalg.norm(err) < ph.tol) or self.t >= ph.steps:
@@ -134,13 +160,23 @@ def _carry(key: str, place: Callable[[Ctx], np.ndarray], dz: float) -> Callable[
     return lambda c: place(c) + c.memo[key] + np.array([0.0, 0.0, dz])
 
 
-def pick_place(obj: str, place: Callable[[Ctx], np.ndarray], *, grasp: tuple[float, float, float],
+def pick_place(obj: str, place: Callable[[Ctx], np.ndarray], *,
+               grasp: tuple[float, float, float] | Callable[[Ctx], np.ndarray],
                lift: float = 0.15, release_dz: float = 0.03, carry_z: float | None = None,
                yaw: Callable[[Ctx], float] | None = None, carry_speed: float = 0.5) -> list[Phase]:
-    """Approach above ``obj`` (+grasp offset), descend, close, lift, carry above ``place``, lower, open, lift."""
-    gx, gy, gz = grasp
-    pre = _at(lambda c: c.obj(obj), gx, gy, gz + 0.10)
-    at = _at(lambda c: c.obj(obj), gx, gy, gz)
+    """Approach above ``obj`` (+grasp offset, a vector or read from the simulator when the approach
+    starts), descend, close, lift, carry above ``place``, lower, open, lift."""
+    if callable(grasp):
+        def pre(c: Ctx) -> np.ndarray:
+            c.memo[f"grasp-at-{obj}"] = np.asarray(grasp(c), dtype=np.float64)
+            return c.obj(obj) + c.memo[f"grasp-at-{obj}"] + np.array([0, 0, 0.10])
+
+        def at(c: Ctx) -> np.ndarray:
+            return c.obj(obj) + c.memo[f"grasp-at-{obj}"]
+    else:
+        gx, gy, gz = grasp
+        pre = _at(lambda c: c.obj(obj), gx, gy, gz + 0.10)
+        at = _at(lambda c: c.obj(obj), gx, gy, gz)
 
     def up(c: Ctx) -> np.ndarray:
         e = c.eef()
@@ -177,6 +213,214 @@ def _box_yaw(obj: str) -> Callable[[Ctx], float]:
     return yaw
 
 
+def _flat(v: np.ndarray) -> np.ndarray:
+    """The horizontal part of ``v``, unit length."""
+    v = np.array([v[0], v[1], 0.0])
+    return v / max(np.linalg.norm(v), 1e-9)
+
+
+def _body_collision_geoms(c: Ctx, body: str) -> list[int]:
+    m = c.model()
+    b = m.body(body).id
+    adr, num = int(m.body_geomadr[b]), int(m.body_geomnum[b])
+    return [g for g in range(adr, adr + num) if m.geom_contype[g] or m.geom_conaffinity[g]]
+
+
+def drawer_direction(c: Ctx, joint: str) -> np.ndarray:
+    """Horizontal unit vector a LIBERO cabinet drawer slides out along (it opens at negative qpos)."""
+    return _flat(-c.joint_axis(joint))
+
+
+def drawer_handle(c: Ctx, body: str, joint: str) -> np.ndarray:
+    """Centre of the drawer's handle bar: its collision geom that stands out farthest along the opening."""
+    d = drawer_direction(c, joint)
+    geoms = _body_collision_geoms(c, body)
+    xpos = c.data().geom_xpos
+    return np.asarray(xpos[max(geoms, key=lambda g: float(xpos[g] @ d))], dtype=np.float64).copy()
+
+
+def facing(d: np.ndarray, tilt: float = 0.0) -> np.ndarray:
+    """Gripper orientation (grip-site frame) with the tool axis pointing along ``-d`` (horizontal), tipped
+    ``tilt`` radians down, and the fingers closing in the vertical plane through ``d``: the pose that
+    takes a horizontal bar (a drawer handle) from the side ``d`` points to."""
+    d, up = _flat(d), np.array([0.0, 0.0, 1.0])
+    z = -np.cos(tilt) * d - np.sin(tilt) * up
+    # The Panda's fingers close along the grip site's x axis; this sign of the (symmetric) fingers
+    # keeps its last joint inside its range.
+    x = np.sin(tilt) * d - np.cos(tilt) * up
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def open_drawer(level: str, cabinet: str = "wooden_cabinet_1", pull: float = 0.17) -> list[Phase]:
+    """Take the drawer's handle bar from the front with the tool horizontal (fingers closing vertically
+    across the bar), pull it ``pull`` metres out along the drawer's rail, let go and back off.
+
+    From above there is no way in: the cabinet's top board overhangs the top handle and the top
+    handle stands over the middle one. Rail and handle are read from the simulator, so any cabinet
+    placement works; what stands on the table in front of the drawer can still block the hand."""
+    body, joint = f"{cabinet}_cabinet_{level}", f"{cabinet}_{level}_level"
+
+    def d(c: Ctx) -> np.ndarray:
+        return drawer_direction(c, joint)
+
+    def handle(c: Ctx) -> np.ndarray:
+        return drawer_handle(c, body, joint)
+
+    def remember(c: Ctx) -> np.ndarray:
+        c.memo["handle"], c.memo["rail"] = handle(c), d(c)
+        return c.eef()
+
+    return [
+        Phase("rise", lambda c: np.array([*c.eef()[:2], max(c.eef()[2], handle(c)[2] + 0.05)]), OPEN, steps=40,
+              tol=0.03),
+        Phase("face-handle", lambda c: handle(c) + 0.12 * d(c), OPEN, steps=90, tol=0.015,
+              ori=lambda c: facing(d(c))),
+        Phase("reach", handle, OPEN, steps=50, tol=0.006, speed=0.4),
+        Phase("grip", remember, CLOSE, steps=12, hold=True),
+        Phase("pull", lambda c: c.memo["handle"] + pull * c.memo["rail"], CLOSE, steps=80, tol=0.01, speed=0.5),
+        Phase("release", None, OPEN, steps=8, hold=True),
+        Phase("back-off", lambda c: c.eef() + 0.08 * c.memo["rail"], OPEN, steps=30, tol=0.02),
+    ]
+
+
+def turn_knob(knob: str = "flat_stove_1_button", lever: str = "flat_stove_1_g22", reach: float = 0.032,
+              push: float = 0.07) -> list[Phase]:
+    """Turn a stove knob on: with the gripper closed, come down beside the knob's lever ``reach`` metres
+    out from its hinge and push it round the positive way (LIBERO's ``Turnon``: hinge >= 0.5 rad)."""
+
+    def remember(c: Ctx) -> np.ndarray:
+        hinge = np.asarray(c.data().body(knob).xpos, dtype=np.float64)
+        r = _flat(c.geom(lever) - hinge)
+        c.memo["at"] = hinge + reach * r + np.array([0, 0, c.geom(lever)[2] - hinge[2]])
+        c.memo["tangent"] = _flat(np.cross(c.joint_axis(knob), r))
+        return c.memo["at"] - 0.05 * c.memo["tangent"] + np.array([0, 0, 0.10])
+
+    return [
+        Phase("above-knob", remember, CLOSE, steps=100, tol=0.01),
+        Phase("lower", lambda c: c.memo["at"] - 0.05 * c.memo["tangent"] + np.array([0, 0, 0.012]), CLOSE,
+              steps=50, tol=0.006, speed=0.5),
+        Phase("push", lambda c: c.memo["at"] + push * c.memo["tangent"] + np.array([0, 0, 0.012]), CLOSE,
+              steps=90, tol=0.008, speed=0.6),
+        Phase("lift", lambda c: c.eef() + np.array([0, 0, 0.08]), CLOSE, steps=30, tol=0.02),
+    ]
+
+
+def push_to(obj: str, goal: Callable[[Ctx], np.ndarray], *, rim: float, stages: int = 2) -> list[Phase]:
+    """Slide a dish (``obj``, inner rim radius ``rim``) along the table until its centre is at ``goal``:
+    the closed gripper comes down inside the dish, just above its floor, and drags it by the inner
+    wall of the rim on the goal's side. After each of ``stages`` strokes it lifts, reads the dish's new
+    position and aims the next stroke from there (nothing needs to be free behind the dish)."""
+
+    def floor(c: Ctx) -> float:
+        xpos = c.data().geom_xpos
+        # the dish's floor: its collision geom nearest the centre (in plan)
+        o = c.obj(obj)
+        geoms = _body_collision_geoms(c, _main_body(c, obj))
+        return float(xpos[min(geoms, key=lambda g: float(np.linalg.norm((xpos[g] - o)[:2])))][2])
+
+    def inside(c: Ctx) -> np.ndarray:
+        o = c.obj(obj)
+        c.memo["dir"] = _flat(goal(c) - o)
+        return np.array([o[0], o[1], floor(c) - 0.006]) - 0.02 * c.memo["dir"]
+
+    phases: list[Phase] = []
+    for k in range(stages):
+        share = 1.0 / (stages - k)  # of what is left, this stroke covers
+
+        def stroke(c: Ctx, share=share) -> np.ndarray:
+            o, g = c.obj(obj), goal(c)
+            aim = o + share * (g - o) + (rim - 0.005) * c.memo["dir"]
+            return np.array([aim[0], aim[1], floor(c) - 0.006])
+
+        phases += [
+            # the hand (long along the fingers' closing axis, world y at yaw 0) turned across the stroke:
+            # it stays clear of what stands behind the dish (the cabinet's handles)
+            Phase(f"above-{k}", lambda c: inside(c) + np.array([0, 0, 0.08]), CLOSE, steps=100, tol=0.012,
+                  yaw=lambda c: _half_turn(float(np.arctan2(c.memo["dir"][1], c.memo["dir"][0])))),
+            # aimed a little below the dish's floor: the fingers press on it (the table holds it up)
+            Phase(f"down-{k}", inside, CLOSE, steps=28, tol=0.006, speed=0.5),
+            Phase(f"drag-{k}", stroke, CLOSE, steps=90, tol=0.012, speed=0.35),
+            Phase(f"up-{k}", lambda c: c.eef() + np.array([0, 0, 0.07]), CLOSE, steps=25, tol=0.02),
+        ]
+    return phases
+
+
+def _half_turn(yaw: float) -> float:
+    """The same gripper yaw (its fingers are symmetric) within [-pi/2, pi/2)."""
+    return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
+
+
+def _main_body(c: Ctx, obj: str) -> str:
+    m = c.model()
+    import mujoco
+
+    return mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(c.env.raw.obj_body_id[obj]))
+
+
+def object_aabb(c: Ctx, obj: str) -> tuple[np.ndarray, np.ndarray]:
+    """World bounding box of an object's collision geoms (its main body and that body's children)."""
+    m, d = c.model(), c.data()
+    root = int(c.env.raw.obj_body_id[obj])
+    bodies = [b for b in range(m.nbody) if b == root or m.body_parentid[b] == root]
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for b in bodies:
+        for g in range(int(m.body_geomadr[b]), int(m.body_geomadr[b] + m.body_geomnum[b])):
+            if not (m.geom_contype[g] or m.geom_conaffinity[g]):
+                continue
+            rot = d.geom_xmat[g].reshape(3, 3)
+            if m.geom_type[g] == 7:  # mesh: its vertices
+                mid = int(m.geom_dataid[g])
+                v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]] @ rot.T + d.geom_xpos[g]
+                lo, hi = np.minimum(lo, v.min(0)), np.maximum(hi, v.max(0))
+                continue
+            half = np.abs(rot) @ m.geom_size[g] if m.geom_type[g] == 6 else np.full(3, m.geom_rbound[g])
+            lo, hi = np.minimum(lo, d.geom_xpos[g] - half), np.maximum(hi, d.geom_xpos[g] + half)
+    return lo, hi
+
+
+def top_grasp(obj: str, depth: float = 0.02) -> Callable[[Ctx], np.ndarray]:
+    """Grasp offset: the object's axis (its origin in plan), ``depth`` below its top (cans, a pot's lid)."""
+
+    def offset(c: Ctx) -> np.ndarray:
+        _, hi = object_aabb(c, obj)
+        return np.array([0.0, 0.0, hi[2] - depth - c.obj(obj)[2]])
+
+    return offset
+
+
+def _mug_side(c: Ctx, obj: str) -> np.ndarray:
+    """Horizontal unit vector from a mug's axis to the side of its wall taken: away from the handle
+    (the collision geom farthest from the axis), on the robot's side of the mug."""
+    o = c.obj(obj)
+    xpos = c.data().geom_xpos
+    geoms = _body_collision_geoms(c, _main_body(c, obj))
+    far = max(geoms, key=lambda g: float(np.linalg.norm((xpos[g] - o)[:2])))
+    handle = _flat(xpos[far] - o)
+    side = np.array([-handle[1], handle[0], 0.0])  # across the handle, either way
+    return side if side[0] <= 0 else -side  # the one facing the robot (it stands at -x)
+
+
+def rim_grasp(obj: str, wall: float = 0.044, below_top: float = 0.015) -> Callable[[Ctx], np.ndarray]:
+    """Grasp offset on a mug's wall, ``wall`` out from its axis across from its handle."""
+
+    def offset(c: Ctx) -> np.ndarray:
+        _, hi = object_aabb(c, obj)
+        u = _mug_side(c, obj)
+        return wall * u + np.array([0.0, 0.0, hi[2] - below_top - c.obj(obj)[2]])
+
+    return offset
+
+
+def rim_yaw(obj: str) -> Callable[[Ctx], float]:
+    """Gripper yaw that closes the fingers radially across the mug's wall at ``rim_grasp``'s side."""
+
+    def yaw(c: Ctx) -> float:
+        u = _mug_side(c, obj)
+        return _half_turn(float(np.arctan2(u[1], u[0])) - c.memo["closing0"])
+
+    return yaw
+
+
 def _top(obj_site: str) -> Callable[[Ctx], np.ndarray]:
     return lambda c: c.site(obj_site)
 
@@ -186,6 +430,17 @@ def _top(obj_site: str) -> Callable[[Ctx], np.ndarray]:
 BOWL_GRASP = (0.0, -0.048, 0.03)
 
 PLANS: dict[str, Callable[[], list[Phase]]] = {
+    "open_the_middle_drawer_of_the_cabinet": lambda: open_drawer("middle"),
+    "open_the_top_drawer_and_put_the_bowl_inside": lambda: open_drawer("top") + [
+        Phase("clear", lambda c: c.eef() + np.array([0, 0, 0.12]), OPEN, steps=40, tol=0.02, yaw=lambda c: 0.0),
+        # over the open drawer at its height, then down to the bowl (a straight line would cross it)
+        Phase("travel", lambda c: np.array([*(c.obj("akita_black_bowl_1") + np.array(BOWL_GRASP))[:2], 1.25]),
+              OPEN, steps=60, tol=0.02),
+        *pick_place("akita_black_bowl_1", _at(_top("wooden_cabinet_1_top_region"), 0, 0, -0.06), grasp=BOWL_GRASP,
+                    carry_z=1.28)],
+    "push_the_plate_to_the_front_of_the_stove": lambda: push_to(
+        "plate_1", _top("main_table_stove_front_region"), rim=0.045),
+    "turn_on_the_stove": lambda: turn_knob(),
     "put_the_bowl_on_the_plate": lambda: pick_place(
         "akita_black_bowl_1", lambda c: c.obj("plate_1") + np.array([0, 0, 0.01]), grasp=BOWL_GRASP),
     "put_the_bowl_on_the_stove": lambda: pick_place(
@@ -203,6 +458,35 @@ PLANS: dict[str, Callable[[], list[Phase]]] = {
         "wine_bottle_1", _at(_top("wine_rack_1_top_region"), 0, 0, -0.06), grasp=(0.0, 0.0, 0.12),
         carry_z=1.42),
 }
+
+
+# LIBERO-10 (the paper's 4 long-horizon tasks): two stages each, sequenced in one plan; the scene's
+# prefix is part of LIBERO's task name.
+LIBERO_10_PLANS: dict[str, Callable[[], list[Phase]]] = {
+    "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket": lambda: [
+        *pick_place("alphabet_soup_1", _at(_top("basket_1_contain_region"), 0, -0.03, 0.03), grasp=top_grasp(
+            "alphabet_soup_1"), carry_z=0.72),
+        *pick_place("tomato_sauce_1", _at(_top("basket_1_contain_region"), 0, 0.03, 0.03), grasp=top_grasp(
+            "tomato_sauce_1"), carry_z=0.72)],
+    "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it": lambda: [
+        *turn_knob(),
+        *pick_place("moka_pot_1", _at(_top("flat_stove_1_cook_region"), 0, 0, 0.03), grasp=top_grasp(
+            "moka_pot_1", 0.025), carry_z=1.15)],
+    "LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_white_mug_on_the_right_plate":
+        lambda: [
+            *pick_place("porcelain_mug_1", _at(lambda c: c.obj("plate_1"), 0, 0, 0.01), grasp=rim_grasp(
+                "porcelain_mug_1"), yaw=rim_yaw("porcelain_mug_1"), carry_z=0.68),
+            *pick_place("white_yellow_mug_1", _at(lambda c: c.obj("plate_2"), 0, 0, 0.01), grasp=rim_grasp(
+                "white_yellow_mug_1"), yaw=rim_yaw("white_yellow_mug_1"), carry_z=0.68)],
+    "LIVING_ROOM_SCENE6_put_the_white_mug_on_the_plate_and_put_the_chocolate_pudding_to_the_right_of_the_plate":
+        lambda: [
+            *pick_place("porcelain_mug_1", _at(lambda c: c.obj("plate_1"), 0, 0, 0.01), grasp=rim_grasp(
+                "porcelain_mug_1"), yaw=rim_yaw("porcelain_mug_1"), carry_z=0.68),
+            *pick_place("chocolate_pudding_1", _at(_top("living_room_table_plate_right_region"), 0, 0, 0.02),
+                        grasp=top_grasp("chocolate_pudding_1", 0.012), yaw=_box_yaw("chocolate_pudding_1"),
+                        carry_z=0.62)],
+}
+PLANS.update(LIBERO_10_PLANS)
 
 
 def plan_for(task: str) -> list[Phase]:
