@@ -334,12 +334,14 @@ def test_is_first_and_is_last_split_a_record(tmp_path, cli):
 
 
 def test_png_images_and_episode_without_language(tmp_path, cli):
-    steps = {"observation": fdict(image=image(fmt="png")), "action": tensor("float32", 2), **FLAGS}
+    steps = {"observation": fdict(image=image(fmt="png"), depth=tensor("float32", 64, 80, 1)),
+             "action": tensor("float32", 2), **FLAGS}
     version, written = write_dataset(tmp_path / "tfds", "openx", shards=(1,), steps=(3,), features=rlds(steps))
     store = tmp_path / "s.zarr"
-    cli("ingest", "rlds", version, "--store", store)
+    out = cli("ingest", "rlds", version, "--store", store).output
+    assert "steps/observation/depth: 5120 values a step" in out  # a depth map as a tensor is not a state
     (ep,) = sofdata.open_store(store).episodes()
-    assert ep.language == "" and ep.actions().shape == (3, 2)
+    assert ep.language == "" and ep.actions().shape == (3, 2) and set(ep.states()) == {"reward", "discount"}
     np.testing.assert_array_equal(ep.frames()[2], decoded(written[0]["steps/observation/image"][0][2]))
 
 

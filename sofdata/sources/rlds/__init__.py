@@ -71,6 +71,7 @@ ACTION_ORDER = ("world_vector", "rotation_delta", "gripper_closedness_action")
 FLAGS = ("is_first", "is_last", "is_terminal")
 _SHARD_RE = re.compile(r"^(?P<name>.+)-(?P<split>[^-]+)\.(?P<fmt>tfrecord|array_record|riegeli)-(?P<i>\d+)-of-(?P<n>\d+)$")
 _MAX_METADATA_VALUES = 4096
+MAX_STATE_VALUES = 4096  # a step tensor with more values is not a low-dimensional state (depth maps as tensors)
 CHUNK = 32  # frames per chunk, fewer where they would pass the shared decoder's chunk budget
 
 
@@ -187,6 +188,10 @@ def _load_dataset(root: str, _stamp: tuple) -> Dataset:
         if leaf.kind == "tensor" and leaf.encoding not in ("none", ""):
             warnings.append(f"{base / 'features.json'}: feature {features.steps_key}/{leaf.path}: tensor encoding "
                             f"{leaf.encoding!r} is not supported; left out")
+        elif leaf.kind == "tensor" and leaf.size is not None and leaf.size > MAX_STATE_VALUES:
+            warnings.append(f"{base / 'features.json'}: feature {features.steps_key}/{leaf.path}: {leaf.size} values "
+                            f"a step (a depth map or point cloud?), more than a low-dimensional state "
+                            f"({MAX_STATE_VALUES}); left out")
     return Dataset(base, name, features, hashlib.sha256(raw).hexdigest()[:16], detect_layout(name, features),
                    info, warnings)
 
@@ -406,7 +411,8 @@ class RLDSSource:
         action_key, action_parts = self.action_leaves(ds)
         arrays: dict[str, np.ndarray] = {}
         for leaf in ds.features.steps:
-            if leaf.kind != "tensor" or leaf.path in FLAGS or leaf.encoding not in ("none", ""):
+            if (leaf.kind != "tensor" or leaf.path in FLAGS or leaf.encoding not in ("none", "")
+                    or (leaf.size is not None and leaf.size > MAX_STATE_VALUES)):
                 continue
             arr, why = _tensor(ex, f"{sk}/{leaf.path}", leaf, n)
             if arr is None:
@@ -611,6 +617,8 @@ def _tensor(ex: dict[str, tuple[str, Any]], key: str, leaf: Leaf, n: int) -> tup
         size = len(values) // n
     if len(values) != n * size:
         return None, f"{len(values)} values for {n} steps of shape {list(leaf.shape)}"
+    if size > MAX_STATE_VALUES:
+        return None, f"{size} values a step, more than a low-dimensional state ({MAX_STATE_VALUES})"
     return np.asarray(values, dtype=np.float32).reshape(n, max(size, 1) if size else 0), ""
 
 
