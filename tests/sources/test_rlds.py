@@ -216,6 +216,28 @@ def test_framing_and_example_agree_with_the_tfrecord_writer(tmp_path):
     assert parse_example(serialize_example(ex)) .keys() == ex.keys()
 
 
+def test_parse_equals_the_tfrecord_packages_reader(tmp_path):
+    """Every feature of every record of a DROID-layout shard, as our reader parses it, equals what the
+    tfrecord package's own reader (its compiled Example schema) gives."""
+    from tfrecord.reader import tfrecord_loader
+
+    from sofdata.sources.rlds.tfrecord import iter_records, parse_example
+
+    version, _ = write_dataset(tmp_path, "droid", shards=(3,))
+    shard = next(version.glob("*.tfrecord-*"))
+    ours = [parse_example(r) for r in iter_records(shard)]
+    theirs = list(tfrecord_loader(str(shard), None))
+    assert len(ours) == len(theirs) == 3
+    for a, b in zip(ours, theirs, strict=True):
+        assert set(a) == set(b)
+        for key, (kind, values) in a.items():
+            if kind == "bytes":  # the package gives bytes for one value, else a numpy bytes array (none end in NUL)
+                got = [b[key]] if isinstance(b[key], bytes) else [bytes(v) for v in b[key]]
+                assert got == values, key
+            else:
+                np.testing.assert_array_equal(np.asarray(b[key]).reshape(-1), values, err_msg=key)
+
+
 # --- the known layouts --------------------------------------------------------------------------------------
 
 EXPECT = {  # layout -> (flow camera, fps, language feature, action parts in flattening order)
