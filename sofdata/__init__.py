@@ -26,8 +26,14 @@ that nothing imports ``cli`` and that no two rooms import each other, directly o
     errors.py   the error root SofdataError and its kinds
 """
 
+# Before anything imports torch: pin the CPU kernels training uses, so a run trains the same weights on
+# another machine (sofdata/train/kernels.py says what and why; SOFDATA_KERNELS=native opts out).
+from sofdata.train.kernels import pin_kernels
+
+pin_kernels()
+
 from sofdata._version import __version__
 from sofdata.errors import SofdataError
 from sofdata.store import Episode, Store, create_store, open_store
 
-__all__ = ["Episode", "SofdataError", "Store", "create_store", "open_store", "__version__"]
+__all__ = ["Episode", "SofdataError", "Store", "__version__", "create_store", "open_store"]

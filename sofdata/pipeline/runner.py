@@ -13,10 +13,12 @@ ingested episodes, so a new Flow2Action option leaves its runs valid; with
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,7 @@ from sofdata.errors import ConfigError, SofdataError
 from sofdata.pipeline.spec import STAGES
 from sofdata.store.lineage import code_version, config_hash
 from sofdata.store.writer import write_json_atomic
+from sofdata.train.kernels import THREADS_ENV
 from sofdata.train.runs import has_checkpoint
 
 STATE_FILE = "pipeline-state.json"
@@ -88,6 +91,24 @@ class PipelineRun:
         """Processes for ingest and evaluate (the pipeline's ``workers``, default 1)."""
         return int(self.spec.get("workers", 1))
 
+    @contextlib.contextmanager
+    def training_threads(self, stage: str) -> Iterator[None]:
+        """While a training stage runs, its intra-op threads are the pipeline's ``threads`` (if set): the
+        loop reads them from ``SOFDATA_TRAIN_THREADS`` and records them in each run's config.json."""
+        threads = self.spec.get("threads")
+        if threads is None or not stage.startswith("train-"):
+            yield
+            return
+        before = os.environ.get(THREADS_ENV)
+        os.environ[THREADS_ENV] = str(int(threads))
+        try:
+            yield
+        finally:
+            if before is None:
+                os.environ.pop(THREADS_ENV, None)
+            else:
+                os.environ[THREADS_ENV] = before
+
     def parents(self, stage: str) -> tuple[str, ...]:
         """The stages whose products ``stage`` reads (default: the one before it)."""
         if stage == "train-bc" and self.options(stage).get("pseudo_label"):
@@ -115,8 +136,10 @@ class PipelineRun:
         for before, stage in zip(stages, stages[1:]):
             parents = [p for p in self.parents(stage) if p in out] or [before]
             upstream = out[parents[0]] if len(parents) == 1 else [out[p] for p in parents]
-            out[stage] = config_hash({"stage": stage, "options": self.options(stage), "upstream": upstream,
-                                      "code": code_version()})
+            record = {"stage": stage, "options": self.options(stage), "upstream": upstream, "code": code_version()}
+            if stage.startswith("train-") and self.spec.get("threads") is not None:
+                record["threads"] = self.spec["threads"]  # the thread count changes a training run's floats
+            out[stage] = config_hash(record)
         self._chain = out
         return out
 
@@ -177,7 +200,8 @@ class PipelineRun:
                 self.save_state(state)
                 t0 = time.time()
                 try:
-                    summary = STAGE_FUNCS[stage](self, self.options(stage), state)
+                    with self.training_threads(stage):
+                        summary = STAGE_FUNCS[stage](self, self.options(stage), state)
                 except SofdataError as err:
                     state[stage] = {"status": "failed", "error": str(err), "finished_at": time.time(),
                                     **_seeds_done(state, stage)}

@@ -13,6 +13,7 @@ import torch
 
 from sofdata.errors import ConfigError
 from sofdata.train.ddp import is_main_process
+from sofdata.train.kernels import kernel_record, training_threads
 from sofdata.train.runs import has_checkpoint, write_report
 from sofdata.train.trainer import Cadence, DataState, LoopConfig, LoopResult, train_loop
 
@@ -55,10 +56,14 @@ def run_training_stage(
     """config.json, the loop, report.json: ``{steps, seconds, <samples_key>, **report_extra, **val metrics,
     **report_tail(loop result)}``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    if is_main_process():
-        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage}, indent=2))
+    loop = loop or loop_config(cfg, steps, seed, precision, checkpoint=checkpoint)
+    loop.threads = training_threads(loop.threads)
+    if is_main_process():  # the kernels and threads decide the floats: a rerun elsewhere is compared on them
+        kernels = {**kernel_record(), "threads": loop.threads, "deterministic_algorithms": True}
+        (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage,
+                                                         "kernels": kernels}, indent=2))
     res = train_loop(kind=kind, model=model, loss=loss, evaluate=evaluate, num_samples=num_samples,
-                     loop=loop or loop_config(cfg, steps, seed, precision, checkpoint=checkpoint),
+                     loop=loop,
                      run_dir=out_dir, device=device, data=data,
                      resume=resume, extra_state=extra_state or {"config": cfg.to_dict(), "data": lineage},
                      on_log=on_log, stop_after=stop_after, plot_groups=plot_groups)

@@ -28,6 +28,7 @@ from torch import nn
 from sofdata.errors import ConfigError
 from sofdata.train import ddp
 from sofdata.train.heap import keep_heap
+from sofdata.train.kernels import training_threads
 from sofdata.train.runs import (
     MetricLog,
     cosine_lr,
@@ -121,8 +122,11 @@ class LoopConfig:
     ckpt_every: int = 200
     ckpt_seconds: float = CKPT_SECONDS  # also checkpoint when this much wall time passed since the last one
     precision: str = "fp32"  # or bf16 (autocast)
+    threads: int | None = None  # intra-op threads while training (None: SOFDATA_TRAIN_THREADS or torch's default)
 
     def __post_init__(self) -> None:
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError(f"training threads must be >= 1, got {self.threads}")
         if self.steps < 1:
             raise ConfigError(f"--steps must be >= 1, got {self.steps}")
         if self.batch < 1:
@@ -143,7 +147,24 @@ class LoopResult:
     resumed_from: int | None = None
 
 
-def train_loop(
+def train_loop(**kwargs: Any) -> LoopResult:
+    """Train ``model`` for ``loop.steps`` steps (see ``_train_loop``) on a fixed number of intra-op threads
+    (``loop.threads``, resolved by ``kernels.training_threads`` and written back into ``loop``, so the
+    checkpoint records it) with torch's deterministic algorithms on; both are restored afterwards."""
+    loop: LoopConfig = kwargs["loop"]
+    loop.threads = training_threads(loop.threads)
+    before_threads, before_det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    before_warn = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.set_num_threads(loop.threads)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        return _train_loop(**kwargs)
+    finally:
+        torch.set_num_threads(before_threads)
+        torch.use_deterministic_algorithms(before_det, warn_only=before_warn)
+
+
+def _train_loop(
     *, kind: str, model: nn.Module, loss: LossFn, evaluate: EvalFn, num_samples: int, loop: LoopConfig,
     run_dir: Path, device: torch.device, extra_state: dict[str, Any], resume: bool = False,
     plot_groups: list[tuple[str, list[str]]] | None = None,
