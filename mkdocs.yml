@@ -72,6 +72,7 @@ nav:
       - Untrusted inputs: concepts/security.md
       - The flow stage: concepts/flow.md
       - Training and evaluation: concepts/training.md
+      - Reproducible training: concepts/reproducibility.md
   - Reference:
       - Command line: reference/cli.md
       - Pipeline file: reference/pipeline.md
