@@ -126,8 +126,8 @@ def scan(path: Path) -> Framing:
     return Framing(tuple(records), tuple(problems), size)
 
 
-def read_record(f: BinaryIO, offset: int, size: int, check: Callable[[int], None] | None = None) -> bytes:
-    """The payload of the record at ``offset``, both CRCs verified; ``check(length)`` may refuse it unread."""
+def _record_length(f: BinaryIO, offset: int, size: int) -> int:
+    """The payload length in the header at ``offset``, its CRC checked and its claim held to the file's size."""
     f.seek(offset)
     header = f.read(HEADER)
     if len(header) < HEADER:
@@ -138,6 +138,12 @@ def read_record(f: BinaryIO, offset: int, size: int, check: Callable[[int], None
     if length > size - offset - HEADER - FOOTER:
         raise RecordError(f"truncated shard: the record at offset {offset} claims {length} bytes, "
                           f"{max(0, size - offset - HEADER - FOOTER)} are left")
+    return int(length)
+
+
+def read_record(f: BinaryIO, offset: int, size: int, check: Callable[[int], None] | None = None) -> bytes:
+    """The payload of the record at ``offset``, both CRCs verified; ``check(length)`` may refuse it unread."""
+    length = _record_length(f, offset, size)
     if check is not None:
         check(int(length))
     if length > MAX_RECORD:
@@ -154,14 +160,7 @@ def read_record(f: BinaryIO, offset: int, size: int, check: Callable[[int], None
 
 def record_stamp(f: BinaryIO, offset: int, size: int) -> str:
     """A cheap content stamp of the record at ``offset``: its length and stored data CRC (16 bytes read)."""
-    f.seek(offset)
-    header = f.read(HEADER)
-    if not _header_ok(header):
-        raise RecordError(f"length CRC mismatch at offset {offset} (damaged record header)")
-    (length,) = struct.unpack("<Q", header[:8])
-    if length > size - offset - HEADER - FOOTER:
-        raise RecordError(f"truncated shard: the record at offset {offset} claims {length} bytes, "
-                          f"{max(0, size - offset - HEADER - FOOTER)} are left")
+    length = _record_length(f, offset, size)
     f.seek(offset + HEADER + length)
     return f"{length}:{f.read(FOOTER).hex()}"
 
