@@ -251,7 +251,7 @@ def facing(d: np.ndarray, tilt: float = 0.0) -> np.ndarray:
     return np.column_stack([x, np.cross(z, x), z])
 
 
-def open_drawer(level: str, cabinet: str = "wooden_cabinet_1", pull: float = 0.17) -> list[Phase]:
+def open_drawer(level: str, cabinet: str = "wooden_cabinet_1", pull: float = 0.17, tilt: float = 0.0) -> list[Phase]:
     """Take the drawer's handle bar from the front with the tool horizontal (fingers closing vertically
     across the bar), pull it ``pull`` metres out along the drawer's rail, let go and back off.
 
@@ -273,11 +273,13 @@ def open_drawer(level: str, cabinet: str = "wooden_cabinet_1", pull: float = 0.1
     return [
         Phase("rise", lambda c: np.array([*c.eef()[:2], max(c.eef()[2], handle(c)[2] + 0.05)]), OPEN, steps=40,
               tol=0.03),
-        Phase("face-handle", lambda c: handle(c) + 0.12 * d(c), OPEN, steps=90, tol=0.015,
-              ori=lambda c: facing(d(c))),
-        Phase("reach", handle, OPEN, steps=50, tol=0.006, speed=0.4),
+        Phase("face-handle", lambda c: handle(c) + 0.12 * (np.cos(tilt) * d(c) + np.array([0, 0, np.sin(tilt)])),
+              OPEN, steps=90, tol=0.015, ori=lambda c: facing(d(c), tilt)),
+        # the bar 1 cm deep between the pads (they reach past the grip site)
+        Phase("reach", lambda c: handle(c) - 0.01 * (np.cos(tilt) * d(c) + np.array([0, 0, np.sin(tilt)])), OPEN,
+              steps=50, tol=0.006, speed=0.4),
         Phase("grip", remember, CLOSE, steps=12, hold=True),
-        Phase("pull", lambda c: c.memo["handle"] + pull * c.memo["rail"], CLOSE, steps=80, tol=0.01, speed=0.5),
+        Phase("pull", lambda c: c.memo["handle"] + pull * c.memo["rail"], CLOSE, steps=90, tol=0.01, speed=0.35),
         Phase("release", None, OPEN, steps=8, hold=True),
         Phase("back-off", lambda c: c.eef() + 0.08 * c.memo["rail"], OPEN, steps=30, tol=0.02),
     ]
@@ -429,8 +431,10 @@ def _top(obj_site: str) -> Callable[[Ctx], np.ndarray]:
 # wall (5 mm thick) is 4.7-5.2 cm from the bowl's axis, 3-4.5 cm above its foot.
 BOWL_GRASP = (0.0, -0.048, 0.03)
 
+# The middle drawer's handle is taken with the tool tipped down: the hand stays above what stands in front.
+DRAWER_TILT = 0.5
 PLANS: dict[str, Callable[[], list[Phase]]] = {
-    "open_the_middle_drawer_of_the_cabinet": lambda: open_drawer("middle"),
+    "open_the_middle_drawer_of_the_cabinet": lambda: open_drawer("middle", tilt=DRAWER_TILT),
     "open_the_top_drawer_and_put_the_bowl_inside": lambda: open_drawer("top") + [
         Phase("clear", lambda c: c.eef() + np.array([0, 0, 0.12]), OPEN, steps=40, tol=0.02, yaw=lambda c: 0.0),
         # over the open drawer at its height, then down to the bowl (a straight line would cross it)

@@ -24,7 +24,8 @@ LIBERO_10 = [
     "LIVING_ROOM_SCENE6_put_the_white_mug_on_the_plate_and_put_the_chocolate_pudding_to_the_right_of_the_plate"]
 # (suite, task, an init state its plan succeeds from)
 NEW = [("libero_goal", "turn_on_the_stove", 0), ("libero_goal", "push_the_plate_to_the_front_of_the_stove", 0),
-       ("libero_goal", "open_the_middle_drawer_of_the_cabinet", 1)]
+       ("libero_goal", "open_the_middle_drawer_of_the_cabinet", 1),
+       ("libero_10", LIBERO_10[0], 0), ("libero_10", LIBERO_10[3], 0)]
 
 
 def test_every_libero_goal_task_and_the_papers_libero_10_tasks_have_a_plan():
@@ -56,7 +57,7 @@ def test_libero_10_pipeline_and_its_bc30_run_validate():
 
 @needs_libero
 @pytest.mark.slow
-@pytest.mark.parametrize(("suite", "task", "init"), NEW, ids=[t for _, t, _ in NEW])
+@pytest.mark.parametrize(("suite", "task", "init"), NEW, ids=[t[:40] for _, t, _ in NEW])
 def test_new_plan_succeeds_from_an_init_state(suite, task, init):
     from sofdata.sim.libero_env import LiberoTask
     from sofdata.sim.libero_scripted import simulate_scripted
@@ -85,7 +86,7 @@ def test_new_plan_round_trips_through_libero_hdf5(tmp_path, task):
         demo = f["data/demo_0"]
         states, actions, raw = demo["states"][:], demo["actions"][:], demo["obs/agentview_rgb"][:]
     assert raw.shape == (len(actions), 32, 32, 3) and item.extra["success"] and not item.actions_heldout
-    np.testing.assert_array_equal(item.actions, actions)
+    np.testing.assert_allclose(item.actions, actions, rtol=0, atol=1e-6)  # the store keeps float32
     with LiberoTask("libero_goal", task, size=32, quality="lean") as env:
         env.reset(seed=item.extra["reset_seed"])
         for i in (0, len(states) - 1):
