@@ -68,6 +68,8 @@ def export_lerobot_cmd(
     action_free: Annotated[str, typer.Option(help="Episodes without actions: separate (a second dataset "
                                              "OUT-action-free), placeholder (in OUT, zero actions and "
                                              "sofdata.has_action false) or skip.")] = "separate",
+    pix_fmt: Annotated[str | None, typer.Option(help="yuv420p (default, as LeRobot and browsers) or yuv444p "
+                                                "(full colour resolution: a few dB more as LeRobot decodes it).")] = None,
 ) -> None:
     """A LeRobot v3.0 dataset: frames as mp4, actions, states, tasks; optionally flow and skill tokens.
 
@@ -87,7 +89,8 @@ def export_lerobot_cmd(
 
     ids = [i for e in episodes for i in e.split(",") if i] if episodes else None
     config = LeRobotExportConfig(fps=fps, flow=flow, skills=skills, flow_size=flow_size, codec=codec,  # type: ignore[arg-type]
-                                 file_size_mb=file_size_mb, timing=timing, action_free=action_free)
+                                 file_size_mb=file_size_mb, timing=timing, action_free=action_free,
+                                 pix_fmt=pix_fmt)
     with progress() as bar:
         task = bar.add_task("export lerobot", total=None)
         r = export_lerobot(store, out, config, episodes=ids, overwrite=overwrite,

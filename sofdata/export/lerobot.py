@@ -81,8 +81,13 @@ class LeRobotExportConfig:
     file_size_mb: float = 100.0
     timing: str = "auto"  # auto: one dataset frame per source frame where the timing allows; resample: always
     action_free: str = "separate"
+    # yuv420p: LeRobot's and the browsers' format; yuv444p keeps full colour resolution (PyAV 15, LeRobot 0.6.1's
+    # decoder, upsamples 4:2:0 chroma coarsely: 34.9 dB against 38.7 dB on the Bridge check's frames)
+    pix_fmt: str | None = None  # None: the dataset's (on rerun), else yuv420p
 
     def __post_init__(self) -> None:
+        if self.pix_fmt not in (None, "yuv420p", "yuv444p"):
+            raise ConfigError(f"--pix-fmt must be yuv420p or yuv444p, got {self.pix_fmt!r}")
         if self.timing not in TIMINGS:
             raise ConfigError(f"--timing must be one of {', '.join(TIMINGS)}, got {self.timing!r}")
         if self.action_free not in ACTION_FREE:
@@ -152,7 +157,9 @@ def state_features(eps: list[Episode]) -> tuple[dict[str, int], dict[str, str]]:
             for k, v in e.states().items():
                 dims.setdefault(k, int(v.shape[1]))
     if not dims:  # LeRobot's ACT reads observation.state whether or not the dataset has one (0.6.1,
-        return {M.STATE: 1}, {}  # modeling_act.py:433): a store without states gets a constant zero one
+        # modeling_act.py:433): a store without states gets a constant zero one, of 2 dimensions since LeRobot
+        # loads a shape-[1] feature as a scalar, which ACT's and diffusion's state projections refuse
+        return {M.STATE: 2}, {}
     main = next((k for k in MAIN_STATES if k in dims), next(iter(dims), None))
     keys = {(M.STATE if k == main else M.state_feature(k)): k for k in dims}
     return {f: dims[k] for f, k in sorted(keys.items())}, dict(sorted(keys.items()))
@@ -175,7 +182,7 @@ def new_spec(store: Store, eps: list[Episode], config: LeRobotExportConfig) -> _
                  height=h, width=w, action_dim=action_dim, states=states, flow=flow,
                  flow_size=config.flow_size or 32, skills=skills, num_tokens=num_tokens, codec=config.codec or "h264",
                  crf=config.crf, gop=config.gop, state_keys=state_keys, timing=config.timing,
-                 robot_type=robot_type(eps), layout=LAYOUT)
+                 robot_type=robot_type(eps), layout=LAYOUT, pix_fmt=config.pix_fmt or "yuv420p")
 
 
 def existing_spec(out: Path, record: dict[str, Any], config: LeRobotExportConfig) -> _Spec:
@@ -185,11 +192,11 @@ def existing_spec(out: Path, record: dict[str, Any], config: LeRobotExportConfig
         raise ConfigError(f"{out} was exported by an older sofdata (layout {spec.layout}: NaN action rows, no "
                           f"sofdata.* columns); rerun with --overwrite to export it again in layout {LAYOUT}")
     asked = {"fps": config.fps, "flow": config.flow, "skills": config.skills, "codec": config.codec,
-             "timing": config.timing}
+             "timing": config.timing, "pix_fmt": config.pix_fmt}
     if spec.flow:
         asked["flow_size"] = config.flow_size
     diff = [f"{k} {getattr(spec, k)!r} (asked {v!r})" for k, v in asked.items()
-            if v != getattr(spec, k) and not (k in ("fps", "codec", "flow_size") and v is None)]
+            if v != getattr(spec, k) and not (k in ("fps", "codec", "flow_size", "pix_fmt") and v is None)]
     if diff:
         raise ConfigError(f"{out} was exported with {', '.join(diff)}; rerun with the same options to append, "
                           "or choose a new --out (or --overwrite)")
@@ -206,7 +213,7 @@ class _Batch:
         self.data_rel = M.DATA_PATH.format(**self.where)
         self.video_rel = {k: M.VIDEO_PATH.format(video_key=k, **self.where) for k in spec.video_keys()}
         self.videos = {k: VideoWriter(self.dir / rel, spec.fps, (spec.height, spec.width), spec.codec, spec.crf,
-                                      spec.gop) for k, rel in self.video_rel.items()}
+                                      spec.gop, spec.pix_fmt) for k, rel in self.video_rel.items()}
         self.writer = None
         self.rows: list[dict[str, Any]] = []
         self.frames = 0

@@ -111,6 +111,7 @@ class _Spec:
     timing: str = "resample"
     robot_type: str | None = None
     layout: int = 1
+    pix_fmt: str = "yuv420p"
 
     def identity(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if k not in ("crf", "gop")}
@@ -143,7 +144,7 @@ class _Spec:
         for key in self.video_keys():
             feats[key] = {"dtype": "video", "shape": [self.height, self.width, 3],
                           "names": ["height", "width", "channels"],
-                          "info": M.video_info(self.height, self.width, self.fps, self.codec)}
+                          "info": M.video_info(self.height, self.width, self.fps, self.codec, self.pix_fmt)}
         for name, (dtype, shape) in self.columns().items():
             feats[name] = {"dtype": dtype, "shape": shape, "names": None}
         for name in M.INDEX_COLUMNS:

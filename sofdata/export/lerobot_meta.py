@@ -98,8 +98,8 @@ def camera_feature(camera: str) -> str:
     return f"observation.images.{cleaned or 'main'}"
 
 
-def video_info(height: int, width: int, fps: float, codec: str) -> dict[str, Any]:
-    return {"video.height": height, "video.width": width, "video.codec": codec, "video.pix_fmt": "yuv420p",
+def video_info(height: int, width: int, fps: float, codec: str, pix_fmt: str = "yuv420p") -> dict[str, Any]:
+    return {"video.height": height, "video.width": width, "video.codec": codec, "video.pix_fmt": pix_fmt,
             "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False}
 
 

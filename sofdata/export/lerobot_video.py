@@ -16,7 +16,8 @@ CODECS = {"h264": "libx264", "av1": "libsvtav1"}
 class VideoWriter:
     """Encodes RGB frames at a constant rate; frame i gets pts i in a 1/fps time base."""
 
-    def __init__(self, path: Path, fps: float, size: tuple[int, int], codec: str, crf: int, gop: int) -> None:
+    def __init__(self, path: Path, fps: float, size: tuple[int, int], codec: str, crf: int, gop: int,
+                 pix_fmt: str = "yuv420p") -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         if codec == "av1":
             os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole config per file otherwise
@@ -25,7 +26,7 @@ class VideoWriter:
         rate = Fraction(fps).limit_denominator(1001)
         self.stream = self.container.add_stream(CODECS[codec], rate=rate)
         self.stream.height, self.stream.width = size
-        self.stream.pix_fmt = "yuv420p"
+        self.stream.pix_fmt = pix_fmt
         self.stream.codec_context.time_base = 1 / rate
         # LeRobot decodes by timestamp and seeks to the nearest keyframe first: a short GOP keeps that cheap.
         self.stream.options = {"crf": str(crf), "g": str(gop)}

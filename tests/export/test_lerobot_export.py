@@ -218,7 +218,7 @@ def test_ros2_mcap_to_lerobot_v3(tmp_path, cli):
     # no state in the recording: a constant observation.state for ACT (which reads it unconditionally), dropped
     # again on ingest; an empty language becomes a task LeRobot can tokenize, and comes back empty
     info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
-    assert info["features"]["observation.state"]["shape"] == [1] and row["tasks"] == ["mcap episode"]
+    assert info["features"]["observation.state"]["shape"] == [2] and row["tasks"] == ["mcap episode"]
     ep = sofdata.open_store(tmp_path / "back.zarr").episodes()[0]
     assert ep.states() == {} and ep.language == ""
 

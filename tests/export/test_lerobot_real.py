@@ -25,9 +25,10 @@ def _venv() -> Path:
 
 def test_every_store_kind_opens_checks_and_trains_with_lerobot(tmp_path):
     results, bad = C.run(tmp_path, _venv())
-    assert {r.case for r in results} == {"mw-plain", "mw-flow", "mw-flow-skills", "bridge", "bridge-flow", "ros"}
+    assert {r.case for r in results} == {"mw-plain", "mw-flow", "mw-flow-skills", "bridge", "bridge-flow",
+                                         "bridge-444", "ros"}
     assert bad == []
-    bridge = next(r for r in results if r.case == "bridge")
+    bridge = next(r for r in results if r.case == "bridge-444")
     rt = bridge.round_trip
     assert rt["source_frames"] == rt["round_trip_frames"] == C.BRIDGE_FRAMES and rt["actions_bit_exact"]
     assert rt["same_order"] and rt["timestamps_equal"] and rt["psnr_lerobot_db_min"] >= 35
