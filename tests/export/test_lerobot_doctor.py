@@ -68,6 +68,13 @@ def test_irregular_bridge_trajectory_round_trip_frame_for_frame(tmp_path, cli):
     # same order: every frame is closer to its own source frame than to its neighbours
     assert all(per[k] > psnr(fb[k], fa[j]) for k in range(30) for j in (k - 1, k + 1) if 0 <= j < 30)
 
+    cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "444", "--pix-fmt", "yuv444p")
+    info = json.loads((tmp_path / "444" / "meta" / "info.json").read_text())
+    assert info["features"]["observation.images.images0"]["info"]["video.pix_fmt"] == "yuv444p"
+    cli("ingest", "lerobot", tmp_path / "444", "--store", tmp_path / "back444.zarr")
+    full = sofdata.open_store(tmp_path / "back444.zarr").episodes()[0].frames()
+    assert min(psnr(x, y) for x, y in zip(fa, full)) > min(per)  # full colour resolution: closer still
+
     cli("export", "lerobot", "--store", tmp_path / "s.zarr", "--out", tmp_path / "grid", "--timing", "resample")
     row = pq.read_table(tmp_path / "grid" / "data" / "chunk-000" / "file-000.parquet").to_pydict()
     assert row["sofdata.source_frame"][:3] == [0, 1, 1] and 29 not in row["sofdata.source_frame"]
