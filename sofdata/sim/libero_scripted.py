@@ -285,6 +285,9 @@ def open_drawer(level: str, cabinet: str = "wooden_cabinet_1", pull: float = 0.1
     ]
 
 
+KNOB_DZ = 0.012  # grip site over the lever's centre (measured: 0.004 stalls the knob, so does 0.018)
+
+
 def turn_knob(knob: str = "flat_stove_1_button", lever: str = "flat_stove_1_g22", reach: float = 0.032,
               push: float = 0.07) -> list[Phase]:
     """Turn a stove knob on: with the gripper closed, come down beside the knob's lever ``reach`` metres
@@ -299,9 +302,9 @@ def turn_knob(knob: str = "flat_stove_1_button", lever: str = "flat_stove_1_g22"
 
     return [
         Phase("above-knob", remember, CLOSE, steps=100, tol=0.01),
-        Phase("lower", lambda c: c.memo["at"] - 0.05 * c.memo["tangent"] + np.array([0, 0, 0.012]), CLOSE,
+        Phase("lower", lambda c: c.memo["at"] - 0.05 * c.memo["tangent"] + np.array([0, 0, KNOB_DZ]), CLOSE,
               steps=50, tol=0.006, speed=0.5),
-        Phase("push", lambda c: c.memo["at"] + push * c.memo["tangent"] + np.array([0, 0, 0.012]), CLOSE,
+        Phase("push", lambda c: c.memo["at"] + push * c.memo["tangent"] + np.array([0, 0, KNOB_DZ]), CLOSE,
               steps=90, tol=0.008, speed=0.6),
         Phase("lift", lambda c: c.eef() + np.array([0, 0, 0.08]), CLOSE, steps=30, tol=0.02),
     ]
