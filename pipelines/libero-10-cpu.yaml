@@ -1,15 +1,10 @@
-# LIBERO-10, the paper's long-horizon setting, at a CPU-feasible scale (extra sofdata[libero]): its 4 tasks of
-# LIBERO-10 (two stages each), scripted demonstrations made here (sofdata.sim.libero_scripted's sequenced plans,
-# written as LIBERO-layout HDF5 files, then read like downloaded ones), 64x64 agentview frames rendered lean,
-# tiny presets; evaluation from the suite's first 10 init states per task (LIBERO's check_success, 520 steps).
-# The paper's rows: SOF and BC with 10 labeled demos per task come out of this run (sources.0: 10 labeled of
-# `episodes` per task, the rest action-free); BC with 30 labeled demos is the BC row of a second run with
-# 30 labeled episodes per task on its own store:
-#   sofdata run libero-10-cpu --set sources.0.options.episodes=30 --set sources.0.options.labeled=30 \
-#     --set sources.0.options.hdf5_dir=data/libero-10-cpu-bc30-hdf5 --set store=data/libero-10-cpu-bc30.zarr \
-#     --set runs=runs/libero-10-cpu-bc30 --set "evaluate.policies=[bc]"
-# (the paper, 50 action-free + 10 labeled per task: SOF 0.16, BC 0.03 with 10 demos, 0.07 with 30).
-# Not yet measured here: see the issue-40 report for the scripted success of each task's plan.
+# LIBERO-10, the paper's long-horizon setting, at CPU scale (extra sofdata[libero]): its 4 two-stage tasks,
+# scripted demonstrations written as LIBERO-layout HDF5 files, 64x64 agentview rendered lean, tiny presets,
+# the suite's first 10 init states per task. Rows: SOF and BC with 10 labeled demos per task; BC with 30
+# labeled demos is a second run on its own store (its command, and the scripted success of each task's
+# plan, are on the results page). Not yet run here.
+#   sofdata run libero-10-cpu
+# Results and notes: docs/results/libero.md.
 name: libero-10-cpu
 description: SOF vs BC (10 and 30 labeled demos) on the paper's 4 LIBERO-10 tasks at CPU scale
 store: data/libero-10-cpu.zarr
