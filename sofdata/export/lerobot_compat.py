@@ -157,7 +157,7 @@ def sofdata_cli(*args: Any) -> str:
                        env={**os.environ, "COLUMNS": "200"})
     if r.returncode:
         raise RuntimeError(f"sofdata {' '.join(map(str, args))} -> {r.returncode}\n{r.stdout[-2000:]}{r.stderr[-2000:]}")
-    return r.stdout
+    return r.stdout + r.stderr  # the CLI's console writes its summary to stderr when not on a terminal
 
 
 @dataclass
