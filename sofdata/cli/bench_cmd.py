@@ -358,3 +358,57 @@ def bench_rlds_cmd(
     out.print(f"ingest / bare: {r.ratio('ingest_one_core', 'bare_one_core'):.2f} on one core, "
               f"{r.ratio('ingest_workers', 'bare_workers'):.2f} with {r.workers} workers "
               f"(cluster start {r.cluster_start_s:.1f} s, not in the times)")
+
+
+@app.command("scale-episodes")
+@handle_errors
+def bench_scale_episodes_cmd(
+    episodes: Annotated[int, typer.Option(help="Tiny episodes in the store (1000; 10000 and 100000 take long).",
+                                          min=2, max=1_000_000)] = 1000,
+    frames: Annotated[int, typer.Option(help="Frames per episode (JPEG).", min=2, max=1000)] = 10,
+    size: Annotated[int, typer.Option(help="Frame size (square).", min=16, max=512)] = 32,
+    profile: Annotated[bool, typer.Option("--profile", help="Add each stage's top functions (cProfile).")] = False,
+    top: Annotated[int, typer.Option(help="Functions listed per stage with --profile.", min=1, max=200)] = 12,
+    compare_index: Annotated[bool, typer.Option("--compare-index", help="Then time the reading stages with the "
+                                                "metadata index off and on, interleaved (best of --repeats).")] = False,
+    repeats: Annotated[int, typer.Option(help="Interleaved repeats of --compare-index.", min=1, max=20)] = 2,
+    workdir: Annotated[Path | None, typer.Option(help="Where to build the data (default: a temp folder).")] = None,
+    keep: Annotated[bool, typer.Option("--keep", help="Keep the generated data and store.")] = False,
+    as_json: JsonOpt = False,
+) -> None:
+    """A store of many tiny episodes: per stage (ingest, flow, their reruns with nothing to do, inspect, status,
+    verify, the streamed loader's start-up) the time and file operations per episode, and files per episode.
+
+    The per-episode constants of the layout, not pixel work: compare runs at 1k and 10k episodes to see how
+    each stage grows.
+
+    Example:
+        sofdata bench scale-episodes --episodes 1000 --profile
+    """
+    from sofdata.bench.scale_episodes import bench_scale_episodes
+
+    r = bench_scale_episodes(episodes=episodes, frames=frames, size=size, profile=profile, top=top,
+                             compare_index=compare_index, repeats=repeats, workdir=workdir, keep=keep, on_progress=None if as_json else out.print)
+    if as_json:
+        out.print_json(json.dumps(r.as_dict(), default=float))
+        return
+    out.print(f"{r.episodes} episodes of {r.frames} frames {r.size}x{r.size}: {r.store_files} files "
+              f"({r.store_files / r.episodes:.1f} per episode; by part {r.files_by_part}), "
+              f"{r.store_bytes / 2**20:.1f} MB")
+    out.print(f"{'stage':14s} {'seconds':>9s} {'ms/episode':>11s} {'file ops/ep':>12s} {'files/ep':>9s}  file ops",
+              markup=False, highlight=False)
+    for name, row in r.stages.items():
+        files = f"{row.files_per_episode:.1f}" if row.files_per_episode is not None else "-"
+        ops = ", ".join(f"{k} {v / r.episodes:.1f}" for k, v in sorted(row.file_ops.items()))
+        out.print(f"{name:14s} {row.seconds:9.2f} {row.ms_per_episode:11.2f} {row.file_ops_per_episode:12.1f} "
+                  f"{files:>9s}  {ops}", markup=False, highlight=False)
+    for name, ab in r.index_ab.items():
+        off, on = ab["off"], ab["on"]
+        out.print(f"{name:14s} metadata index off {off['ms_per_episode']:8.3f} ms/ep {off['file_ops_per_episode']:6.1f} "
+                  f"ops/ep; on {on['ms_per_episode']:8.3f} ms/ep {on['file_ops_per_episode']:6.1f} ops/ep; "
+                  f"off/on {ab['off_over_on']:.2f}x", markup=False, highlight=False)
+    for name, row in r.stages.items():
+        if row.profile:
+            out.print(f"profile of {name}:", markup=False, highlight=False)
+            for line in row.profile:
+                out.print(f"  {line}", markup=False, highlight=False)

@@ -272,11 +272,30 @@ def _fixed_scale_decode(codec: Any, chunk: np.ndarray) -> np.ndarray:
     return codec.decode(chunk).reshape(chunk.shape)
 
 
+def _open_sync(array_dir: Path) -> Any:
+    """The array as ``zarr.open_array(mode="r")`` opens it, its zarr.json read and parsed in this thread: zarr's
+    own open goes through its event loop thread (measured 10.5 ms of the 13.8 ms per episode of a streamed
+    loader's start-up on a loaded machine). None where anything is unusual: zarr then opens it itself."""
+    try:
+        from zarr.core.array import Array, AsyncArray
+        from zarr.storage import LocalStore, StorePath
+
+        doc = json.loads((array_dir / "zarr.json").read_bytes())
+        if not isinstance(doc, dict) or doc.get("zarr_format") != 3 or doc.get("node_type") != "array":
+            return None
+        store_path = StorePath(LocalStore(str(array_dir), read_only=True), "")
+        return Array(AsyncArray(metadata=doc, store_path=store_path))
+    except Exception:  # noqa: BLE001 - the reasons are zarr's to give
+        return None
+
+
 def open_checked(array_dir: Path, label: str, record: dict[str, Any] | None) -> CheckedArray:
     import zarr
 
     try:
-        array = zarr.open_array(str(array_dir), mode="r")
+        array = _open_sync(array_dir)
+        if array is None:
+            array = zarr.open_array(str(array_dir), mode="r")
     except Exception as err:  # noqa: BLE001 - missing or damaged array metadata
         if not (array_dir / "zarr.json").exists():
             raise DamagedDataError(f"{label}: array is missing ({array_dir})") from None
@@ -327,6 +346,9 @@ def check_array(array_dir: Path, record: dict[str, Any] | None, label: str) -> A
         out.problems.append(f"{label}: {meta.num_chunks} chunks in the metadata, {record.get('chunks')} when committed")
     if record is None:
         out.unchecked.append(f"{label}: no chunk record (committed before records), missing chunks read as zeros")
+    image_coded = meta.codecs == (layout.IMAGE_CODEC_NAME,)
+    if image_coded:
+        from sofdata.store.frame_codec import decode_image
     if layout.IMAGE_CODEC_NAME in meta.codecs:
         # image-coded frames: each chunk file is a whole JPEG/PNG (so plain image readers can open it),
         # with no checksum of ours; decoding it is the check
@@ -351,6 +373,12 @@ def check_array(array_dir: Path, record: dict[str, Any] | None, label: str) -> A
         if meta.checksummed:
             if len(data) < layout.CHECKSUM_BYTES or _crc32c(data[:-4]) != data[-4:]:
                 out.problems.append(f"{label}: chunk {key} fails its crc32c checksum")
+        elif image_coded:  # what the sofdata.image codec does with it, in this thread (zarr's read of each
+            # one-frame chunk through its event loop was ~6 ms of verify's 68 ms per 10-frame episode, loaded)
+            try:
+                decode_image(data).reshape(meta.chunks)
+            except Exception as err:  # noqa: BLE001
+                out.problems.append(f"{label}: chunk {key} cannot be decoded ({type(err).__name__})")
         else:
             if decoded is None:
                 import zarr

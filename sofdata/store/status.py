@@ -32,4 +32,5 @@ def store_status(path: str | Path) -> list[dict[str, Any]]:
             state = "missing" if have == 0 else ("stale" if stale or have < len(eps) else "done")
             rows.append({"stage": f"{kind}:{v.name}", "state": state, "ran_at": v.record.get("created_at"),
                          "summary": {"episodes": f"{have}/{len(eps)}", "stale": stale}})
+    st.save_index()  # the lineages read above: one stat each next time
     return rows

@@ -18,6 +18,8 @@ from sofdata.errors import DamagedDataError, ProductError, StoreError, item_line
 from sofdata.store import layout
 from sofdata.store.frame_codec import FrameCodec, read_frames
 from sofdata.store.frames import as_hw, resize_frames
+from sofdata.store.index import MetadataIndex
+from sofdata.store.index import enabled as index_enabled
 from sofdata.store.integrity import CheckedArray, open_checked, read_json
 from sofdata.store.writer import (
     EpisodeWriter,
@@ -182,7 +184,8 @@ class Episode:
     def product_lineage(self, kind: str, version: str) -> dict[str, Any] | None:
         """The product's lineage; None when absent or damaged (a damaged product is then computed again)."""
         try:
-            return _read_attrs(layout.product_dir(self.store.root, self.id, kind, version))
+            return self.store._attrs(self.id, f"{kind}/{version}",
+                                     layout.product_dir(self.store.root, self.id, kind, version))
         except DamagedDataError as err:
             log.warning("%s: the %s product is treated as absent (run `sofdata verify`)", err, kind)
             return None
@@ -197,7 +200,7 @@ class Episode:
             raise ProductError(
                 f"episode {self.id} has no {kind} version {version!r}; run the {kind} stage first"
             )
-        lineage = _read_attrs(path) or {}
+        lineage = self.store._attrs(self.id, f"{kind}/{version}", path) or {}
         record = (lineage.get(layout.INTEGRITY_KEY) or {}).get("arrays", {})
         return open_checked(path / array, f"episode {self.id}: {kind} {version}/{array}",
                             record.get(array, {}) if record else None)
@@ -223,6 +226,15 @@ class Store:
     def __init__(self, root: Path, meta: dict[str, Any]) -> None:
         self.root = root
         self.meta = meta
+        self._index = MetadataIndex(root) if index_enabled() else None
+
+    def _attrs(self, episode_id: str, rel: str, group_dir: Path) -> dict[str, Any] | None:
+        """``attrs['sofdata']`` of an episode (``rel`` "") or of one of its products (``rel`` "kind/version"),
+        through the metadata index (``store/index.py``): one stat while the zarr.json is unchanged."""
+        if self._index is None:
+            return _read_attrs(group_dir)
+        return self._index.attrs(episode_id, rel, group_dir, _read_attrs)
+
 
     def __repr__(self) -> str:
         return f"Store({str(self.root)!r})"
@@ -237,9 +249,10 @@ class Store:
         with one line in ``errors`` when that list is given; else, listing all, with one warning naming it
         (`sofdata verify` reports it); asked for by id without ``errors``, it is an error."""
         out = []
-        for eid in ids if ids is not None else self.episode_ids():
+        listed = self.episode_ids() if ids is None else None
+        for eid in ids if ids is not None else listed:
             try:
-                meta = _read_attrs(layout.episode_dir(self.root, eid))
+                meta = self._attrs(eid, "", layout.episode_dir(self.root, eid))
             except StoreError as err:
                 if errors is not None:
                     errors.append(item_line(f"episode {eid}", str(err)))
@@ -253,7 +266,16 @@ class Store:
                     raise StoreError(f"no episode {eid!r} in {self.root}")
                 continue
             out.append(Episode(self, eid, meta))
+        if self._index is not None and listed is not None:  # a whole listing: the index is written (entries
+            self._index.load_all()                          # of deleted episodes dropped)
+            self._index.forget(set(listed))
+            self._index.save()
         return out
+
+    def save_index(self) -> None:
+        """Write what the metadata index learnt (a whole listing does it itself; stages at their end)."""
+        if self._index is not None:
+            self._index.save()
 
     def episode(self, episode_id: str) -> Episode:
         if not layout.is_valid_id(episode_id):
@@ -409,6 +431,7 @@ class Store:
                     "proxies": ep.product_names(layout.PROXIES),
                 }
             )
+        self.save_index()
         return {
             "schema_version": self.meta.get("schema_version"),
             "path": str(self.root),
@@ -420,7 +443,27 @@ class Store:
         }
 
     def disk_bytes(self) -> int:
-        return sum(p.stat().st_size for p in self.root.rglob("*") if p.is_file())
+        """Bytes of every file under the store (one scandir per folder and one lstat per file, no pathlib:
+        the walk with ``Path.rglob`` took 19 ms per episode of 25 files)."""
+        return _tree_bytes(str(self.root))
+
+
+def _tree_bytes(top: str) -> int:
+    total, stack = 0, [top]
+    while stack:
+        try:
+            with os.scandir(stack.pop()) as it:
+                for entry in it:
+                    try:
+                        if entry.is_dir(follow_symlinks=False):
+                            stack.append(entry.path)
+                        elif entry.is_file(follow_symlinks=False):
+                            total += entry.stat(follow_symlinks=False).st_size
+                    except OSError:
+                        continue
+        except OSError:
+            continue
+    return total
 
 
 def _check_meta(root: Path, meta: dict[str, Any] | None) -> dict[str, Any]:

@@ -341,23 +341,61 @@ class ImageFrameWriter:
                 data = encode_image(np.asarray(frames[i]), self.encode_with)
                 fmt = self.encode_with.name
             path = chunk_path(self.dir, self.rows)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(data)
+            _make_chunk_dirs(path.parent, self.dir)
+            with open(path, "wb") as f:
+                f.write(data)
             self.formats[fmt] = self.formats.get(fmt, 0) + 1
             self.rows += 1
         return True
 
-    def finish(self, group: zarr.Group, shape: tuple[int, int, int]) -> dict[str, Any]:
+    def finish(self, shape: tuple[int, int, int]) -> dict[str, Any]:
         """Write the array's zarr.json over the chunk files; returns the episode metadata entries."""
         if self.mode != "image":
             return {"frame_codec": RAW}
         t, h, w = shape
         main = max(self.formats, key=self.formats.get) if self.formats else "png"
-        quality = self.encode_with.quality
-        group.create_array(layout.FRAMES, shape=(t, h, w, 3), dtype=np.uint8, chunks=(1, h, w, 3),
-                           serializer=ImageCodec(format=main, quality=quality), compressors=None, fill_value=0,
-                           attributes={layout.META_KEY: {"frame_codec": self.applied, "formats": self.formats}})
+        doc = _image_array_doc((t, h, w), main, self.encode_with.quality, self.applied,
+                               tuple(sorted(self.formats.items())))
+        with open(self.dir / "zarr.json", "wb") as f:
+            f.write(doc)
         return {"frame_codec": self.applied, "frame_formats": dict(self.formats)}
+
+
+@functools.lru_cache(maxsize=64)
+def _image_array_doc(shape: tuple[int, int, int], main: str, quality: int | None, applied: str,
+                     formats: tuple[tuple[str, int], ...]) -> bytes:
+    """The zarr.json of image-coded frames as ``zarr.create_array`` writes it (made in memory once per shape:
+    creating it in the store through zarr's event loop cost about 13 ms per episode on a loaded machine)."""
+    from zarr.core.buffer import default_buffer_prototype
+
+    t, h, w = shape
+    array = zarr.create_array(store=zarr.storage.MemoryStore(), shape=(t, h, w, 3), dtype=np.uint8,
+                              chunks=(1, h, w, 3), serializer=ImageCodec(format=main, quality=quality),
+                              compressors=None, fill_value=0,
+                              attributes={layout.META_KEY: {"frame_codec": applied, "formats": dict(formats)}})
+    return array.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+
+
+def _make_chunk_dirs(folder: Path, array_dir: Path) -> None:
+    """The folders of a one-frame chunk (frames/c/<t>/0/0): made top down, once each (``mkdir(parents=True)``
+    first fails on the deepest and climbs: about 8 mkdir calls per frame instead of 3)."""
+    try:
+        os.mkdir(folder)
+        return
+    except FileExistsError:
+        return
+    except FileNotFoundError:
+        pass
+    rel = folder.relative_to(array_dir).parts
+    here = str(array_dir)
+    for part in rel:
+        here = os.path.join(here, part)
+        try:
+            os.mkdir(here)
+        except FileExistsError:
+            pass
+        except FileNotFoundError:
+            os.makedirs(here, exist_ok=True)
 
 
 def _same_as_decoded(data: bytes, frame: np.ndarray) -> bool:
@@ -381,6 +419,8 @@ class EpisodeWriter(_StagedGroup):
     ``commit``) discards everything written.
     """
 
+    direct = True  # zarr opens the staged group only for raw (Blosc) frames and unusual arrays
+
     def __init__(self, root: Path, episode_id: str, meta: dict[str, Any], *,
                  frame_codec: str | FrameCodec = SOURCE, lossy_fallback: str | None = None) -> None:
         if not layout.is_valid_id(episode_id):
@@ -389,14 +429,14 @@ class EpisodeWriter(_StagedGroup):
         super().__init__(root, episode_id)
         self.episode_id = episode_id
         self.meta = dict(meta)
-        self._frames = self._buffer(layout.FRAMES, layout.FRAME_CHUNK_T, layout.IMAGE_CODEC)
+        self._frames: _ArrayBuffer | None = None  # raw frames, made on the first raw chunk
         self._images = ImageFrameWriter(self.path / layout.FRAMES, codec, lossy_fallback)
         self._timestamps: list[np.ndarray] = []
         self._shape: tuple[int, int] | None = None
 
     @property
     def num_frames(self) -> int:
-        return self._frames.rows + self._images.rows
+        return (self._frames.rows if self._frames is not None else 0) + self._images.rows
 
     @property
     def timestamps(self) -> np.ndarray:
@@ -417,9 +457,19 @@ class EpisodeWriter(_StagedGroup):
             )
         if len(frames):
             if not self._images.append(frames):
+                if self._frames is None:
+                    self._frames = self._buffer(layout.FRAMES, layout.FRAME_CHUNK_T, layout.IMAGE_CODEC)
                 self._frames.append(np.asarray(frames))
             self._timestamps.append(timestamps)
             self._shape = frames.shape[1:3]
+
+    def _rows_of(self, name: str) -> int | None:
+        """Rows of a staged array (None when it was not written), from its zarr.json."""
+        try:
+            doc = json.loads((self.path / name / "zarr.json").read_bytes())
+        except FileNotFoundError:
+            return None
+        return int(doc["shape"][0])
 
     def set_actions(self, actions: np.ndarray, *, heldout: bool = False) -> None:
         """(T,A) float32 actions aligned to frames; ``heldout`` keeps them out of training."""
@@ -453,13 +503,13 @@ class EpisodeWriter(_StagedGroup):
             raise StoreError(f"episode {self.episode_id}: no frames")
         timestamps = self.timestamps
         for name in (layout.ACTIONS, layout.HELDOUT_ACTIONS):
-            if name in self.group and self.group[name].shape[0] not in (t, t - 1):
-                n = self.group[name].shape[0]
+            n = self._rows_of(name)
+            if n is not None and n not in (t, t - 1):
                 self.abort()
                 raise StoreError(f"episode {self.episode_id}: {t} frames but {n} {name} rows")
         self._write_whole(layout.TIMESTAMPS, timestamps, 4096)
         h, w = self._shape  # type: ignore[misc]
-        frame_meta = self._images.finish(self.group, (t, int(h), int(w)))
+        frame_meta = self._images.finish((t, int(h), int(w)))
         if frame_meta.get("frame_codec", RAW) != RAW:
             require_schema(self.root, layout.SCHEMA_VERSION)
         meta = {
@@ -639,6 +689,13 @@ def require_schema(root: Path, version: int) -> dict[str, Any] | None:
 
     Episodes written under an older version stay valid (they lack ``frame_codec``: raw frames).
     """
+    try:  # the common case, once per episode commit: already there (zarr's open of the root cost ~4 ms)
+        current = (json.loads((Path(root) / layout.GROUP_META).read_bytes()).get("attributes", {})
+                   .get(layout.META_KEY, {}).get("schema_version"))
+        if isinstance(current, int) and current >= version:
+            return None
+    except (OSError, ValueError, AttributeError):
+        pass  # zarr reads it below and says what is wrong
     group = zarr.open_group(str(root), mode="a")
     old = dict(group.attrs.get(layout.META_KEY) or {})
     current = int(old.get("schema_version") or 1)

@@ -89,3 +89,4 @@ def writing(store: Store, stage: str) -> Iterator[list[str]]:
         yield others
     finally:
         me.unlink(missing_ok=True)
+        store.save_index()

@@ -1,0 +1,24 @@
+"""`sofdata bench scale-episodes` at a small size: every stage runs on a real store and the counts hold."""
+
+import json
+
+
+def test_bench_scale_episodes_smoke_reports_every_stage(cli, tmp_path):
+    n = 6
+    doc = json.loads(cli("bench", "scale-episodes", "--episodes", n, "--frames", 3, "--size", 16,
+                         "--workdir", tmp_path / "w", "--json").output)
+    assert doc["episodes"] == n
+    stages = doc["stages"]
+    assert list(stages) == ["ingest", "ingest_rerun", "flow", "flow_rerun", "inspect", "status", "verify",
+                            "loader_start"]
+    for row in stages.values():
+        assert row["seconds"] > 0 and row["ms_per_episode"] > 0
+        assert sum(row["file_ops"].values()) > 0  # every stage reads the store
+    # the writing stages commit by renames and leave files; ingest keeps each JPEG frame as a file of its own
+    assert stages["ingest"]["file_ops"]["rename"] >= n
+    assert stages["ingest"]["files_per_episode"] >= 4
+    assert stages["flow"]["files_per_episode"] > stages["ingest"]["files_per_episode"]
+    assert "rename" not in stages["ingest_rerun"]["file_ops"] and "rename" not in stages["flow_rerun"]["file_ops"]
+    assert doc["store_files"] == round(stages["flow"]["files_per_episode"] * n)
+    assert doc["files_by_part"]["episodes"] >= n * 4
+    assert not (tmp_path / "w" / "tiny.zarr").exists()  # removed without --keep
