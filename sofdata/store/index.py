@@ -17,7 +17,7 @@ a lookup costs one ``stat`` and re-reads the file when that ``stat`` differs. It
 - the index is split in ``SHARDS`` files by a hash of the episode id, written only when changed, each
   by write-then-rename; two processes writing the same shard lose one's additions, never correctness.
 
-Disabled with ``SOFDATA_STORE_INDEX=0`` (every lookup reads the file, as before the index).
+Off unless ``SOFDATA_STORE_INDEX=1`` (see ``enabled``): without it every lookup reads the file.
 """
 
 from __future__ import annotations
@@ -42,7 +42,11 @@ Stamp = list[int]
 
 
 def enabled() -> bool:
-    return os.environ.get("SOFDATA_STORE_INDEX", "1").strip().lower() not in ("0", "off", "false", "no")
+    """Opt-in (``SOFDATA_STORE_INDEX=1``): measured on a local disk at 1k episodes, interleaved in one run,
+    it made ``status`` 1.8x and an ingest rerun 1.16x faster but a flow rerun 0.88x (the shards' JSON is the
+    same JSON as the files', so it saves only the open and read calls). Meant for filesystems where opening
+    a file costs far more than a ``stat`` (network mounts; not measured here)."""
+    return os.environ.get("SOFDATA_STORE_INDEX", "0").strip().lower() in ("1", "on", "true", "yes")
 
 
 def _stamp(path: str) -> Stamp | None:

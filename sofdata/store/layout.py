@@ -31,9 +31,9 @@ A store is a Zarr v3 hierarchy in a local directory ``NAME.zarr``::
         skills/<version>/zarr.json      version record: tokenizer checkpoint hash, flow version
       sources/<key>.json                 one record per fully ingested source file (fast rerun)
       .staging/                          work in progress; never read as data
-      .index/episodes-<k>.json           metadata index: a cache of the episodes' and products' attrs,
-                                         each with the stat of its zarr.json (see index.py); never the
-                                         truth, ignored when missing or stale
+      .index/episodes-<k>.json           opt-in metadata index (SOFDATA_STORE_INDEX=1): a cache of the
+                                         episodes' and products' attrs, each with the stat of its
+                                         zarr.json (see index.py); never the truth, ignored when stale
 
 Crash safety: everything an episode or a product holds is written under
 ``.staging/<unique>/`` and becomes visible with ONE ``os.rename`` into its final

@@ -23,6 +23,11 @@ def _flow(store, eid, version="v1", value=1.0):
         pw.commit({"config_hash": "c", "episode_committed_at": store.episode(eid).meta["committed_at"]})
 
 
+@pytest.fixture(autouse=True)
+def index_on(monkeypatch):
+    monkeypatch.setenv("SOFDATA_STORE_INDEX", "1")  # opt-in (index.enabled)
+
+
 @pytest.fixture
 def trusting(monkeypatch):
     """Entries are trusted at once (no waiting out the racy window of freshly written files)."""
