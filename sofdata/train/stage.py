@@ -15,7 +15,14 @@ from sofdata.errors import ConfigError
 from sofdata.train.ddp import is_main_process
 from sofdata.train.kernels import kernel_record, training_threads
 from sofdata.train.runs import has_checkpoint, write_report
-from sofdata.train.trainer import Cadence, DataState, LoopConfig, LoopResult, train_loop
+from sofdata.train.trainer import (
+    Cadence,
+    DataState,
+    LoopConfig,
+    LoopResult,
+    deterministic_here,
+    train_loop,
+)
 
 LogFn = Callable[[dict[str, Any]], None]
 
@@ -59,7 +66,7 @@ def run_training_stage(
     loop = loop or loop_config(cfg, steps, seed, precision, checkpoint=checkpoint)
     loop.threads = training_threads(loop.threads)
     if is_main_process():  # the kernels and threads decide the floats: a rerun elsewhere is compared on them
-        kernels = {**kernel_record(), "threads": loop.threads, "deterministic_algorithms": True}
+        kernels = {**kernel_record(), "threads": loop.threads, "deterministic_algorithms": deterministic_here(device)}
         (out_dir / "config.json").write_text(json.dumps({"config": cfg.to_dict(), "data": lineage,
                                                          "kernels": kernels}, indent=2))
     res = train_loop(kind=kind, model=model, loss=loss, evaluate=evaluate, num_samples=num_samples,

@@ -150,18 +150,26 @@ class LoopResult:
 def train_loop(**kwargs: Any) -> LoopResult:
     """Train ``model`` for ``loop.steps`` steps (see ``_train_loop``) on a fixed number of intra-op threads
     (``loop.threads``, resolved by ``kernels.training_threads`` and written back into ``loop``, so the
-    checkpoint records it) with torch's deterministic algorithms on; both are restored afterwards."""
+    checkpoint records it) with torch's deterministic algorithms on where they were measured cheap (on the
+    CPU: 1.02x; on a GPU they need cuBLAS settings and cost unmeasured, so they stay off); both are
+    restored afterwards."""
     loop: LoopConfig = kwargs["loop"]
     loop.threads = training_threads(loop.threads)
     before_threads, before_det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     before_warn = torch.is_deterministic_algorithms_warn_only_enabled()
     torch.set_num_threads(loop.threads)
-    torch.use_deterministic_algorithms(True, warn_only=True)
+    if deterministic_here(kwargs["device"]):
+        torch.use_deterministic_algorithms(True, warn_only=True)
     try:
         return _train_loop(**kwargs)
     finally:
         torch.set_num_threads(before_threads)
         torch.use_deterministic_algorithms(before_det, warn_only=before_warn)
+
+
+def deterministic_here(device: torch.device) -> bool:
+    """Whether training on ``device`` runs torch's deterministic algorithms (the CPU only)."""
+    return torch.device(device).type == "cpu"
 
 
 def _train_loop(

@@ -17,7 +17,7 @@ import yaml
 import sofdata
 from sofdata.errors import ConfigError
 from sofdata.train.kernels import MODES, PINNED, apply_pins, kernel_record, training_threads
-from sofdata.train.trainer import LoopConfig, train_loop
+from sofdata.train.trainer import LoopConfig, deterministic_here, train_loop
 
 PROBE = ("import os, sofdata, torch; from sofdata.train.kernels import kernel_record; "
          "import json; print(json.dumps(kernel_record()))")
@@ -65,6 +65,18 @@ def test_the_recorded_thread_count_is_the_one_used(tmp_path):
     assert seen == [1] * 4
     assert torch.get_num_threads() == before and not torch.are_deterministic_algorithms_enabled()
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["loop"]["threads"] == 1
+    modes: list[bool] = []
+
+    def loss_det(net, rows):
+        modes.append(torch.are_deterministic_algorithms_enabled())
+        return loss(net, rows)
+
+    (tmp_path / "det").mkdir()
+    train_loop(kind="t", model=torch.nn.Linear(2, 1), loss=loss_det, evaluate=lambda m: {}, num_samples=16,
+               loop=LoopConfig(steps=2, batch=4, lr=1e-2), run_dir=tmp_path / "det", device=torch.device("cpu"),
+               extra_state={})
+    assert modes == [True, True] and not torch.are_deterministic_algorithms_enabled()
+    assert not deterministic_here(torch.device("meta"))  # off the CPU they stay off (cost unmeasured)
     with pytest.raises(ConfigError, match="threads must be >= 1"):
         LoopConfig(steps=4, batch=4, lr=1e-2, threads=0)
 
@@ -86,7 +98,7 @@ def test_threads_from_the_environment_reach_the_run_record(tmp_path, cli, monkey
     assert r.exit_code != 0 and "SOFDATA_TRAIN_THREADS='two'" in r.output and "Traceback" not in r.output
     monkeypatch.delenv("SOFDATA_TRAIN_THREADS")
     assert training_threads() == torch.get_num_threads()
-    import sofdata.train.kernels as kernels
+    from sofdata.train import kernels
 
     monkeypatch.setitem(kernels._state, "mode", "fastest")  # as if SOFDATA_KERNELS=fastest at import
     r = cli("train-tokenizer", "--store", tmp_path / "s.zarr", "--out", tmp_path / "tok3", "--preset", "tiny",
