@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from sofdata.errors import DamagedDataError, ProductError
+from sofdata.sources.base import portable_id
 from sofdata.store import Episode, Store
 from sofdata.store.frames import take_padded
 
@@ -26,7 +27,9 @@ log = logging.getLogger(__name__)
 def split_episodes(episodes: list[Episode], val_fraction: float = 0.1, seed: int = 0) -> tuple[list[str], list[str]]:
     """Seeded episode-level split, per task, keeping at least one episode in each side.
 
-    Each episode gets a key from (seed, episode id) alone, and a task's lowest-key episodes are held out.
+    Each episode gets a key from (seed, portable episode id) alone (the id without the hash of its
+    source file's absolute path, ``sources.base.portable_id``: the same files under another folder split
+    the same way, and both lists come in portable-id order), and a task's lowest-key episodes are held out.
     So the splits of two models with the same seed are nested: the episodes held out from the skill policy
     (all episodes, 10%) that are labeled are a prefix of those held out from Flow2Action and BC (labeled
     episodes, 20%), or the other way round, and the offline decomposition can score episodes held out from
@@ -37,11 +40,17 @@ def split_episodes(episodes: list[Episode], val_fraction: float = 0.1, seed: int
     validation at all, one training episode is moved there (when there are two or more).
     """
     by_task: dict[str, list[str]] = defaultdict(list)
+    portable: dict[str, str] = {}
     for ep in episodes:
         by_task[ep.task or ep.language].append(ep.id)
+        portable[ep.id] = portable_id(ep.id, ep.meta.get("source"))
+
+    def order_key(i: str) -> tuple[str, str]:
+        return portable[i], i
+
     train, val = [], []
     for task in sorted(by_task):
-        order = sorted(by_task[task], key=lambda i: (zlib.crc32(f"{seed}\0{i}".encode()), i))
+        order = sorted(by_task[task], key=lambda i: (zlib.crc32(f"{seed}\0{portable[i]}".encode()), *order_key(i)))
         n_val = max(1, int(round(val_fraction * len(order)))) if len(order) >= 2 else 0
         val += order[:n_val]
         train += order[n_val:]
@@ -49,7 +58,7 @@ def split_episodes(episodes: list[Episode], val_fraction: float = 0.1, seed: int
         val.append(train.pop())
     if not train and val:
         train.append(val.pop())
-    return sorted(train), sorted(val)
+    return sorted(train, key=order_key), sorted(val, key=order_key)
 
 
 def resize_flow(flow: np.ndarray, size: int) -> np.ndarray:

@@ -109,10 +109,27 @@ class FileSource:
         return file_fingerprint(path)
 
 
+def path_tag(path: str | Path) -> str:
+    """The short hash of a resolved source path that file units put in their episode ids (so two files
+    of the same name in different folders get different ids)."""
+    return hashlib.sha256(str(path).encode()).hexdigest()[:6]
+
+
+def portable_id(episode_id: str, source: str | None) -> str:
+    """An episode id without the hash of its source's absolute path: the same files read from another
+    folder (or machine) give the same portable id. Ids with no such tag (simulated sources) are returned
+    as they are."""
+    if not source:
+        return episode_id
+    tag = f"-{path_tag(source)}"
+    head, dot, rest = episode_id.partition(".")
+    return (head.replace(tag, "", 1) + dot + rest) if tag in head else episode_id
+
+
 def file_unit(source: str, path: Path) -> Unit:
-    """A unit for a file: id prefix = sanitized stem + a short hash of the absolute path."""
+    """A unit for a file: id prefix = sanitized stem + a short hash of the absolute path (``path_tag``)."""
     path = path.expanduser().resolve()
-    tag = hashlib.sha256(str(path).encode()).hexdigest()[:6]
+    tag = path_tag(path)
     stem = path.name.split(".")[0] if path.is_file() else path.name
     return Unit(source=source, path=str(path), name=f"{sanitize_id(stem)}-{tag}")
 

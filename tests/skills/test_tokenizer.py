@@ -93,13 +93,40 @@ def test_split_is_seeded_and_keeps_both_sides(syn):
     assert split_episodes(eps[:2], 0.1, 0)[1] or split_episodes(eps[:2], 0.1, 0)[0]
 
 
+def test_split_does_not_depend_on_the_folder_of_the_files(tmp_path, cli):
+    """File sources put a hash of the absolute path in episode ids; the split ignores it, so the same
+    videos copied to another folder give the same training and validation episodes, in the same order."""
+    from fixtures import gradient_frames, write_video
+
+    from sofdata.sources.base import portable_id
+
+    for folder in ("here", "elsewhere/deeper"):
+        (tmp_path / folder).mkdir(parents=True)
+        for k in range(12):
+            write_video(tmp_path / folder / f"clip{k:02d}.mkv", gradient_frames(3, seed=k), fps=10)
+        cli("ingest", "video", tmp_path / folder, "--store", tmp_path / f"{folder.replace('/', '_')}.zarr",
+            "--language", "wave")
+    splits, ids = [], []
+    for name in ("here", "elsewhere_deeper"):
+        eps = sofdata.open_store(tmp_path / f"{name}.zarr").episodes()
+        ids.append({e.id for e in eps})
+        split = split_episodes(eps, 0.25, seed=1)
+        by_id = {e.id: e for e in eps}
+        splits.append(tuple([portable_id(i, by_id[i].meta["source"]) for i in side] for side in split))
+    assert ids[0].isdisjoint(ids[1])  # the ids themselves differ (the path hash keeps files apart)...
+    assert splits[0] == splits[1]  # ...the split does not
+    train, val = splits[0]
+    assert len(val) == 3 and sorted(train + val) == [f"clip{k:02d}" for k in range(12)]
+    assert train == sorted(train) and val == sorted(val)
+
+
 def test_splits_of_a_subset_are_nested():
     """Models trained with one seed on all episodes (10% held out) and on the labeled third (20%) hold out nested
     sets, so some labeled episodes are held out from both (what the offline decomposition scores)."""
 
     class Ep:
         def __init__(self, i: str, task: str) -> None:
-            self.id, self.task, self.language = i, task, ""
+            self.id, self.task, self.language, self.meta = i, task, "", {}
 
     full = [Ep(f"{t}-{k:03d}", t) for t in ("a", "b", "c") for k in range(30)]
     labeled = [e for e in full if int(e.id[-3:]) % 3 == 0]
