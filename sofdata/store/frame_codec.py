@@ -1,23 +1,42 @@
-"""Compact frame storage: one JPEG/PNG image per zarr chunk, and the zarr 3 codec that decodes it.
+"""Compact frame storage: JPEG/PNG images as zarr chunks, packed into few files, and the zarr 3 codec that decodes them.
 
 An episode's ``frames`` array keeps its shape and dtype ((T,H,W,3) uint8 RGB)
-whatever the frame codec. With an image codec the array has chunks of one
-frame, no compressor, and the ``sofdata.image`` array->bytes codec: every
-chunk file (``frames/c/<t>/0/0/0``) is one complete JPEG or PNG file. With the
-``source`` codec those files are the source's own bytes (a BridgeData
-``im_<t>.jpg``, a ROS ``CompressedImage.data``), byte for byte.
+whatever the frame codec. With an image codec every frame is one zarr chunk of
+shape (1,H,W,3) coded by the ``sofdata.image`` array->bytes codec: one complete
+JPEG or PNG file. With the ``source`` codec those are the source's own bytes (a
+BridgeData ``im_<t>.jpg``, a ROS ``CompressedImage.data``, an RLDS record's
+JPEG), byte for byte. Two layouts hold these chunks; the array's ``zarr.json``
+says which:
+
+- **packed** (schema 3, what new episodes get): the frames array is sharded
+  (zarr 3 ``sharding_indexed`` codec): frames ``[k*S, (k+1)*S)`` are the inner
+  chunks of one file ``frames/c/<k>/0/0/0``, S = the whole episode up to
+  ``FRAME_SHARD_MAX`` frames (so an episode of up to that many frames is ONE
+  frame file). Each inner chunk is the image's bytes followed by their crc32c
+  (inner codecs ``sofdata.image``, ``crc32c``); the file ends with the shard
+  index: S pairs (offset, nbytes) as little-endian uint64 in frame order
+  ((2^64-1, 2^64-1) for a frame not stored), then the crc32c of those 16*S bytes
+  (4 bytes, little-endian), as the zarr 3 sharding spec lays it out
+  (index_location "end"). Frame t's image is
+  ``shard[offset : offset + nbytes - 4]``.
+- **files** (schema 2, stores written before packing, or
+  ``SOFDATA_FRAME_LAYOUT=files``): one chunk per file, ``frames/c/<t>/0/0/0``
+  is the plain JPEG/PNG file, no checksum.
 
 Reading without sofdata's ``Episode.frames()``:
 
 - with zarr: ``import sofdata.store`` (or install sofdata, which registers the
   codec through the ``zarr.codecs`` entry point), then
-  ``zarr.open_array("NAME.zarr/episodes/<id>/frames")[t]`` -> (H,W,3) RGB;
-- with no zarr at all: ``cv2.imread("NAME.zarr/episodes/<id>/frames/c/<t>/0/0/0")``
-  (BGR, as OpenCV returns it) or any image library: the file is a plain JPEG/PNG.
+  ``zarr.open_array("NAME.zarr/episodes/<id>/frames")[t]`` -> (H,W,3) RGB, either layout;
+- with no zarr at all: ``frame_bytes(array_dir, t)`` shows the arithmetic (read
+  the last 16*S+4 bytes of the shard, take entry t % S); the bytes are a plain
+  JPEG/PNG for ``cv2.imdecode`` or any image library. In the files layout,
+  ``cv2.imread("NAME.zarr/episodes/<id>/frames/c/<t>/0/0/0")`` (BGR).
 
-``Episode.frames()`` reads the chunk files directly (one ``read`` + one
-``cv2.imdecode`` per frame, decoded straight into the output array), which is
-what makes random frame reads run at the speed of bare JPEG decoding.
+``Episode.frames()`` reads the frame bytes directly (one read per frame range
+of a shard, its index read once per episode handle, one ``cv2.imdecode`` per
+frame decoded straight into the output array), which is what makes random frame
+reads run at the speed of bare JPEG decoding.
 """
 
 from __future__ import annotations
@@ -240,6 +259,253 @@ def read_frames(array_dir: Path | str, shape: tuple[int, int], start: int, stop:
             out = np.empty((n, oh, ow, 3), np.uint8)
         out[i] = img
     return out if out is not None else np.empty((0, oh, ow, 3), np.uint8)
+
+
+# -- packed frames (sharding_indexed) ------------------------------------------------------------------
+_NO_CHUNK = np.uint64(2**64 - 1)  # an index entry of a chunk not stored: offset and nbytes both 2^64-1
+
+
+def _crc32c(data: Any) -> bytes:
+    import google_crc32c
+
+    return int(google_crc32c.value(data)).to_bytes(4, "little")
+
+
+def shard_path(array_dir: Path | str, k: int) -> Path:
+    """File of shard ``k`` of a packed (T,H,W,3) frames array (default '/' key encoding)."""
+    return Path(array_dir) / "c" / str(k) / "0" / "0" / "0"
+
+
+def frame_layout(array_dir: Path | str) -> int | None:
+    """Frames per shard of a packed frames array (its zarr.json), None for one file per frame.
+
+    DamagedDataError when the zarr.json is missing or is not frames metadata sofdata wrote.
+    """
+    import json
+
+    path = Path(array_dir) / "zarr.json"
+    try:
+        doc = json.loads(path.read_bytes())
+        codecs = doc["codecs"]
+        if len(codecs) == 1 and codecs[0]["name"] == layout.SHARDING_NAME:
+            conf = codecs[0]["configuration"]
+            inner = [c["name"] for c in conf["codecs"]]
+            index = [c["name"] for c in conf["index_codecs"]]
+            if (inner != [layout.IMAGE_CODEC_NAME, layout.CHECKSUM_NAME] or index != ["bytes", layout.CHECKSUM_NAME]
+                    or conf.get("index_location", "end") != "end" or int(conf["chunk_shape"][0]) != 1):
+                raise ValueError(f"sharded frames with codecs {inner}, index {index}: not sofdata's packing")
+            return int(doc["chunk_grid"]["configuration"]["chunk_shape"][0])
+        if [c["name"] for c in codecs] == [layout.IMAGE_CODEC_NAME]:
+            return None
+        raise ValueError(f"codecs {[c.get('name') for c in codecs]} are not image frames")
+    except FileNotFoundError:
+        raise DamagedDataError(f"{array_dir}: frames array metadata is missing") from None
+    except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError) as err:
+        raise DamagedDataError(f"{path}: unreadable frames metadata ({type(err).__name__}: {err})") from None
+
+
+class ShardWriter:
+    """Streams image chunks into the shard files of a packed frames array (see the module docstring).
+
+    Each frame is written as it comes (bytes + crc32c), so memory holds only the index (16 bytes a
+    frame); a shard's index is written when it holds ``shard_max`` frames, the last one's at ``finish``.
+    An episode of up to ``shard_max`` frames is one shard of exactly its length.
+    """
+
+    def __init__(self, array_dir: Path, shard_max: int) -> None:
+        self.dir, self.shard_max = Path(array_dir), int(shard_max)
+        self.rows = 0
+        self.shards = 0  # shards closed
+        self._f: Any = None
+        self._entries: list[tuple[int, int]] = []
+        self._pos = 0
+
+    def add(self, data: bytes) -> None:
+        if self._f is None:
+            path = shard_path(self.dir, self.shards)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(path, "wb")  # noqa: SIM115 - closed by _close
+            self._entries, self._pos = [], 0
+        n = len(data) + 4
+        self._f.write(data)
+        self._f.write(_crc32c(data))
+        self._entries.append((self._pos, n))
+        self._pos += n
+        self.rows += 1
+        if len(self._entries) == self.shard_max:
+            self._close(self.shard_max)
+
+    def _close(self, slots: int) -> None:
+        index = np.full((slots, 2), _NO_CHUNK, "<u8")
+        index[: len(self._entries)] = self._entries
+        raw = index.tobytes()
+        self._f.write(raw + _crc32c(raw))
+        self._f.close()
+        self._f = None
+        self.shards += 1
+
+    def finish(self) -> int:
+        """Write the last shard's index; returns the frames per shard (the array's shard shape along time)."""
+        shard_t = self.rows if self.shards == 0 else self.shard_max
+        if self._f is not None:
+            self._close(shard_t)
+        return max(1, shard_t)
+
+    def abort(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+
+def _read_into(fd: int, offset: int, n: int) -> np.ndarray:
+    """``n`` bytes at ``offset`` of ``fd`` as a view of this thread's reusable buffer (valid until its next read)."""
+    import os
+
+    buf = getattr(_tls, "buf", None)
+    if buf is None or len(buf) < n:
+        buf = _tls.buf = np.empty(max(1 << 20, 1 << (n - 1).bit_length()), np.uint8)
+    got = 0
+    while got < n:
+        k = os.preadv(fd, [memoryview(buf)[got:n]], offset + got)
+        if k <= 0:
+            break
+        got += k
+    return buf[:got]
+
+
+class PackedFrames:
+    """Reads frames of a packed frames array: each shard's index read (and its crc32c checked) once per
+    handle, then one read per run of frames in a shard; every frame's crc32c checked before decoding."""
+
+    def __init__(self, array_dir: Path | str, shard_t: int, num_frames: int, label: str) -> None:
+        self.dir, self.shard_t, self.num_frames, self.label = str(array_dir), int(shard_t), int(num_frames), label
+        self._index: dict[int, np.ndarray] = {}
+
+    def _path(self, k: int) -> str:
+        return f"{self.dir}/c/{k}/0/0/0"
+
+    def index(self, k: int, fd: int | None = None) -> np.ndarray:
+        """(shard_t, 2) int64 (offset, nbytes) of shard ``k``, -1 where a frame is not stored."""
+        got = self._index.get(k)
+        if got is not None:
+            return got
+        import os
+
+        own = fd is None
+        try:
+            if own:
+                fd = os.open(self._path(k), os.O_RDONLY)
+        except FileNotFoundError:
+            raise DamagedDataError(f"{self.label}: frames shard c/{k}/0/0/0 is missing (run `sofdata verify`)") from None
+        try:
+            size = os.fstat(fd).st_size
+            n = 16 * self.shard_t + 4
+            if size < n:
+                raise DamagedDataError(f"{self.label}: frames shard c/{k}/0/0/0 is truncated ({size} bytes, its "
+                                       f"index alone is {n}; run `sofdata verify`)")
+            raw = bytes(_read_into(fd, size - n, n))
+        finally:
+            if own:
+                os.close(fd)
+        index = parse_shard_index(raw, self.shard_t, size - n)
+        if isinstance(index, str):
+            raise DamagedDataError(f"{self.label}: frames shard c/{k}/0/0/0: {index} (run `sofdata verify`)")
+        self._index[k] = index
+        return index
+
+    def frame_bytes(self, t: int) -> bytes:
+        """The stored image of frame ``t`` (a JPEG/PNG file's bytes; ``source``: the source's own)."""
+        import os
+
+        k, j = divmod(int(t), self.shard_t)
+        try:
+            fd = os.open(self._path(k), os.O_RDONLY)
+        except FileNotFoundError:
+            raise DamagedDataError(f"{self.label}: frames shard c/{k}/0/0/0 is missing (run `sofdata verify`)") from None
+        try:
+            off, n = self.index(k, fd)[j]
+            if off < 0:
+                raise DamagedDataError(f"{self.label}: frame {t} is missing from its shard")
+            return bytes(self._checked(_read_into(fd, int(off), int(n)), t, int(n)))
+        finally:
+            os.close(fd)
+
+    def _checked(self, data: np.ndarray, t: int, n: int) -> np.ndarray:
+        if len(data) != n or n < 4 or _crc32c(data[:-4]) != data[-4:].tobytes():
+            raise DamagedDataError(f"{self.label}: frame {t} fails its crc32c checksum (run `sofdata verify`)")
+        return data[:-4]
+
+    def read(self, start: int, stop: int, shape: tuple[int, int], size: tuple[int, int] | None) -> np.ndarray:
+        """Frames ``start:stop`` as one (t,H,W,3) RGB array, at ``size`` if given (as ``read_frames``)."""
+        import os
+
+        n = max(0, stop - start)
+        oh, ow = size if size is not None else shape
+        out: np.ndarray | None = None
+        t = start
+        while t < stop:
+            k = t // self.shard_t
+            last = min(stop, (k + 1) * self.shard_t)
+            try:
+                fd = os.open(self._path(k), os.O_RDONLY)
+            except FileNotFoundError:
+                raise DamagedDataError(f"{self.label}: frames shard c/{k}/0/0/0 is missing "
+                                       "(run `sofdata verify`)") from None
+            try:
+                ent = self.index(k, fd)[t - k * self.shard_t: last - k * self.shard_t]
+                if (ent[:, 0] < 0).any():
+                    raise DamagedDataError(f"{self.label}: frame {t + int(np.argmax(ent[:, 0] < 0))} is missing "
+                                           "from its shard")
+                lo = int(ent[0, 0])
+                contiguous = bool((ent[1:, 0] == ent[:-1, 0] + ent[:-1, 1]).all())
+                span = _read_into(fd, lo, int(ent[-1, 0] + ent[-1, 1]) - lo) if contiguous else None
+                for i, (off, nb) in enumerate(ent.tolist()):
+                    raw = span[off - lo: off - lo + nb] if span is not None else _read_into(fd, off, nb)
+                    data = self._checked(raw, t + i, nb)
+                    try:
+                        img = decode_image_at(data, shape, size)
+                    except DamagedDataError as err:
+                        raise DamagedDataError(f"{self.label}: frame {t + i}: {err}") from err
+                    if n == 1:
+                        return img[None]
+                    if out is None:
+                        out = np.empty((n, oh, ow, 3), np.uint8)
+                    out[t + i - start] = img
+            finally:
+                os.close(fd)
+            t = last
+        return out if out is not None else np.empty((0, oh, ow, 3), np.uint8)
+
+
+def parse_shard_index(raw: bytes, slots: int, data_end: int) -> np.ndarray | str:
+    """A shard index (16*slots bytes + crc32c) as (slots, 2) int64, -1 for chunks not stored; or what is wrong
+    with it: a checksum that fails, an entry that points outside the shard's data (``data_end`` bytes)."""
+    if len(raw) != 16 * slots + 4:
+        return f"index is {len(raw)} bytes, expected {16 * slots + 4}"
+    if _crc32c(raw[:-4]) != raw[-4:]:
+        return "its index fails its crc32c checksum (damaged or truncated)"
+    index = np.frombuffer(raw[:-4], "<u8").reshape(slots, 2)
+    empty = (index == _NO_CHUNK).all(axis=1)
+    if ((index == _NO_CHUNK).any(axis=1) != empty).any():
+        return "its index has half-empty entries"
+    ok = index[~empty]
+    if len(ok) and ((ok[:, 0] > data_end).any() or (ok[:, 1] > data_end).any()
+                    or (ok[:, 0] + ok[:, 1] > data_end).any()):
+        return "its index points past the shard's data (truncated)"
+    out = index.astype(np.int64)
+    out[empty] = -1
+    return out
+
+
+def frame_bytes(array_dir: Path | str, t: int) -> bytes:
+    """The stored image bytes of frame ``t`` of an image-coded frames array, either layout."""
+    shard_t = frame_layout(array_dir)
+    if shard_t is None:
+        try:
+            return Path(chunk_path(Path(array_dir), t)).read_bytes()
+        except FileNotFoundError:
+            raise DamagedDataError(f"{array_dir}: frame {t} is missing from the store") from None
+    return PackedFrames(array_dir, shard_t, 0, str(array_dir)).frame_bytes(t)
 
 
 @dataclass(frozen=True)

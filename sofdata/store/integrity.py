@@ -346,6 +346,9 @@ def check_array(array_dir: Path, record: dict[str, Any] | None, label: str) -> A
         out.problems.append(f"{label}: {meta.num_chunks} chunks in the metadata, {record.get('chunks')} when committed")
     if record is None:
         out.unchecked.append(f"{label}: no chunk record (committed before records), missing chunks read as zeros")
+    if meta.codecs == (layout.SHARDING_NAME,):
+        _check_shards(array_dir, meta, absent, label, out)
+        return out
     image_coded = meta.codecs == (layout.IMAGE_CODEC_NAME,)
     if image_coded:
         from sofdata.store.frame_codec import decode_image
@@ -391,3 +394,48 @@ def check_array(array_dir: Path, record: dict[str, Any] | None, label: str) -> A
             except Exception as err:  # noqa: BLE001
                 out.problems.append(f"{label}: chunk {key} cannot be decoded ({type(err).__name__})")
     return out
+
+
+def _check_shards(array_dir: Path, meta: ArrayMeta, absent: set[str] | None, label: str, out: ArrayCheck) -> None:
+    """The shards of packed frames (see ``frame_codec``): each shard's index passes its crc32c and points
+    inside the shard, every frame of the array is in it, and every frame's bytes pass their crc32c."""
+    from sofdata.store.frame_codec import _crc32c, frame_layout, parse_shard_index
+
+    try:
+        shard_t = frame_layout(array_dir)
+    except DamagedDataError as err:
+        out.problems.append(f"{label}: {err}")
+        return
+    if shard_t is None or meta.chunks[0] != shard_t:
+        out.unchecked.append(f"{label}: sharded array sofdata did not write, chunks not checked")
+        return
+    n_index = 16 * shard_t + 4
+    for k, key in enumerate(meta.chunk_keys()):
+        path = array_dir / key
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            if absent is not None and key not in absent:
+                out.problems.append(f"{label}: shard {key} is missing")
+            continue
+        except OSError as err:
+            out.problems.append(f"{label}: shard {key} unreadable ({_one_line(err)})")
+            continue
+        out.bytes += len(data)
+        if absent is not None and key in absent:
+            out.problems.append(f"{label}: shard {key} exists but was not written at commit")
+        if len(data) < n_index:
+            out.problems.append(f"{label}: shard {key} is truncated ({len(data)} bytes, its index alone is {n_index})")
+            continue
+        index = parse_shard_index(data[-n_index:], shard_t, len(data) - n_index)
+        if isinstance(index, str):
+            out.problems.append(f"{label}: shard {key}: {index}")
+            continue
+        frames = min(shard_t, meta.shape[0] - k * shard_t)
+        view = memoryview(data)
+        for j, (off, nb) in enumerate(index[:frames].tolist()):
+            t = k * shard_t + j
+            if off < 0:
+                out.problems.append(f"{label}: frame {t} is missing from shard {key}")
+            elif nb < 4 or _crc32c(view[off: off + nb - 4]) != data[off + nb - 4: off + nb]:
+                out.problems.append(f"{label}: frame {t} (shard {key}) fails its crc32c checksum")

@@ -8,10 +8,14 @@ A store is a Zarr v3 hierarchy in a local directory ``NAME.zarr``::
         <episode_id>/                   one group per COMMITTED episode; attrs["sofdata"] = EpisodeMeta
           frames        (T,H,W,3) uint8   RGB, true image orientation. meta frame_codec says how:
                                           raw: Blosc-zstd, 16-frame chunks (the only kind in schema 1);
-                                          png | jpeg:Q | source: one-frame chunks, each chunk file
-                                          (frames/c/<t>/0/0/0) one JPEG/PNG file, codec "sofdata.image"
-                                          (``source``: the source's own bytes). See frame_codec.py for
-                                          reading them with plain zarr or any image library.
+                                          png | jpeg:Q | source: one-frame chunks, each one JPEG/PNG
+                                          file, codec "sofdata.image" (``source``: the source's own
+                                          bytes); packed (schema 3, meta frame_layout "packed"): zarr 3
+                                          sharding, frames/c/<k>/0/0/0 holds frames k*S.. (S = the whole
+                                          episode up to FRAME_SHARD_MAX), each image + crc32c, the
+                                          index at the end; older episodes: one file per frame,
+                                          frames/c/<t>/0/0/0. See frame_codec.py for reading them with
+                                          plain zarr or any image library.
           timestamps    (T,)      float64 seconds from the episode start
           actions       (T,A)     float32 only for action-labeled episodes
           heldout_actions (T,A)   float32 actions withheld from training (evaluation only)
@@ -42,8 +46,9 @@ is there with all its arrays, or it is not there. Stale staging folders (owner
 process dead) are removed by the next writer.
 
 Concurrency: every array belongs to exactly one episode and is written by one
-process, and no array is sharded, so parallel writers never touch the same
-chunk or ``zarr.json`` (zarr 3 loses data when two processes write inner
+process, and the only sharded arrays (packed frames) are written whole, once,
+in staging by their episode's writer, so parallel writers never touch the same
+chunk, shard or ``zarr.json`` (zarr 3 loses data when two processes write inner
 chunks of one shard or resize one array).
 """
 
@@ -55,14 +60,18 @@ from pathlib import Path
 
 from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Bumped on any change a reader of the previous version would misread.
 
 2: frames may be image-coded (episode meta ``frame_codec`` != raw; see ``frame_codec``).
    Version-1 stores open unchanged (their episodes have no ``frame_codec``: raw); the first
    image-coded episode written into one raises its schema_version to 2.
+3: image-coded frames may be packed (zarr 3 sharding: episode meta ``frame_layout`` "packed", the
+   frames array's zarr.json has the ``sharding_indexed`` codec). Older stores open unchanged (their
+   episodes keep one file per frame); the first packed episode written into one raises it to 3.
 """
-READABLE_SCHEMA_VERSIONS = (1, 2)
+READABLE_SCHEMA_VERSIONS = (1, 2, 3)
+FILES_SCHEMA_VERSION = 2  # what an episode of one file per frame needs
 
 META_KEY = "sofdata"
 GROUP_META = "zarr.json"
@@ -93,6 +102,23 @@ PRODUCT_KINDS = (FLOW, SKILLS, PROXIES)
 # for 128x128 (15 MB at 480x640) so a random segment read touches few chunks,
 # while whole frames stay in one chunk (never split H, W or the channel axis).
 FRAME_CHUNK_T = 16
+# Image-coded frames are packed (zarr 3 sharding, see frame_codec.py): one shard file holds the whole
+# episode up to FRAME_SHARD_MAX frames, longer episodes are cut into shards of that many frames.
+FRAME_SHARD_MAX = 1024
+FRAME_LAYOUT_ENV = "SOFDATA_FRAME_LAYOUT"  # "packed" (default) or "files" (one file per frame, schema 2)
+PACKED, FILES = "packed", "files"
+
+
+def frame_layout_default() -> str:
+    """The layout new image-coded episodes are written in: packed unless SOFDATA_FRAME_LAYOUT=files."""
+    import os
+
+    value = os.environ.get(FRAME_LAYOUT_ENV, PACKED).strip().lower() or PACKED
+    if value not in (PACKED, FILES):
+        raise ValueError(f"{FRAME_LAYOUT_ENV}={value!r}: expected {PACKED!r} or {FILES!r}")
+    return value
+
+
 # Flow fields are read as segments of up to 32 steps for training.
 FLOW_CHUNK_T = 8
 
@@ -174,7 +200,8 @@ def is_group(path: Path) -> bool:
 # that should be there and is not is damage, not zeros; `sofdata verify` checks both.
 CHECKSUM_CODEC = Crc32cCodec()
 CHECKSUM_NAME = "crc32c"
-IMAGE_CODEC_NAME = "sofdata.image"  # image-coded frames (store/frame_codec.py): whole JPEG/PNG chunk files
+IMAGE_CODEC_NAME = "sofdata.image"  # image-coded frames (store/frame_codec.py): whole JPEG/PNG chunks
+SHARDING_NAME = "sharding_indexed"  # zarr 3's sharding codec: packed frames (many inner chunks in one file)
 CHECKSUM_BYTES = 4  # appended to each stored chunk
 INTEGRITY_KEY = "integrity"
 CHUNK_PREFIX = "c"  # zarr v3 default chunk key encoding: c/<i>/<j>/...

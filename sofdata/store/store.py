@@ -16,7 +16,7 @@ import zarr
 
 from sofdata.errors import DamagedDataError, ProductError, StoreError, item_line
 from sofdata.store import layout
-from sofdata.store.frame_codec import FrameCodec, read_frames
+from sofdata.store.frame_codec import FrameCodec, PackedFrames, frame_layout, read_frames
 from sofdata.store.frames import as_hw, resize_frames
 from sofdata.store.index import MetadataIndex
 from sofdata.store.index import enabled as index_enabled
@@ -66,6 +66,7 @@ class Episode:
         self.id = episode_id
         self.meta = meta
         self._frames_dir: str | None = None
+        self._packed: PackedFrames | None | bool = False  # False: the frames' zarr.json not read yet
         self._raw_frames: CheckedArray | None = None
         self._proxies: dict[tuple[int, int], CheckedArray | None] = {}
 
@@ -150,9 +151,40 @@ class Episode:
                 self._raw_frames = self._array(layout.FRAMES)
             return resize_frames(self._raw_frames[start:stop], hw)
         lo, hi, _ = slice(start, stop).indices(self.num_frames)
-        if self._frames_dir is None:  # the path arithmetic cost about 50 us per read, as much as the file read
-            self._frames_dir = str(self.path / layout.FRAMES)
+        packed = self._packed_frames()
+        if packed is not None:
+            return packed.read(lo, max(lo, hi), (self.height, self.width), hw)
         return read_frames(self._frames_dir, (self.height, self.width), lo, max(lo, hi), hw)
+
+    def _packed_frames(self) -> PackedFrames | None:
+        """The reader of packed image frames (their shard indices cached), None for one file per frame;
+        which one, the frames array's zarr.json says (read once per Episode handle)."""
+        if self._packed is False:
+            if self._frames_dir is None:  # the path arithmetic cost about 50 us per read, as much as the file read
+                self._frames_dir = str(self.path / layout.FRAMES)
+            try:
+                shard_t = frame_layout(self._frames_dir)
+            except DamagedDataError as err:
+                raise DamagedDataError(f"episode {self.id}: {err}") from None
+            self._packed = None if shard_t is None else \
+                PackedFrames(self._frames_dir, shard_t, self.num_frames, f"episode {self.id}")
+        return self._packed  # type: ignore[return-value]
+
+    def frame_bytes(self, t: int) -> bytes:
+        """The stored JPEG/PNG bytes of frame ``t`` of an image-coded episode (``source``: the source's own)."""
+        if self.frame_codec == "raw":
+            raise StoreError(f"episode {self.id}: frames are stored raw (Blosc), not as images")
+        if not 0 <= t < self.num_frames:
+            raise IndexError(f"episode {self.id}: frame {t} of {self.num_frames}")
+        packed = self._packed_frames()
+        if packed is not None:
+            return packed.frame_bytes(t)
+        from sofdata.store.frame_codec import chunk_path
+
+        try:
+            return chunk_path(Path(self._frames_dir), t).read_bytes()  # type: ignore[arg-type]
+        except FileNotFoundError:
+            raise DamagedDataError(f"episode {self.id}: frame {t} is missing from the store") from None
 
     def iter_frames(self, batch: int = layout.FRAME_CHUNK_T) -> Iterator[np.ndarray]:
         for s in range(0, self.num_frames, batch):

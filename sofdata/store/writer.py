@@ -30,6 +30,7 @@ from sofdata.store.frame_codec import (
     SOURCE,
     FrameCodec,
     ImageCodec,
+    ShardWriter,
     chunk_path,
     decode_image,
     encode_image,
@@ -299,16 +300,20 @@ class _StagedGroup:
 
 
 class ImageFrameWriter:
-    """Writes an episode's frames as one JPEG/PNG file per frame (see ``frame_codec``).
+    """Writes an episode's frames as JPEG/PNG chunks (see ``frame_codec``): packed into shard files
+    (``frame_layout`` "packed", the default) or one file per frame ("files", schema 2's layout).
 
     The mode is decided by the first chunk: ``raw`` (or ``source`` with neither source bytes
     nor a lossy fallback) leaves the frames to the Blosc array (``append`` returns False);
-    otherwise every frame becomes one chunk file: the source's bytes where ``source`` and
+    otherwise every frame becomes one image chunk: the source's bytes where ``source`` and
     they are there, else encoded with the requested codec (``source``: PNG, lossless).
     """
 
-    def __init__(self, array_dir: Path, codec: FrameCodec, lossy_fallback: str | None) -> None:
+    def __init__(self, array_dir: Path, codec: FrameCodec, lossy_fallback: str | None,
+                 frame_layout: str | None = None) -> None:
         self.dir, self.codec = array_dir, codec
+        self.layout = frame_layout or layout.frame_layout_default()
+        self._shards = ShardWriter(array_dir, layout.FRAME_SHARD_MAX) if self.layout == layout.PACKED else None
         self.fallback = parse_frame_codec(lossy_fallback) if lossy_fallback else None
         self.mode: str | None = None  # "raw" or "image" once decided
         self.encode_with = codec
@@ -340,10 +345,13 @@ class ImageFrameWriter:
             if fmt is None:
                 data = encode_image(np.asarray(frames[i]), self.encode_with)
                 fmt = self.encode_with.name
-            path = chunk_path(self.dir, self.rows)
-            _make_chunk_dirs(path.parent, self.dir)
-            with open(path, "wb") as f:
-                f.write(data)
+            if self._shards is not None:
+                self._shards.add(data)
+            else:
+                path = chunk_path(self.dir, self.rows)
+                _make_chunk_dirs(path.parent, self.dir)
+                with open(path, "wb") as f:
+                    f.write(data)
             self.formats[fmt] = self.formats.get(fmt, 0) + 1
             self.rows += 1
         return True
@@ -354,25 +362,38 @@ class ImageFrameWriter:
             return {"frame_codec": RAW}
         t, h, w = shape
         main = max(self.formats, key=self.formats.get) if self.formats else "png"
+        shard_t = self._shards.finish() if self._shards is not None else None
         doc = _image_array_doc((t, h, w), main, self.encode_with.quality, self.applied,
-                               tuple(sorted(self.formats.items())))
+                               tuple(sorted(self.formats.items())), shard_t)
         with open(self.dir / "zarr.json", "wb") as f:
             f.write(doc)
-        return {"frame_codec": self.applied, "frame_formats": dict(self.formats)}
+        return {"frame_codec": self.applied, "frame_formats": dict(self.formats), "frame_layout": self.layout}
+
+    def abort(self) -> None:
+        if self._shards is not None:
+            self._shards.abort()
 
 
 @functools.lru_cache(maxsize=64)
 def _image_array_doc(shape: tuple[int, int, int], main: str, quality: int | None, applied: str,
-                     formats: tuple[tuple[str, int], ...]) -> bytes:
+                     formats: tuple[tuple[str, int], ...], shard_t: int | None = None) -> bytes:
     """The zarr.json of image-coded frames as ``zarr.create_array`` writes it (made in memory once per shape:
-    creating it in the store through zarr's event loop cost about 13 ms per episode on a loaded machine)."""
+    creating it in the store through zarr's event loop cost about 13 ms per episode on a loaded machine).
+
+    ``shard_t``: packed frames, shards of that many frames (zarr's ``sharding_indexed`` codec with inner
+    chunks (1,H,W,3) coded ``sofdata.image`` then ``crc32c``, index bytes + crc32c at the end); None: one
+    chunk file per frame, no checksum (schema 2's layout)."""
     from zarr.core.buffer import default_buffer_prototype
 
     t, h, w = shape
+    packed = {"shards": (shard_t, h, w, 3), "compressors": [layout.CHECKSUM_CODEC]} if shard_t else \
+        {"compressors": None}
     array = zarr.create_array(store=zarr.storage.MemoryStore(), shape=(t, h, w, 3), dtype=np.uint8,
                               chunks=(1, h, w, 3), serializer=ImageCodec(format=main, quality=quality),
-                              compressors=None, fill_value=0,
-                              attributes={layout.META_KEY: {"frame_codec": applied, "formats": dict(formats)}})
+                              fill_value=0, **packed,
+                              attributes={layout.META_KEY: {"frame_codec": applied, "formats": dict(formats),
+                                                            "frame_layout": layout.PACKED if shard_t else
+                                                            layout.FILES}})
     return array.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
 
 
@@ -437,6 +458,10 @@ class EpisodeWriter(_StagedGroup):
     @property
     def num_frames(self) -> int:
         return (self._frames.rows if self._frames is not None else 0) + self._images.rows
+
+    def abort(self) -> None:
+        self._images.abort()  # an open shard file is closed before its staging folder goes
+        super().abort()
 
     @property
     def timestamps(self) -> np.ndarray:
@@ -511,7 +536,8 @@ class EpisodeWriter(_StagedGroup):
         h, w = self._shape  # type: ignore[misc]
         frame_meta = self._images.finish((t, int(h), int(w)))
         if frame_meta.get("frame_codec", RAW) != RAW:
-            require_schema(self.root, layout.SCHEMA_VERSION)
+            require_schema(self.root, layout.SCHEMA_VERSION if frame_meta.get("frame_layout") == layout.PACKED
+                           else layout.FILES_SCHEMA_VERSION)
         meta = {
             "language": "",
             "fps": None,

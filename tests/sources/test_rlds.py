@@ -309,9 +309,8 @@ def test_camera_choice_all_cameras_and_source_bytes(tmp_path, cli):
     for ep in main:
         rec = written[ep.meta["extra"]["record"]]
         assert ep.fps == 4.0 and ep.meta["frame_codec"] == "source"
-        # --frame-codec source (the default): the store's frame files are the record's JPEG bytes
-        chunk = Path(ep.path) / "frames" / "c" / "1" / "0" / "0" / "0"
-        assert chunk.read_bytes() == rec["steps/observation/wrist_image"][0][1]
+        # --frame-codec source (the default): the store's frames are the record's JPEG bytes
+        assert ep.frame_bytes(1) == rec["steps/observation/wrist_image"][0][1]
     for ep in views:
         assert ep.id.endswith(".observation.image") and ep.meta["extra"]["view_of"]
         assert ep.meta["has_actions"] is False and ep.language.startswith("task")

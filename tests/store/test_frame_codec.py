@@ -15,7 +15,7 @@ from fixtures import gradient_frames, write_libero
 
 import sofdata
 from sofdata.errors import StoreError
-from sofdata.store.frame_codec import chunk_path, parse_frame_codec
+from sofdata.store.frame_codec import chunk_path, frame_bytes, parse_frame_codec
 
 JPEG_PSNR_DB = 35.0  # jpeg:90 on smooth gradient frames stays above this
 
@@ -46,8 +46,12 @@ def test_bridge_source_bytes_kept_byte_for_byte(tmp_path, cli):
     (ep,) = st.episodes()
     assert ep.frame_codec == "source" and ep.meta["frame_formats"] == {"jpeg": 7}
     arr_dir = ep.path / "frames"
-    for i in range(7):  # each chunk file IS the source JPEG
-        assert chunk_path(arr_dir, i).read_bytes() == (traj / "images0" / f"im_{i}.jpg").read_bytes()
+    assert ep.meta["frame_layout"] == "packed"  # the episode's 7 frames are one shard file
+    assert sorted(p.relative_to(arr_dir).as_posix() for p in arr_dir.rglob("*") if p.is_file()) == \
+        ["c/0/0/0/0", "zarr.json"]
+    for i in range(7):  # each inner chunk IS the source JPEG (then its crc32c)
+        assert ep.frame_bytes(i) == (traj / "images0" / f"im_{i}.jpg").read_bytes()
+        assert frame_bytes(arr_dir, i) == ep.frame_bytes(i)  # the reader that needs no Episode
     want = np.stack(_decoded_sources(traj, 7))
     np.testing.assert_array_equal(ep.frames(), want)  # bit-exact w.r.t. the recording
     np.testing.assert_array_equal(ep.frames(2, 5), want[2:5])
@@ -56,7 +60,8 @@ def test_bridge_source_bytes_kept_byte_for_byte(tmp_path, cli):
     plain = zarr.open_array(str(arr_dir), mode="r")
     assert plain.shape == (7, 48, 64, 3) and plain.dtype == np.uint8
     np.testing.assert_array_equal(plain[4], want[4])
-    assert st.summary()["schema_version"] == 2
+    np.testing.assert_array_equal(plain[:], want)
+    assert st.summary()["schema_version"] == 3
     assert st.summary()["episodes"][0]["frame_codec"] == "source"
     assert "source" in cli("inspect", store).output
 
@@ -125,7 +130,7 @@ def test_schema_1_store_opens_and_upgrades_on_first_image_episode(tmp_path, cli)
     write_bridge_traj(traj, gradient_frames(3, h=16, w=16))
     cli("ingest", "bridge", tmp_path / "raw", "--store", store)
     st = sofdata.open_store(store)
-    assert st.meta["schema_version"] == 2 and st.meta["upgraded_from"] == 1
+    assert st.meta["schema_version"] == 3 and st.meta["upgraded_from"] == 1
     assert sorted(e.frame_codec for e in st.episodes()) == ["raw", "source"]
     doc = json.loads((store / "zarr.json").read_text())
     doc["attributes"]["sofdata"]["schema_version"] = 99
@@ -184,23 +189,27 @@ def test_ros_compressed_image_bytes_kept(tmp_path, cli, kind):
     cli("ingest", kind, f, "--store", tmp_path / "s.zarr", "--image-topic", "/compressed")
     (ep,) = sofdata.open_store(tmp_path / "s.zarr").episodes()
     assert ep.frame_codec == "source" and ep.num_frames == len(sent)
-    assert [chunk_path(ep.path / "frames", i).read_bytes() for i in range(len(sent))] == sent
+    assert [ep.frame_bytes(i) for i in range(len(sent))] == sent
     cli("ingest", kind, f, "--store", tmp_path / "raw.zarr", "--image-topic", "/raw")
     assert sofdata.open_store(tmp_path / "raw.zarr").episodes()[0].frame_codec == "raw"  # raw Image: lossless
 
 
-def test_verify_checks_image_coded_frames_and_reads_fail_on_damage(tmp_path, cli):
-    """Image-coded chunks carry no crc32c (each is a whole JPEG): verify decodes them, and a missing or
-    garbled frame is damage, named in one line, never zeros."""
+def test_verify_checks_one_file_per_frame_episodes_and_reads_fail_on_damage(tmp_path, cli, monkeypatch):
+    """The layout before packing (SOFDATA_FRAME_LAYOUT=files, schema 2): image chunks carry no crc32c (each
+    is a whole JPEG): verify decodes them, and a missing or garbled frame is damage, named in one line,
+    never zeros."""
     from sofdata.errors import DamagedDataError
     from sofdata.store.verify import verify_store
 
+    monkeypatch.setenv("SOFDATA_FRAME_LAYOUT", "files")
     traj = tmp_path / "raw" / "traj_group0" / "traj0"
     write_bridge_traj(traj, gradient_frames(6, h=48, w=64))
     store = tmp_path / "s.zarr"
     cli("ingest", "bridge", tmp_path / "raw", "--store", store)
     assert verify_store(store).ok
     (ep,) = sofdata.open_store(store).episodes()
+    assert ep.meta["frame_layout"] == "files" and "sharding" not in (ep.path / "frames" / "zarr.json").read_text()
+    assert chunk_path(ep.path / "frames", 3).read_bytes() == (traj / "images0" / "im_3.jpg").read_bytes()
     chunk_path(ep.path / "frames", 2).write_bytes(b"\xff\xd8 not a jpeg")
     chunk_path(ep.path / "frames", 4).unlink()
     report = verify_store(store)

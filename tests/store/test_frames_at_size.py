@@ -3,6 +3,7 @@
 import cv2
 import numpy as np
 import pytest
+from packed_frames import replace_frame
 
 import sofdata
 from sofdata.errors import DamagedDataError
@@ -55,9 +56,7 @@ def test_jpeg_frames_at_a_size_decode_reduced_and_match_the_full_decode(tmp_path
 
 def test_a_damaged_jpeg_at_a_size_names_the_frame(tmp_path):
     ep = _episode(tmp_path, "jpeg:90")
-    chunk = ep.path / "frames" / "c" / "3" / "0" / "0" / "0"
-    data = bytearray(chunk.read_bytes())
-    chunk.write_bytes(bytes(data[:2]) + b"\0" * 40)  # JPEG magic, garbage after it
+    replace_frame(ep, 3, ep.frame_bytes(3)[:2] + b"\0" * 40)  # JPEG magic, garbage after it (a right crc32c)
     with pytest.raises(DamagedDataError, match="frame 3"):
         ep.frames(size=16)
     np.testing.assert_array_equal(ep.frames(0, 3, size=16).shape, (3, 16, 16, 3))  # the rest still reads

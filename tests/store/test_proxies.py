@@ -6,6 +6,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from packed_frames import replace_frame
 
 import sofdata
 from sofdata.ingest.proxies import make_proxies
@@ -83,7 +84,7 @@ def test_proxies_are_incremental_checked_by_verify_and_ignored_when_they_do_not_
 
 def test_a_damaged_episode_is_one_line_and_the_others_get_their_proxies(cli, tmp_path):
     store = _store(tmp_path / "s.zarr")
-    _chunk_files(store.episode("ep2").path / layout.FRAMES)[4].write_bytes(b"not a jpeg")
+    replace_frame(store.episode("ep2"), 4, b"not a jpeg")
     result = cli("proxies", "--store", tmp_path / "s.zarr", "--size", "16", ok=False)
     assert result.exit_code == 1
     assert "episode ep2" in result.output and "1 error(s)" in result.output
