@@ -254,7 +254,6 @@ def random_reads(source_store: Path, raw_store: Path, frames: int, seed: int = 0
     another; ``median`` and ``cpu`` stay put.
     """
     from sofdata.store import open_store
-    from sofdata.store.frame_codec import chunk_path
 
     src, raw = open_store(source_store), open_store(raw_store)
     eps_src = {e.meta["source"]: e for e in src.episodes()}
@@ -262,7 +261,7 @@ def random_reads(source_store: Path, raw_store: Path, frames: int, seed: int = 0
     keys = sorted(set(eps_src) & set(eps_raw))
     rng = np.random.default_rng(seed)
     picks = [(keys[i], int(rng.integers(0, eps_src[keys[i]].num_frames))) for i in rng.integers(0, len(keys), frames)]
-    jpegs = {(k, t): chunk_path(eps_src[k].path / "frames", t).read_bytes() for k, t in picks}
+    jpegs = {(k, t): eps_src[k].frame_bytes(t) for k, t in picks}
     kinds = ("bare_imdecode", "store_source", "store_raw")
     wall: dict[str, list[float]] = {k: [] for k in kinds}
     cpu = dict.fromkeys(kinds, 0.0)
