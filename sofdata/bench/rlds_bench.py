@@ -9,7 +9,8 @@ is written with the reader's own protobuf schema and framing. Timed, interleaved
   its chunks), no store: what the reader adds over the bare loop;
 - ``ingest``: ``ingest rlds`` into a fresh store with ``--frame-codec source`` (the JPEG bytes are
   kept; each one is also structurally checked and decoded, as the ingest always does): what the
-  store adds (one chunk file per frame, the episode's arrays and commit, the unit's source record);
+  store adds (the frames packed into one shard file per episode, the episode's arrays and commit, the
+  unit's source record); with ``compare_layouts`` also with one chunk file per frame (the layout before);
 
 each on one core (every thread pinned, OpenCV's pool off), then with 2 workers: the bare loop in 2
 processes over the shards, the ingest on a local Dask cluster of 2 workers (started once, timed apart).
@@ -155,15 +156,40 @@ class RLDSBenchResult:
                 f"ingest_over_bare_{self.workers}_workers": round(self.ratio("ingest_workers", "bare_workers"), 3),
                 "ingest_over_bare_one_core_cpu": round(self.cpu_ratio("ingest_one_core", "bare_one_core"), 3),
                 "reader_over_bare_one_core_cpu": round(self.cpu_ratio("reader_one_core", "bare_one_core"), 3),
+                **({"packed_over_files_one_core": round(self.ratio("ingest_one_core", "ingest_one_core_files"), 3),
+                    f"packed_over_files_{self.workers}_workers": round(self.ratio("ingest_workers",
+                                                                                  "ingest_workers_files"), 3),
+                    "ingest_files_over_bare_one_core": round(self.ratio("ingest_one_core_files", "bare_one_core"), 3),
+                    f"ingest_files_over_bare_{self.workers}_workers": round(self.ratio("ingest_workers_files",
+                                                                                       "bare_workers"), 3)}
+                   if "ingest_one_core_files" in self.times else {}),
                 "runs_s": {m: [round(t, 3) for t in ts] for m, ts in self.times.items()},
                 "cpu_s": {m: [round(t, 3) for t in ts] for m, ts in self.cpu.items()}}
 
 
+def _set_frame_layout(value: str | None) -> None:
+    """SOFDATA_FRAME_LAYOUT in this process (run on each Dask worker through ``client.run``)."""
+    import os
+
+    from sofdata.store import layout
+
+    if value is None:
+        os.environ.pop(layout.FRAME_LAYOUT_ENV, None)
+    else:
+        os.environ[layout.FRAME_LAYOUT_ENV] = value
+
+
 def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int = 4, workers: int = 2,
-               repeats: int = 3, workdir: Path | None = None) -> RLDSBenchResult:
-    """``workdir``: where the dataset and the stores are written (default the system's temp folder)."""
+               repeats: int = 3, workdir: Path | None = None, compare_layouts: bool = False) -> RLDSBenchResult:
+    """``workdir``: where the dataset and the stores are written (default the system's temp folder).
+
+    ``compare_layouts``: each ingest also runs with one file per frame (``SOFDATA_FRAME_LAYOUT=files``, the
+    layout before packing), interleaved with the packed one in every repeat (modes ``*_files``)."""
+    import os
+
     from sofdata.ingest.stage import IngestOptions, ingest
     from sofdata.parallel.dask_runner import dask_client
+    from sofdata.store import layout
 
     logging.getLogger("sofdata.parallel").setLevel(logging.WARNING)
     tmp = Path(tempfile.mkdtemp(prefix="sofdata-bench-rlds-", dir=workdir))
@@ -171,9 +197,14 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
         version = write_bench_dataset(tmp / "tfds", episodes, steps, size, shards)
         shard_paths = sorted(str(p) for p in version.glob("*.tfrecord-*"))
         options = IngestOptions(frame_codec="source")
-        times: dict[str, list[float]] = {m: [] for m in ("bare_one_core", "reader_one_core", "ingest_one_core",
-                                                          "bare_workers", "ingest_workers")}
-        cpu: dict[str, list[float]] = {m: [] for m in ("bare_one_core", "reader_one_core", "ingest_one_core")}
+        layouts = (layout.PACKED, layout.FILES) if compare_layouts else (layout.PACKED,)
+        suffix = {layout.PACKED: "", layout.FILES: "_files"}
+        modes = ["bare_one_core", "reader_one_core", "ingest_one_core", "bare_workers", "ingest_workers"]
+        modes += [f"ingest_{w}{suffix[lay]}" for lay in layouts[1:] for w in ("one_core", "workers")]
+        times: dict[str, list[float]] = {m: [] for m in modes}
+        cpu: dict[str, list[float]] = {m: [] for m in ("bare_one_core", "reader_one_core", "ingest_one_core",
+                                                       *(f"ingest_one_core{suffix[lay]}" for lay in layouts[1:]))}
+        saved_layout = os.environ.get(layout.FRAME_LAYOUT_ENV)
         frames = 0
         t0 = time.perf_counter()
         with dask_client(workers, None) as client, \
@@ -191,24 +222,30 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
                         raise RuntimeError("bench reader: frames differ from the bare loop's")
                     times["reader_one_core"].append(time.perf_counter() - t)
                     cpu["reader_one_core"].append(time.process_time() - c)
-                    store = tmp / f"one-{r}.zarr"
-                    t, c = time.perf_counter(), time.process_time()
-                    report = ingest("rlds", [version], store, options=options)
-                    times["ingest_one_core"].append(time.perf_counter() - t)
-                    cpu["ingest_one_core"].append(time.process_time() - c)
-                if report.errors or report.frames != frames:
-                    raise RuntimeError(f"bench ingest: {report.frames} of {frames} frames, {report.errors[:1]}")
-                shutil.rmtree(store, ignore_errors=True)
+                    for lay in layouts[:: 1 if r % 2 == 0 else -1]:  # which layout goes first alternates
+                        _set_frame_layout(lay)
+                        store = tmp / f"one-{r}-{lay}.zarr"
+                        t, c = time.perf_counter(), time.process_time()
+                        report = ingest("rlds", [version], store, options=options)
+                        times[f"ingest_one_core{suffix[lay]}"].append(time.perf_counter() - t)
+                        cpu[f"ingest_one_core{suffix[lay]}"].append(time.process_time() - c)
+                        if report.errors or report.frames != frames:
+                            raise RuntimeError(f"bench ingest: {report.frames} of {frames} frames, {report.errors[:1]}")
+                        shutil.rmtree(store, ignore_errors=True)
                 t = time.perf_counter()
                 assert sum(pool.map(_bare_worker, shard_paths)) == frames
                 times["bare_workers"].append(time.perf_counter() - t)
-                store = tmp / f"many-{r}.zarr"
-                t = time.perf_counter()
-                report = ingest("rlds", [version], store, options=options, scheduler=client.scheduler.address)
-                times["ingest_workers"].append(time.perf_counter() - t)
-                if report.errors or report.frames != frames:
-                    raise RuntimeError(f"bench ingest (cluster): {report.frames} of {frames} frames")
-                shutil.rmtree(store, ignore_errors=True)
+                for lay in layouts[:: 1 if r % 2 == 0 else -1]:
+                    _set_frame_layout(lay)
+                    client.run(_set_frame_layout, lay)
+                    store = tmp / f"many-{r}-{lay}.zarr"
+                    t = time.perf_counter()
+                    report = ingest("rlds", [version], store, options=options, scheduler=client.scheduler.address)
+                    times[f"ingest_workers{suffix[lay]}"].append(time.perf_counter() - t)
+                    if report.errors or report.frames != frames:
+                        raise RuntimeError(f"bench ingest (cluster): {report.frames} of {frames} frames")
+                    shutil.rmtree(store, ignore_errors=True)
         return RLDSBenchResult(frames, episodes, size, workers, cluster_start, times, cpu)
     finally:
+        _set_frame_layout(saved_layout)
         shutil.rmtree(tmp, ignore_errors=True)

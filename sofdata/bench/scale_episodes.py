@@ -12,6 +12,10 @@ states, a language line) are generated, then, one stage after the other in this 
 - ``verify``: ``sofdata verify`` (every chunk's checksum);
 - ``loader_start``: the tokenizer's streamed loader built over the flow version (its segment index).
 
+``compare_layouts`` then times ingest, its rerun, inspect, verify and a read of every frame (``frames``:
+each episode's ``frames()`` through a fresh store handle) into fresh stores with the frames packed (one
+shard file per episode, the default) and with one file per frame (the layout before packing), interleaved.
+
 Per stage: seconds, milliseconds per episode, and the file operations it made, counted by wrapping the
 ``os`` / ``io`` functions every path of the store goes through (``open``, ``stat``, directory listings,
 ``mkdir``, renames, unlinks, fsyncs) for the stage's duration; after each writing stage, the files in
@@ -114,6 +118,10 @@ class ScaleEpisodesResult:
     # ``compare_index``: the stages that only read, with the metadata index off and on (store/index.py),
     # interleaved ``repeats`` times on the same store, best of each: stage -> off / on rows and off over on
     index_ab: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # ``compare_layouts``: ingest and the stages that read frames or every file, with one file per frame
+    # (SOFDATA_FRAME_LAYOUT=files, the layout before packing) and packed, each into a fresh store, interleaved
+    # ``repeats`` times, best of each: stage -> files / packed rows and files over packed (seconds)
+    layout_ab: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -176,7 +184,7 @@ def _top(profile: cProfile.Profile, n: int) -> list[str]:
 def bench_scale_episodes(
     *, episodes: int = 1000, frames: int = 10, size: int = 32, profile: bool = False, top: int = 12,
     stages: tuple[str, ...] | None = None, compare_index: bool = False, repeats: int = 2,
-    workdir: Path | None = None, keep: bool = False,
+    compare_layouts: bool = False, workdir: Path | None = None, keep: bool = False,
     on_progress: Callable[[str], None] | None = None,
 ) -> ScaleEpisodesResult:
     from sofdata.flow.stage import FlowConfig, run_flow
@@ -250,6 +258,8 @@ def bench_scale_episodes(
             say(f"{name:13s} {row.seconds:8.2f} s  {row.ms_per_episode:7.2f} ms/episode  "
                 f"{row.file_ops_per_episode:7.1f} file ops/episode")
         res.store_files, res.store_bytes, res.files_by_part = store_files(store)
+        if compare_layouts:
+            _compare_layouts(res, raw, base, episodes, repeats, timed, say)
         if compare_index:
             from sofdata.store.index import RACY_S
 
@@ -281,3 +291,51 @@ def bench_scale_episodes(
         if not keep:
             shutil.rmtree(base, ignore_errors=True)
     return res
+
+
+def _compare_layouts(res: ScaleEpisodesResult, raw: Path, base: Path, episodes: int, repeats: int,
+                     timed: Callable[[str, Callable[[], Any], bool], StageRow], say: Callable[[str], None]) -> None:
+    """Fill ``res.layout_ab`` (see ScaleEpisodesResult): best of ``repeats`` per layout, the order alternating."""
+    from sofdata.ingest.stage import IngestOptions, ingest
+    from sofdata.store import layout, open_store
+    from sofdata.store.verify import verify_store
+
+    def frames_read(store: Path) -> int:
+        st = open_store(store)
+        return sum(len(ep.frames()) for ep in st.episodes())
+
+    best: dict[str, dict[str, StageRow]] = {}
+    saved = os.environ.get(layout.FRAME_LAYOUT_ENV)
+    try:
+        for r in range(repeats):
+            for lay in (layout.FILES, layout.PACKED)[:: 1 if r % 2 == 0 else -1]:
+                os.environ[layout.FRAME_LAYOUT_ENV] = lay
+                store = base / f"layout-{lay}.zarr"
+                shutil.rmtree(store, ignore_errors=True)
+                plan = [("ingest", lambda s=store: ingest("bridge", [raw], s, options=IngestOptions())),
+                        ("ingest_rerun", lambda s=store: ingest("bridge", [raw], s, options=IngestOptions())),
+                        ("inspect", lambda s=store: (open_store(s).summary(), open_store(s).disk_bytes())),
+                        ("verify", lambda s=store: verify_store(s)),
+                        ("frames", lambda s=store: frames_read(s))]
+                for name, run in plan:
+                    row = timed(name, run, False)
+                    if name == "ingest":
+                        row.files_per_episode = store_files(store)[0] / episodes
+                    slot = best.setdefault(name, {})
+                    if lay not in slot or row.seconds < slot[lay].seconds:
+                        slot[lay] = row
+                shutil.rmtree(store, ignore_errors=True)
+    finally:
+        if saved is None:
+            os.environ.pop(layout.FRAME_LAYOUT_ENV, None)
+        else:
+            os.environ[layout.FRAME_LAYOUT_ENV] = saved
+    for name, rows in best.items():
+        files, packed = rows[layout.FILES], rows[layout.PACKED]
+        res.layout_ab[name] = {"files": asdict(files), "packed": asdict(packed),
+                               "files_over_packed": files.seconds / max(packed.seconds, 1e-9)}
+        extra = (f"; files/ep {files.files_per_episode:.1f} -> {packed.files_per_episode:.1f}"
+                 if files.files_per_episode is not None and packed.files_per_episode is not None else "")
+        say(f"{name:13s} one file per frame {files.ms_per_episode:7.2f} ms/ep {files.file_ops_per_episode:6.1f} ops/ep; "
+            f"packed {packed.ms_per_episode:7.2f} ms/ep {packed.file_ops_per_episode:6.1f} ops/ep: "
+            f"{files.seconds / max(packed.seconds, 1e-9):.2f}x{extra}")

@@ -22,3 +22,18 @@ def test_bench_scale_episodes_smoke_reports_every_stage(cli, tmp_path):
     assert doc["store_files"] == round(stages["flow"]["files_per_episode"] * n)
     assert doc["files_by_part"]["episodes"] >= n * 4
     assert not (tmp_path / "w" / "tiny.zarr").exists()  # removed without --keep
+
+
+def test_bench_scale_episodes_compares_the_frame_layouts(cli, tmp_path):
+    """--compare-layouts: the same episodes ingested with one file per frame and packed (one shard file per
+    episode): packed stores hold frames - 1 fewer files per episode, and every stage ran on both."""
+    n, frames = 4, 5
+    doc = json.loads(cli("bench", "scale-episodes", "--episodes", n, "--frames", frames, "--size", 16,
+                         "--compare-layouts", "--repeats", 1, "--workdir", tmp_path / "w", "--json").output)
+    ab = doc["layout_ab"]
+    assert list(ab) == ["ingest", "ingest_rerun", "inspect", "verify", "frames"]
+    for row in ab.values():
+        assert row["files"]["seconds"] > 0 and row["packed"]["seconds"] > 0 and row["files_over_packed"] > 0
+    files, packed = ab["ingest"]["files"]["files_per_episode"], ab["ingest"]["packed"]["files_per_episode"]
+    assert files - packed == frames - 1
+    assert ab["frames"]["packed"]["file_ops"]["open"] < ab["frames"]["files"]["file_ops"]["open"]
