@@ -326,6 +326,8 @@ def bench_rlds_cmd(
     shards: Annotated[int, typer.Option(help="TFRecord shards.", min=1, max=1024)] = 4,
     workers: Annotated[int, typer.Option(help="Workers of the parallel runs.", min=2, max=1024)] = 2,
     repeats: Annotated[int, typer.Option(help="Interleaved repeats; medians are compared.", min=1, max=100)] = 3,
+    compare_layouts: Annotated[bool, typer.Option("--compare-layouts", help="Also ingest with one file per frame "
+                                                  "(the layout before packing), interleaved.")] = False,
     workdir: Annotated[Path | None, typer.Option("--dir", help="Where the dataset and stores are written (the "
                                                               "disk you will ingest to; default: temp folder).")] = None,
     as_json: JsonOpt = False,
@@ -341,7 +343,7 @@ def bench_rlds_cmd(
     """
     from sofdata.bench.rlds_bench import bench_rlds
 
-    r = bench_rlds(episodes, steps, size, shards, workers, repeats, workdir)
+    r = bench_rlds(episodes, steps, size, shards, workers, repeats, workdir, compare_layouts=compare_layouts)
     if as_json:
         out.print_json(json.dumps(r.as_dict()))
         return
@@ -349,7 +351,11 @@ def bench_rlds_cmd(
     for mode, label in (("bare_one_core", "bare loop, one core"), ("reader_one_core", "rlds reader, no store, one core"),
                         ("ingest_one_core", "ingest rlds, one core"),
                         ("bare_workers", f"bare loop, {r.workers} processes"),
-                        ("ingest_workers", f"ingest rlds, {r.workers} Dask workers")):
+                        ("ingest_workers", f"ingest rlds, {r.workers} Dask workers"),
+                        ("ingest_one_core_files", "ingest, one file per frame, one core"),
+                        ("ingest_workers_files", f"ingest, one file per frame, {r.workers} workers")):
+        if mode not in r.times:
+            continue
         cpu = f", CPU {' '.join(f'{t:.2f}' for t in r.cpu[mode])} s" if mode in r.cpu else ""
         out.print(f"  {label:32s} {r.fps(mode):8.0f} frames/s  (runs {' '.join(f'{t:.2f}' for t in r.times[mode])} s{cpu})")
     out.print(f"reader / bare: {r.ratio('reader_one_core', 'bare_one_core'):.2f} on one core (no store); per CPU "
@@ -358,6 +364,11 @@ def bench_rlds_cmd(
     out.print(f"ingest / bare: {r.ratio('ingest_one_core', 'bare_one_core'):.2f} on one core, "
               f"{r.ratio('ingest_workers', 'bare_workers'):.2f} with {r.workers} workers "
               f"(cluster start {r.cluster_start_s:.1f} s, not in the times)")
+    if "ingest_one_core_files" in r.times:
+        out.print(f"packed / one file per frame: {r.ratio('ingest_one_core', 'ingest_one_core_files'):.2f} on one core, "
+                  f"{r.ratio('ingest_workers', 'ingest_workers_files'):.2f} with {r.workers} workers; one file per "
+                  f"frame / bare: {r.ratio('ingest_one_core_files', 'bare_one_core'):.2f} on one core, "
+                  f"{r.ratio('ingest_workers_files', 'bare_workers'):.2f} with {r.workers} workers")
 
 
 @app.command("scale-episodes")
@@ -371,7 +382,11 @@ def bench_scale_episodes_cmd(
     top: Annotated[int, typer.Option(help="Functions listed per stage with --profile.", min=1, max=200)] = 12,
     compare_index: Annotated[bool, typer.Option("--compare-index", help="Then time the reading stages with the "
                                                 "metadata index off and on, interleaved (best of --repeats).")] = False,
-    repeats: Annotated[int, typer.Option(help="Interleaved repeats of --compare-index.", min=1, max=20)] = 2,
+    repeats: Annotated[int, typer.Option(help="Interleaved repeats of --compare-index / --compare-layouts.",
+                                         min=1, max=20)] = 2,
+    compare_layouts: Annotated[bool, typer.Option("--compare-layouts", help="Then time ingest, its rerun, inspect, "
+                                                  "verify and reading every frame with one file per frame and with "
+                                                  "packed frames, interleaved (best of --repeats).")] = False,
     workdir: Annotated[Path | None, typer.Option(help="Where to build the data (default: a temp folder).")] = None,
     keep: Annotated[bool, typer.Option("--keep", help="Keep the generated data and store.")] = False,
     as_json: JsonOpt = False,
@@ -388,7 +403,8 @@ def bench_scale_episodes_cmd(
     from sofdata.bench.scale_episodes import bench_scale_episodes
 
     r = bench_scale_episodes(episodes=episodes, frames=frames, size=size, profile=profile, top=top,
-                             compare_index=compare_index, repeats=repeats, workdir=workdir, keep=keep, on_progress=None if as_json else out.print)
+                             compare_index=compare_index, repeats=repeats, compare_layouts=compare_layouts,
+                             workdir=workdir, keep=keep, on_progress=None if as_json else out.print)
     if as_json:
         out.print_json(json.dumps(r.as_dict(), default=float))
         return
