@@ -23,7 +23,7 @@ from sofdata.cli.common import (
 from sofdata.ingest.stage import IngestOptions, IngestReport, UnitResult, ingest, parse_hw
 
 app = typer.Typer(
-    help="Read recordings (HDF5, videos, bags, MCAP, BridgeData, MetaWorld, LIBERO) into a store. "
+    help="Read recordings (HDF5, videos, bags, MCAP, BridgeData, MetaWorld, LIBERO, robosuite) into a store. "
     "Reruns only add what is new; bad files are reported and skipped.",
     no_args_is_help=True,
 )
@@ -216,6 +216,42 @@ def libero_sim_cmd(
             "episodes": episodes, "labeled": labeled, "size": size, "seed": seed, "eye_in_hand": eye_in_hand,
             "assets": str(libero_assets) if libero_assets else None, "render": render}
     run_ingest("libero-sim", [], store, opts, resize=None, frame_codec=frame_codec, overwrite=overwrite,
+               dry_run=dry_run, workers=workers, scheduler=scheduler)
+
+
+@app.command("robosuite-sim")
+@handle_errors
+def robosuite_sim_cmd(
+    store: StoreOpt,
+    robot: Annotated[str, typer.Option(help="Comma-separated robosuite arms: Panda, Sawyer, IIWA, UR5e, Jaco, Kinova3 "
+                                            "(one unit per arm and task; each episode records its arm).")] = "Panda",
+    tasks: Annotated[str, typer.Option(help="Comma-separated robosuite tasks (default: the scripted ones at >= 70% "
+                                            "success on both Panda and Sawyer).")] = "",
+    episodes: Annotated[int, typer.Option(help="Successful episodes per arm and task.", min=1, max=100000)] = 10,
+    labeled: Annotated[int, typer.Option(help="Episodes per arm and task kept action-labeled (the paper's D_act).",
+                                         min=0)] = 0,
+    size: Annotated[int, typer.Option(help="Square frame size in pixels.", min=16, max=1024)] = 64,
+    seed: Annotated[int, typer.Option(help="Seed of the placements and resets.", min=0)] = 0,
+    camera: Annotated[str, typer.Option(help="Third-person camera: agentview, frontview, sideview, birdview.")] = "agentview",
+    frame_codec: FrameCodecOpt = "source",
+    overwrite: OverwriteOpt = False,
+    dry_run: DryRunOpt = False,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+) -> None:
+    """Scripted robosuite demonstrations on one or several arms (robosuite 1.4 comes with sofdata[libero]).
+
+    The same operational-space plan (OSC_POSE deltas at 20 Hz) drives every arm. Successful episodes
+    only: simulated state-only first, then rendered from the recorded states. Each episode records its
+    embodiment (robot, action space and dimension, control frequency) in extra.embodiment. Actions of
+    the unlabeled episodes are kept apart, for evaluation only.
+
+    Example:
+        sofdata ingest robosuite-sim --store data/rs.zarr --robot Panda,Sawyer --tasks Lift,Stack --episodes 20 --labeled 5
+    """
+    opts = {"robots": [r for r in robot.split(",") if r], "tasks": [t for t in tasks.split(",") if t] or None,
+            "episodes": episodes, "labeled": labeled, "size": size, "seed": seed, "camera": camera}
+    run_ingest("robosuite-sim", [], store, opts, resize=None, frame_codec=frame_codec, overwrite=overwrite,
                dry_run=dry_run, workers=workers, scheduler=scheduler)
 
 
