@@ -41,6 +41,7 @@ reads run at the speed of bare JPEG decoding.
 
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -261,6 +262,29 @@ def read_frames(array_dir: Path | str, shape: tuple[int, int], start: int, stop:
     return out if out is not None else np.empty((0, oh, ow, 3), np.uint8)
 
 
+def make_dirs(folder: Path, array_dir: Path) -> None:
+    """``folder`` (under ``array_dir``) and the folders above it: made top down, once each (``mkdir(parents=True)``
+    first fails on the deepest and climbs: a one-frame chunk's frames/c/<t>/0/0 took about 8 mkdir calls
+    instead of 3, a shard's frames/c/0/0/0 from its episode's staging folder 10 instead of 6)."""
+    try:
+        os.mkdir(folder)
+        return
+    except FileExistsError:
+        return
+    except FileNotFoundError:
+        pass
+    rel = folder.relative_to(array_dir).parts
+    here = str(array_dir)
+    for part in rel:
+        here = os.path.join(here, part)
+        try:
+            os.mkdir(here)
+        except FileExistsError:
+            pass
+        except FileNotFoundError:
+            os.makedirs(here, exist_ok=True)
+
+
 # -- packed frames (sharding_indexed) ------------------------------------------------------------------
 _NO_CHUNK = np.uint64(2**64 - 1)  # an index entry of a chunk not stored: offset and nbytes both 2^64-1
 
@@ -323,7 +347,7 @@ class ShardWriter:
     def add(self, data: bytes) -> None:
         if self._f is None:
             path = shard_path(self.dir, self.shards)
-            path.parent.mkdir(parents=True, exist_ok=True)
+            make_dirs(path.parent, self.dir.parent)
             self._f = open(path, "wb")  # noqa: SIM115 - closed by _close
             self._entries, self._pos = [], 0
         n = len(data) + 4
@@ -359,7 +383,6 @@ class ShardWriter:
 
 def _read_into(fd: int, offset: int, n: int) -> np.ndarray:
     """``n`` bytes at ``offset`` of ``fd`` as a view of this thread's reusable buffer (valid until its next read)."""
-    import os
 
     buf = getattr(_tls, "buf", None)
     if buf is None or len(buf) < n:
@@ -389,7 +412,6 @@ class PackedFrames:
         got = self._index.get(k)
         if got is not None:
             return got
-        import os
 
         own = fd is None
         try:
@@ -415,7 +437,6 @@ class PackedFrames:
 
     def frame_bytes(self, t: int) -> bytes:
         """The stored image of frame ``t`` (a JPEG/PNG file's bytes; ``source``: the source's own)."""
-        import os
 
         k, j = divmod(int(t), self.shard_t)
         try:
@@ -437,7 +458,6 @@ class PackedFrames:
 
     def read(self, start: int, stop: int, shape: tuple[int, int], size: tuple[int, int] | None) -> np.ndarray:
         """Frames ``start:stop`` as one (t,H,W,3) RGB array, at ``size`` if given (as ``read_frames``)."""
-        import os
 
         n = max(0, stop - start)
         oh, ow = size if size is not None else shape

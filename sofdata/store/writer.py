@@ -35,6 +35,7 @@ from sofdata.store.frame_codec import (
     decode_image,
     encode_image,
     image_format,
+    make_dirs,
     parse_frame_codec,
     source_bytes,
 )
@@ -215,11 +216,14 @@ class _ArrayBuffer:
 
 
 def _group_doc(attributes: dict[str, Any]) -> bytes:
-    """A zarr v3 group's zarr.json with ``attributes``, as zarr writes it (its own metadata class)."""
-    from zarr.core.buffer import default_buffer_prototype
-    from zarr.core.group import GroupMetadata
+    """A zarr v3 group's zarr.json with ``attributes``, the bytes zarr writes (``GroupMetadata.to_buffer_dict``:
+    ``json.dumps`` of attributes, zarr_format, node_type with zarr's ``json_indent``), made here: zarr's own
+    path deep-copies the attributes through ``dataclasses.asdict`` first (1.6 ms a document, two per
+    episode commit, profiled). ``test_group_doc_is_zarrs`` holds the two equal."""
+    from zarr.core.config import config
 
-    return GroupMetadata(attributes=attributes).to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+    return json.dumps({"attributes": attributes, "zarr_format": 3, "node_type": "group"},
+                      indent=config.get("json_indent"), allow_nan=True).encode()
 
 
 class _StagedGroup:
@@ -349,7 +353,7 @@ class ImageFrameWriter:
                 self._shards.add(data)
             else:
                 path = chunk_path(self.dir, self.rows)
-                _make_chunk_dirs(path.parent, self.dir)
+                make_dirs(path.parent, self.dir)
                 with open(path, "wb") as f:
                     f.write(data)
             self.formats[fmt] = self.formats.get(fmt, 0) + 1
@@ -395,28 +399,6 @@ def _image_array_doc(shape: tuple[int, int, int], main: str, quality: int | None
                                                             "frame_layout": layout.PACKED if shard_t else
                                                             layout.FILES}})
     return array.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
-
-
-def _make_chunk_dirs(folder: Path, array_dir: Path) -> None:
-    """The folders of a one-frame chunk (frames/c/<t>/0/0): made top down, once each (``mkdir(parents=True)``
-    first fails on the deepest and climbs: about 8 mkdir calls per frame instead of 3)."""
-    try:
-        os.mkdir(folder)
-        return
-    except FileExistsError:
-        return
-    except FileNotFoundError:
-        pass
-    rel = folder.relative_to(array_dir).parts
-    here = str(array_dir)
-    for part in rel:
-        here = os.path.join(here, part)
-        try:
-            os.mkdir(here)
-        except FileExistsError:
-            pass
-        except FileNotFoundError:
-            os.makedirs(here, exist_ok=True)
 
 
 def _same_as_decoded(data: bytes, frame: np.ndarray) -> bool:

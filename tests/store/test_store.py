@@ -266,3 +266,16 @@ def test_fixed_scale_decode_equals_numcodecs(scale, offset):
     got = _fixed_scale_decode(codec, x)
     assert got.dtype == np.float32 and got.shape == x.shape
     np.testing.assert_array_equal(got, codec.decode(x).reshape(x.shape))
+
+
+def test_group_doc_is_zarrs():
+    """The episode and product group documents the writer makes itself are byte for byte what zarr writes."""
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.group import GroupMetadata
+
+    from sofdata.store.writer import _group_doc
+
+    for attrs in ({}, {"sofdata": {"id": "e", "fps": 5.0, "nan": float("nan"), "keys": ["a", "b"], "n": None,
+                                   "nested": {"x": [1, 2.5, {"y": True}]}, "text": "caf\u00e9 \u2713"}}):
+        zarrs = GroupMetadata(attributes=attrs).to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+        assert _group_doc(attrs) == zarrs
