@@ -45,6 +45,7 @@ ACTION_SCALE = (0.05, 0.05, 0.05, 0.5, 0.5, 0.5)
 ACTION_DIM = 7
 TRAIN_SEED_BASE = 0
 EVAL_SEED_BASE = 1_000_000  # reset seeds of evaluation rollouts never overlap training ones
+MODEL_SEED = 0  # what robosuite randomises while building a model (object sizes) is drawn from this seed
 INSTALL_HINT = "pip install 'sofdata[libero]' (robosuite 1.4.0 comes with it; scripts/setup.sh)"
 
 
@@ -186,12 +187,19 @@ class RobosuiteTask:
         self.size, self.camera, self.rendering = size, camera, render
         self.language, self.max_steps = self.spec.language, self.spec.max_steps
         cls = fixed_env_class(self.spec.env)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            self.env = cls(robots=robot, controller_configs=load_controller_config(default_controller=CONTROLLER),
-                           has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
-                           use_object_obs=True, reward_shaping=False, control_freq=CONTROL_HZ, hard_reset=False,
-                           horizon=100_000, ignore_done=True, **dict(self.spec.kwargs))
+        # robosuite draws parts of the model itself from numpy's global generator when it builds it (Lift's
+        # cube size, for one): build from a fixed seed, so every instance, process and arm has the same scene.
+        saved = np.random.get_state()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                np.random.seed(MODEL_SEED)
+                self.env = cls(robots=robot, controller_configs=load_controller_config(default_controller=CONTROLLER),
+                               has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
+                               use_object_obs=True, reward_shaping=False, control_freq=CONTROL_HZ,
+                               hard_reset=False, horizon=100_000, ignore_done=True, **dict(self.spec.kwargs))
+        finally:
+            np.random.set_state(saved)
         self.sim = self.env.sim
         self.arm = self.env.robots[0]
         self.dt = 1.0 / CONTROL_HZ
