@@ -251,7 +251,8 @@ def facing(d: np.ndarray, tilt: float = 0.0) -> np.ndarray:
     return np.column_stack([x, np.cross(z, x), z])
 
 
-def open_drawer(level: str, cabinet: str = "wooden_cabinet_1", pull: float = 0.17, tilt: float = 0.0) -> list[Phase]:
+def open_drawer(level: str, cabinet: str = "wooden_cabinet_1", pull: float = 0.17, tilt: float = 0.0,
+                pull_speed: float = 0.35, reach_speed: float = 0.4, back_off: float = 0.08) -> list[Phase]:
     """Take the drawer's handle bar from the front with the tool horizontal (fingers closing vertically
     across the bar), pull it ``pull`` metres out along the drawer's rail, let go and back off.
 
@@ -277,11 +278,69 @@ def open_drawer(level: str, cabinet: str = "wooden_cabinet_1", pull: float = 0.1
               OPEN, steps=90, tol=0.015, ori=lambda c: facing(d(c), tilt)),
         # the bar 1 cm deep between the pads (they reach past the grip site)
         Phase("reach", lambda c: handle(c) - 0.01 * (np.cos(tilt) * d(c) + np.array([0, 0, np.sin(tilt)])), OPEN,
-              steps=50, tol=0.006, speed=0.4),
+              steps=50, tol=0.006, speed=reach_speed),
         Phase("grip", remember, CLOSE, steps=12, hold=True),
-        Phase("pull", lambda c: c.memo["handle"] + pull * c.memo["rail"], CLOSE, steps=90, tol=0.01, speed=0.35),
+        Phase("pull", lambda c: c.memo["handle"] + pull * c.memo["rail"], CLOSE, steps=90, tol=0.01,
+              speed=pull_speed),
         Phase("release", None, OPEN, steps=8, hold=True),
-        Phase("back-off", lambda c: c.eef() + 0.08 * c.memo["rail"], OPEN, steps=30, tol=0.02),
+        Phase("back-off", lambda c: c.eef() + back_off * c.memo["rail"], OPEN, steps=30, tol=0.02),
+    ]
+
+
+def leaning(closing: np.ndarray, lean: np.ndarray, tilt: float) -> np.ndarray:
+    """Gripper orientation (grip-site frame) with the fingers closing along the horizontal ``closing``
+    and the tool tipped ``tilt`` radians off vertical so that the hand leans toward ``lean`` (horizontal,
+    across ``closing``): the tool points down and away from ``lean``."""
+    x, up = _flat(closing), np.array([0.0, 0.0, 1.0])
+    side = _flat(lean - (lean @ x) * x)
+    z = -np.cos(tilt) * up - np.sin(tilt) * side
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def pick_leaning(obj: str, place: Callable[[Ctx], np.ndarray], *, wall: Callable[[Ctx], np.ndarray],
+                 lean: Callable[[Ctx], np.ndarray], tilt: float, radius: float, height: float,
+                 approach: float = 0.08, slide: float = 0.03, hover: float = 0.06, carry_z: float = 1.2,
+                 release_dz: float = 0.02) -> list[Phase]:
+    """Pick a dish by its wall from under an overhang and put it at ``place``: the fingers close
+    across the wall on side ``wall(c)`` (a horizontal unit vector from the dish's axis), ``radius``
+    out and ``height`` above its origin, with the tool tipped ``tilt`` so the hand leans toward
+    ``lean(c)`` -- out from under what overhangs the dish. The hand comes to ``hover`` metres above
+    a point ``approach`` metres back along the tool, down to it, in along the tool, closes, goes back
+    out the same way and ``slide`` metres further toward ``lean`` (the dish's far side clears the
+    overhang), rises to ``carry_z``, carries, lowers the dish to ``place`` + ``release_dz``, lets go."""
+
+    def setup(c: Ctx) -> np.ndarray:
+        w = _flat(wall(c))
+        r = leaning(w, lean(c), tilt)
+        c.memo["lean-ori"], c.memo["lean-out"], c.memo["lean-dir"] = r, -r[:, 2], _flat(lean(c))
+        c.memo["lean-at"] = c.obj(obj) + radius * w + np.array([0.0, 0.0, height])
+        return pre(c) + np.array([0.0, 0.0, hover])
+
+    def pre(c: Ctx) -> np.ndarray:
+        return c.memo["lean-at"] + approach * c.memo["lean-out"]
+
+    def grip(c: Ctx) -> np.ndarray:
+        c.memo["lean-grasp"] = c.eef() - c.obj(obj)
+        return c.eef()
+
+    def above(c: Ctx) -> np.ndarray:
+        t = place(c) + c.memo["lean-grasp"]
+        return np.array([t[0], t[1], max(carry_z, t[2] + 0.05)])
+
+    return [
+        Phase("over-dish", setup, OPEN, steps=80, tol=0.015, ori=lambda c: c.memo["lean-ori"]),
+        Phase("down-to-dish", pre, OPEN, steps=40, tol=0.01, speed=0.6),
+        Phase("in-along-tool", lambda c: c.memo["lean-at"], OPEN, steps=40, tol=0.006, speed=0.5),
+        Phase("close", grip, CLOSE, steps=10, hold=True),
+        Phase("out-from-under", lambda c: pre(c) + slide * c.memo["lean-dir"], CLOSE, steps=40, tol=0.012,
+              speed=0.6),
+        Phase("up", lambda c: np.array([*c.eef()[:2], carry_z]), CLOSE, steps=40, tol=0.02, speed=0.8),
+        Phase("carry", above, CLOSE, steps=80, tol=0.012, speed=0.7),
+        Phase("lower", lambda c: place(c) + c.memo["lean-grasp"] + np.array([0.0, 0.0, release_dz]), CLOSE,
+              steps=40, tol=0.008, speed=0.5),
+        Phase("release", None, OPEN, steps=10, hold=True),
+        Phase("retreat", lambda c: c.eef() + 0.06 * c.memo["lean-out"] + np.array([0.0, 0.0, 0.04]), OPEN,
+              steps=30, tol=0.02),
     ]
 
 
@@ -438,13 +497,11 @@ BOWL_GRASP = (0.0, -0.048, 0.03)
 DRAWER_TILT = 0.5
 PLANS: dict[str, Callable[[], list[Phase]]] = {
     "open_the_middle_drawer_of_the_cabinet": lambda: open_drawer("middle", tilt=DRAWER_TILT),
-    "open_the_top_drawer_and_put_the_bowl_inside": lambda: open_drawer("top") + [
-        Phase("clear", lambda c: c.eef() + np.array([0, 0, 0.12]), OPEN, steps=40, tol=0.02, yaw=lambda c: 0.0),
-        # over the open drawer at its height, then down to the bowl (a straight line would cross it)
-        Phase("travel", lambda c: np.array([*(c.obj("akita_black_bowl_1") + np.array(BOWL_GRASP))[:2], 1.25]),
-              OPEN, steps=60, tol=0.02),
-        *pick_place("akita_black_bowl_1", _at(_top("wooden_cabinet_1_top_region"), 0, 0, -0.06), grasp=BOWL_GRASP,
-                    carry_z=1.28)],
+    "open_the_top_drawer_and_put_the_bowl_inside": lambda: open_drawer(
+        "top", pull=0.16, pull_speed=1.0, reach_speed=1.0) + pick_leaning(
+            "akita_black_bowl_1", _at(_top("wooden_cabinet_1_top_region"), 0, 0, -0.03),
+            wall=lambda c: np.array([-1.0, 0, 0]), lean=lambda c: np.array([0, 1.0, 0]), tilt=0.5,
+            radius=0.048, height=0.03),
     "push_the_plate_to_the_front_of_the_stove": lambda: push_to(
         "plate_1", _top("main_table_stove_front_region"), rim=0.045),
     "turn_on_the_stove": lambda: turn_knob(),

@@ -7,7 +7,7 @@ import h5py
 import numpy as np
 import pytest
 
-from sofdata.sim.libero_scripted import facing, scripted_tasks
+from sofdata.sim.libero_scripted import facing, leaning, scripted_tasks
 
 HAVE_LIBERO = all(importlib.util.find_spec(m) is not None for m in ("libero", "robosuite", "bddl"))
 needs_libero = pytest.mark.skipif(not HAVE_LIBERO, reason="the sofdata[libero] extra (libero, robosuite, bddl) "
@@ -25,6 +25,7 @@ LIBERO_10 = [
 # (suite, task, an init state its plan succeeds from)
 NEW = [("libero_goal", "turn_on_the_stove", 0), ("libero_goal", "push_the_plate_to_the_front_of_the_stove", 0),
        ("libero_goal", "open_the_middle_drawer_of_the_cabinet", 1),
+       ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside", 0),
        ("libero_10", LIBERO_10[0], 0), ("libero_10", LIBERO_10[3], 0)]
 
 
@@ -40,6 +41,17 @@ def test_facing_is_a_rotation_with_the_tool_against_the_drawer():
         assert np.isclose(np.linalg.det(r), 1.0)
         assert r[:, 2] @ d < 0 and np.isclose(r[:, 2] @ np.cross([0, 0, 1], d), 0)  # tool points into the drawer
         assert np.isclose(r[:, 0] @ np.array([-0.8, 0.6, 0.0]), 0)  # fingers close in the vertical plane of d
+
+
+def test_leaning_closes_along_the_wall_normal_with_the_hand_tipped_toward_lean():
+    closing, lean = np.array([-1.0, 0.0, 0.0]), np.array([0.3, 1.0, 0.0])  # lean need not be across closing
+    for tilt in (0.0, 0.5):
+        r = leaning(closing, lean, tilt)
+        np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
+        assert np.isclose(np.linalg.det(r), 1.0)
+        np.testing.assert_allclose(r[:, 0], closing, atol=1e-12)  # the fingers close along the given axis
+        hand = -r[:, 2]  # from the grip site up the tool to the hand
+        assert np.isclose(hand[2], np.cos(tilt)) and np.isclose(hand[1], np.sin(tilt)) and np.isclose(hand[0], 0)
 
 
 @needs_libero
@@ -70,7 +82,8 @@ def test_new_plan_succeeds_from_an_init_state(suite, task, init):
 
 @needs_libero
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["turn_on_the_stove", "push_the_plate_to_the_front_of_the_stove"])
+@pytest.mark.parametrize("task", ["turn_on_the_stove", "push_the_plate_to_the_front_of_the_stove",
+                                  "open_the_top_drawer_and_put_the_bowl_inside"])
 def test_new_plan_round_trips_through_libero_hdf5(tmp_path, task):
     from sofdata.sim.libero_env import LiberoTask
     from sofdata.sources.base import EpisodeFailure
