@@ -396,6 +396,9 @@ def _read_into(fd: int, offset: int, n: int) -> np.ndarray:
     return buf[:got]
 
 
+_SPAN_BYTES = 4 << 20  # at most this many bytes of consecutive frames are read with one call
+
+
 class PackedFrames:
     """Reads frames of a packed frames array: each shard's index read (and its crc32c checked) once per
     handle, then one read per run of frames in a shard; every frame's crc32c checked before decoding."""
@@ -458,7 +461,6 @@ class PackedFrames:
 
     def read(self, start: int, stop: int, shape: tuple[int, int], size: tuple[int, int] | None) -> np.ndarray:
         """Frames ``start:stop`` as one (t,H,W,3) RGB array, at ``size`` if given (as ``read_frames``)."""
-
         n = max(0, stop - start)
         oh, ow = size if size is not None else shape
         out: np.ndarray | None = None
@@ -476,12 +478,18 @@ class PackedFrames:
                 if (ent[:, 0] < 0).any():
                     raise DamagedDataError(f"{self.label}: frame {t + int(np.argmax(ent[:, 0] < 0))} is missing "
                                            "from its shard")
-                lo = int(ent[0, 0])
-                contiguous = bool((ent[1:, 0] == ent[:-1, 0] + ent[:-1, 1]).all())
-                span = _read_into(fd, lo, int(ent[-1, 0] + ent[-1, 1]) - lo) if contiguous else None
+                span, lo, hi = None, 0, 0
                 for i, (off, nb) in enumerate(ent.tolist()):
-                    raw = span[off - lo: off - lo + nb] if span is not None else _read_into(fd, off, nb)
-                    data = self._checked(raw, t + i, nb)
+                    if span is None or not (lo <= off and off + nb <= hi):
+                        # read on from here: the frames that follow this one in the file, up to _SPAN_BYTES (the
+                        # thread's read buffer stays that small whatever the range asked for)
+                        lo, hi = off, off + nb
+                        for o2, n2 in ent[i + 1:].tolist():
+                            if o2 != hi or o2 + n2 - lo > _SPAN_BYTES:
+                                break
+                            hi = o2 + n2
+                        span = _read_into(fd, lo, hi - lo)
+                    data = self._checked(span[off - lo: off - lo + nb], t + i, nb)
                     try:
                         img = decode_image_at(data, shape, size)
                     except DamagedDataError as err:

@@ -225,3 +225,20 @@ def test_a_kill_during_the_shard_write_leaves_no_episode_that_looks_complete(tmp
     _write(st, "third", jpegs)
     assert clean_stale_staging(root) and not any((root / ".staging").iterdir())  # what the dead writer left
     assert sorted(e.id for e in sofdata.open_store(root).episodes()) == ["first", "third"]
+
+
+def test_long_reads_go_in_bounded_spans(tmp_path, monkeypatch):
+    """A range of frames is read in spans of at most _SPAN_BYTES (the thread's read buffer stays bounded
+    whatever the range): the frames are the same for any span size, a frame larger than the span included."""
+    from sofdata.store import frame_codec
+
+    jpegs = _jpegs(gradient_frames(12, h=24, w=40, seed=6))
+    store = sofdata.create_store(tmp_path / "s.zarr")
+    dec = _write(store, "e", jpegs)
+    small = np.stack([frame_codec.decode_image_at(np.frombuffer(j, np.uint8), (24, 40), (12, 12))
+                      for j in jpegs[5:11]])  # frame by frame, no span
+    for span in (1, max(map(len, jpegs)) + 4, 3 * max(map(len, jpegs)), 1 << 30):
+        monkeypatch.setattr(frame_codec, "_SPAN_BYTES", span)
+        ep = sofdata.open_store(tmp_path / "s.zarr").episode("e")
+        np.testing.assert_array_equal(ep.frames(), dec)
+        np.testing.assert_array_equal(ep.frames(5, 11, size=12), small)
