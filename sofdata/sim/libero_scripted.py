@@ -369,6 +369,53 @@ def turn_knob(knob: str = "flat_stove_1_button", lever: str = "flat_stove_1_g22"
     ]
 
 
+def _rotate_about(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).apply(v)
+
+
+def grasp_turn_knob(knob: str = "flat_stove_1_button", lever: str = "flat_stove_1_g22", reach: float = 0.035,
+                    dz: float = 0.012, turn: float = 0.8, pieces: int = 4) -> list[Phase]:
+    """Turn a stove knob on by holding its lever: the open fingers come down across the lever ``reach``
+    metres out from the hinge (closing along the lever's tangent), close on it, and the hand carries
+    the lever round the hinge ``turn`` radians the positive way in ``pieces`` arcs, turning its yaw
+    with it; then it lets go and rises. Holding the lever, not pushing it, keeps the contact from
+    sliding over the lever's top edge, where a push stalls (LIBERO-10's kitchen scene 3)."""
+
+    def hinge(c: Ctx) -> np.ndarray:
+        return np.asarray(c.data().body(knob).xpos, dtype=np.float64).copy()
+
+    def setup(c: Ctx) -> np.ndarray:
+        h, axis = hinge(c), c.joint_axis(knob)
+        r = _flat(c.geom(lever) - h)
+        c.memo["knob"] = {"hinge": h, "axis": axis, "r": r, "z": c.geom(lever)[2] - h[2] + dz}
+        return at(c, 0.0) + np.array([0, 0, 0.08])
+
+    def at(c: Ctx, angle: float) -> np.ndarray:
+        k = c.memo["knob"]
+        return k["hinge"] + reach * _rotate_about(k["r"], k["axis"], angle) + np.array([0, 0, k["z"]])
+
+    def yaw(c: Ctx, angle: float) -> float:
+        k = c.memo["knob"]
+        t = _flat(np.cross(k["axis"], _rotate_about(k["r"], k["axis"], angle)))  # the fingers close along it
+        return _half_turn(float(np.arctan2(t[1], t[0])) - c.memo["closing0"])
+
+    phases = [
+        Phase("above-lever", setup, OPEN, steps=100, tol=0.01, yaw=lambda c: yaw(c, 0.0)),
+        Phase("down-to-lever", lambda c: at(c, 0.0), OPEN, steps=40, tol=0.005, speed=0.5),
+        Phase("hold-lever", None, CLOSE, steps=10, hold=True),
+    ]
+    for j in range(1, pieces + 1):
+        a = turn * j / pieces
+        phases.append(Phase(f"turn-{j}", lambda c, a=a: at(c, a), CLOSE, steps=25, tol=0.004, speed=0.5,
+                            yaw=lambda c, a=a: yaw(c, a)))
+    return phases + [
+        Phase("let-go", None, OPEN, steps=8, hold=True),
+        Phase("off-lever", lambda c: c.eef() + np.array([0, 0, 0.08]), OPEN, steps=30, tol=0.02),
+    ]
+
+
 def push_to(obj: str, goal: Callable[[Ctx], np.ndarray], *, rim: float, stages: int = 2) -> list[Phase]:
     """Slide a dish (``obj``, inner rim radius ``rim``) along the table until its centre is at ``goal``:
     the closed gripper comes down inside the dish, just above its floor, and drags it by the inner
@@ -533,7 +580,7 @@ LIBERO_10_PLANS: dict[str, Callable[[], list[Phase]]] = {
         *pick_place("tomato_sauce_1", _at(_top("basket_1_contain_region"), 0, 0.03, 0.03), grasp=top_grasp(
             "tomato_sauce_1"), carry_z=0.72)],
     "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it": lambda: [
-        *turn_knob(),
+        *grasp_turn_knob(turn=1.0),
         *pick_place("moka_pot_1", _at(_top("flat_stove_1_cook_region"), 0, 0, 0.03), grasp=top_grasp(
             "moka_pot_1", 0.025), carry_z=1.15)],
     "LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_white_mug_on_the_right_plate":

@@ -26,7 +26,7 @@ LIBERO_10 = [
 NEW = [("libero_goal", "turn_on_the_stove", 0), ("libero_goal", "push_the_plate_to_the_front_of_the_stove", 0),
        ("libero_goal", "open_the_middle_drawer_of_the_cabinet", 1),
        ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside", 0),
-       ("libero_10", LIBERO_10[0], 0), ("libero_10", LIBERO_10[3], 0)]
+       ("libero_10", LIBERO_10[0], 0), ("libero_10", LIBERO_10[1], 0), ("libero_10", LIBERO_10[3], 0)]
 
 
 def test_every_libero_goal_task_and_the_papers_libero_10_tasks_have_a_plan():
@@ -82,14 +82,16 @@ def test_new_plan_succeeds_from_an_init_state(suite, task, init):
 
 @needs_libero
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["turn_on_the_stove", "push_the_plate_to_the_front_of_the_stove",
-                                  "open_the_top_drawer_and_put_the_bowl_inside"])
-def test_new_plan_round_trips_through_libero_hdf5(tmp_path, task):
+@pytest.mark.parametrize(("suite", "task"), [
+    ("libero_goal", "turn_on_the_stove"), ("libero_goal", "push_the_plate_to_the_front_of_the_stove"),
+    ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside"), ("libero_10", LIBERO_10[1])],
+    ids=lambda t: t[:40])
+def test_new_plan_round_trips_through_libero_hdf5(tmp_path, suite, task):
     from sofdata.sim.libero_env import LiberoTask
     from sofdata.sources.base import EpisodeFailure
     from sofdata.sources.libero_sim import LiberoSimSource
 
-    src = LiberoSimSource(hdf5_dir=tmp_path, suite="libero_goal", tasks=[task], episodes=1, labeled=1, size=32,
+    src = LiberoSimSource(hdf5_dir=tmp_path, suite=suite, tasks=[task], episodes=1, labeled=1, size=32,
                           render="lean")
     (unit,) = src.units([])
     (item,) = list(src.read(unit))
@@ -100,7 +102,7 @@ def test_new_plan_round_trips_through_libero_hdf5(tmp_path, task):
         states, actions, raw = demo["states"][:], demo["actions"][:], demo["obs/agentview_rgb"][:]
     assert raw.shape == (len(actions), 32, 32, 3) and item.extra["success"] and not item.actions_heldout
     np.testing.assert_allclose(item.actions, actions, rtol=0, atol=1e-6)  # the store keeps float32
-    with LiberoTask("libero_goal", task, size=32, quality="lean") as env:
+    with LiberoTask(suite, task, size=32, quality="lean") as env:
         env.reset(seed=item.extra["reset_seed"])
         for i in (0, len(states) - 1):
             env.set_state(states[i])
