@@ -101,12 +101,18 @@ def grasp_yaw(obj_yaw: float, symmetry: float = np.pi) -> float:
 
 
 def move(tool: Tool, target: Callable[[], np.ndarray] | np.ndarray, yaw: float, grip: float, *, tol: float = 0.01,
-         yaw_tol: float = 0.08, speed: float = 1.0, max_steps: int = 80, min_steps: int = 0) -> Plan:
-    """Actions towards a (possibly moving) target until within ``tol`` (and ``yaw_tol``) or ``max_steps``."""
+         yaw_tol: float = 0.08, speed: float = 1.0, max_steps: int = 80, min_steps: int = 0,
+         ztol: float | None = None) -> Plan:
+    """Actions towards a (possibly moving) target until within ``tol`` (and ``yaw_tol``) or ``max_steps``.
+
+    ``ztol``: the height is done within ``ztol`` and ``tol`` applies to the horizontal distance only (a
+    carry far from the base, where an arm sags a few centimetres below its goal, ends when it is over it)."""
     get = target if callable(target) else (lambda: np.asarray(target))
     for i in range(max_steps):
         goal = get()
-        if i >= min_steps and np.linalg.norm(goal - tool.env.eef_pos()) < tol and tool.yaw_error(yaw) < yaw_tol:
+        err = goal - tool.env.eef_pos()
+        near = (np.linalg.norm(err) < tol) if ztol is None else (np.linalg.norm(err[:2]) < tol and abs(err[2]) < ztol)
+        if i >= min_steps and near and tool.yaw_error(yaw) < yaw_tol:
             return
         yield tool.action(goal, yaw, grip, speed)
 
@@ -197,6 +203,9 @@ def narrow_yaw(env: RobosuiteTask, obj) -> float:
     return wrap(best - np.pi / 2, np.pi)
 
 
+GRASP_BELOW_TOP = 0.04
+
+
 def plan_pick_place(tool: Tool, state: dict) -> Plan:
     """PickPlace<Object>: grasp the object across its narrow side, carry it over its quadrant of the second
     bin high enough to clear the bins' walls, lower it, let go and rise (success needs the hand away)."""
@@ -204,12 +213,24 @@ def plan_pick_place(tool: Tool, state: dict) -> Plan:
     obj = rs_env.objects[rs_env.object_id]
     body = obj.root_body
     yaw = narrow_yaw(env, obj)
-    yield from _pick(tool, body, obj, yaw=yaw, grasp_dz=0.0, lift=0.15, hover=0.12, state=state)
-    goal = np.asarray(rs_env.target_bin_placements[rs_env.object_id], dtype=np.float64)
+    # Tall objects (the cereal box) are taken near their top, the fingers' length below it, so that the
+    # hand stays above the bin's walls: the centre, or the top less 4 cm where that is higher.
+    m = env.sim.model
+    top = max(float(env.sim.data.geom_xpos[m.geom_name2id(g)][2] + m.geom_aabb[m.geom_name2id(g)][5])
+              for g in obj.contact_geoms)
+    grasp_dz = max(0.0, top - GRASP_BELOW_TOP - env.body_pos(body)[2])
+    yield from _pick(tool, body, obj, yaw=yaw, grasp_dz=grasp_dz, lift=0.15, hover=0.12 + grasp_dz, state=state)
+    goal = np.asarray(rs_env.target_bin_placements[rs_env.object_id], dtype=np.float64).copy()
+    # The quadrant's far corner is at the edge of the arms' reach (the Panda sags 4 cm there and stalls):
+    # aim at the part of the quadrant nearest the arm's base, the object's radius and 1.5 cm inside its edges.
+    half = np.asarray(rs_env.bin_size[:2], dtype=np.float64) / 4
+    toward = np.sign(env.body_pos(env.arm.robot_model.root_body)[:2] - goal[:2])
+    goal[:2] += toward * np.maximum(0.0, half - (float(obj.horizontal_radius) + 0.015))
     offset = env.body_pos(body) - env.eef_pos()
     cruise = max(env.eef_pos()[2], goal[2] + 0.2)
     state["phase"] = "carry"
-    yield from move(tool, lambda: np.array([*(goal[:2] - offset[:2]), cruise]), yaw, CLOSE, tol=0.02, max_steps=120)
+    yield from move(tool, lambda: np.array([*(goal[:2] - offset[:2]), cruise]), yaw, CLOSE, tol=0.02, ztol=0.06,
+                    max_steps=120)
     state["phase"] = "lower"
     bottom = -float(obj.bottom_offset[2])  # body centre above the object's bottom
     drop = np.array([*(goal[:2] - offset[:2]), goal[2] + bottom + 0.03 - offset[2]])
@@ -260,7 +281,8 @@ def plan_nut(tool: Tool, state: dict) -> Plan:
     state["phase"] = "rise"
     yield from move(tool, np.array([*env.eef_pos()[:2], cruise]), yaw2, CLOSE, tol=0.02, max_steps=40)
     state["phase"] = "carry"
-    yield from move(tool, np.array([*(peg_pos[:2] - offset[:2]), cruise]), yaw2, CLOSE, tol=0.008, max_steps=120)
+    yield from move(tool, np.array([*(peg_pos[:2] - offset[:2]), cruise]), yaw2, CLOSE, tol=0.008, ztol=0.04,
+                    max_steps=120)
 
     def over_peg(nut_z: float):  # the hand target putting the nut's centre (as it hangs now) at the peg, at nut_z
         return lambda: env.eef_pos() + np.array([*(peg_pos[:2] - env.body_pos(body)[:2]), nut_z - env.body_pos(body)[2]])
