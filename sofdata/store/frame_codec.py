@@ -383,7 +383,6 @@ class ShardWriter:
 
 def _read_into(fd: int, offset: int, n: int) -> np.ndarray:
     """``n`` bytes at ``offset`` of ``fd`` as a view of this thread's reusable buffer (valid until its next read)."""
-
     buf = getattr(_tls, "buf", None)
     if buf is None or len(buf) < n:
         buf = _tls.buf = np.empty(max(1 << 20, 1 << (n - 1).bit_length()), np.uint8)
