@@ -268,8 +268,15 @@ def plan_nut(tool: Tool, state: dict) -> Plan:
         raise PlanFailed("no grasp of the nut's handle")
     state["phase"] = "lift"
     yield from move(tool, env.eef_pos() + [0, 0, 0.15], yaw, CLOSE, tol=0.02, max_steps=60)
-    # Turn the nut square to the pegs (a multiple of 90 degrees from its yaw now), the least turn.
-    turn = wrap(-yaw_of(env.body_mat(body)), np.pi / 2)
+    # Turn the nut square to the pegs (a multiple of 90 degrees from its yaw now) with its handle towards the
+    # arm's base as far as a turn of at most 135 degrees allows: the hand then holds the nut over the peg
+    # from the near side (from the far side the Panda's hand stalls 2-3 cm short of it, at its reach).
+    now = yaw_of(env.body_mat(body))
+    base = env.body_pos(env.arm.robot_model.root_body)[:2] - env.body_pos(peg)[:2]
+    base /= max(np.linalg.norm(base), 1e-9)
+    turns = [wrap(-now, np.pi / 2) + k * np.pi / 2 for k in range(-2, 3)]
+    turns = [t for t in turns if abs(t) <= 0.75 * np.pi + 1e-9]
+    turn = max(turns, key=lambda t: (round(float(np.array([np.cos(now + t), np.sin(now + t)]) @ base), 3), -abs(t)))
     state["phase"] = "turn"
     yaw2 = yaw + turn
     yield from move(tool, env.eef_pos(), yaw2, CLOSE, tol=0.02, yaw_tol=0.05, max_steps=60)
