@@ -38,7 +38,9 @@ class LiberoSimBench:
                 "render_speedup": _ratio(self.render_ms.get("official"), self.render_ms.get("lean")),
                 "render_speedup_vs_fast": _ratio(self.render_ms.get("fast"), self.render_ms.get("lean")),
                 "step_speedup": _ratio(self.step_ms.get("robosuite"), self.step_ms.get("fast")),
-                "episode_speedup": _ratio(base.get("total_s"), fast.get("total_s"))}
+                "episode_speedup": _ratio(base.get("total_s"), fast.get("total_s")),
+                "episode_speedup_vs_fast_before": _ratio(self.episode.get("fast_before", {}).get("total_s"),
+                                                         fast.get("total_s"))}
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
@@ -108,22 +110,32 @@ def bench_libero_sim(task: str = "put_the_bowl_on_the_stove", suite: str = "libe
         # Control steps: both loops from the same state, interleaved rounds.
         rng = np.random.default_rng(0)
         acts = rng.uniform(-0.3, 0.3, (steps, 7))
-        step_runs: dict[str, list[float]] = {"robosuite": [], "fast": []}
+        step_runs: dict[str, list[float]] = {"robosuite": [], "fast_full_forward": [], "fast": []}
         for _ in range(rounds):
-            for name, fn in (("robosuite", env.robosuite_step), ("fast", env.step)):
+            for name, fn, lean in (("robosuite", env.robosuite_step, False), ("fast_full_forward", env.step, False),
+                                   ("fast", env.step, True)):
                 env.reset(init_index=0)
+                env.lean_forward = lean
                 it = iter(acts)
                 step_runs[name].append(_timed(lambda fn=fn, it=it: fn(next(it)), steps)[0])
+        env.lean_forward = True
         # Physics alone: the same number of mj_step (and one controller mj_forward each) on a copy.
         m, d = env.raw.sim.model._model, copy.copy(env.raw.sim.data._data)
         sub = env._substeps
         phys = min(_timed(lambda: [mujoco.mj_step(m, d) for _ in range(sub)], 5)[0] for _ in range(rounds))
         fwd = min(_timed(lambda: [mujoco.mj_forward(m, d) for _ in range(sub)], 5)[0] for _ in range(rounds))
+        from sofdata.sim.libero_env import _ControllerSim
+
+        lean = _ControllerSim(env.raw.sim)
+        lean._d = d
+        lean_fwd = min(_timed(lambda: [lean.forward() for _ in range(sub)], 5)[0] for _ in range(rounds))
         step_ms = {k: statistics.median(v) * 1e3 for k, v in step_runs.items()}
-        step_ms.update({"physics_mj_step": phys * 1e3, "controller_forward": fwd * 1e3,
-                        "python_and_rest": step_ms["fast"] - (phys + fwd) * 1e3})
-        say(f"control step: robosuite {step_ms['robosuite']:.1f} ms, fast {step_ms['fast']:.1f} ms "
-            f"(physics {phys * 1e3:.1f}, controller forward {fwd * 1e3:.1f}, Python and the rest "
+        step_ms.update({"physics_mj_step": phys * 1e3, "controller_forward_full": fwd * 1e3,
+                        "controller_forward": lean_fwd * 1e3,
+                        "python_and_rest": step_ms["fast"] - (phys + lean_fwd) * 1e3})
+        say(f"control step: robosuite {step_ms['robosuite']:.1f} ms, fast with the controller's full forward "
+            f"{step_ms['fast_full_forward']:.1f} ms, fast {step_ms['fast']:.1f} ms (physics {phys * 1e3:.1f}, "
+            f"controller forward {lean_fwd * 1e3:.1f} (full: {fwd * 1e3:.1f}), Python and the rest "
             f"{step_ms['python_and_rest']:.1f})")
 
         # Frames: every variant renders the same state.
@@ -152,9 +164,14 @@ def bench_libero_sim(task: str = "put_the_bowl_on_the_stove", suite: str = "libe
         result = LiberoSimBench(task, size, setup, step_ms, render_ms, render_wall, faces, diff)
 
         if episode:  # one scripted episode, generated as the source does: simulate, then render its frames
-            for path, quality, stepper in (("baseline", "official", env.robosuite_step), ("fast", "lean", None)):
+            # baseline: robosuite's step, the official render; fast_before: our step with the controller's
+            # full forward, lean frames set through set_state; fast: the lean forward and show_state.
+            for path, quality, stepper, lean_fwd, show in (
+                    ("baseline", "official", env.robosuite_step, False, env.set_state),
+                    ("fast_before", "lean", None, False, env.set_state), ("fast", "lean", None, True, env.show_state)):
                 env.render_options = _options(quality, size)
                 env.render()
+                env.lean_forward = lean_fwd
                 if stepper is not None:
                     env.step = stepper  # the instance attribute shadows the method for this run
                 c0 = time.process_time()
@@ -162,9 +179,10 @@ def bench_libero_sim(task: str = "put_the_bowl_on_the_stove", suite: str = "libe
                 sim_s = time.process_time() - c0
                 if stepper is not None:
                     del env.step
+                env.lean_forward = True
                 c0 = time.process_time()
                 for s in ep.states[:-1]:
-                    env.set_state(s)
+                    show(s)
                     env.render_raw()
                 render_s = time.process_time() - c0
                 result.episode[path] = {"steps": len(ep.actions), "success": bool(ep.success), "sim_s": sim_s,

@@ -190,6 +190,31 @@ def resolve_tasks(suite: str, tasks: list[str] | None, assets: str | Path | None
     return out
 
 
+class _ControllerSim:
+    """What a robosuite arm controller sees of the simulator, with a ``forward`` that recomputes only
+    what the controller reads before the physics step recomputes everything: kinematics (site poses),
+    centres of mass (Jacobians), the mass matrix and the bias forces (gravity and Coriolis torque
+    compensation). Collision detection and the constraint solver, the bulk of a full forward, are
+    left to the physics step."""
+
+    def __init__(self, sim) -> None:
+        import mujoco
+
+        self.sim, self.model, self.data = sim, sim.model, sim.data
+        self._mj, self._m, self._d = mujoco, sim.model._model, sim.data._data
+
+    def forward(self) -> None:
+        mj, m, d = self._mj, self._m, self._d
+        mj.mj_kinematics(m, d)
+        mj.mj_comPos(m, d)
+        mj.mj_crb(m, d)
+        mj.mj_comVel(m, d)
+        mj.mj_rne(m, d, 0, d.qfrc_bias)
+
+    def __getattr__(self, name: str):
+        return getattr(self.sim, name)
+
+
 # "official": the renderer as LIBERO's datasets were made (use it for policies trained on official files).
 # "fast": the same scene without mirror reflections (MuJoCo draws a reflective scene twice): half the
 # software-rendering time on CPU; pixels on the reflective floor and table change (mean 1.9 of 255).
@@ -235,6 +260,8 @@ class LiberoTask:
         self.render_options = RenderOptions.of(quality, size)
         self._render_settings = RenderSettings(self.raw.sim) if render else None
         self.steps = 0
+        self.lean_forward = True
+        self._controller_sim: _ControllerSim | None = None
 
     # simulation -------------------------------------------------------
     def reset(self, init_index: int | None = None, seed: int | None = None) -> dict[str, np.ndarray]:
@@ -261,24 +288,75 @@ class LiberoTask:
         """Set the flattened MuJoCo state (as in init states and the datasets' ``states``)."""
         return self.env.regenerate_obs_from_state(np.asarray(state, dtype=np.float64))
 
+    def show_state(self, state: np.ndarray) -> None:
+        """Set the flattened state for rendering only (``render_raw`` forwards it): no observations and
+        no success check, which ``set_state`` recomputes (LIBERO's ``regenerate_obs_from_state``), but
+        LIBERO's visible state changes (a stove turned on shows its flame) are applied like there."""
+        self.raw.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+        self.raw._post_process()
+
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
         """One control step (25 physics steps of OSC_POSE at 500 Hz); -> (observation, success).
 
-        robosuite's ``MujocoEnv.step`` without its ``sim.forward()`` before each physics step: the
-        controller's update runs the same forward right after it (nothing reads the state between the
-        two), so the states are the same bit for bit (tested) and a control step costs a third fewer
-        forward passes. ``robosuite_step`` is robosuite's own loop (the bench's baseline)."""
+        robosuite's ``MujocoEnv.step`` without its ``sim.forward()`` before each physics step (the
+        controller's update forwards right after it, nothing reads the state between the two), and,
+        with ``lean_forward`` (the default), the controller's own forward cut to what it reads
+        (kinematics, Jacobians, mass matrix, bias forces: ``_ControllerSim``, the same values bit for
+        bit, tested) instead of a full forward with collisions and the constraint solver, which the
+        physics step then runs anyway. Only the solver's warm start differs from robosuite's loop
+        (states within 1e-8 over an episode's first steps, tested). After the first substep (robosuite's
+        own ``_pre_action``: the new goal, the robots' buffers) single arms are driven by
+        ``_control_substep``, the same calls without the per-call limit properties (bit for bit,
+        tested). ``robosuite_step`` is robosuite's own loop (the bench's baseline)."""
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[:7], -1.0, 1.0)
         raw = self.raw
         raw.timestep += 1
-        for i in range(self._substeps):
-            raw._pre_action(action, i == 0)
+        swapped = []
+        if self.lean_forward:
+            if self._controller_sim is None or self._controller_sim.sim is not raw.sim:
+                self._controller_sim = _ControllerSim(raw.sim)
+            for robot in raw.robots:  # controllers are made anew at each reset: swap for this step only
+                if getattr(robot.controller, "sim", None) is raw.sim:
+                    robot.controller.sim = self._controller_sim
+                    swapped.append(robot.controller)
+        try:
+            raw._pre_action(action, True)  # robosuite's own: the new goal and the robots' buffers
             raw.sim.step()
             raw._update_observables()
+            if self._plain_arms():
+                limits = [(r.action_dim, r.controller.control_dim, *r.torque_limits) for r in raw.robots]
+                rest = lambda a: self._control_substep(a, limits)
+            else:
+                rest = lambda a: raw._pre_action(a, False)
+            for _ in range(1, self._substeps):
+                rest(action)
+                raw.sim.step()
+                raw._update_observables()
+        finally:
+            for controller in swapped:
+                controller.sim = raw.sim
         raw.cur_time += raw.control_timestep
         raw._post_action(action)
         self.steps += 1
         return raw._get_observations(), self.check_success()
+
+    def _plain_arms(self) -> bool:
+        from robosuite.robots.single_arm import SingleArm
+
+        return all(type(robot) is SingleArm for robot in self.raw.robots)
+
+    def _control_substep(self, action: np.ndarray, limits: list[tuple]) -> None:
+        """What robosuite's ``_pre_action(action, policy_step=False)`` does for single arms, the same
+        calls in the same order (run the controller, clip its torques, the gripper's command, write
+        the controls) with the action and torque limits read once a step, not at every substep."""
+        raw, cutoff = self.raw, 0
+        for robot, (dim, arm, low, high) in zip(raw.robots, limits):
+            torques = robot.controller.run_controller()
+            robot.torques = np.clip(torques, low, high)
+            if robot.has_gripper:
+                robot.grip_action(gripper=robot.gripper, gripper_action=action[cutoff + arm:cutoff + dim])
+            raw.sim.data.ctrl[robot._ref_joint_actuator_indexes] = robot.torques
+            cutoff += dim
 
     def robosuite_step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
         """The same control step through robosuite's ``env.step`` (the reference ``step`` is tested on)."""

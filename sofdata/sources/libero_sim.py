@@ -134,7 +134,7 @@ class LiberoSimSource:
                 cams = ["agentview"] + (["robot0_eye_in_hand"] if self.eye_in_hand else [])
                 images = {DATASET_CAMERA[c]: [] for c in cams}
                 for s in states:
-                    env.set_state(s)
+                    env.show_state(s)
                     for c in cams:
                         images[DATASET_CAMERA[c]].append(env.render_raw(c))
                 t_render += time.perf_counter() - t0

@@ -80,3 +80,74 @@ def test_fast_step_matches_robosuite_step_and_resets_are_reproducible(lean_env):
     # robosuite's loop forwards once more before each physics step: only the solver's warm start differs.
     np.testing.assert_allclose(runs["step"][0], runs["robosuite_step"][0], rtol=0, atol=1e-8)
     assert np.abs(runs["step"][0][-1] - runs["step"][0][0]).max() > 1e-3  # the arm moved
+
+
+@needs_libero
+def test_controller_forward_computes_what_the_controller_reads_bit_for_bit(lean_env):
+    import copy
+
+    import mujoco
+
+    from sofdata.sim.libero_env import _ControllerSim
+
+    env = lean_env
+    env.reset(init_index=0)
+    env.step(np.array([0.5, -0.3, 0.2, 0.1, 0.0, 0.0, 1.0]))
+    m = env.raw.sim.model._model
+    mujoco.mj_step(m, env.raw.sim.data._data)  # a state just integrated: its derived quantities are stale
+    full, lean = copy.copy(env.raw.sim.data._data), copy.copy(env.raw.sim.data._data)
+    mujoco.mj_forward(m, full)
+    sim = _ControllerSim(env.raw.sim)
+    sim._d = lean
+    sim.forward()
+    for field in ("site_xpos", "site_xmat", "xpos", "xmat", "subtree_com", "cdof", "cvel", "qM", "qfrc_bias"):
+        np.testing.assert_array_equal(getattr(lean, field), getattr(full, field), err_msg=field)
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "gripper0_grip_site")
+    jac = [np.zeros((3, m.nv)), np.zeros((3, m.nv))]
+    mujoco.mj_jacSite(m, full, jac[0], None, site)
+    mujoco.mj_jacSite(m, lean, jac[1], None, site)
+    np.testing.assert_array_equal(jac[0], jac[1])
+
+
+@needs_libero
+def test_lean_forward_step_differs_from_the_full_forward_only_by_the_solvers_warm_start(lean_env):
+    env = lean_env
+    acts = np.random.default_rng(1).uniform(-1, 1, (8, 7))
+    runs = {}
+    for lean in (False, True):
+        env.lean_forward = lean
+        env.reset(init_index=2)
+        runs[lean] = np.stack([(env.step(a), env.get_state())[1] for a in acts])
+    env.lean_forward = True
+    np.testing.assert_allclose(runs[True], runs[False], rtol=0, atol=1e-8)
+    assert env.raw.robots[0].controller.sim is env.raw.sim  # the controller's simulator is put back
+
+
+@needs_libero
+def test_substep_control_is_robosuites_pre_action_bit_for_bit(lean_env, monkeypatch):
+    env = lean_env
+    acts = np.random.default_rng(2).uniform(-1, 1, (6, 7))
+    runs = []
+    for plain in (True, False):  # False: robosuite's _pre_action at every substep
+        monkeypatch.setattr(env, "_plain_arms", lambda plain=plain: plain)
+        env.reset(init_index=0)
+        runs.append(np.stack([(env.step(a), env.get_state())[1] for a in acts]))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+@needs_libero
+def test_show_state_renders_what_set_state_renders(lean_env):
+    env = lean_env
+    env.reset(init_index=0)
+    for _ in range(3):
+        env.step(np.array([0.3, 0.3, -0.2, 0.0, 0.0, 0.2, 1.0]))
+    env.raw.sim.data.qpos[env.raw.sim.model.get_joint_qpos_addr("flat_stove_1_button")] = 1.0  # the stove on
+    state = env.get_state()
+    env.reset(init_index=1)  # stove off
+    env.set_state(state)
+    want = env.render_raw()
+    env.reset(init_index=1)
+    off = env.render_raw()
+    env.show_state(state)
+    np.testing.assert_array_equal(env.render_raw(), want)
+    assert not np.array_equal(off, want)
