@@ -316,7 +316,7 @@ PLANS: dict[str, Callable[[Tool, dict], Plan]] = {
 }
 
 
-# The tasks whose plan succeeds on >= 70% of seeds on both the Panda and the Sawyer (docs/results/robosuite.md).
+# The tasks measured on 20 seeds of both the Panda and the Sawyer, each at >= 80% (docs/results/robosuite.md).
 DEFAULT_TASKS = ("Lift", "Stack", "PickPlaceCan", "NutAssemblyRound", "NutAssemblySquare")
 
 
