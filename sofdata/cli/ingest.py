@@ -225,8 +225,10 @@ def robosuite_sim_cmd(
     store: StoreOpt,
     robot: Annotated[str, typer.Option(help="Comma-separated robosuite arms: Panda, Sawyer, IIWA, UR5e, Jaco, Kinova3 "
                                             "(one unit per arm and task; each episode records its arm).")] = "Panda",
-    tasks: Annotated[str, typer.Option(help="Comma-separated robosuite tasks (default: the scripted ones at >= 70% "
-                                            "success on both Panda and Sawyer).")] = "",
+    tasks: Annotated[str, typer.Option(help="Comma-separated robosuite tasks (default: Lift, Stack, PickPlaceCan, "
+                                            "NutAssemblyRound, NutAssemblySquare: >= 80% scripted success on "
+                                            "both Panda and Sawyer; also PickPlaceMilk, PickPlaceBread, "
+                                            "PickPlaceCereal).")] = "",
     episodes: Annotated[int, typer.Option(help="Successful episodes per arm and task.", min=1, max=100000)] = 10,
     labeled: Annotated[int, typer.Option(help="Episodes per arm and task kept action-labeled (the paper's D_act).",
                                          min=0)] = 0,
