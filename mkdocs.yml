@@ -82,4 +82,5 @@ nav:
       - results/index.md
       - MetaWorld MT9-cpu: results/metaworld.md
       - LIBERO-GOAL: results/libero.md
+      - robosuite on two arms: results/robosuite.md
       - The demo: results/demo.md
