@@ -136,3 +136,19 @@ def test_bad_options_are_one_line_errors(tmp_path, cli, args, message):
     r = cli("ingest", "robosuite-sim", "--store", tmp_path / "x.zarr", *args, ok=False)
     assert r.exit_code == 1 and message in r.output
     assert len([line for line in r.output.splitlines() if line.strip()]) == 1, r.output
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", ["Panda", "Sawyer"])
+@pytest.mark.parametrize("task", ["Stack", "PickPlaceCan", "NutAssemblyRound", "NutAssemblySquare"])
+def test_the_default_plans_succeed_on_both_arms(robot, task):
+    """Seed 1 of each default task (Lift is covered through the CLI above) succeeds on each arm, within
+    the task's step limit; docs/results/robosuite.md has the rates over 20 seeds."""
+    from sofdata.sim.robosuite_env import RobosuiteTask
+    from sofdata.sim.robosuite_scripted import DEFAULT_TASKS, simulate_scripted
+
+    assert task in DEFAULT_TASKS
+    with RobosuiteTask(task, robot, render=False) as env:
+        ep = simulate_scripted(env, 1)
+        assert ep.success, (robot, task, ep.phase)
+        assert len(ep.actions) < env.max_steps and ep.states.shape[0] == len(ep.actions) + 1
