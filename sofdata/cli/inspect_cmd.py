@@ -22,7 +22,7 @@ def _size(n: float) -> str:
 
 @handle_errors
 def inspect(store: StoreArg, as_json: JsonOpt = False) -> None:
-    """List episodes (frames, size, language, products) and the flow/skill versions.
+    """List episodes (frames, size, language, robot, products) and the flow/skill versions.
 
     One line per episode (frames, size, fps, language, which products it has), then each flow and skill
     version with how many episodes it covers. `--json` prints the same as one document
@@ -42,12 +42,16 @@ def inspect(store: StoreArg, as_json: JsonOpt = False) -> None:
                                   default=str))
         return
     table = Table(title=f"{st.root}  (schema v{summary['schema_version']}, {_size(st.disk_bytes())})")
-    for col in ("episode", "frames", "HxW", "stored as", "fps", "actions", "language", "flow", "skills"):
+    robots = any(ep.get("embodiment") for ep in summary["episodes"])  # a robot column where one is recorded
+    cols = ("episode", "frames", "HxW", "stored as", "fps", "actions", *(("robot",) if robots else ()),
+            "language", "flow", "skills")
+    for col in cols:
         table.add_column(col, overflow="fold")
     for ep in summary["episodes"]:
+        robot = ((ep.get("embodiment") or {}).get("robot") or "-",) if robots else ()
         table.add_row(
             ep["id"], str(ep["num_frames"]), f"{ep['height']}x{ep['width']}", ep.get("frame_codec", "raw"),
-            f"{ep['fps']:.1f}" if ep["fps"] else "-", "yes" if ep["has_actions"] else "-",
+            f"{ep['fps']:.1f}" if ep["fps"] else "-", "yes" if ep["has_actions"] else "-", *robot,
             ep["language"][:40], ",".join(ep["flows"]) or "-", ",".join(ep["skills"]) or "-",
         )
     out.print(table)

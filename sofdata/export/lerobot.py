@@ -140,11 +140,18 @@ def _common_fps(eps: list[Episode]) -> float:
 
 
 def robot_type(eps: list[Episode]) -> str | None:
-    """The robot the episodes name (``robot_type`` in their metadata or its extra), else their source kind's."""
+    """The robot the episodes name (``robot_type`` in their metadata or its extra, else their recorded
+    embodiment's robot, lower case), else their source kind's; episodes of several arms give their names
+    joined by ``+`` in sorted order (LeRobot keeps one robot_type per dataset)."""
+    names = set()
     for e in eps:
         name = e.meta.get("robot_type") or (e.meta.get("extra") or {}).get("robot_type")
+        if not name and e.embodiment and e.embodiment.get("robot"):
+            name = str(e.embodiment["robot"]).lower()
         if name:
-            return str(name)
+            names.add(str(name))
+    if names:
+        return "+".join(sorted(names))
     kinds = {e.meta.get("source_kind") for e in eps}
     return ROBOT_TYPES.get(kinds.pop()) if len(kinds) == 1 else None  # type: ignore[arg-type]
 

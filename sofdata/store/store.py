@@ -86,6 +86,13 @@ class Episode:
     task = property(lambda self: self.meta.get("task", ""))
     has_actions = property(lambda self: bool(self.meta.get("has_actions")))
 
+    @property
+    def embodiment(self) -> dict[str, Any] | None:
+        """The arm that made the episode, where its source records one (``extra.embodiment``: robot,
+        gripper, controller, action space and dimension, control rate), else None."""
+        emb = (self.meta.get("extra") or {}).get("embodiment")
+        return emb if isinstance(emb, dict) else None
+
     def _array(self, name: str) -> CheckedArray:
         """An array of the episode whose reads fail (DamagedDataError naming it) on missing or corrupt chunks."""
         record = (self.meta.get(layout.INTEGRITY_KEY) or {}).get("arrays", {})
@@ -457,6 +464,7 @@ class Store:
                     "width": ep.width,
                     "fps": ep.fps,
                     "has_actions": ep.has_actions,
+                    "embodiment": ep.embodiment,
                     "frame_codec": ep.frame_codec,
                     "flows": ep.product_names(layout.FLOW),
                     "skills": ep.product_names(layout.SKILLS),

@@ -152,3 +152,25 @@ def test_the_default_plans_succeed_on_both_arms(robot, task):
         ep = simulate_scripted(env, 1)
         assert ep.success, (robot, task, ep.phase)
         assert len(ep.actions) < env.max_steps and ep.states.shape[0] == len(ep.actions) + 1
+
+
+def test_inspect_and_the_lerobot_export_name_each_episodes_arm(arms_store, cli, runner):
+    import json
+
+    import jsonschema
+
+    from sofdata.export.lerobot import robot_type
+    from sofdata.store.schemas import load_schema
+
+    doc = json.loads(cli("inspect", arms_store, "--json").output)
+    jsonschema.validate(doc, load_schema("inspect"))
+    assert sorted(e["embodiment"]["robot"] for e in doc["episodes"]) == ["Panda", "Sawyer"]
+    assert all(e["embodiment"]["action_dim"] == 7 and e["embodiment"]["control_hz"] == 20.0 for e in doc["episodes"])
+    from sofdata.cli.app import app
+
+    table = runner.invoke(app, ["inspect", str(arms_store)], env={"COLUMNS": "200"}).output
+    header = next(line for line in table.splitlines() if "episode" in line)
+    assert "│ robot " in header.replace("┃", "│") and "│ Panda " in table and "│ Sawyer " in table
+    eps = sofdata.open_store(arms_store).episodes()
+    assert sorted(robot_type([e]) for e in eps) == ["panda", "sawyer"]
+    assert robot_type(eps) == "panda+sawyer"  # LeRobot keeps one robot_type per dataset
