@@ -324,6 +324,26 @@ def _crc32c(data: bytes) -> bytes:
     return np.uint32(google_crc32c.value(data)).tobytes()
 
 
+def _read_stored(array_dir: Path, key: str, noun: str, absent: set[str] | None, label: str,
+                 out: ArrayCheck) -> bytes | None:
+    """The bytes of one stored chunk or shard, counted in ``out``; None (a problem recorded unless the
+    commit recorded it as absent) where it is missing or unreadable. A file the commit recorded as
+    absent is a problem too."""
+    try:
+        data = (array_dir / key).read_bytes()
+    except FileNotFoundError:
+        if absent is not None and key not in absent:
+            out.problems.append(f"{label}: {noun} {key} is missing")
+        return None
+    except OSError as err:
+        out.problems.append(f"{label}: {noun} {key} unreadable ({_one_line(err)})")
+        return None
+    out.bytes += len(data)
+    if absent is not None and key in absent:
+        out.problems.append(f"{label}: {noun} {key} exists but was not written at commit")
+    return data
+
+
 def check_array(array_dir: Path, record: dict[str, Any] | None, label: str) -> ArrayCheck:
     """Every chunk the record expects is there, and its stored bytes match their crc32c.
 
@@ -360,19 +380,9 @@ def check_array(array_dir: Path, record: dict[str, Any] | None, label: str) -> A
         out.unchecked.append(f"{label}: no checksums (committed before crc32c), chunks decoded instead")
     decoded = None
     for key in meta.chunk_keys():
-        path = array_dir / key
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            if absent is not None and key not in absent:
-                out.problems.append(f"{label}: chunk {key} is missing")
+        data = _read_stored(array_dir, key, "chunk", absent, label, out)
+        if data is None:
             continue
-        except OSError as err:
-            out.problems.append(f"{label}: chunk {key} unreadable ({_one_line(err)})")
-            continue
-        out.bytes += len(data)
-        if absent is not None and key in absent:
-            out.problems.append(f"{label}: chunk {key} exists but was not written at commit")
         if meta.checksummed:
             if len(data) < layout.CHECKSUM_BYTES or _crc32c(data[:-4]) != data[-4:]:
                 out.problems.append(f"{label}: chunk {key} fails its crc32c checksum")
@@ -411,19 +421,9 @@ def _check_shards(array_dir: Path, meta: ArrayMeta, absent: set[str] | None, lab
         return
     n_index = 16 * shard_t + 4
     for k, key in enumerate(meta.chunk_keys()):
-        path = array_dir / key
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            if absent is not None and key not in absent:
-                out.problems.append(f"{label}: shard {key} is missing")
+        data = _read_stored(array_dir, key, "shard", absent, label, out)
+        if data is None:
             continue
-        except OSError as err:
-            out.problems.append(f"{label}: shard {key} unreadable ({_one_line(err)})")
-            continue
-        out.bytes += len(data)
-        if absent is not None and key in absent:
-            out.problems.append(f"{label}: shard {key} exists but was not written at commit")
         if len(data) < n_index:
             out.problems.append(f"{label}: shard {key} is truncated ({len(data)} bytes, its index alone is {n_index})")
             continue
