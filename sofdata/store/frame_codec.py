@@ -43,6 +43,8 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Iterator
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -241,24 +243,38 @@ def read_frames(array_dir: Path | str, shape: tuple[int, int], start: int, stop:
 
     One file read and one decode per frame; a single frame is returned without a copy.
     """
+    return decode_frames(_frame_files(str(array_dir), start, stop), max(0, stop - start), shape, size,
+                         str(array_dir))
+
+
+def _frame_files(array_dir: str, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+    """(t, bytes) of frames ``start:stop`` stored one file per frame, each valid until the next is taken."""
     base = f"{array_dir}/c/"
-    out: np.ndarray | None = None
-    n = max(0, stop - start)
-    oh, ow = size if size is not None else shape
-    for i, t in enumerate(range(start, stop)):
+    for t in range(start, stop):
         try:
-            data = _read_chunk(f"{base}{t}/0/0/0")
+            yield t, _read_chunk(f"{base}{t}/0/0/0")
         except FileNotFoundError as err:
             raise DamagedDataError(f"{array_dir}: frame {t} is missing from the store") from err
-        try:
-            img = decode_image_at(data, shape, size)
-        except DamagedDataError as err:
-            raise DamagedDataError(f"{array_dir}: frame {t}: {err}") from err
-        if n == 1:
-            return img[None]
-        if out is None:
-            out = np.empty((n, oh, ow, 3), np.uint8)
-        out[i] = img
+
+
+def decode_frames(stored: Iterator[tuple[int, np.ndarray]], n: int, shape: tuple[int, int],
+                  size: tuple[int, int] | None, label: str) -> np.ndarray:
+    """The ``n`` (t, stored bytes) of ``stored``, decoded in order into one (n,h,w,3) RGB array at ``size``
+    if given (either frame layout); a single frame is returned without a copy. Each item is decoded before
+    the next is taken, so readers may hand out views of one reused buffer."""
+    oh, ow = size if size is not None else shape
+    out: np.ndarray | None = None
+    with closing(stored):  # type: ignore[type-var]  # a generator: its open shard is closed on an early return
+        for i, (t, data) in enumerate(stored):
+            try:
+                img = decode_image_at(data, shape, size)
+            except DamagedDataError as err:
+                raise DamagedDataError(f"{label}: frame {t}: {err}") from err
+            if n == 1:
+                return img[None]
+            if out is None:
+                out = np.empty((n, oh, ow, 3), np.uint8)
+            out[i] = img
     return out if out is not None else np.empty((0, oh, ow, 3), np.uint8)
 
 
@@ -409,6 +425,13 @@ class PackedFrames:
     def _path(self, k: int) -> str:
         return f"{self.dir}/c/{k}/0/0/0"
 
+    def _open(self, k: int) -> int:
+        """A read descriptor of shard ``k``; DamagedDataError naming it where it is missing."""
+        try:
+            return os.open(self._path(k), os.O_RDONLY)
+        except FileNotFoundError:
+            raise DamagedDataError(f"{self.label}: frames shard c/{k}/0/0/0 is missing (run `sofdata verify`)") from None
+
     def index(self, k: int, fd: int | None = None) -> np.ndarray:
         """(shard_t, 2) int64 (offset, nbytes) of shard ``k``, -1 where a frame is not stored."""
         got = self._index.get(k)
@@ -416,11 +439,8 @@ class PackedFrames:
             return got
 
         own = fd is None
-        try:
-            if own:
-                fd = os.open(self._path(k), os.O_RDONLY)
-        except FileNotFoundError:
-            raise DamagedDataError(f"{self.label}: frames shard c/{k}/0/0/0 is missing (run `sofdata verify`)") from None
+        if own:
+            fd = self._open(k)
         try:
             size = os.fstat(fd).st_size
             n = 16 * self.shard_t + 4
@@ -441,10 +461,7 @@ class PackedFrames:
         """The stored image of frame ``t`` (a JPEG/PNG file's bytes; ``source``: the source's own)."""
 
         k, j = divmod(int(t), self.shard_t)
-        try:
-            fd = os.open(self._path(k), os.O_RDONLY)
-        except FileNotFoundError:
-            raise DamagedDataError(f"{self.label}: frames shard c/{k}/0/0/0 is missing (run `sofdata verify`)") from None
+        fd = self._open(k)
         try:
             off, n = self.index(k, fd)[j]
             if off < 0:
@@ -460,18 +477,15 @@ class PackedFrames:
 
     def read(self, start: int, stop: int, shape: tuple[int, int], size: tuple[int, int] | None) -> np.ndarray:
         """Frames ``start:stop`` as one (t,H,W,3) RGB array, at ``size`` if given (as ``read_frames``)."""
-        n = max(0, stop - start)
-        oh, ow = size if size is not None else shape
-        out: np.ndarray | None = None
+        return decode_frames(self._stored(start, stop), max(0, stop - start), shape, size, self.label)
+
+    def _stored(self, start: int, stop: int) -> Iterator[tuple[int, np.ndarray]]:
+        """(t, checked stored bytes) of frames ``start:stop`` in order, each valid until the next is taken."""
         t = start
         while t < stop:
             k = t // self.shard_t
             last = min(stop, (k + 1) * self.shard_t)
-            try:
-                fd = os.open(self._path(k), os.O_RDONLY)
-            except FileNotFoundError:
-                raise DamagedDataError(f"{self.label}: frames shard c/{k}/0/0/0 is missing "
-                                       "(run `sofdata verify`)") from None
+            fd = self._open(k)
             try:
                 ent = self.index(k, fd)[t - k * self.shard_t: last - k * self.shard_t]
                 if (ent[:, 0] < 0).any():
@@ -488,20 +502,10 @@ class PackedFrames:
                                 break
                             hi = o2 + n2
                         span = _read_into(fd, lo, hi - lo)
-                    data = self._checked(span[off - lo: off - lo + nb], t + i, nb)
-                    try:
-                        img = decode_image_at(data, shape, size)
-                    except DamagedDataError as err:
-                        raise DamagedDataError(f"{self.label}: frame {t + i}: {err}") from err
-                    if n == 1:
-                        return img[None]
-                    if out is None:
-                        out = np.empty((n, oh, ow, 3), np.uint8)
-                    out[t + i - start] = img
+                    yield t + i, self._checked(span[off - lo: off - lo + nb], t + i, nb)
             finally:
                 os.close(fd)
             t = last
-        return out if out is not None else np.empty((0, oh, ow, 3), np.uint8)
 
 
 def parse_shard_index(raw: bytes, slots: int, data_end: int) -> np.ndarray | str:
