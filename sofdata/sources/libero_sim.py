@@ -12,7 +12,6 @@ A file whose generator settings match is reused, so a rerun simulates nothing.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import time
@@ -23,7 +22,7 @@ import h5py
 import numpy as np
 
 from sofdata.errors import ConfigError
-from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, file_unit, register
+from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, file_unit, path_tag, register
 from sofdata.sources.libero import LiberoSource, write_demo_file
 from sofdata.store.lineage import config_hash
 
@@ -85,7 +84,7 @@ class LiberoSimSource:
         out = []
         for task in self.task_names():
             path = self.file_of(task).resolve()
-            tag = hashlib.sha256(str(path).encode()).hexdigest()[:6]
+            tag = path_tag(path)  # the file units' tag, which portable_id removes again
             out.append(Unit(source=self.name, path=str(path), name=f"ls-{task}-{tag}"))
         return out
 
