@@ -294,10 +294,15 @@ _DECODER_WARNING = re.compile(rb"^(Corrupt JPEG data|Premature end of JPEG|Inval
                               rb"Warning:|libpng (warning|error)|JPEG datastream|Bogus|Inconsistent)", re.IGNORECASE)
 _capture_lock = threading.Lock()
 _capture_file = None
+_CAPTURE_KEEP = 1 << 20  # the capture file is emptied once it holds this much (only damaged frames write to it)
 
 
 def _decode_capturing(buf: np.ndarray, flags: int) -> tuple[np.ndarray | None, str]:
-    """cv2.imdecode, with the decoder's stderr warnings returned instead of printed."""
+    """cv2.imdecode, with the decoder's stderr warnings returned instead of printed.
+
+    fd 2 points at a temporary file during the decode; what the decode wrote is what lies past the file's
+    offset before it (two lseeks per frame; the file is read only when the offset moved, and emptied only
+    when it has grown past ``_CAPTURE_KEEP``)."""
     global _capture_file
     with _capture_lock:
         if _capture_file is None:
@@ -306,17 +311,22 @@ def _decode_capturing(buf: np.ndarray, flags: int) -> tuple[np.ndarray | None, s
             sys.stderr.flush()
         except (AttributeError, ValueError, OSError):
             pass
-        _capture_file.seek(0)
-        _capture_file.truncate()
+        fd = _capture_file.fileno()
+        start = os.lseek(fd, 0, os.SEEK_END)
+        if start > _CAPTURE_KEEP:
+            os.ftruncate(fd, 0)
+            start = os.lseek(fd, 0, os.SEEK_SET)
         saved = os.dup(2)
         try:
-            os.dup2(_capture_file.fileno(), 2)
+            os.dup2(fd, 2)
             img = cv2.imdecode(buf, flags)
         finally:
             os.dup2(saved, 2)
             os.close(saved)
-        _capture_file.seek(0)
-        captured = _capture_file.read()
+        end = os.lseek(fd, 0, os.SEEK_CUR)
+        captured = os.pread(fd, end - start, start) if end > start else b""
+    if not captured:
+        return img, ""
     warnings, passthrough = [], []
     for line in captured.splitlines(keepends=True):
         (warnings if _DECODER_WARNING.match(line.strip()) else passthrough).append(line)
@@ -330,7 +340,7 @@ def decode_checked(data: bytes | np.ndarray, flags: int, what: str, *, max_pixel
     decode; a decoder warning or failure is a CorruptFrameError, a frame over the budget a BudgetError.
     Holds the encoded bytes and one decoded frame."""
     buf = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
-    raw = buf.tobytes()
+    raw = data if isinstance(data, bytes) else buf.tobytes()
     check_encoded_image(raw)
     size = image_size(raw)
     if size is None:
