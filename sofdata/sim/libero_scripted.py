@@ -155,6 +155,17 @@ def _remember_offset(key: str, obj: str) -> Callable[[Ctx], np.ndarray]:
     return target
 
 
+def _held(obj: str, target: Callable[[Ctx], np.ndarray]) -> Callable[[Ctx], np.ndarray]:
+    """``target`` with the gripper-to-object offset (memo "grasp") read again first: where the held
+    object hangs in the fingers now."""
+
+    def at(c: Ctx) -> np.ndarray:
+        c.memo["grasp"] = c.eef() - c.obj(obj)
+        return target(c)
+
+    return at
+
+
 def _carry(key: str, place: Callable[[Ctx], np.ndarray], dz: float) -> Callable[[Ctx], np.ndarray]:
     """Gripper target that brings the held object's origin to ``place`` + dz."""
     return lambda c: place(c) + c.memo[key] + np.array([0.0, 0.0, dz])
@@ -163,9 +174,15 @@ def _carry(key: str, place: Callable[[Ctx], np.ndarray], dz: float) -> Callable[
 def pick_place(obj: str, place: Callable[[Ctx], np.ndarray], *,
                grasp: tuple[float, float, float] | Callable[[Ctx], np.ndarray],
                lift: float = 0.15, release_dz: float = 0.03, carry_z: float | None = None,
-               yaw: Callable[[Ctx], float] | None = None, carry_speed: float = 0.5) -> list[Phase]:
+               yaw: Callable[[Ctx], float] | None = None, carry_speed: float = 0.5,
+               measure_held: bool = False) -> list[Phase]:
     """Approach above ``obj`` (+grasp offset, a vector or read from the simulator when the approach
-    starts), descend, close, lift, carry above ``place``, lower, open, lift."""
+    starts), descend, close, lift, carry above ``place``, lower, open, lift.
+
+    The carry and the lower phases bring the object where the gripper-to-object offset says it is:
+    the offset at grasp time, or, with ``measure_held``, the offset read again when each of them
+    starts (an object held by its wall, like a mug, swings 2-3 cm in the fingers as it leaves the
+    table, which the grasp-time offset does not know)."""
     if callable(grasp):
         def pre(c: Ctx) -> np.ndarray:
             c.memo[f"grasp-at-{obj}"] = np.asarray(grasp(c), dtype=np.float64)
@@ -188,13 +205,16 @@ def pick_place(obj: str, place: Callable[[Ctx], np.ndarray], *,
         z = max(t[2] + 0.08, carry_z or 0.0, c.eef()[2])
         return np.array([t[0], t[1], z])
 
+    lower = _carry("grasp", place, release_dz)
+    if measure_held:
+        above_place, lower = _held(obj, above_place), _held(obj, lower)
     return [
         Phase("pre-grasp", pre, OPEN, steps=80, tol=0.01, yaw=yaw),
         Phase("descend", at, OPEN, steps=50, tol=0.006, speed=0.5),
         Phase("close", _remember_offset("grasp", obj), CLOSE, steps=12, hold=True),
         Phase("lift", up, CLOSE, steps=80, tol=0.02, speed=carry_speed),
         Phase("carry", above_place, CLOSE, steps=120, tol=0.012, speed=carry_speed),
-        Phase("lower", _carry("grasp", place, release_dz), CLOSE, steps=60, tol=0.008, speed=0.4),
+        Phase("lower", lower, CLOSE, steps=60, tol=0.008, speed=0.4),
         Phase("release", None, OPEN, steps=10, hold=True),
         Phase("retreat", lambda c: c.eef() + np.array([0.0, 0.0, 0.08]), OPEN, steps=30, tol=0.02),
     ]
@@ -522,14 +542,44 @@ def rim_grasp(obj: str, wall: float = 0.044, below_top: float = 0.015) -> Callab
     return offset
 
 
-def rim_yaw(obj: str) -> Callable[[Ctx], float]:
-    """Gripper yaw that closes the fingers radially across the mug's wall at ``rim_grasp``'s side."""
+def rim_yaw(obj: str, wrist_centred: bool = False) -> Callable[[Ctx], float]:
+    """Gripper yaw that closes the fingers radially across the mug's wall at ``rim_grasp``'s side;
+    with ``wrist_centred``, of the two yaws that do (half a turn apart), the one ``wrist_yaw`` picks."""
 
     def yaw(c: Ctx) -> float:
         u = _mug_side(c, obj)
-        return _half_turn(float(np.arctan2(u[1], u[0])) - c.memo["closing0"])
+        y = _half_turn(float(np.arctan2(u[1], u[0])) - c.memo["closing0"])
+        return wrist_yaw(c, y) if wrist_centred else y
 
     return yaw
+
+
+WRIST_JOINT = "robot0_joint7"
+
+
+def wrist_yaw(c: Ctx, yaw: float) -> float:
+    """Of ``yaw`` and ``yaw`` -+ pi (the same grasp: the fingers are symmetric), the one that leaves the
+    Panda's last joint nearest the middle of its range (+-2.90 rad).
+
+    With the tool vertical the last joint turns opposite to the hand's yaw, so a yaw change of ``d``
+    moves it by about ``-d``; the arm's other vertical joints move it too as the hand crosses the
+    table (up to ~1 rad from one side of LIVING_ROOM_SCENE5 to the other), so the middle, not the
+    nearest turn, is kept: a carry to the far side then has room. Without this, ``_half_turn``'s
+    yaw brought the joint to 2.56 rad at the second mug, and the carry to the right plate ran it into
+    its limit (the hand lost its yaw and stopped 2-3 cm short)."""
+    m, d = c.model(), c.data()
+    j = m.joint(WRIST_JOINT)
+    lo, hi = (float(v) for v in m.jnt_range[j.id])
+    q = float(d.joint(WRIST_JOINT).qpos[0])
+    cur = np.asarray(d.site("gripper0_grip_site").xmat).reshape(3, 3)
+    now = float(np.arctan2(cur[1, 0], cur[0, 0])) - c.memo["closing0"]
+    now = (now + np.pi) % (2 * np.pi) - np.pi
+    middle = 0.5 * (lo + hi)
+
+    def turn(y: float) -> float:  # the hand's yaw change, the short way round
+        return (y - now + np.pi) % (2 * np.pi) - np.pi
+
+    return min((yaw, yaw - np.pi, yaw + np.pi), key=lambda y: abs(q - turn(y) - middle))
 
 
 def _top(obj_site: str) -> Callable[[Ctx], np.ndarray]:
@@ -586,9 +636,11 @@ LIBERO_10_PLANS: dict[str, Callable[[], list[Phase]]] = {
     "LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_white_mug_on_the_right_plate":
         lambda: [
             *pick_place("porcelain_mug_1", _at(lambda c: c.obj("plate_1"), 0, 0, 0.01), grasp=rim_grasp(
-                "porcelain_mug_1"), yaw=rim_yaw("porcelain_mug_1"), carry_z=0.68),
+                "porcelain_mug_1"), yaw=rim_yaw("porcelain_mug_1"), carry_z=0.68, measure_held=True),
+            # the right plate is at y ~ 0.3 m: the wrist is turned to where a carry there leaves it room
             *pick_place("white_yellow_mug_1", _at(lambda c: c.obj("plate_2"), 0, 0, 0.01), grasp=rim_grasp(
-                "white_yellow_mug_1"), yaw=rim_yaw("white_yellow_mug_1"), carry_z=0.68)],
+                "white_yellow_mug_1"), yaw=rim_yaw("white_yellow_mug_1", wrist_centred=True), carry_z=0.68,
+                measure_held=True)],
     "LIVING_ROOM_SCENE6_put_the_white_mug_on_the_plate_and_put_the_chocolate_pudding_to_the_right_of_the_plate":
         lambda: [
             *pick_place("porcelain_mug_1", _at(lambda c: c.obj("plate_1"), 0, 0, 0.01), grasp=rim_grasp(

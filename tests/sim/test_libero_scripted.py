@@ -26,7 +26,8 @@ LIBERO_10 = [
 NEW = [("libero_goal", "turn_on_the_stove", 0), ("libero_goal", "push_the_plate_to_the_front_of_the_stove", 0),
        ("libero_goal", "open_the_middle_drawer_of_the_cabinet", 1),
        ("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside", 0),
-       ("libero_10", LIBERO_10[0], 0), ("libero_10", LIBERO_10[1], 0), ("libero_10", LIBERO_10[3], 0)]
+       ("libero_10", LIBERO_10[0], 0), ("libero_10", LIBERO_10[1], 0), ("libero_10", LIBERO_10[2], 0),
+       ("libero_10", LIBERO_10[3], 0)]
 
 
 def test_every_libero_goal_task_and_the_papers_libero_10_tasks_have_a_plan():
