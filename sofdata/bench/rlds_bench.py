@@ -4,7 +4,8 @@ A synthetic TFDS dataset (BridgeData-like: 256x256 JPEG camera, 7-d action, 7-d 
 is written with the reader's own protobuf schema and framing. Timed, interleaved ``repeats`` times:
 
 - ``bare``: read every record (both CRCs checked), parse the Example, ``cv2.imdecode`` every JPEG of
-  the camera and convert it to RGB: what any reader of these files must do, nothing else;
+  the camera fully, straight to RGB (``IMREAD_COLOR_RGB``; BGR + one conversion on an OpenCV without it):
+  what any reader of these files must do, nothing else;
 - ``reader``: the rlds source alone (list units, fingerprint, read, check and decode every frame into
   its chunks), no store: what the reader adds over the bare loop;
 - ``ingest``: ``ingest rlds`` into a fresh store with ``--frame-codec source`` (the JPEG bytes are
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import shutil
 import statistics
 import tempfile
@@ -32,7 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sofdata.bench.flow_bench import one_core
+from sofdata.bench.flow_bench import load_average, one_core
 from sofdata.sources.rlds import tfrecord as tfr
 
 CAMERA = "steps/observation/image_0"
@@ -94,14 +96,22 @@ def write_bench_dataset(root: Path, episodes: int, steps: int, size: int, shards
     return version
 
 
+# the cheapest way OpenCV has to RGB pixels: straight from the decoder (OpenCV >= 4.10), else BGR + one conversion
+_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
+
 def bare_shard(path: str) -> int:
     """The bare loop over one shard: records (CRCs checked) -> Example -> every camera JPEG decoded to RGB."""
     frames = 0
     for data in tfr.iter_records(Path(path)):
         ex = tfr.parse_example(data)
         for jpeg in ex[CAMERA][1]:
-            img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-            cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            if _RGB is not None:
+                img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), _RGB)
+            else:
+                img = cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            if img is None:
+                raise RuntimeError(f"bench bare loop: a JPEG of {path} does not decode")
             frames += 1
     return frames
 
@@ -109,14 +119,16 @@ def bare_shard(path: str) -> int:
 def reader_pass(version: Path) -> int:
     """The rlds source without a store: every unit fingerprinted and read, every frame decoded."""
     from sofdata.sources import get_source
+    from sofdata.sources.images import frame_budget
 
     src = get_source("rlds")
     frames = 0
-    for unit in src.units([version]):
-        src.fingerprint(unit)
-        for rec in src.read(unit):
-            for block, _ in rec.chunks:
-                frames += len(block)
+    with frame_budget():  # as the ingest reads each unit (the budget is looked up once, not per frame)
+        for unit in src.units([version]):
+            src.fingerprint(unit)
+            for rec in src.read(unit):
+                for block, _ in rec.chunks:
+                    frames += len(block)
     return frames
 
 
@@ -136,6 +148,8 @@ class RLDSBenchResult:
     # one-core modes: this process's CPU seconds (user + system, every thread): on a shared machine the wall
     # time also holds the waits for a core, the CPU time does not
     cpu: dict[str, list[float]] = field(default_factory=dict)
+    loads: list[float] = field(default_factory=list)  # the 1-minute load average after each repeat
+    cpus: int = field(default_factory=lambda: os.cpu_count() or 0)
 
     def fps(self, mode: str) -> float:
         return self.frames / statistics.median(self.times[mode])
@@ -163,13 +177,13 @@ class RLDSBenchResult:
                     f"ingest_files_over_bare_{self.workers}_workers": round(self.ratio("ingest_workers_files",
                                                                                        "bare_workers"), 3)}
                    if "ingest_one_core_files" in self.times else {}),
+                "load_average": [round(x, 2) for x in self.loads], "cpus": self.cpus,
                 "runs_s": {m: [round(t, 3) for t in ts] for m, ts in self.times.items()},
                 "cpu_s": {m: [round(t, 3) for t in ts] for m, ts in self.cpu.items()}}
 
 
 def _set_frame_layout(value: str | None) -> None:
     """SOFDATA_FRAME_LAYOUT in this process (run on each Dask worker through ``client.run``)."""
-    import os
 
     from sofdata.store import layout
 
@@ -185,8 +199,6 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
 
     ``compare_layouts``: each ingest also runs with one file per frame (``SOFDATA_FRAME_LAYOUT=files``, the
     layout before packing), interleaved with the packed one in every repeat (modes ``*_files``)."""
-    import os
-
     from sofdata.ingest.stage import IngestOptions, ingest
     from sofdata.parallel.dask_runner import dask_client
     from sofdata.store import layout
@@ -206,6 +218,7 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
                                                        *(f"ingest_one_core{suffix[lay]}" for lay in layouts[1:]))}
         saved_layout = os.environ.get(layout.FRAME_LAYOUT_ENV)
         frames = 0
+        loads: list[float] = []
         t0 = time.perf_counter()
         with dask_client(workers, None) as client, \
                 ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
@@ -245,7 +258,10 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
                     if report.errors or report.frames != frames:
                         raise RuntimeError(f"bench ingest (cluster): {report.frames} of {frames} frames")
                     shutil.rmtree(store, ignore_errors=True)
-        return RLDSBenchResult(frames, episodes, size, workers, cluster_start, times, cpu)
+                load = load_average()
+                if load is not None:
+                    loads.append(load)
+        return RLDSBenchResult(frames, episodes, size, workers, cluster_start, times, cpu, loads)
     finally:
         _set_frame_layout(saved_layout)
         shutil.rmtree(tmp, ignore_errors=True)

@@ -426,6 +426,79 @@ def test_image_that_does_not_decode(tmp_path, cli):
     assert eps[1].actions().shape == (3, 7) and eps[1].states()["observation.state"].shape == (3, 8)
 
 
+def _scan_damaged(jpg: bytes) -> bytes:
+    """``jpg`` with scan data overwritten by bytes that keep its structure (no 0xFF, the segments and the
+    end-of-image marker intact): damage that only the decoder reports (libjpeg's warnings on stderr)."""
+    from sofdata.sources.images import CorruptFrameError, decode_checked, jpeg_problem
+
+    rng = np.random.default_rng(7)
+    sos = jpg.index(b"\xff\xda")
+    start = sos + 2 + int.from_bytes(jpg[sos + 2 : sos + 4], "big")
+    for _ in range(500):
+        bad = bytearray(jpg)
+        at = int(rng.integers(start, len(jpg) - 6))
+        n = min(16, len(jpg) - 2 - at)
+        bad[at : at + n] = rng.integers(0, 0xFF, n, dtype=np.uint8).tobytes()
+        if jpeg_problem(bytes(bad)) is None:
+            try:
+                decode_checked(bytes(bad), cv2.IMREAD_COLOR, "probe")
+            except CorruptFrameError:
+                return bytes(bad)
+    raise AssertionError("no structure-keeping damage that the decoder reports")
+
+
+def test_one_decode_per_frame_is_checked_and_yielded(tmp_path):
+    """Each frame is decoded once: the decoded RGB frame the check produced is the chunk yielded (one frame a
+    chunk, carrying its source JPEG), equal to a plain decode of the record's bytes."""
+    from sofdata.sources import get_source
+    from sofdata.store.frame_codec import source_bytes
+
+    version, written = write_dataset(tmp_path / "tfds", "openx", shards=(2,))
+    src = get_source("rlds")
+    for unit, values in zip(src.units([version]), written, strict=True):
+        (rec,) = src.read(unit)
+        images = values["steps/observation/image"][0]
+        chunks = list(rec.chunks)
+        assert [len(f) for f, _ in chunks] == [1] * len(images)
+        for t, (frames, stamps) in enumerate(chunks):
+            assert source_bytes(frames) == [images[t]]
+            np.testing.assert_array_equal(frames[0], decoded(images[t]))
+            assert stamps.tolist() == [t / rec.fps]
+
+
+def test_scan_damage_only_the_decoder_sees_is_one_line(tmp_path, cli):
+    """A JPEG whose structure is intact but whose scan data the decoder reports (its warning captured by the
+    single decode) fails its episode with one line naming shard, record, feature and step; skip drops it."""
+    def edit(e, values):
+        if e == 2:
+            values["steps/observation/image"][0][1] = _scan_damaged(values["steps/observation/image"][0][1])
+
+    version, _ = write_dataset(tmp_path / "tfds", "openx", shards=(3,), edit=edit)
+    store = tmp_path / "s.zarr"
+    result = cli("ingest", "rlds", version, "--store", store, ok=False)
+    (err,) = _errors(result.output)
+    assert "toy_openx_dataset-train.tfrecord-00000-of-00001#record2" in err
+    assert "feature steps/observation/image step 1" in err and "damaged image data (decoder: " in err
+    assert "Traceback" not in result.output
+    assert len(sofdata.open_store(store).episodes()) == 2
+    cli("ingest", "rlds", version, "--store", store, "--on-corrupt-frame", "skip")
+    eps = {e.meta["extra"]["record"]: e for e in sofdata.open_store(store).episodes()}
+    assert eps[2].meta["extra"]["skipped_frames"] == [1] and eps[2].num_frames == 5
+
+
+def test_frame_of_another_size_is_one_line(tmp_path, cli):
+    def edit(e, values):
+        if e == 0:
+            img = np.full((H + 8, W, 3), 90, np.uint8)
+            values["steps/observation/image"][0][3] = cv2.imencode(".jpg", img)[1].tobytes()
+
+    version, _ = write_dataset(tmp_path / "tfds", "openx", shards=(2,), edit=edit)
+    result = cli("ingest", "rlds", version, "--store", tmp_path / "s.zarr", ok=False)
+    (err,) = _errors(result.output)
+    assert "#record0" in err and "feature steps/observation/image step 3" in err
+    assert f"{H + 8}x{W} image, the episode's first is {H}x{W}" in err
+
+
 def test_bombs_are_refused_before_decoding(tmp_path, cli, monkeypatch):
     """A JPEG whose header claims 30000x30000 pixels goes through the shared decoder's budget (one line, not
     decoded); a record larger than the episode budget is refused unread."""

@@ -8,7 +8,8 @@ and whose episode features sit under ``episode_metadata/<path>``.
 The unit of incremental ingest and of parallel work is one (shard, record): listing reads only the
 12-byte record headers, a rerun reads 16 bytes of each record already ingested (its length and
 stored CRC are its fingerprint), and a Dask cluster spreads the records. A record is read whole
-(both CRCs checked), one at a time; its frames are decoded lazily, 32 at a time.
+(both CRCs checked), one at a time; its frames are decoded lazily, one at a time, each yielded as the
+array the decoder returned (chunks of one frame: no copy into a block).
 
 How a record maps onto an episode (see docs/tutorials/rlds.md):
 
@@ -52,7 +53,6 @@ from sofdata.sources.base import EpisodeFailure, EpisodeRecord, Unit, register
 from sofdata.sources.images import (
     check_bytes,
     check_policy,
-    chunk_frames,
     decode_checked,
     decode_with_policy,
 )
@@ -72,7 +72,8 @@ FLAGS = ("is_first", "is_last", "is_terminal")
 _SHARD_RE = re.compile(r"^(?P<name>.+)-(?P<split>[^-]+)\.(?P<fmt>tfrecord|array_record|riegeli)-(?P<i>\d+)-of-(?P<n>\d+)$")
 _MAX_METADATA_VALUES = 4096
 MAX_STATE_VALUES = 4096  # a step tensor with more values is not a low-dimensional state (depth maps as tensors)
-CHUNK = 32  # frames per chunk, fewer where they would pass the shared decoder's chunk budget
+# OpenCV >= 4.10 decodes JPEG/PNG straight to RGB: the frame the decoder returns is the frame yielded
+_DECODE_FLAGS = getattr(cv2, "IMREAD_COLOR_RGB", cv2.IMREAD_COLOR)
 
 
 @dataclass(frozen=True)
@@ -492,37 +493,28 @@ class RLDSSource:
         policy = self.on_corrupt_frame
 
         def chunks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
-            # each frame is checked and decoded by the shared decoder (sources.images: structure, pixel
-            # budget, decoder warnings), then converted to RGB straight into the chunk's block
+            # each frame is checked and decoded once, by the shared decoder (sources.images: structure, pixel
+            # budget, decoder warnings), straight to RGB where OpenCV can (IMREAD_COLOR_RGB); that decoded
+            # frame is what is yielded, as a chunk of one frame (no copy into a block), with its source bytes
             shape: tuple | None = None
-            block: np.ndarray | None = None
-            kept: list[int] = []
-            encoded: list[bytes] = []
             for t in range(n):
                 data = images[t]
 
-                def decode(data: bytes = data, t: int = t, want: tuple | None = shape) -> np.ndarray:
-                    bgr = decode_checked(data, cv2.IMREAD_COLOR, f"{cam.encoding or 'encoded'} image")
-                    if want is not None and bgr.shape != want:
-                        raise SourceError(f"{bgr.shape[0]}x{bgr.shape[1]} image, the episode's first is "
+                def decode(data: bytes = data, want: tuple | None = shape) -> np.ndarray:
+                    img = decode_checked(data, _DECODE_FLAGS, f"{cam.encoding or 'encoded'} image")
+                    if want is not None and img.shape != want:
+                        raise SourceError(f"{img.shape[0]}x{img.shape[1]} image, the episode's first is "
                                           f"{want[0]}x{want[1]}")
-                    return bgr
+                    return img
 
-                bgr = decode_with_policy(decode, f"{where} step {first_step + t}", policy, t, skipped,
+                img = decode_with_policy(decode, f"{where} step {first_step + t}", policy, t, skipped,
                                          frame_warnings)
-                if bgr is None:
+                if img is None:
                     continue
-                if block is None:
-                    shape = bgr.shape
-                    block = np.empty((chunk_frames(bgr.shape[0], bgr.shape[1], 3, most=CHUNK), *bgr.shape), np.uint8)
-                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=block[len(kept)])
-                kept.append(t)
-                encoded.append(data)
-                if len(kept) == len(block):
-                    yield EncodedFrames.wrap(block, encoded), stamps[kept]
-                    block, kept, encoded = np.empty_like(block), [], []
-            if kept and block is not None:
-                yield EncodedFrames.wrap(block[: len(kept)], encoded), stamps[kept]
+                if _DECODE_FLAGS == cv2.IMREAD_COLOR:  # an OpenCV without IMREAD_COLOR_RGB decodes to BGR
+                    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+                shape = img.shape
+                yield EncodedFrames.wrap(img[None], [data]), stamps[t : t + 1]
             if n and len(skipped) == n:
                 raise SourceError(f"{where}: no decodable image ({n} damaged)")
 
