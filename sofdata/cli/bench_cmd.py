@@ -347,7 +347,9 @@ def bench_rlds_cmd(
     if as_json:
         out.print_json(json.dumps(r.as_dict()))
         return
-    out.print(f"rlds bench: {r.episodes} episodes, {r.frames} frames of {r.size}x{r.size} JPEG, median of {repeats}")
+    load = f", load average {min(r.loads):.1f}-{max(r.loads):.1f} on {r.cpus} CPUs" if r.loads else ""
+    out.print(f"rlds bench: {r.episodes} episodes, {r.frames} frames of {r.size}x{r.size} JPEG, median of {repeats}"
+              f"{load}")
     for mode, label in (("bare_one_core", "bare loop, one core"), ("reader_one_core", "rlds reader, no store, one core"),
                         ("ingest_one_core", "ingest rlds, one core"),
                         ("bare_workers", f"bare loop, {r.workers} processes"),
