@@ -1,32 +1,47 @@
-"""The metadata index: every episode's and product's committed attributes, read without parsing them.
+"""The episode index: what a store holds, in a few files, so that listing it costs O(1) file operations.
 
-Listing a store (``Store.episodes``, ``inspect``, ``status``, the stages' "what is missing" plans, the
-training loaders) used to open and parse every episode's ``zarr.json`` and every product's, about a
-hundred microseconds to milliseconds each. The index keeps, per group, the attributes last read
-together with the ``stat`` of the file they came from (mtime in ns, size, inode), and per product-kind
-a lookup costs one ``stat`` and re-reads the file when that ``stat`` differs. It is a cache of the tree, never the truth:
+Listing a store (``Store.episodes``, ``inspect``, ``status``, the stages' "what is missing" plans, an
+ingest rerun's source records) used to open and parse every episode's ``zarr.json``, every product's
+and every source record: a few file operations per episode and product. The index keeps all of them in
+``.index/``::
 
-- the commit protocol is unchanged (one rename per episode or product, see ``layout``); nothing is
-  written to the index at commit, so a crash can never leave it claiming what is not there;
-- a missing, damaged or foreign index is ignored and rebuilt by the next listing; an entry whose
-  file changed (a new commit renames a new file in place, damage edits it) fails its ``stat`` and the
-  file is read as before -- the same errors, the same warnings;
-- an entry is stored only when its file is older than ``RACY_S`` (the "racy" rule of git's index: a
-  file changed twice within one timestamp tick could keep its ``stat``), so a fresh entry is read again
-  until it is old enough to trust;
-- the index is split in ``SHARDS`` files by a hash of the episode id, written only when changed, each
-  by write-then-rename; two processes writing the same shard lose one's additions, never correctness.
+    .index/catalog-episodes.json    {episode id: [inode of its folder, its attrs]}
+    .index/catalog-<kind>.json      {episode id: [inode of its folder, {version: lineage}]} (flow, skills, proxies)
+    .index/catalog-sources.json     {source key: record}
+    .index/pending/<token>.json     one intent record per commit (or removal) not folded in yet
+    .index/lock                     held (O_EXCL create) by the one process folding records in
 
-Off unless ``SOFDATA_STORE_INDEX=1`` (see ``enabled``): without it every lookup reads the file.
+It is derived, never the truth; the commit stays the one rename of the episode or product folder:
+
+- **Before** each rename a writer writes an intent record (write-then-rename): the path it commits, the
+  attrs it commits and the inode of the staged ``zarr.json`` (a rename keeps inodes). A reader applies
+  every pending record: the target's ``zarr.json`` with that inode is the commit (no read); anything
+  else (the writer crashed before its rename, lost a race, is still writing) is read from the tree.
+  So a crash at any point leaves the index behind, never wrong.
+- Every listing makes one ``scandir`` of ``episodes/``: episodes added or removed by anyone, and an
+  episode folder replaced (re-ingested, or a store copied or restored: new inodes), are seen there and
+  read from the tree; their products are listed again.
+- A missing, damaged or foreign catalog file is rebuilt from the tree by the next listing.
+- Records are folded into the catalog (and deleted) by one process at a time (``lock``), at the end of
+  each stage and of a listing that found the index behind; the catalog file is replaced by rename
+  before its records are deleted, so a reader that lists records first and reads the catalog after
+  sees every commit in one or the other.
+
+What the index cannot see: a ``zarr.json`` edited in place or a product folder removed by hand (not
+through sofdata), or products written by a sofdata without this index. ``sofdata verify`` walks the
+tree and drops the index (the next listing rebuilds it); ``SOFDATA_STORE_INDEX=0`` reads the tree on
+every listing, as before (and its writers drop the index so that it is rebuilt when it is on again).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
+import socket
 import time
+import uuid
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -34,120 +49,469 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 INDEX_DIR = ".index"
-INDEX_VERSION = 1
-SHARDS = 16
-RACY_S = 2.0
+PENDING = "pending"
+LOCK = "lock"
+INDEX_VERSION = 2
+EPISODES_SECTION = "episodes"
+SOURCES_SECTION = "sources"
+PRODUCT_SECTIONS = ("flow", "skills", "proxies")  # layout.PRODUCT_KINDS
+SECTIONS = (EPISODES_SECTION, *PRODUCT_SECTIONS, SOURCES_SECTION)
+STALE_LOCK_S = 120.0
+ENV = "SOFDATA_STORE_INDEX"
+DEFAULT_ON = False
 
-Stamp = list[int]
+_HOST = socket.gethostname().replace(".", "_")
 
 
 def enabled() -> bool:
-    """Opt-in (``SOFDATA_STORE_INDEX=1``): measured on a local disk at 1k episodes, interleaved in one run,
-    it made ``status`` 1.8x and an ingest rerun 1.16x faster but a flow rerun 0.88x (the shards' JSON is the
-    same JSON as the files', so it saves only the open and read calls). Meant for filesystems where opening
-    a file costs far more than a ``stat`` (network mounts; not measured here)."""
-    return os.environ.get("SOFDATA_STORE_INDEX", "0").strip().lower() in ("1", "on", "true", "yes")
+    """``SOFDATA_STORE_INDEX=1`` turns the index on, ``0`` off; unset: ``DEFAULT_ON``. Off by default for
+    now: with it on, a ``zarr.json`` damaged or edited in place after it was indexed is not seen by the
+    next listing (only by ``sofdata verify``), which tests of damage handling rely on (see the docs)."""
+    value = os.environ.get(ENV, "").strip().lower()
+    if not value:
+        return DEFAULT_ON
+    return value in ("1", "on", "true", "yes")
 
 
-def _stamp(path: str) -> Stamp | None:
+def section_file(root: Path, name: str) -> Path:
+    return Path(root) / INDEX_DIR / f"catalog-{name}.json"
+
+
+def drop(root: Path) -> None:
+    """Remove the catalog files (the next listing rebuilds them from the tree); pending records stay."""
+    for name in SECTIONS:
+        try:
+            os.unlink(section_file(root, name))
+        except FileNotFoundError:
+            pass
+        except OSError as err:  # a store that cannot be written has no index written either
+            log.debug("%s: index not dropped (%s)", root, err)
+
+
+def _write_atomic(path: Path, payload: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     try:
-        st = os.stat(path)
-    except (FileNotFoundError, NotADirectoryError):
-        return None
-    return [st.st_mtime_ns, st.st_size, st.st_ino]
+        with open(tmp, "wb") as f:
+            f.write(payload)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
 
 
-def _shard(episode_id: str) -> int:
-    return hashlib.blake2s(episode_id.encode(), digest_size=2).digest()[0] % SHARDS
+def note(root: Path, record: dict[str, Any] | None) -> None:
+    """Write the intent record of a commit or removal (before its rename; see the module docstring).
+
+    ``record``: ``what`` (episode | product | source), ``episode``, ``kind``, ``version``, ``key``, ``ino``
+    (of the committed document in staging, None for a removal), ``value`` (the attrs or record committed)
+    and ``busy`` (the path, relative to the store, of what exists until the commit's rename: its staging
+    folder, a temp file; None). Off (``SOFDATA_STORE_INDEX=0``): the catalog is dropped instead.
+    """
+    if record is None or not enabled():
+        if os.path.isdir(Path(root) / INDEX_DIR):  # an index kept by runs with it on: rebuilt by the next one
+            drop(root)
+        return
+    pdir = Path(root) / INDEX_DIR / PENDING
+    payload = json.dumps({**record, "at": time.time()}, separators=(",", ":"), default=str).encode()
+    path = pdir / f"{uuid.uuid4().hex}.json"
+    try:
+        _write_atomic(path, payload)
+    except FileNotFoundError:
+        pdir.mkdir(parents=True, exist_ok=True)
+        _write_atomic(path, payload)
 
 
-class MetadataIndex:
-    """The index of one store (see the module docstring). Keys are episode ids; per episode, entries by the
-    path of the group relative to the episode (``""``: the episode, ``flow/v1``: a product)."""
+_LIVE: dict[str, weakref.WeakSet] = {}  # store root -> the catalogs of this process (see ``committed``)
+_REAL: dict[str, str] = {}
 
-    def __init__(self, root: Path) -> None:
+
+def _key(root: Path) -> str:
+    text = str(root)
+    real = _REAL.get(text)
+    if real is None:
+        real = _REAL[text] = os.path.realpath(text)
+    return real
+
+
+def committed(root: Path, record: dict[str, Any]) -> None:
+    """After the rename (or removal) of ``note``'s record: every catalog of this store in this process takes
+    it at once (other processes see it at their next listing)."""
+    for catalog in list(_LIVE.get(_key(root), ())):
+        catalog.noted(record)
+
+
+def _doc_path(root: Path, rec: dict[str, Any]) -> Path | None:
+    what = rec.get("what")
+    if what == "episode":
+        return Path(root) / "episodes" / str(rec["episode"]) / "zarr.json"
+    if what == "product":
+        return Path(root) / "episodes" / str(rec["episode"]) / str(rec["kind"]) / str(rec["version"]) / "zarr.json"
+    if what == "source":
+        return Path(root) / "sources" / f"{rec['key']}.json"
+    return None
+
+
+def _valid_record(rec: Any) -> bool:
+    if not isinstance(rec, dict) or rec.get("what") not in ("episode", "product", "source"):
+        return False
+    if rec["what"] == "source":
+        return isinstance(rec.get("key"), str)
+    if not isinstance(rec.get("episode"), str):
+        return False
+    return rec["what"] == "episode" or (rec.get("kind") in PRODUCT_SECTIONS and isinstance(rec.get("version"), str))
+
+
+Reader = Callable[[Path], Any]  # a group folder -> its attrs (None: no zarr.json), DamagedDataError when damaged
+
+
+class Catalog:
+    """The index of one store, as one process sees it (see the module docstring).
+
+    ``read_group(group_dir)``: the attrs of a group from the tree (None when it has no zarr.json; raises
+    DamagedDataError when damaged); ``read_source(path)``: a source record from the tree (None when absent).
+    """
+
+    def __init__(self, root: Path, read_group: Reader, read_source: Reader) -> None:
         self.root = Path(root)
         self.dir = self.root / INDEX_DIR
-        self._shards: dict[int, dict[str, dict[str, Any]]] = {}
-        self._dirty: set[int] = set()
+        self._read_group, self._read_source = read_group, read_source
+        self._data: dict[str, dict[str, Any]] = {}  # section -> its entries
+        self._stamps: dict[str, tuple[int, int, int] | None] = {}
+        self._dirty: set[str] = set()
+        self._records: dict[str, dict[str, Any]] = {}  # pending record file name -> record
+        self._resolved: set[str] = set()  # records whose commit (or failure) is known: deleted when folded in
+        self._listing: dict[str, int] | None = None  # episode id -> inode of its folder (this refresh)
+        _LIVE.setdefault(_key(self.root), weakref.WeakSet()).add(self)
 
-    def _entries(self, episode_id: str) -> dict[str, Any]:
-        s = _shard(episode_id)
-        shard = self._shards.get(s)
-        if shard is None:
-            shard = self._shards[s] = self._load(s)
-        return shard.setdefault(episode_id, {})
-
-    def _load(self, s: int) -> dict[str, dict[str, Any]]:
+    # -- files ---------------------------------------------------------
+    def _stamp(self, name: str) -> tuple[int, int, int] | None:
         try:
-            doc = json.loads((self.dir / f"episodes-{s:02d}.json").read_bytes())
-        except (OSError, ValueError):
-            return {}
-        if not isinstance(doc, dict) or doc.get("version") != INDEX_VERSION or not isinstance(doc.get("episodes"), dict):
-            return {}
-        return {k: v for k, v in doc["episodes"].items() if isinstance(v, dict)}
-
-    def _trusted(self, stamp: Stamp) -> bool:
-        return time.time_ns() - stamp[0] > RACY_S * 1e9
-
-    def attrs(self, episode_id: str, rel: str, group_dir: Path, read: Callable[[Path], Any]) -> Any:
-        """``read(group_dir)`` (the group's attrs, None when it has no zarr.json), from the index while the
-        zarr.json keeps its stat. ``read`` raising (damage) is passed on and nothing is cached."""
-        stamp = _stamp(os.path.join(group_dir, "zarr.json"))
-        entries = self._entries(episode_id)
-        key = f"a:{rel}"
-        cached = entries.get(key)
-        if stamp is None:
-            if cached is not None:
-                del entries[key]
-                self._dirty.add(_shard(episode_id))
+            st = os.stat(section_file(self.root, name))
+        except OSError:
             return None
-        if isinstance(cached, list) and len(cached) == 2 and cached[0] == stamp:
-            return cached[1]
-        if cached is not None:
-            del entries[key]
-            self._dirty.add(_shard(episode_id))
-        value = read(group_dir)
-        if value is not None and self._trusted(stamp):
-            entries[key] = [stamp, value]
-            self._dirty.add(_shard(episode_id))
-        return value
+        return (st.st_mtime_ns, st.st_size, st.st_ino)
 
-    def forget(self, episode_ids: set[str]) -> None:
-        """Drop the entries of episodes no longer in the store (from the shards loaded)."""
-        for s, shard in self._shards.items():
-            gone = [k for k in shard if k not in episode_ids]
-            for k in gone:
-                del shard[k]
-            if gone:
-                self._dirty.add(s)
+    def _load(self, name: str) -> dict[str, Any]:
+        """A section from its file (empty when missing, damaged or of another version); records applied."""
+        stamp = self._stamp(name)
+        entries: dict[str, Any] = {}
+        if stamp is not None:
+            try:
+                doc = json.loads(section_file(self.root, name).read_bytes())
+                if isinstance(doc, dict) and doc.get("version") == INDEX_VERSION and isinstance(doc.get("entries"), dict):
+                    entries = doc["entries"]
+                else:
+                    stamp = None
+            except (OSError, ValueError):
+                stamp = None
+        self._data[name], self._stamps[name] = entries, stamp
+        if stamp is None:
+            self._dirty.add(name)  # rebuilt from the tree: written at the next save
+        for token, rec in self._records.items():
+            self._apply(token, rec, only=name)
+        return entries
 
-    def load_all(self) -> None:
-        for s in range(SHARDS):
-            if s not in self._shards:
-                self._shards[s] = self._load(s)
+    def _section(self, name: str) -> dict[str, Any]:
+        if name not in self._data:
+            if self._listing is None:
+                self.refresh()
+            return self._load(name) if name not in self._data else self._data[name]
+        return self._data[name]
 
-    def save(self) -> None:
-        """Write the shards that changed (write-then-rename); a store that cannot be written is left as it is."""
-        if not self._dirty:
-            return
-        import uuid
-
-        tmp = None
+    def refresh(self) -> None:
+        """See new commits: list the pending records (before any catalog file is read), reload the sections
+        whose file changed, list ``episodes/``."""
+        pdir = self.dir / PENDING
+        gone = False
         try:
+            names = [n for n in os.listdir(pdir) if n.endswith(".json") and not n.startswith(".")]
+        except OSError:
+            names = []
+        fresh = {}
+        for n in names:
+            if n in self._records:
+                continue
+            try:
+                rec = json.loads((pdir / n).read_bytes())
+            except FileNotFoundError:  # folded in meanwhile: the catalog file was replaced first
+                gone = True
+                continue
+            except (OSError, ValueError):
+                rec = None
+            if _valid_record(rec):
+                fresh[n] = rec
+            else:  # not a record of ours: the catalog is rebuilt from the tree, the file removed
+                log.debug("%s: unreadable index record %s", self.root, n)
+                fresh[n] = {"what": "unknown"}
+                self._resolved.add(n)
+        self._records.update(fresh)
+        listing: dict[str, int] = {}
+        try:
+            with os.scandir(self.root / "episodes") as it:
+                for entry in it:
+                    if entry.is_dir(follow_symlinks=False) and not entry.name.startswith("."):
+                        listing[entry.name] = entry.inode()
+        except FileNotFoundError:
+            pass
+        self._listing = listing
+        for name in list(self._data):
+            if gone or self._stamp(name) != self._stamps.get(name):
+                self._load(name)  # another process folded records in: its file, then every record again
+            else:
+                for token, rec in fresh.items():
+                    self._apply(token, rec, only=name)
+        if any(r.get("what") == "unknown" for r in fresh.values()):
+            for name in list(self._data):
+                self._data[name] = {}
+                self._dirty.add(name)
+
+    def _apply(self, token: str, rec: dict[str, Any], only: str) -> None:
+        """Fold one intent record into section ``only`` (if it concerns it)."""
+        what = rec.get("what")
+        section = {"episode": EPISODES_SECTION, "source": SOURCES_SECTION}.get(what, rec.get("kind"))
+        if section != only:
+            return
+        entries = self._data[only]
+        doc = _doc_path(self.root, rec)
+        try:
+            ino = os.stat(doc).st_ino if doc is not None else None
+        except OSError:
+            ino = None
+        confirmed = rec.get("ino") is not None and ino == rec.get("ino") and rec.get("value") is not None
+        busy = rec.get("busy")  # what exists while the commit is in flight (its staging folder, a temp file)
+        in_flight = bool(busy) and os.path.lexists(self.root / str(busy))
+        if not in_flight:
+            self._resolved.add(token)
+        if what == "source":
+            key = rec["key"]
+            if confirmed:
+                entries[key] = rec["value"]
+            else:
+                entries.pop(key, None)  # read from the tree when asked
+            self._dirty.add(only)
+            return
+        eid = rec["episode"]
+        if what == "episode":
+            entries.pop(eid, None)  # the listing reads it again (or takes the record's attrs below)
+            if confirmed and self._listing is not None and eid in self._listing:
+                entries[eid] = [self._listing[eid], rec["value"]]
+            self._dirty.add(only)
+            return
+        entry = entries.get(eid)
+        self._dirty.add(only)
+        if entry is None:
+            return  # listed from the tree when asked
+        versions = entry[1]
+        if confirmed:
+            versions[rec["version"]] = rec["value"]
+        else:
+            entries.pop(eid, None)  # listed again from the tree
+        self._dirty.add(only)
+
+    # -- lookups -------------------------------------------------------
+    def listing(self) -> dict[str, int]:
+        if self._listing is None:
+            self.refresh()
+        return self._listing  # type: ignore[return-value]
+
+    def episode(self, eid: str) -> Any:
+        """The attrs of episode ``eid`` (None: not committed); DamagedDataError when its zarr.json is damaged."""
+        entries = self._section(EPISODES_SECTION)
+        listing = self.listing()
+        ino = listing.get(eid)
+        entry = entries.get(eid)
+        if ino is not None and entry is not None and entry[0] == ino:
+            return entry[1]
+        if ino is None:  # not in this process's listing: committed since? the tree says
+            ino = _dir_inode(self.root / "episodes", eid)
+            if ino is None:
+                if entries.pop(eid, None) is not None:
+                    self._dirty.add(EPISODES_SECTION)
+                return None
+            listing[eid] = ino
+        meta = self._read_group(self.root / "episodes" / eid)  # damage is raised and nothing is kept
+        if meta is None:
+            if entries.pop(eid, None) is not None:
+                self._dirty.add(EPISODES_SECTION)
+            return None
+        entries[eid] = [ino, meta]
+        self._dirty.add(EPISODES_SECTION)
+        return meta
+
+    def forget_missing(self) -> None:
+        """Drop the entries of episodes no longer listed (after a whole listing)."""
+        listing = self.listing()
+        for name in (EPISODES_SECTION, *PRODUCT_SECTIONS):
+            entries = self._data.get(name)
+            if entries is None:
+                continue
+            gone = [k for k in entries if k not in listing]
+            for k in gone:
+                del entries[k]
+            if gone:
+                self._dirty.add(name)
+
+    def products(self, eid: str, kind: str) -> dict[str, Any]:
+        """{version: lineage} of the committed ``kind`` products of ``eid`` (damaged ones left out, with a
+        warning naming them, as the tree listing did)."""
+        entries = self._section(kind)
+        ino = self.listing().get(eid)
+        entry = entries.get(eid)
+        if entry is not None and ino is not None and entry[0] == ino:
+            return entry[1]
+        if ino is None:
+            ino = _dir_inode(self.root / "episodes", eid)
+            if ino is None:
+                return {}
+        versions: dict[str, Any] = {}
+        damaged = False
+        base = self.root / "episodes" / eid / kind
+        try:
+            names = sorted(e.name for e in os.scandir(base) if e.is_dir(follow_symlinks=False))
+        except (FileNotFoundError, NotADirectoryError):
+            names = []
+        from sofdata.errors import DamagedDataError
+
+        for v in names:
+            try:
+                lineage = self._read_group(base / v)
+            except DamagedDataError as err:
+                log.warning("%s: the %s product is treated as absent (run `sofdata verify`)", err, kind)
+                damaged = True
+                continue
+            if lineage is not None:
+                versions[v] = lineage
+        if not damaged:  # a damaged product is looked at again next time (as before)
+            entries[eid] = [ino, versions]
+            self._dirty.add(kind)
+        return versions
+
+    def source(self, key: str) -> Any:
+        """The record of source ``key`` (None when absent); DamagedDataError when damaged."""
+        entries = self._section(SOURCES_SECTION)
+        if key in entries:
+            return entries[key]
+        rec = self._read_source(self.root / "sources" / f"{key}.json")  # not indexed: the tree says
+        if rec is not None:
+            entries[key] = rec
+            self._dirty.add(SOURCES_SECTION)
+        return rec
+
+    # -- writing -------------------------------------------------------
+    def save(self) -> None:
+        """Fold the records in: write the changed sections (each by write-then-rename), then delete the
+        records resolved whose section was written. Skipped when another process holds the lock or the
+        store cannot be written."""
+        if not self._dirty and not self._resolved:
+            return
+        if not self._lock():
+            return
+        try:
+            for rec in list(self._records.values()):  # the sections the records go to, to fold them in
+                section = {"episode": EPISODES_SECTION, "source": SOURCES_SECTION}.get(rec.get("what"), rec.get("kind"))
+                if section in SECTIONS and section not in self._data:
+                    self._load(section)
+            for name in list(self._data):  # another process folded records in since: theirs, ours again
+                if self._stamp(name) != self._stamps.get(name):
+                    self._load(name)
             self.dir.mkdir(exist_ok=True)
-            for s in sorted(self._dirty):
-                path = self.dir / f"episodes-{s:02d}.json"
-                tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:6]}.tmp")
-                tmp.write_text(json.dumps({"version": INDEX_VERSION, "episodes": self._shards.get(s, {})},
-                                          separators=(",", ":"), default=str))
-                os.replace(tmp, path)
-                tmp = None
-        except OSError as err:
-            log.debug("%s: metadata index not written (%s)", self.root, err)
-            if tmp is not None:
+            written = set()
+            for name in sorted(self._dirty & set(self._data)):
+                payload = json.dumps({"version": INDEX_VERSION, "entries": self._data[name]},
+                                     separators=(",", ":"), default=str).encode()
+                _write_atomic(section_file(self.root, name), payload)
+                self._stamps[name] = self._stamp(name)
+                written.add(name)
+            self._dirty -= written
+            for token in sorted(self._resolved):
+                rec = self._records.get(token, {})
+                what = rec.get("what")
+                section = {"episode": EPISODES_SECTION, "source": SOURCES_SECTION}.get(what, rec.get("kind"))
+                if section not in written and what != "unknown":
+                    continue  # its section was not written here: still to be folded into it
                 try:
-                    tmp.unlink()
-                except OSError:
+                    os.unlink(self.dir / PENDING / token)
+                except FileNotFoundError:
                     pass
-        self._dirty.clear()
+                self._records.pop(token, None)
+                self._resolved.discard(token)
+        except OSError as err:
+            log.debug("%s: index not written (%s)", self.root, err)
+        finally:
+            self._unlock()
+
+    def noted(self, rec: dict[str, Any]) -> None:
+        """This process committed (or removed) what ``rec`` says, after writing its intent record: the
+        loaded sections and the listing take it at once (the record itself is folded in by ``save``)."""
+        if rec.get("what") in ("episode", "product") and self._listing is not None:
+            ino = _dir_inode(self.root / "episodes", str(rec["episode"]))
+            if ino is None:
+                self._listing.pop(str(rec["episode"]), None)
+            elif rec.get("what") == "episode":
+                self._listing[str(rec["episode"])] = ino
+        token = f"noted-{uuid.uuid4().hex}"
+        for name in list(self._data):
+            self._apply(token, rec, only=name)
+        self._resolved.discard(token)
+
+    def _lock(self) -> bool:
+        path = self.dir / LOCK
+        for _ in range(2):
+            try:
+                fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                if not self._stale_lock(path):
+                    return False
+                try:
+                    os.unlink(path)
+                except FileNotFoundError:
+                    pass
+                continue
+            except FileNotFoundError:
+                try:
+                    self.dir.mkdir(parents=True, exist_ok=True)
+                except OSError:
+                    return False
+                continue
+            except OSError:
+                return False
+            with os.fdopen(fd, "w") as f:
+                f.write(f"{_HOST} {os.getpid()} {time.time()}")
+            return True
+        return False
+
+    def _unlock(self) -> None:
+        try:
+            os.unlink(self.dir / LOCK)
+        except OSError:
+            pass
+
+    @staticmethod
+    def _stale_lock(path: Path) -> bool:
+        try:
+            host, pid, _ = path.read_text().split()
+            age = time.time() - path.stat().st_mtime
+        except (OSError, ValueError):
+            return True
+        if host == _HOST:
+            try:
+                os.kill(int(pid), 0)
+            except ProcessLookupError:
+                return True
+            except (PermissionError, ValueError):
+                pass
+        return age > STALE_LOCK_S
+
+
+def _dir_inode(base: Path, name: str) -> int | None:
+    """The inode of the committed episode folder ``base/name`` (None when it is not one), for an episode
+    committed after this process listed the store. ``stat``'s inode; where a filesystem's ``scandir``
+    reports another (overlay filesystems), the next listing reads that episode again: slower, not wrong."""
+    try:
+        os.stat(base / name / "zarr.json")
+        return os.stat(base / name).st_ino
+    except OSError:
+        return None

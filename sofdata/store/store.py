@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
 import time
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,18 +17,17 @@ import numpy as np
 import zarr
 
 from sofdata.errors import DamagedDataError, ProductError, StoreError, item_line
+from sofdata.store import index as store_index
 from sofdata.store import layout
 from sofdata.store.frame_codec import FrameCodec, PackedFrames, frame_layout, read_frames
 from sofdata.store.frames import as_hw, resize_frames
-from sofdata.store.index import MetadataIndex
-from sofdata.store.index import enabled as index_enabled
+from sofdata.store.index import Catalog
 from sofdata.store.integrity import CheckedArray, open_checked, read_json
 from sofdata.store.writer import (
     EpisodeWriter,
     ProductWriter,
     clean_stale_staging,
     require_schema,
-    write_json_atomic,
 )
 
 log = logging.getLogger(__name__)
@@ -61,7 +62,7 @@ class ProductVersion:
 class Episode:
     """A committed episode. Arrays are read lazily from the store."""
 
-    def __init__(self, store: "Store", episode_id: str, meta: dict[str, Any]) -> None:
+    def __init__(self, store: Store, episode_id: str, meta: dict[str, Any]) -> None:
         self.store = store
         self.id = episode_id
         self.meta = meta
@@ -130,7 +131,7 @@ class Episode:
         if hw not in self._proxies:
             self._proxies[hw] = None
             name = layout.proxy_name(hw)
-            lineage = self.product_lineage(layout.PROXIES, name) if (self.path / layout.PROXIES).is_dir() else None
+            lineage = self._tree_lineage(layout.PROXIES, name)
             if (lineage is not None and lineage.get("episode_committed_at") == self.meta.get("committed_at")
                     and lineage.get("num_frames") == self.num_frames):
                 record = (lineage.get(layout.INTEGRITY_KEY) or {}).get("arrays", {})
@@ -215,6 +216,8 @@ class Episode:
 
     # products ---------------------------------------------------------
     def product_names(self, kind: str) -> list[str]:
+        if self.store._index is not None:
+            return sorted(self.store._index.products(self.id, kind))
         base = self.path / kind
         if not base.is_dir():
             return []
@@ -229,6 +232,14 @@ class Episode:
             log.warning("%s: the %s product is treated as absent (run `sofdata verify`)", err, kind)
             return None
 
+    def _tree_lineage(self, kind: str, version: str) -> dict[str, Any] | None:
+        """The product's lineage read from its zarr.json (reads of its arrays: what is there now, with its
+        chunk record), None when absent or damaged."""
+        try:
+            return _read_attrs(layout.product_dir(self.store.root, self.id, kind, version))
+        except (DamagedDataError, NotADirectoryError):
+            return None
+
     def has_product(self, kind: str, version: str) -> bool:
         return self.product_lineage(kind, version) is not None
 
@@ -239,7 +250,10 @@ class Episode:
             raise ProductError(
                 f"episode {self.id} has no {kind} version {version!r}; run the {kind} stage first"
             )
-        lineage = self.store._attrs(self.id, f"{kind}/{version}", path) or {}
+        try:
+            lineage = _read_attrs(path) or {}
+        except DamagedDataError as err:
+            raise DamagedDataError(f"episode {self.id}: {kind} {version}: {err}") from None
         record = (lineage.get(layout.INTEGRITY_KEY) or {}).get("arrays", {})
         return open_checked(path / array, f"episode {self.id}: {kind} {version}/{array}",
                             record.get(array, {}) if record else None)
@@ -265,14 +279,17 @@ class Store:
     def __init__(self, root: Path, meta: dict[str, Any]) -> None:
         self.root = root
         self.meta = meta
-        self._index = MetadataIndex(root) if index_enabled() else None
+        self._index = Catalog(root, _read_attrs, _read_source) if store_index.enabled() else None
 
     def _attrs(self, episode_id: str, rel: str, group_dir: Path) -> dict[str, Any] | None:
         """``attrs['sofdata']`` of an episode (``rel`` "") or of one of its products (``rel`` "kind/version"),
-        through the metadata index (``store/index.py``): one stat while the zarr.json is unchanged."""
+        from the episode index (``store/index.py``) when it is on, else from its zarr.json."""
         if self._index is None:
             return _read_attrs(group_dir)
-        return self._index.attrs(episode_id, rel, group_dir, _read_attrs)
+        if not rel:
+            return self._index.episode(episode_id)
+        kind, version = rel.split("/", 1)
+        return self._index.products(episode_id, kind).get(version)
 
 
     def __repr__(self) -> str:
@@ -280,15 +297,28 @@ class Store:
 
     # episodes ---------------------------------------------------------
     def episode_ids(self) -> list[str]:
+        if self._index is not None:
+            self._index.refresh()
+            return sorted(eid for eid in self._index.listing() if layout.is_valid_id(eid) and self._has(eid))
         base = self.root / layout.EPISODES
         return sorted(p.name for p in base.iterdir() if layout.is_group(p))
+
+    def _has(self, eid: str) -> bool:
+        try:
+            return self._index.episode(eid) is not None  # type: ignore[union-attr]
+        except DamagedDataError:
+            return True  # a group all the same (its zarr.json is there)
 
     def episodes(self, ids: list[str] | None = None, *, errors: list[str] | None = None) -> list[Episode]:
         """The committed episodes (or those of ``ids``). An episode whose metadata is damaged is left out
         with one line in ``errors`` when that list is given; else, listing all, with one warning naming it
         (`sofdata verify` reports it); asked for by id without ``errors``, it is an error."""
         out = []
-        listed = self.episode_ids() if ids is None else None
+        if self._index is not None and ids is None:
+            self._index.refresh()
+            listed = sorted(eid for eid in self._index.listing() if layout.is_valid_id(eid))
+        else:
+            listed = self.episode_ids() if ids is None else None
         for eid in ids if ids is not None else listed:
             try:
                 meta = self._attrs(eid, "", layout.episode_dir(self.root, eid))
@@ -305,23 +335,31 @@ class Store:
                     raise StoreError(f"no episode {eid!r} in {self.root}")
                 continue
             out.append(Episode(self, eid, meta))
-        if self._index is not None and listed is not None:  # a whole listing: the index is written (entries
-            self._index.load_all()                          # of deleted episodes dropped)
-            self._index.forget(set(listed))
+        if self._index is not None and listed is not None:  # a whole listing: what it had to read from the
+            self._index.forget_missing()                    # tree is written to the index
             self._index.save()
         return out
 
     def save_index(self) -> None:
-        """Write what the metadata index learnt (a whole listing does it itself; stages at their end)."""
+        """Fold the commits made since into the episode index (a whole listing does it itself; stages at
+        their end): the next listing reads a few files, not one per episode."""
         if self._index is not None:
+            self._index.refresh()
             self._index.save()
+
+    def drop_index(self) -> None:
+        """Forget the episode index (``sofdata verify`` does, having read the tree): the next listing
+        rebuilds it from the tree."""
+        store_index.drop(self.root)
+        if self._index is not None:
+            self._index = Catalog(self.root, _read_attrs, _read_source)
 
     def episode(self, episode_id: str) -> Episode:
         if not layout.is_valid_id(episode_id):
             raise StoreError(f"invalid episode id {episode_id!r}")
         return self.episodes([episode_id])[0]
 
-    def has_episode(self, episode_id: str) -> bool:
+    def has_episode(self, episode_id: str) -> bool:  # the tree: the writer's own check before reading a unit
         return layout.is_group(layout.episode_dir(self.root, episode_id))
 
     def __len__(self) -> int:
@@ -351,7 +389,13 @@ class Store:
     def delete_episode(self, episode_id: str) -> None:
         path = layout.episode_dir(self.root, episode_id)
         if path.is_dir():
-            shutil.rmtree(path)
+            record = {"what": "episode", "episode": episode_id, "ino": None, "value": None, "busy": None}
+            store_index.note(self.root, record)  # the listing's scandir sees it gone in any case
+            trash = self.root / layout.TRASH / f"{episode_id}.deleted.{os.getpid()}.{uuid.uuid4().hex[:8]}"
+            trash.parent.mkdir(parents=True, exist_ok=True)
+            os.rename(path, trash)  # gone at once, for every reader
+            shutil.rmtree(trash, ignore_errors=True)
+            store_index.committed(self.root, record)
 
     # source records (incremental ingest) -------------------------------
     def _source_file(self, key: str) -> Path:
@@ -360,16 +404,9 @@ class Store:
     def source_record(self, key: str) -> dict[str, Any] | None:
         """The record of a fully ingested source, None if absent; StoreError (one line) if damaged: the
         ingest stage then says so and reads the source again."""
-        path = self._source_file(key)
-        try:
-            record = read_json(path)
-        except FileNotFoundError:
-            return None
-        except DamagedDataError as err:  # the caller says so and reads the source again
-            raise StoreError(f"{path}: corrupt source record ({str(err).split(': ', 1)[-1]})") from err
-        if not isinstance(record, dict):
-            raise StoreError(f"{path}: corrupt source record (not a JSON object)")
-        return record
+        if self._index is not None:
+            return self._index.source(key)
+        return _read_source(self._source_file(key))
 
     def source_records(self) -> dict[str, dict[str, Any] | None]:
         """Every source record by key (None where damaged)."""
@@ -387,10 +424,32 @@ class Store:
 
     def forget_source(self, key: str) -> None:
         """Drop a source record: the next ingest reads that source again."""
-        self._source_file(key).unlink(missing_ok=True)
+        path = self._source_file(key)
+        if not path.exists():
+            return
+        busy = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:6]}.gone")
+        busy.touch()  # exists until the record is gone: a reader meanwhile reads the tree again later
+        note = {"what": "source", "key": key, "ino": None, "value": None, "busy": str(busy.relative_to(self.root))}
+        store_index.note(self.root, note)
+        path.unlink(missing_ok=True)
+        busy.unlink()
+        store_index.committed(self.root, note)
 
     def write_source_record(self, key: str, record: dict[str, Any]) -> None:
-        write_json_atomic(self._source_file(key), {**record, "written_at": time.time()})
+        """Write-then-rename, the episode index told first (its intent record, see ``store/index.py``)."""
+        path = self._source_file(key)
+        value = {**record, "written_at": time.time()}
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:6]}.tmp")
+        try:
+            tmp.write_text(json.dumps(value, indent=2, sort_keys=True, default=str))
+        except FileNotFoundError:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(value, indent=2, sort_keys=True, default=str))
+        note = {"what": "source", "key": key, "ino": os.stat(tmp).st_ino,
+                "value": json.loads(json.dumps(value, default=str)), "busy": str(tmp.relative_to(self.root))}
+        store_index.note(self.root, note)
+        os.replace(tmp, path)
+        store_index.committed(self.root, note)
 
     # products ---------------------------------------------------------
     def product_versions(self, kind: str) -> list[ProductVersion]:
@@ -486,6 +545,19 @@ class Store:
         """Bytes of every file under the store (one scandir per folder and one lstat per file, no pathlib:
         the walk with ``Path.rglob`` took 19 ms per episode of 25 files)."""
         return _tree_bytes(str(self.root))
+
+
+def _read_source(path: Path) -> dict[str, Any] | None:
+    """A source record from its file; None if absent; StoreError (one line) if damaged."""
+    try:
+        record = read_json(path)
+    except FileNotFoundError:
+        return None
+    except DamagedDataError as err:  # the caller says so and reads the source again
+        raise StoreError(f"{path}: corrupt source record ({str(err).split(': ', 1)[-1]})") from err
+    if not isinstance(record, dict):
+        raise StoreError(f"{path}: corrupt source record (not a JSON object)")
+    return record
 
 
 def _tree_bytes(top: str) -> int:

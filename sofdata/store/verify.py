@@ -170,6 +170,9 @@ def verify_store(path: str | Path, *, repair: bool = False,
     report.seconds = time.perf_counter() - t0
     if repair:
         _repair(store, report, records)
+    # the tree was read: what the episode index says of it is forgotten and rebuilt by the next listing
+    # (edits made behind sofdata's back, which the index cannot see, are seen from then on)
+    store.drop_index()
     return report
 
 

@@ -24,6 +24,7 @@ import numpy as np
 import zarr
 
 from sofdata.errors import StoreError
+from sofdata.store import index as store_index
 from sofdata.store import layout
 from sofdata.store.frame_codec import (
     RAW,
@@ -283,6 +284,10 @@ class _StagedGroup:
             shutil.rmtree(self.path, ignore_errors=True)
             self._done = True
 
+    def _index_record(self) -> dict[str, Any]:
+        """What the episode index's intent record names (``index.note``): what, episode, kind, version."""
+        raise NotImplementedError
+
     def _commit(self, final: Path, attrs: dict[str, Any], overwrite: bool) -> bool:
         for buf in self._buffers.values():
             buf.flush()
@@ -293,7 +298,17 @@ class _StagedGroup:
         else:
             self.group.attrs[layout.META_KEY] = attrs
         self._done = True
-        return _move_into_place(self.path, final, self.root, overwrite)
+        # the episode index learns of the commit before the rename (store/index.py): behind, never wrong
+        record = None
+        if store_index.enabled():
+            record = {**self._index_record(), "ino": os.stat(self.path / "zarr.json").st_ino,
+                      "value": json.loads(json.dumps(attrs, allow_nan=True, default=str)),
+                      "busy": str(self.path.relative_to(self.root))}
+        store_index.note(self.root, record)
+        moved = _move_into_place(self.path, final, self.root, overwrite)
+        if record is not None:
+            store_index.committed(self.root, record)
+        return moved
 
     def __enter__(self):
         return self
@@ -440,6 +455,9 @@ class EpisodeWriter(_StagedGroup):
     @property
     def num_frames(self) -> int:
         return (self._frames.rows if self._frames is not None else 0) + self._images.rows
+
+    def _index_record(self) -> dict[str, Any]:
+        return {"what": "episode", "episode": self.episode_id}
 
     def abort(self) -> None:
         self._images.abort()  # an open shard file is closed before its staging folder goes
@@ -676,6 +694,9 @@ class ProductWriter(_StagedGroup):
 
     def write(self, name: str, data: np.ndarray) -> None:
         self._write_whole(name, data, 4096)
+
+    def _index_record(self) -> dict[str, Any]:
+        return {"what": "product", "episode": self.episode_id, "kind": self.kind, "version": self.version}
 
     def commit(self, lineage: dict[str, Any], *, overwrite: bool = False) -> bool:
         ep_dir = layout.episode_dir(self.root, self.episode_id)

@@ -1,19 +1,29 @@
-"""The metadata index (store/index.py): listings read it instead of every zarr.json, and it never lies."""
+"""The episode index (store/index.py): listings read a few files, and an index lost, behind or stale is never
+wrong, only slower."""
 
 import json
+import os
+import shutil
 
 import numpy as np
 import pytest
 
 import sofdata
+from sofdata.bench.scale_episodes import count_file_ops
 from sofdata.store import index, layout
+from sofdata.store.status import store_status
 
 
-def _write(store, eid, t=4):
+@pytest.fixture(autouse=True)
+def index_on(monkeypatch):
+    monkeypatch.setenv(index.ENV, "1")
+
+
+def _write(store, eid, t=4, language=None):
     frames = np.random.default_rng(len(eid)).integers(0, 255, (t, 6, 7, 3), dtype=np.uint8)
-    with store.episode_writer(eid, {"language": f"say {eid}"}) as wr:
+    with store.episode_writer(eid, {"language": language or f"say {eid}"}) as wr:
         wr.append_frames(frames, np.arange(t) / 10.0)
-        wr.commit()
+        return wr.commit(overwrite=True)
 
 
 def _flow(store, eid, version="v1", value=1.0):
@@ -23,113 +33,229 @@ def _flow(store, eid, version="v1", value=1.0):
         pw.commit({"config_hash": "c", "episode_committed_at": store.episode(eid).meta["committed_at"]})
 
 
-@pytest.fixture(autouse=True)
-def index_on(monkeypatch):
-    monkeypatch.setenv("SOFDATA_STORE_INDEX", "1")  # opt-in (index.enabled)
+def _store(path, n, flow=True):
+    store = sofdata.create_store(path)
+    store.register_product(layout.FLOW, "v1", {"config_hash": "c"})
+    for i in range(n):
+        _write(store, f"e{i:03d}")
+        if flow:
+            _flow(store, f"e{i:03d}")
+    store.save_index()
+    return store
 
 
-@pytest.fixture
-def trusting(monkeypatch):
-    """Entries are trusted at once (no waiting out the racy window of freshly written files)."""
-    monkeypatch.setattr(index, "RACY_S", 0.0)
+def _view(root):
+    """What a fresh handle lists: {episode: (language, flow versions)}, from the tree when the index is off."""
+    st = sofdata.open_store(root)
+    view = {e.id: (e.language, tuple(e.product_names(layout.FLOW))) for e in st.episodes()}
+    st.save_index()  # as every stage does at its end
+    return view
 
 
-def _reads(monkeypatch):
-    """Count zarr.json files parsed by the store's listing (not the index's own shards)."""
-    from sofdata.store import store as store_mod
-
-    seen = []
-    real = store_mod._read_attrs
-
-    def counted(path):
-        if layout.EPISODES in path.parts:  # episodes and their products, not the store's own zarr.json
-            seen.append(path)
-        return real(path)
-
-    monkeypatch.setattr(store_mod, "_read_attrs", counted)
-    return seen
+def _tree_view(root, monkeypatch):
+    with monkeypatch.context() as m:
+        m.setenv(index.ENV, "0")
+        return _view(root)
 
 
-def test_listing_reads_the_index_and_sees_every_change(tmp_path, monkeypatch, trusting, cli):
-    store = sofdata.create_store(tmp_path / "s.zarr")
-    for eid in ("a", "b", "c"):
-        _write(store, eid)
-    first = {e.id: e.meta for e in sofdata.open_store(store.root).episodes()}
-    assert sorted(first) == ["a", "b", "c"]
-    assert list((store.root / index.INDEX_DIR).glob("episodes-*.json"))
-
-    seen = _reads(monkeypatch)
-    again = {e.id: e.meta for e in sofdata.open_store(store.root).episodes()}
-    assert again == first and seen == []  # all three from the index: no zarr.json parsed
-
-    _write(store, "d")  # a new commit
-    (store.root / layout.EPISODES / "b").rename(tmp_path / "b-gone")  # an episode removed by hand
-    _flow(store, "a")  # a product committed
-    ids = [e.id for e in sofdata.open_store(store.root).episodes()]
-    assert ids == ["a", "c", "d"]
-    assert [p.name for p in seen] == ["d"]  # only the new episode was read
-    doc = json.loads(cli("inspect", store.root, "--json").output)
-    assert {e["id"]: e["flows"] for e in doc["episodes"]} == {"a": ["v1"], "c": [], "d": []}
-    assert sofdata.open_store(store.root).episode("a").product_lineage(layout.FLOW, "v1")["config_hash"] == "c"
-
-    _flow(store, "a", value=2.0)  # no overwrite: the first commit stays
-    with store.product_writer("a", layout.FLOW, "v1") as pw:  # an overwrite commit: a new lineage
-        pw.write(layout.FLOW, np.zeros((3, 2, 2, 2), np.float32))
-        pw.write(layout.FLOW_INDEX, np.zeros((3, 2), np.int32))
-        pw.commit({"config_hash": "other"}, overwrite=True)
-    assert sofdata.open_store(store.root).episode("a").product_lineage(layout.FLOW, "v1")["config_hash"] == "other"
+def _pending(root):
+    pdir = root / index.INDEX_DIR / index.PENDING
+    return sorted(p.name for p in pdir.iterdir() if not p.name.startswith(".")) if pdir.is_dir() else []
 
 
-def test_damage_after_indexing_is_seen_as_without_index(tmp_path, monkeypatch, trusting, caplog):
-    store = sofdata.create_store(tmp_path / "s.zarr")
-    for eid in ("a", "b"):
-        _write(store, eid)
-    assert len(sofdata.open_store(store.root).episodes()) == 2  # indexed
-    meta = store.root / layout.EPISODES / "a" / "zarr.json"
-    raw = meta.read_bytes()
-    meta.write_bytes(b"\x00" * len(raw))  # same size, in place
-    errors: list[str] = []
-    assert [e.id for e in sofdata.open_store(store.root).episodes(errors=errors)] == ["b"]
-    assert len(errors) == 1 and "episode a" in errors[0] and "corrupt metadata" in errors[0]
-    monkeypatch.setenv("SOFDATA_STORE_INDEX", "0")
-    errors_off: list[str] = []
-    assert [e.id for e in sofdata.open_store(store.root).episodes(errors=errors_off)] == ["b"]
-    assert errors_off == errors
+def _ops(fn):
+    with count_file_ops() as ops:
+        fn()
+    return dict(ops)
 
 
-def test_damaged_or_foreign_index_is_ignored_and_rebuilt(tmp_path, trusting):
-    store = sofdata.create_store(tmp_path / "s.zarr")
-    for eid in ("a", "b"):
-        _write(store, eid)
-    want = {e.id: e.meta for e in sofdata.open_store(store.root).episodes()}
-    shards = sorted((store.root / index.INDEX_DIR).glob("episodes-*.json"))
-    assert shards
-    for i, f in enumerate(shards):  # garbage, JSON of another version, and a lie with a wrong stat
-        f.write_bytes([b"\x00garbage", b'{"version": 99, "episodes": {}}'][i % 2])
-    lie = store.root / index.INDEX_DIR / shards[0].name
-    lie.write_text(json.dumps({"version": index.INDEX_VERSION,
-                               "episodes": {"a": {"a:": [[1, 2, 3], {"num_frames": 999}]}}}))
-    got = {e.id: e.meta for e in sofdata.open_store(store.root).episodes()}
-    assert got == want
-    assert {e.id: e.meta for e in sofdata.open_store(store.root).episodes()} == want  # rewritten, still right
+def test_listing_costs_the_same_file_operations_for_3_and_30_episodes(tmp_path):
+    """A listing, status and the planning of a store of 30 episodes make as many file operations as one of 3:
+    O(1) per stage, not per episode (counted, not timed)."""
+    counts = {}
+    for n in (3, 30):
+        store = _store(tmp_path / f"s{n}.zarr", n)
+        _view(store.root)  # folds the commits in
+        assert not _pending(store.root)
+        root = store.root
+
+        def plan(root=root):
+            st = sofdata.open_store(root)
+            eps = st.episodes()
+            return [e.id for e in eps if not e.has_product(layout.FLOW, "v1")]
+
+        assert plan() == []
+        sofdata.open_store(root).summary()  # the sections of kinds never computed (skills, proxies), once
+        counts[n] = (_ops(plan), _ops(lambda root=root: store_status(root)),
+                     _ops(lambda root=root: sofdata.open_store(root).summary()))
+    assert counts[3] == counts[30], counts
+    listing, status, summary = counts[30]
+    assert listing.get("listdir", 0) <= 2 and listing.get("open", 0) <= 4  # pending + episodes/; 2 sections
+    assert sum(status.values()) < 40 and sum(summary.values()) < 40
 
 
-def test_fresh_files_are_not_indexed_until_old_enough(tmp_path, monkeypatch):
-    store = sofdata.create_store(tmp_path / "s.zarr")
-    _write(store, "a")
-    seen = _reads(monkeypatch)
-    sofdata.open_store(store.root).episodes()
-    sofdata.open_store(store.root).episodes()
-    assert len(seen) == 2  # just written (within RACY_S): read from its zarr.json both times
+def test_ingest_and_flow_reruns_with_nothing_to_do_make_o1_store_operations(cli, tmp_path):
+    """Through the CLI: the store-side file operations of an ingest or flow rerun do not grow with episodes
+    (the source side, fingerprinting every input file, does)."""
+    from sofdata.bench.scale_episodes import write_tiny_trajectory
+
+    ops = {}
+    for n in (2, 8):
+        raw = tmp_path / f"raw{n}"
+        for i in range(n):
+            write_tiny_trajectory(raw / "traj_group0" / f"traj{i}", i, 3, 16)
+        store = tmp_path / f"s{n}.zarr"
+        cli("ingest", "bridge", raw, "--store", store)
+        cli("flow", "--store", store, "--estimator", "dis", "--preset", "ultrafast")
+        store_ops = {}
+        for stage, args in (("ingest", ("ingest", "bridge", raw, "--store", store)),
+                            ("flow", ("flow", "--store", store, "--estimator", "dis", "--preset", "ultrafast"))):
+            seen = []
+            real = os.scandir, os.listdir, os.stat
+
+            def counted(fn, kind, seen=seen, store=store):
+                def wrap(path=".", *a, **k):
+                    if isinstance(path, (str, os.PathLike)) and str(store) in os.fspath(path):
+                        seen.append(kind)
+                    return fn(path, *a, **k)
+                return wrap
+
+            os.scandir, os.listdir, os.stat = counted(real[0], "list"), counted(real[1], "list"), counted(real[2], "stat")
+            try:
+                r = cli(*args)
+            finally:
+                os.scandir, os.listdir, os.stat = real
+            assert "written" in r.output or "computed" in r.output
+            store_ops[stage] = (seen.count("list"), seen.count("stat"))
+        ops[n] = store_ops
+    assert ops[2] == ops[8], ops
 
 
-def test_read_only_store_lists_without_writing_the_index(tmp_path, monkeypatch, trusting):
-    store = sofdata.create_store(tmp_path / "s.zarr")
-    _write(store, "a")
+def test_index_lost_behind_or_stale_gives_the_tree_s_answer(tmp_path, monkeypatch):
+    store = _store(tmp_path / "s.zarr", 4)
+    root = store.root
+    want = _tree_view(root, monkeypatch)
+    assert _view(root) == want and (root / index.INDEX_DIR / "catalog-episodes.json").exists()
 
-    def refuse(*_a, **_k):
-        raise PermissionError("read-only file system")
+    shutil.rmtree(root / index.INDEX_DIR)  # lost: rebuilt from the tree
+    assert _view(root) == want and (root / index.INDEX_DIR / "catalog-flow.json").exists()
 
-    monkeypatch.setattr(index.os, "replace", refuse)
-    assert [e.id for e in sofdata.open_store(store.root).episodes()] == ["a"]
-    assert not list((store.root / index.INDEX_DIR).glob("episodes-*.json"))
+    for name in ("catalog-episodes.json", "catalog-flow.json"):  # damaged or foreign: rebuilt
+        (root / index.INDEX_DIR / name).write_bytes(b"\x00 not json")
+    assert _view(root) == want
+    (root / index.INDEX_DIR / "catalog-episodes.json").write_text(json.dumps({"version": 99, "entries": {"x": 1}}))
+    assert _view(root) == want
+
+    # behind: commits whose records were never folded in (the writer was killed before its stage's end)
+    before = (root / index.INDEX_DIR / "catalog-flow.json").read_bytes()
+    other = sofdata.open_store(root)
+    _write(other, "e100")
+    _flow(other, "e100")
+    _flow(other, "e000", version="v2")
+    assert (root / index.INDEX_DIR / "catalog-flow.json").read_bytes() == before and len(_pending(root)) == 3
+    want = _tree_view(root, monkeypatch)
+    assert want["e100"] == ("say e100", ("v1",)) and want["e000"][1] == ("v1", "v2")
+    assert _view(root) == want and not _pending(root)  # and the listing folded them in
+
+    # stale: episodes replaced, removed or added behind the index's back, a store copied elsewhere
+    shutil.rmtree(root / layout.EPISODES / "e001")
+    src = _store(tmp_path / "other.zarr", 1, flow=False)
+    _write(src, "e777", language="copied in")
+    shutil.copytree(src.root / layout.EPISODES / "e777", root / layout.EPISODES / "e777")
+    shutil.copytree(src.root / layout.EPISODES / "e000", root / "e002.new")  # replaced (a new folder): no flow
+    shutil.rmtree(root / layout.EPISODES / "e002")
+    os.rename(root / "e002.new", root / layout.EPISODES / "e002")
+    want = _tree_view(root, monkeypatch)
+    assert "e001" not in want and want["e777"] == ("copied in", ()) and want["e002"] == ("say e000", ())
+    assert _view(root) == want
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(root, copy)
+    for ep in (copy / layout.EPISODES).iterdir():  # a copy, then its flow removed: new inodes, read again
+        shutil.rmtree(ep / layout.FLOW, ignore_errors=True)
+    assert all(v == () for _, v in _view(copy).values())
+
+
+def test_a_commit_killed_around_its_rename_is_never_listed_wrongly(tmp_path, monkeypatch):
+    """The intent record is written before the rename: killed between them (staging left, or gone), the
+    episode or product is not listed; renamed but not folded in, it is."""
+    from sofdata.store import writer
+
+    store = _store(tmp_path / "s.zarr", 2)
+    root = store.root
+    real = writer._move_into_place
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt  # dies after the intent record, before the rename
+
+    monkeypatch.setattr(writer, "_move_into_place", killed)
+    with pytest.raises(KeyboardInterrupt):
+        _flow(store, "e000", version="v9")
+    with pytest.raises(KeyboardInterrupt):
+        _write(store, "e050")
+    monkeypatch.setattr(writer, "_move_into_place", real)
+    assert len(_pending(root)) == 2
+    view = _view(root)
+    assert "e050" not in view and view["e000"][1] == ("v1",)
+    assert len(_pending(root)) == 2  # their staging folders are there: in flight for all the index knows
+    shutil.rmtree(root / layout.STAGING)  # what the next writer does with a dead writer's staging
+    view = _view(root)
+    assert "e050" not in view and view["e000"][1] == ("v1",)
+    assert not _pending(root)  # resolved, folded in, deleted
+    _flow(store, "e000", version="v9")
+    assert _view(root)["e000"][1] == ("v1", "v9")
+
+
+def test_two_handles_in_one_process_see_each_other_s_commits(tmp_path):
+    store = _store(tmp_path / "s.zarr", 2)
+    a, b = sofdata.open_store(store.root), sofdata.open_store(store.root)
+    ep = a.episodes()[0]
+    assert ep.product_names(layout.FLOW) == ["v1"]
+    _flow(b, ep.id, version="v2")
+    assert ep.product_names(layout.FLOW) == ["v1", "v2"] and ep.has_product(layout.FLOW, "v2")
+    _write(b, "e009")
+    assert "e009" in [e.id for e in a.episodes()]
+    b.delete_episode("e009")
+    assert "e009" not in [e.id for e in a.episodes()]
+
+
+def test_source_records_through_the_index(cli, tmp_path):
+    from fixtures import gradient_frames, write_video
+
+    write_video(tmp_path / "a.mkv", gradient_frames(4, 16, 16))
+    cli("ingest", "video", tmp_path / "a.mkv", "--store", tmp_path / "s.zarr")
+    st = sofdata.open_store(tmp_path / "s.zarr")
+    (key,) = st.source_records()
+    assert st.source_record(key)["episodes"]
+    assert "1 already present" in cli("ingest", "video", tmp_path / "a.mkv", "--store", tmp_path / "s.zarr").output
+    st.forget_source(key)
+    assert sofdata.open_store(tmp_path / "s.zarr").source_record(key) is None
+    assert "1 already present" in cli("ingest", "video", tmp_path / "a.mkv", "--store", tmp_path / "s.zarr").output
+    assert sofdata.open_store(tmp_path / "s.zarr").source_record(key)["episodes"]
+
+
+def test_edits_in_place_are_seen_after_verify_and_the_index_off_drops_it(tmp_path, monkeypatch, cli):
+    """What the index cannot see (a zarr.json edited in place, a product folder removed by hand) is seen once
+    `sofdata verify` has read the tree; a writer with the index off drops it, so it is rebuilt when on."""
+    store = _store(tmp_path / "s.zarr", 3)
+    root = store.root
+    _view(root)
+    shutil.rmtree(layout.product_dir(root, "e001", layout.FLOW, "v1"))
+    assert _view(root)["e001"][1] == ("v1",)  # the documented blind spot
+    cli("verify", root)
+    assert _view(root)["e001"][1] == ()
+    with monkeypatch.context() as m:
+        m.setenv(index.ENV, "0")
+        _flow(sofdata.open_store(root), "e001")
+        assert not (root / index.INDEX_DIR / "catalog-flow.json").exists()
+    assert _view(root)["e001"][1] == ("v1",)
+
+
+def test_read_only_store_lists_without_writing_the_index(tmp_path, monkeypatch):
+    store = _store(tmp_path / "s.zarr", 2)
+    shutil.rmtree(store.root / index.INDEX_DIR)
+    want = _tree_view(store.root, monkeypatch)
+    os.chmod(store.root, 0o555)
+    try:
+        assert _view(store.root) == want
+    finally:
+        os.chmod(store.root, 0o755)
