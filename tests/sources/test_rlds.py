@@ -334,6 +334,22 @@ def test_rerun_reads_only_what_is_missing(tmp_path, cli):
     assert victim in {e.id for e in sofdata.open_store(store).episodes()}
 
 
+def test_dataset_through_a_symlink(tmp_path, cli):
+    """Units carry the resolved dataset folder (read and fingerprint do not resolve it again): a dataset
+    reached through a symlink ingests, and a rerun through the real path finds it all present."""
+    version, written = write_dataset(tmp_path / "tfds", "openx", shards=(2,))
+    link = tmp_path / "linked"
+    link.symlink_to(version, target_is_directory=True)
+    store = tmp_path / "s.zarr"
+    cli("ingest", "rlds", link, "--store", store)
+    eps = sofdata.open_store(store).episodes()
+    assert len(eps) == 2 and all(e.meta["extra"]["dataset_dir"] == str(version.resolve()) for e in eps)
+    np.testing.assert_array_equal(eps[0].frames()[0], decoded(written[eps[0].meta["extra"]["record"]]
+                                                              ["steps/observation/image"][0][0]))
+    again = cli("ingest", "rlds", version, "--store", store).output
+    assert "0 episode(s) written" in again and "2 already present" in again
+
+
 def test_is_first_and_is_last_split_a_record(tmp_path, cli):
     def edit(e, values):
         if e == 0:  # steps 0-2 and 3-4 are two episodes; the second ends without is_last (truncated)

@@ -127,7 +127,11 @@ class RecordUnit(Unit):
 
     @property
     def shard(self) -> Path:
-        return Path(self.path.rsplit("#", 1)[0])
+        return Path(self.shard_file)
+
+    @property
+    def shard_file(self) -> str:
+        return self.path.rsplit("#", 1)[0]
 
 
 @dataclass
@@ -197,15 +201,16 @@ def _load_dataset(root: str, _stamp: tuple) -> Dataset:
                    info, warnings)
 
 
-def load_dataset(root: Path) -> Dataset:
-    root = root.resolve()
-    f = root / "features.json"
+def load_dataset(root: Path | str, *, resolved: bool = False) -> Dataset:
+    """The dataset at ``root`` (cached while its features.json is unchanged); ``resolved``: ``root`` is
+    already an absolute path without symlinks (a unit's dataset), so it is not resolved again."""
+    name = str(root) if resolved else str(Path(root).resolve())
     try:
-        st = f.stat()
+        st = os.stat(os.path.join(name, "features.json"))
         stamp: tuple = (st.st_size, st.st_mtime_ns)
     except OSError:
         stamp = ()
-    return _load_dataset(str(root), stamp)
+    return _load_dataset(name, stamp)
 
 
 def _key(text: str) -> str:
@@ -327,8 +332,8 @@ class RLDSSource:
         u = _as_record_unit(unit)
         if u.problem:
             raise SourceError(u.problem)
-        ds = load_dataset(Path(u.dataset))
-        with open(u.shard, "rb") as f:
+        ds = load_dataset(u.dataset, resolved=True)
+        with open(u.shard_file, "rb") as f:
             stamp = record_stamp(f, u.offset, os.fstat(f.fileno()).st_size)
         return hashlib.sha256(f"{ds.features_hash}:{stamp}".encode()).hexdigest()[:24]
 
@@ -382,8 +387,8 @@ class RLDSSource:
         u = _as_record_unit(unit)
         if u.problem:
             raise SourceError(u.problem)
-        ds = load_dataset(Path(u.dataset))
-        with open(u.shard, "rb") as f:
+        ds = load_dataset(u.dataset, resolved=True)
+        with open(u.shard_file, "rb") as f:
             # the record is held whole while its episode is written: it counts against the episode budget
             data = read_record(f, u.offset, os.fstat(f.fileno()).st_size,
                                check=lambda n: check_bytes(n, f"record of {n} bytes at offset {u.offset}"))
@@ -452,7 +457,7 @@ class RLDSSource:
             language, alternatives = _language(texts, a, b)
             extra: dict[str, Any] = {
                 "layout": self._layout(ds).name, "dataset": ds.name, "dataset_dir": str(ds.root),
-                "version": ds.root.name, "split": self.split, "shard": u.shard.name, "record": u.index,
+                "version": ds.root.name, "split": self.split, "shard": os.path.basename(u.shard_file), "record": u.index,
                 "camera_key": f"{sk}/{cam.path}", "cameras": cams, "fps_assumed": not fps_given,
                 "is_first": bool(flags["is_first"][a]) if "is_first" in flags else None,
                 "is_last": bool(flags["is_last"][b - 1]) if "is_last" in flags else None,
