@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -32,15 +33,45 @@ def file_fingerprint(path: Path) -> str:
     multi-GB recordings on every rerun would make incremental ingest slow.
     A folder (ROS 2 bag, BridgeData trajectory) hashes the fingerprints of
     its files in sorted order.
+
+    A folder is walked with ``os.scandir`` and each file stat'ed once (``pathlib``'s ``rglob``, ``is_file``,
+    ``is_dir`` and ``stat`` made 3 stats and most of the CPU of an ingest rerun): the same digest as that
+    walk, byte for byte -- the same files (regular files, symlinks to them included, symlinked folders not
+    entered), in the same order (``Path`` order: by path components), the same relative names.
     """
     path = Path(path)
-    if path.is_dir():
-        h = hashlib.sha256()
-        for child in sorted(p for p in path.rglob("*") if p.is_file()):
-            h.update(str(child.relative_to(path)).encode())
-            h.update(file_fingerprint(child).encode())
-        return "dir:" + h.hexdigest()[:24]
-    st = path.stat()
+    top = os.fspath(path)
+    st = os.stat(top)
+    if not stat.S_ISDIR(st.st_mode):
+        return _file_print(top, st)
+    files: list[tuple[tuple[str, ...], str, os.stat_result]] = []
+    stack: list[tuple[str, tuple[str, ...]]] = [(top, ())]
+    while stack:
+        folder, rel = stack.pop()
+        try:
+            it = os.scandir(folder)
+        except OSError:
+            continue
+        with it:
+            for entry in it:
+                parts = (*rel, entry.name)
+                try:
+                    if entry.is_dir(follow_symlinks=False):
+                        stack.append((entry.path, parts))
+                        continue
+                    est = os.stat(entry.path)  # follows a symlink, as Path.is_file did
+                except OSError:
+                    continue
+                if stat.S_ISREG(est.st_mode):
+                    files.append((parts, entry.path, est))
+    h = hashlib.sha256()
+    for parts, full, est in sorted(files, key=lambda f: f[0]):
+        h.update("/".join(parts).encode())
+        h.update(_file_print(full, est).encode())
+    return "dir:" + h.hexdigest()[:24]
+
+
+def _file_print(path: str, st: os.stat_result) -> str:
     h = hashlib.sha256(f"{st.st_size}:{st.st_mtime_ns}".encode())
     with open(path, "rb") as f:
         h.update(f.read(_EDGE_BYTES))

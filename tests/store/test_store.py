@@ -1,4 +1,5 @@
 import json
+import os
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -279,3 +280,51 @@ def test_group_doc_is_zarrs():
                                    "nested": {"x": [1, 2.5, {"y": True}]}, "text": "caf\u00e9 \u2713"}}):
         zarrs = GroupMetadata(attributes=attrs).to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
         assert _group_doc(attrs) == zarrs
+
+
+def _old_fingerprint(path):
+    """The fingerprint's definition before its walk was rewritten (pathlib rglob): the reference."""
+    import hashlib
+
+    from sofdata.store.lineage import _EDGE_BYTES
+
+    if path.is_dir():
+        h = hashlib.sha256()
+        for child in sorted(p for p in path.rglob("*") if p.is_file()):
+            h.update(str(child.relative_to(path)).encode())
+            h.update(_old_fingerprint(child).encode())
+        return "dir:" + h.hexdigest()[:24]
+    st = path.stat()
+    h = hashlib.sha256(f"{st.st_size}:{st.st_mtime_ns}".encode())
+    with open(path, "rb") as f:
+        h.update(f.read(_EDGE_BYTES))
+        if st.st_size > 2 * _EDGE_BYTES:
+            f.seek(-_EDGE_BYTES, os.SEEK_END)
+            h.update(f.read(_EDGE_BYTES))
+    return h.hexdigest()[:24]
+
+
+def test_folder_fingerprint_is_the_same_digest_as_before_its_walk_was_rewritten(tmp_path):
+    """Stored source fingerprints must not change (every episode would be ingested again): nested folders,
+    hidden files, names that sort differently as strings and as paths, symlinks to files and folders, a
+    broken symlink, a file over 2 MiB."""
+    from sofdata.store.lineage import file_fingerprint
+
+    top = tmp_path / "traj"
+    (top / "images0").mkdir(parents=True)
+    (top / "images0-b").mkdir()
+    (top / "a" / "b" / "c").mkdir(parents=True)
+    for i in (0, 1, 10, 2):
+        (top / "images0" / f"im_{i}.jpg").write_bytes(bytes([i]) * (100 + i))
+    (top / "images0-b" / "x").write_bytes(b"x")
+    (top / "images0.txt").write_text("sorts between the folders as a string")
+    (top / ".hidden").write_text("h")
+    (top / "a" / "b" / "c" / "deep.bin").write_bytes(os.urandom(3 * 2**20))
+    (top / "link-to-file").symlink_to(top / "images0.txt")
+    (top / "link-to-dir").symlink_to(top / "a")
+    (top / "broken").symlink_to(top / "nowhere")
+    os.utime(top / ".hidden", ns=(1, 123456789))
+    assert file_fingerprint(top) == _old_fingerprint(top)
+    assert file_fingerprint(top / "a" / "b" / "c" / "deep.bin") == _old_fingerprint(top / "a" / "b" / "c" / "deep.bin")
+    (top / "images0" / "im_2.jpg").write_bytes(b"changed")
+    assert file_fingerprint(top) == _old_fingerprint(top)
