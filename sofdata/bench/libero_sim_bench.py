@@ -11,6 +11,7 @@ seconds are the process's (Mesa's render threads included), wall seconds beside 
 from __future__ import annotations
 
 import copy
+import os
 import statistics
 import time
 from dataclasses import dataclass, field
@@ -40,7 +41,10 @@ class LiberoSimBench:
                 "step_speedup": _ratio(self.step_ms.get("robosuite"), self.step_ms.get("fast")),
                 "episode_speedup": _ratio(base.get("total_s"), fast.get("total_s")),
                 "episode_speedup_vs_fast_before": _ratio(self.episode.get("fast_before", {}).get("total_s"),
-                                                         fast.get("total_s"))}
+                                                         fast.get("total_s")),
+                "episode_speedup_vs_lean_no_cull": _ratio(self.episode.get("lean_no_cull", {}).get("total_s"),
+                                                          fast.get("total_s")),
+                "llvmpipe_threads": os.environ.get("LP_NUM_THREADS")}
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
@@ -54,6 +58,7 @@ VARIANTS = {
     "fast+buffer": ("fast", {"buffer": True}),
     "fast+meshes": ("fast", {"mesh": True}),
     "lean": ("lean", {}),
+    "lean-no-cull": ("lean", {"cull": False}),
     "fast+buffer+meshes": ("fast", {"buffer": True, "mesh": True}),
     "lean-no-aa": ("lean", {"supersample": 1}),
     "lean-msaa": ("lean", {"supersample": 1, "samples": 4}),
@@ -75,6 +80,8 @@ def _options(variant: str, size: int):
         opts = replace(opts, supersample=over["supersample"], buffer=size)
     if "samples" in over:
         opts = replace(opts, samples=over["samples"])
+    if "cull" in over:
+        opts = replace(opts, cull=over["cull"])
     return opts
 
 
@@ -110,15 +117,17 @@ def bench_libero_sim(task: str = "put_the_bowl_on_the_stove", suite: str = "libe
         # Control steps: both loops from the same state, interleaved rounds.
         rng = np.random.default_rng(0)
         acts = rng.uniform(-0.3, 0.3, (steps, 7))
-        step_runs: dict[str, list[float]] = {"robosuite": [], "fast_full_forward": [], "fast": []}
+        step_runs: dict[str, list[float]] = {"robosuite": [], "fast_full_forward": [], "fast_robosuite_update": [],
+                                             "fast": []}
         for _ in range(rounds):
-            for name, fn, lean in (("robosuite", env.robosuite_step, False), ("fast_full_forward", env.step, False),
-                                   ("fast", env.step, True)):
+            for name, fn, lean, upd in (("robosuite", env.robosuite_step, False, False),
+                                        ("fast_full_forward", env.step, False, False),
+                                        ("fast_robosuite_update", env.step, True, False), ("fast", env.step, True, True)):
                 env.reset(init_index=0)
-                env.lean_forward = lean
+                env.lean_forward, env.fast_update = lean, upd
                 it = iter(acts)
                 step_runs[name].append(_timed(lambda fn=fn, it=it: fn(next(it)), steps)[0])
-        env.lean_forward = True
+        env.lean_forward, env.fast_update = True, True
         # Physics alone: the same number of mj_step (and one controller mj_forward each) on a copy.
         m, d = env.raw.sim.model._model, copy.copy(env.raw.sim.data._data)
         sub = env._substeps
@@ -134,7 +143,8 @@ def bench_libero_sim(task: str = "put_the_bowl_on_the_stove", suite: str = "libe
                         "controller_forward": lean_fwd * 1e3,
                         "python_and_rest": step_ms["fast"] - (phys + lean_fwd) * 1e3})
         say(f"control step: robosuite {step_ms['robosuite']:.1f} ms, fast with the controller's full forward "
-            f"{step_ms['fast_full_forward']:.1f} ms, fast {step_ms['fast']:.1f} ms (physics {phys * 1e3:.1f}, "
+            f"{step_ms['fast_full_forward']:.1f} ms, with robosuite's controller update "
+            f"{step_ms['fast_robosuite_update']:.1f} ms, fast {step_ms['fast']:.1f} ms (physics {phys * 1e3:.1f}, "
             f"controller forward {lean_fwd * 1e3:.1f} (full: {fwd * 1e3:.1f}), Python and the rest "
             f"{step_ms['python_and_rest']:.1f})")
 
@@ -165,13 +175,19 @@ def bench_libero_sim(task: str = "put_the_bowl_on_the_stove", suite: str = "libe
 
         if episode:  # one scripted episode, generated as the source does: simulate, then render its frames
             # baseline: robosuite's step, the official render; fast_before: our step with the controller's
-            # full forward, lean frames set through set_state; fast: the lean forward and show_state.
-            for path, quality, stepper, lean_fwd, show in (
-                    ("baseline", "official", env.robosuite_step, False, env.set_state),
-                    ("fast_before", "lean", None, False, env.set_state), ("fast", "lean", None, True, env.show_state)):
-                env.render_options = _options(quality, size)
+            # full forward, lean frames set through set_state; lean_no_cull: the lean forward, robosuite's
+            # controller update, show_state, lean frames drawn whole (the fast path until 2026-12-22 noon);
+            # fast: the lean forward, the OSC update of _osc_update, lean frames with view culling.
+            from dataclasses import replace
+
+            for path, quality, stepper, lean_fwd, fast_update, cull, show in (
+                    ("baseline", "official", env.robosuite_step, False, False, False, env.set_state),
+                    ("fast_before", "lean", None, False, False, False, env.set_state),
+                    ("lean_no_cull", "lean", None, True, False, False, env.show_state),
+                    ("fast", "lean", None, True, True, True, env.show_state)):
+                env.render_options = replace(_options(quality, size), cull=cull)
                 env.render()
-                env.lean_forward = lean_fwd
+                env.lean_forward, env.fast_update = lean_fwd, fast_update
                 if stepper is not None:
                     env.step = stepper  # the instance attribute shadows the method for this run
                 c0 = time.process_time()
@@ -179,7 +195,7 @@ def bench_libero_sim(task: str = "put_the_bowl_on_the_stove", suite: str = "libe
                 sim_s = time.process_time() - c0
                 if stepper is not None:
                     del env.step
-                env.lean_forward = True
+                env.lean_forward, env.fast_update = True, True
                 c0 = time.process_time()
                 for s in ep.states[:-1]:
                     show(s)
@@ -189,6 +205,7 @@ def bench_libero_sim(task: str = "put_the_bowl_on_the_stove", suite: str = "libe
                                         "render_s": render_s, "total_s": sim_s + render_s}
                 say(f"scripted episode, {path} ({quality}): {len(ep.actions)} steps, success {ep.success}, "
                     f"state-only {sim_s:.2f} s + rendering {render_s:.2f} s = {sim_s + render_s:.2f} s CPU")
+            env.render_options = _options("lean", size)
         return result
     finally:
         env.close()

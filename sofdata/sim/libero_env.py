@@ -147,6 +147,16 @@ def import_libero(assets: str | Path | None = None) -> Any:
     return lib
 
 
+def _quiet_benchmark(benchmark, suite: str):
+    """LIBERO's benchmark object of ``suite``; its constructor prints its task order to stdout, which
+    would break ``--json`` output: kept off stdout."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        return benchmark.get_benchmark_dict()[suite]()
+
+
 @dataclass(frozen=True)
 class TaskInfo:
     suite: str
@@ -164,7 +174,7 @@ def suite_tasks(suite: str, assets: str | Path | None = None) -> list[TaskInfo]:
     lib = import_libero(assets)
     from libero.libero import benchmark
 
-    bench = benchmark.get_benchmark_dict()[suite]()
+    bench = _quiet_benchmark(benchmark, suite)
     out = []
     for i in range(bench.n_tasks):
         t = bench.get_task(i)
@@ -215,6 +225,40 @@ class _ControllerSim:
         return getattr(self.sim, name)
 
 
+def _osc_update(controller, force: bool = False) -> None:
+    """robosuite 1.4's ``Controller.update`` for an arm's OSC controller, the same values in the same
+    arrays (bit for bit, tested) with less Python: the site and joint indexes looked up once, and one
+    ``mj_jacSite`` call for both Jacobians where robosuite makes four (two more for the velocities)."""
+    if not (controller.new_update or force):
+        return
+    import mujoco
+
+    sim = controller.sim
+    sim.forward()
+    m, d = sim.model._model, sim.data._data
+    cache = controller.__dict__.get("_sofdata_idx")
+    if cache is None or cache[0] is not m:
+        cache = (m, sim.model.site_name2id(controller.eef_name), np.asarray(controller.qpos_index),
+                 np.asarray(controller.qvel_index))
+        controller.__dict__["_sofdata_idx"] = cache
+    _, sid, qpos_index, qvel_index = cache
+    controller.ee_pos = np.array(d.site_xpos[sid])
+    controller.ee_ori_mat = np.array(d.site_xmat[sid].reshape([3, 3]))
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jacp, jacr, sid)
+    controller.ee_pos_vel = np.array(np.dot(jacp, d.qvel))
+    controller.ee_ori_vel = np.array(np.dot(jacr, d.qvel))
+    controller.joint_pos = np.array(d.qpos[qpos_index])
+    controller.joint_vel = np.array(d.qvel[qvel_index])
+    controller.J_pos = np.array(jacp[:, qvel_index])
+    controller.J_ori = np.array(jacr[:, qvel_index])
+    controller.J_full = np.array(np.vstack([controller.J_pos, controller.J_ori]))
+    mass_matrix = np.ndarray(shape=(m.nv, m.nv), dtype=np.float64, order="C")
+    mujoco.mj_fullM(m, mass_matrix, d.qM)
+    controller.mass_matrix = mass_matrix[qvel_index, :][:, qvel_index]
+    controller.new_update = False
+
+
 # "official": the renderer as LIBERO's datasets were made (use it for policies trained on official files).
 # "fast": the same scene without mirror reflections (MuJoCo draws a reflective scene twice): half the
 # software-rendering time on CPU; pixels on the reflective floor and table change (mean 1.9 of 255).
@@ -236,13 +280,17 @@ class LiberoTask:
             raise ConfigError(f"unknown LIBERO camera {camera!r}; expected one of {', '.join(CAMERAS)}")
         if not 16 <= size <= 1024:
             raise ConfigError(f"LIBERO image size must be in 16..1024, got {size}")
+        if quality == "lean" and render:
+            # llvmpipe draws a 64-128 px frame on the calling thread for less CPU than with its workers
+            # (the same pixels, tested); read once, when the process's first GL context is made
+            os.environ.setdefault("LP_NUM_THREADS", "0")
         (self.info,) = resolve_tasks(suite, [task], assets)
         from libero.libero import benchmark
         from libero.libero.envs.env_wrapper import ControlEnv
 
         self.suite, self.task, self.language = suite, self.info.name, self.info.language
         self.camera, self.size, self.max_steps = camera, size, MAX_STEPS[suite]
-        bench = benchmark.get_benchmark_dict()[suite]()
+        bench = _quiet_benchmark(benchmark, suite)
         self.init_states = np.asarray(bench.get_task_init_states(self.info.index), dtype=np.float64)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -259,8 +307,11 @@ class LiberoTask:
 
         self.render_options = RenderOptions.of(quality, size)
         self._render_settings = RenderSettings(self.raw.sim) if render else None
+        self._cull: tuple | None = None  # (render context, ViewCull) of the lean quality
+        self.culled = 0  # mesh geoms left out of the last culled frame
         self.steps = 0
         self.lean_forward = True
+        self.fast_update = True  # with lean_forward: the OSC controller's update through _osc_update
         self._controller_sim: _ControllerSim | None = None
 
     # simulation -------------------------------------------------------
@@ -315,10 +366,15 @@ class LiberoTask:
         if self.lean_forward:
             if self._controller_sim is None or self._controller_sim.sim is not raw.sim:
                 self._controller_sim = _ControllerSim(raw.sim)
+            from robosuite.controllers.osc import OperationalSpaceController
+
             for robot in raw.robots:  # controllers are made anew at each reset: swap for this step only
                 if getattr(robot.controller, "sim", None) is raw.sim:
                     robot.controller.sim = self._controller_sim
                     swapped.append(robot.controller)
+                    if self.fast_update and type(robot.controller) is OperationalSpaceController:
+                        ctl = robot.controller
+                        ctl.update = lambda force=False, ctl=ctl: _osc_update(ctl, force)
         try:
             raw._pre_action(action, True)  # robosuite's own: the new goal and the robots' buffers
             raw.sim.step()
@@ -335,6 +391,7 @@ class LiberoTask:
         finally:
             for controller in swapped:
                 controller.sim = raw.sim
+                controller.__dict__.pop("update", None)
         raw.cur_time += raw.control_timestep
         raw._post_action(action)
         self.steps += 1
@@ -386,8 +443,42 @@ class LiberoTask:
         self.raw.sim.forward()
         self._render_settings.apply(self.render_options)  # once per render context
         ss = self.render_options.supersample
-        img = self.raw.sim.render(camera_name=camera or self.camera, width=self.size * ss, height=self.size * ss)
+        side = self.size * ss
+        if self.render_options.cull:
+            img = self._render_culled(camera or self.camera, side)
+        else:
+            img = self.raw.sim.render(camera_name=camera or self.camera, width=side, height=side)
         return np.ascontiguousarray(box_downsample(img[..., :3], ss))
+
+    def _render_culled(self, camera: str, side: int) -> np.ndarray:
+        """robosuite's offscreen render (``MjRenderContext.render`` + ``read_pixels``, the same calls on
+        the same context) with the scene updated by ``ViewCull``: the mesh geoms wholly outside the
+        camera's view are left out (the same pixels, tested)."""
+        import mujoco
+        from robosuite.utils.binding_utils import _MjSim_render_lock
+
+        from sofdata.sim.libero_render import ViewCull
+
+        sim = self.raw.sim
+        ctx = sim._render_context_offscreen
+        viewport = mujoco.MjrRect(0, 0, side, side)
+        with _MjSim_render_lock:
+            if side > ctx.con.offWidth or side > ctx.con.offHeight:
+                ctx.update_offscreen_size(max(side, sim.model.vis.global_.offwidth),
+                                          max(side, sim.model.vis.global_.offheight))
+            ctx.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+            ctx.cam.fixedcamid = sim.model.camera_name2id(camera)
+            key = (ctx, camera, side)
+            if self._cull is None or self._cull[0] != key:
+                cull = ViewCull(sim.model._model, ctx.vopt)
+                cull.find_static_hidden(ctx, sim.data._data, ctx.cam.fixedcamid, viewport)
+                self._cull = (key, cull)
+            cull = self._cull[1]
+            self.culled = cull.update_scene(ctx, sim.data._data, ctx.cam.fixedcamid, 1.0)
+            mujoco.mjr_render(viewport=viewport, scn=ctx.scn, con=ctx.con)
+            rgb = np.empty((side, side, 3), dtype=np.uint8)
+            mujoco.mjr_readPixels(rgb=rgb, depth=None, viewport=viewport, con=ctx.con)
+        return rgb
 
     def render(self, camera: str | None = None) -> np.ndarray:
         """Upright image: the raw rows flipped vertically (what ``ingest libero`` stores)."""

@@ -18,6 +18,15 @@ of the table. Measured here (``sofdata bench libero-sim``), the levers are:
   (supersampling: the same four samples a pixel, in integers, for a fraction of the cost, because
   the cost is the triangles and they are the same).
 
+- view culling: a Panda link above the image or beside it still costs its triangles (llvmpipe clips
+  them only after transforming and setting them up); ``lean`` leaves out of the scene each mesh geom
+  whose bounding box lies wholly outside the camera's view volume at that frame. Such a geom gives no
+  pixel (no reflections, no shadows in ``lean``), and the others are drawn in the same order, so the
+  image is the same bit for bit (tested over an episode's frames);
+- llvmpipe's worker threads: at 64 px the frame is a few tiles, and handing them to threads costs more
+  CPU than it saves (12.4 -> 11.2 ms a frame with ``LP_NUM_THREADS=0``, the same pixels):
+  ``libero_env`` sets it unless the user did.
+
 ``official`` is robosuite's renderer untouched (the datasets' images). Generator and bench render
 through the same ``LiberoTask.render_raw``, so with the same quality they see the same image.
 """
@@ -41,6 +50,7 @@ class RenderOptions:
     samples: int | None = None  # multisampling (None: the model's, 4 in LIBERO)
     mesh_cell: float = 0.0  # metres; 0: meshes as loaded
     supersample: int = 1  # draw at this many times the side, then average each block (integers)
+    cull: bool = False  # leave out the mesh geoms wholly outside the camera's view (no pixel changes)
 
     @staticmethod
     def of(quality: str, size: int) -> RenderOptions:
@@ -50,7 +60,7 @@ class RenderOptions:
             return RenderOptions(reflections=False)
         if quality == "lean":
             return RenderOptions(reflections=False, buffer=2 * size, samples=0, mesh_cell=LEAN_CELL_METRES_PX / size,
-                                 supersample=2)
+                                 supersample=2, cull=True)
         raise ValueError(quality)
 
 
@@ -139,6 +149,110 @@ class RenderSettings:
             ctx._set_mujoco_context_and_buffers()
         ctx.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(opts.reflections)
         self.applied, self._context = opts, ctx
+
+
+class ViewCull:
+    """Which drawable mesh geoms lie wholly outside a fixed camera's view volume (``hidden``), and a scene
+    update without them (``update_scene``): the geoms move to a group the scene option does not draw
+    for the update and go back at once, so the model is left as it was."""
+
+    def __init__(self, model, vopt, margin: float = 0.01) -> None:
+        import mujoco
+
+        self.model, self.margin = model, margin
+        drawn = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH
+                 and 0 <= model.geom_group[g] < len(vopt.geomgroup) and vopt.geomgroup[model.geom_group[g]]]
+        self.geoms = np.asarray(drawn, dtype=np.int64)
+        off = [i for i in range(len(vopt.geomgroup)) if not vopt.geomgroup[i]]
+        self.off_group = off[0] if off else None
+        # a geom out of view can still show in a mirror or cast a shadow into it
+        self.usable = self.off_group is not None and len(self.geoms) > 0 and not (
+            model.nlight and np.any(model.light_castshadow))
+        self.static_hidden = np.zeros(0, dtype=np.int64)  # set by find_static_hidden
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+        if len(self.geoms):
+            aabb = model.geom_aabb[self.geoms]  # centre (3) and half sizes (3) in the geom's frame
+            self._local = aabb[:, None, :3] + corners[None] * aabb[:, None, 3:]  # (G,8,3)
+        else:
+            self._local = np.zeros((0, 8, 3))
+
+    def hidden(self, data, camera_id: int, aspect: float) -> np.ndarray:
+        """Geoms (ids) whose 8 box corners are all beyond one plane of the view volume."""
+        m = self.model
+        if not len(self.geoms):
+            return self.geoms
+        rot = data.geom_xmat[self.geoms].reshape(-1, 3, 3)
+        world = np.einsum("gij,gkj->gki", rot, self._local) + data.geom_xpos[self.geoms][:, None]
+        cam_pos, cam_rot = data.cam_xpos[camera_id], data.cam_xmat[camera_id].reshape(3, 3)
+        p = (world - cam_pos) @ cam_rot  # camera frame: x right, y up, looking along -z
+        depth = -p[..., 2]
+        ty = np.tan(np.deg2rad(m.cam_fovy[camera_id]) / 2)
+        tx = ty * aspect
+        mg = self.margin
+        near, far = m.vis.map.znear * m.stat.extent, m.vis.map.zfar * m.stat.extent
+        out = ((depth < near - mg).all(1) | (depth > far + mg).all(1)
+               | (p[..., 0] > tx * depth + mg).all(1) | (p[..., 0] < -tx * depth - mg).all(1)
+               | (p[..., 1] > ty * depth + mg).all(1) | (p[..., 1] < -ty * depth - mg).all(1))
+        return self.geoms[out]
+
+    def find_static_hidden(self, ctx, data, camera_id: int, viewport) -> np.ndarray:
+        """Opaque geoms fixed to the world (no joint up their chain) that give no pixel when only such
+        geoms are drawn: hidden behind fixed opaque geoms or out of view for good, since what moves
+        can only cover more (the Panda's pedestal under the table: a quarter of LIBERO's triangles).
+        Found from a segmentation render of those geoms at the image's own resolution."""
+        import mujoco
+
+        m = self.model
+        self.static_hidden = np.zeros(0, dtype=np.int64)
+        if not self.usable:
+            return self.static_hidden
+        fixed = m.body_weldid[m.geom_bodyid] == 0
+        drawn = np.array([0 <= gr < len(ctx.vopt.geomgroup) and bool(ctx.vopt.geomgroup[gr]) for gr in m.geom_group])
+        scn = ctx.scn
+
+        def update(hide: np.ndarray) -> list:
+            groups = m.geom_group[hide].copy()
+            m.geom_group[hide] = self.off_group
+            try:
+                mujoco.mjv_updateScene(m, data, ctx.vopt, ctx.pert, ctx.cam, mujoco.mjtCatBit.mjCAT_ALL, scn)
+            finally:
+                m.geom_group[hide] = groups
+            return [scn.geoms[i] for i in range(scn.ngeom)]
+
+        # a see-through geom neither hides what is behind it nor is left out (the wine rack: alpha 0.1)
+        clear = [int(g.objid) for g in update(np.zeros(0, dtype=np.int64))
+                 if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and g.rgba[3] < 1.0]
+        geoms = update(np.union1d(np.flatnonzero(drawn & ~fixed), np.asarray(clear, dtype=np.int64)))
+        seg = np.empty((viewport.height, viewport.width, 3), dtype=np.uint8)
+        scn.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
+        scn.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+        try:
+            mujoco.mjr_render(viewport, scn, ctx.con)
+            mujoco.mjr_readPixels(seg, None, viewport, ctx.con)
+        finally:
+            scn.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 0
+            scn.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 0
+        ids = seg[..., 0].astype(np.int64) + (seg[..., 1].astype(np.int64) << 8) + (seg[..., 2].astype(np.int64) << 16)
+        seen = set(np.unique(ids).tolist())  # segid + 1 per pixel, 0 where nothing is drawn
+        shown = {int(g.objid) for g in geoms if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and g.segid + 1 in seen}
+        candidates = {int(g.objid) for g in geoms if g.objtype == mujoco.mjtObj.mjOBJ_GEOM}
+        hidden = np.array(sorted(candidates - shown), dtype=np.int64)
+        self.static_hidden = hidden[np.isin(hidden, self.geoms)]  # meshes only (the rest costs little)
+        return self.static_hidden
+
+    def update_scene(self, ctx, data, camera_id: int, aspect: float) -> int:
+        """``mjv_updateScene`` of robosuite's render context without the hidden geoms; -> how many."""
+        import mujoco
+
+        m = self.model
+        hide = np.union1d(self.hidden(data, camera_id, aspect), self.static_hidden) if self.usable else self.geoms[:0]
+        groups = m.geom_group[hide].copy()
+        m.geom_group[hide] = self.off_group if len(hide) else groups
+        try:
+            mujoco.mjv_updateScene(m, data, ctx.vopt, ctx.pert, ctx.cam, mujoco.mjtCatBit.mjCAT_ALL, ctx.scn)
+        finally:
+            m.geom_group[hide] = groups
+        return len(hide)
 
 
 def box_downsample(img: np.ndarray, factor: int) -> np.ndarray:

@@ -151,3 +151,78 @@ def test_show_state_renders_what_set_state_renders(lean_env):
     env.show_state(state)
     np.testing.assert_array_equal(env.render_raw(), want)
     assert not np.array_equal(off, want)
+
+
+@needs_libero
+def test_osc_update_is_robosuites_update_bit_for_bit(lean_env, monkeypatch):
+    env = lean_env
+    acts = np.random.default_rng(3).uniform(-1, 1, (6, 7))
+    runs = []
+    for fast in (True, False):  # False: robosuite's Controller.update at every substep
+        monkeypatch.setattr(env, "fast_update", fast)
+        env.reset(init_index=0)
+        runs.append(np.stack([(env.step(a), env.get_state())[1] for a in acts]))
+        assert "update" not in vars(env.raw.robots[0].controller)  # robosuite's own method is put back
+    np.testing.assert_array_equal(runs[0], runs[1])
+    # and the arrays it fills are the ones robosuite fills
+    from sofdata.sim.libero_env import _osc_update
+
+    ctl = env.raw.robots[0].controller
+    ctl.update(force=True)
+    want = {k: np.array(getattr(ctl, k)) for k in ("ee_pos", "ee_ori_mat", "ee_pos_vel", "ee_ori_vel", "joint_pos",
+                                                    "joint_vel", "J_pos", "J_ori", "J_full", "mass_matrix")}
+    _osc_update(ctl, force=True)
+    for k, v in want.items():
+        got = getattr(ctl, k)
+        np.testing.assert_array_equal(got, v, err_msg=k)
+        assert got.flags.c_contiguous == v.flags.c_contiguous, k
+
+
+@needs_libero
+def test_view_culling_leaves_every_stored_frame_bit_identical(lean_env):
+    from dataclasses import replace
+
+    from sofdata.sim.libero_scripted import simulate_scripted
+
+    env = lean_env
+    ep = simulate_scripted(env, seed=0, max_steps=60)
+    culled, plain = env.render_options, replace(env.render_options, cull=False)
+    assert culled.cull
+    left_out = []
+    try:
+        for s in ep.states[::3]:
+            env.show_state(s)
+            env.render_options = culled
+            a = env.render_raw()
+            left_out.append(env.culled)
+            env.render_options = plain
+            np.testing.assert_array_equal(a, env.render_raw())
+    finally:
+        env.render_options = culled
+    assert min(left_out) > 0  # it did leave geoms out: the Panda's links above the image, its hidden base
+    assert len(env._cull[1].static_hidden) > 0
+
+
+CHILD = """
+import sys, numpy as np
+from sofdata.sim.libero_env import LiberoTask
+with LiberoTask("libero_goal", "put_the_bowl_on_the_stove", size=32, quality="lean") as env:
+    env.reset(init_index=0)
+    np.save(sys.argv[1], env.render_raw())
+"""
+
+
+@needs_libero
+@pytest.mark.slow
+def test_llvmpipe_thread_count_changes_no_pixel(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    images = []
+    for threads in ("0", "2"):
+        out = tmp_path / f"t{threads}.npy"
+        subprocess.run([sys.executable, "-c", CHILD, str(out)], check=True, capture_output=True,
+                       env={**os.environ, "LP_NUM_THREADS": threads})
+        images.append(np.load(out))
+    np.testing.assert_array_equal(images[0], images[1])
