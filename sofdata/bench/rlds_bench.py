@@ -61,15 +61,16 @@ def _features_json(size: int) -> dict:
                  episode_metadata=fdict(file_path={"pythonClassName": pkg + "text_feature.Text", "text": {}}))
 
 
-def write_bench_dataset(root: Path, episodes: int, steps: int, size: int, shards: int) -> Path:
-    """A TFDS folder bench_dataset/1.0.0 of ``episodes`` records in ``shards`` shards."""
+def write_bench_dataset(root: Path, episodes: int, steps: int, size: int, shards: int, blur: float = 3.0) -> Path:
+    """A TFDS folder bench_dataset/1.0.0 of ``episodes`` records in ``shards`` shards; the frames are crops of
+    noise blurred by ``blur`` (a Gaussian sigma in pixels: less blur, more detail, larger JPEGs)."""
     import json
 
     version = root / "bench_dataset" / "1.0.0"
     version.mkdir(parents=True)
     (version / "features.json").write_text(json.dumps(_features_json(size)))
     rng = np.random.default_rng(0)
-    base = cv2.GaussianBlur(rng.integers(0, 256, (size * 2, size * 2, 3), dtype=np.uint8), (0, 0), 3)
+    base = cv2.GaussianBlur(rng.integers(0, 256, (size * 2, size * 2, 3), dtype=np.uint8), (0, 0), blur)
     lengths = [0] * shards
     with ExitStack() as stack:
         files = [stack.enter_context(open(version / f"bench_dataset-train.tfrecord-{i:05d}-of-{shards:05d}", "wb"))
@@ -98,6 +99,11 @@ def write_bench_dataset(root: Path, episodes: int, steps: int, size: int, shards
 
 # the cheapest way OpenCV has to RGB pixels: straight from the decoder (OpenCV >= 4.10), else BGR + one conversion
 _RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+
+
+def _mean_jpeg_bytes(path: str) -> float:
+    sizes = [len(j) for data in tfr.iter_records(Path(path)) for j in tfr.parse_example(data)[CAMERA][1]]
+    return float(np.mean(sizes)) if sizes else 0.0
 
 
 def bare_shard(path: str) -> int:
@@ -150,6 +156,7 @@ class RLDSBenchResult:
     cpu: dict[str, list[float]] = field(default_factory=dict)
     loads: list[float] = field(default_factory=list)  # the 1-minute load average after each repeat
     cpus: int = field(default_factory=lambda: os.cpu_count() or 0)
+    jpeg_bytes: float = 0.0  # the mean size of the camera's JPEGs (decode time grows with it)
 
     def fps(self, mode: str) -> float:
         return self.frames / statistics.median(self.times[mode])
@@ -178,6 +185,7 @@ class RLDSBenchResult:
                                                                                        "bare_workers"), 3)}
                    if "ingest_one_core_files" in self.times else {}),
                 "load_average": [round(x, 2) for x in self.loads], "cpus": self.cpus,
+                "jpeg_bytes": round(self.jpeg_bytes),
                 "runs_s": {m: [round(t, 3) for t in ts] for m, ts in self.times.items()},
                 "cpu_s": {m: [round(t, 3) for t in ts] for m, ts in self.cpu.items()}}
 
@@ -194,7 +202,8 @@ def _set_frame_layout(value: str | None) -> None:
 
 
 def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int = 4, workers: int = 2,
-               repeats: int = 3, workdir: Path | None = None, compare_layouts: bool = False) -> RLDSBenchResult:
+               repeats: int = 3, workdir: Path | None = None, compare_layouts: bool = False,
+               blur: float = 3.0) -> RLDSBenchResult:
     """``workdir``: where the dataset and the stores are written (default the system's temp folder).
 
     ``compare_layouts``: each ingest also runs with one file per frame (``SOFDATA_FRAME_LAYOUT=files``, the
@@ -206,8 +215,9 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
     logging.getLogger("sofdata.parallel").setLevel(logging.WARNING)
     tmp = Path(tempfile.mkdtemp(prefix="sofdata-bench-rlds-", dir=workdir))
     try:
-        version = write_bench_dataset(tmp / "tfds", episodes, steps, size, shards)
+        version = write_bench_dataset(tmp / "tfds", episodes, steps, size, shards, blur)
         shard_paths = sorted(str(p) for p in version.glob("*.tfrecord-*"))
+        jpeg_bytes = _mean_jpeg_bytes(shard_paths[0])
         options = IngestOptions(frame_codec="source")
         layouts = (layout.PACKED, layout.FILES) if compare_layouts else (layout.PACKED,)
         suffix = {layout.PACKED: "", layout.FILES: "_files"}
@@ -261,7 +271,8 @@ def bench_rlds(episodes: int = 24, steps: int = 40, size: int = 256, shards: int
                 load = load_average()
                 if load is not None:
                     loads.append(load)
-        return RLDSBenchResult(frames, episodes, size, workers, cluster_start, times, cpu, loads)
+        return RLDSBenchResult(frames, episodes, size, workers, cluster_start, times, cpu, loads,
+                               jpeg_bytes=jpeg_bytes)
     finally:
         _set_frame_layout(saved_layout)
         shutil.rmtree(tmp, ignore_errors=True)
