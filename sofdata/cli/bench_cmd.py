@@ -326,6 +326,9 @@ def bench_rlds_cmd(
     shards: Annotated[int, typer.Option(help="TFRecord shards.", min=1, max=1024)] = 4,
     workers: Annotated[int, typer.Option(help="Workers of the parallel runs.", min=2, max=1024)] = 2,
     repeats: Annotated[int, typer.Option(help="Interleaved repeats; medians are compared.", min=1, max=100)] = 3,
+    blur: Annotated[float, typer.Option(help="Blur (Gaussian sigma, pixels) of the synthetic frames: less blur, "
+                                        "more detail, larger JPEGs that take longer to decode.", min=0.3,
+                                        max=50.0)] = 3.0,
     compare_layouts: Annotated[bool, typer.Option("--compare-layouts", help="Also ingest with one file per frame "
                                                   "(the layout before packing), interleaved.")] = False,
     workdir: Annotated[Path | None, typer.Option("--dir", help="Where the dataset and stores are written (the "
@@ -343,13 +346,14 @@ def bench_rlds_cmd(
     """
     from sofdata.bench.rlds_bench import bench_rlds
 
-    r = bench_rlds(episodes, steps, size, shards, workers, repeats, workdir, compare_layouts=compare_layouts)
+    r = bench_rlds(episodes, steps, size, shards, workers, repeats, workdir, compare_layouts=compare_layouts,
+                   blur=blur)
     if as_json:
         out.print_json(json.dumps(r.as_dict()))
         return
     load = f", load average {min(r.loads):.1f}-{max(r.loads):.1f} on {r.cpus} CPUs" if r.loads else ""
-    out.print(f"rlds bench: {r.episodes} episodes, {r.frames} frames of {r.size}x{r.size} JPEG, median of {repeats}"
-              f"{load}")
+    out.print(f"rlds bench: {r.episodes} episodes, {r.frames} frames of {r.size}x{r.size} JPEG "
+              f"({r.jpeg_bytes / 1000:.1f} kB each), median of {repeats}{load}")
     for mode, label in (("bare_one_core", "bare loop, one core"), ("reader_one_core", "rlds reader, no store, one core"),
                         ("ingest_one_core", "ingest rlds, one core"),
                         ("bare_workers", f"bare loop, {r.workers} processes"),
