@@ -3,8 +3,8 @@
 One environment, one run: the setup (scene build, first and later resets), a control step through
 robosuite's ``env.step`` vs ``LiberoTask.step`` (split into physics, controller forward passes and the
 rest), a 64x64 frame under each render quality (and the levers one by one, with their pixel
-difference to the official image), and one scripted episode generated both ways (state-only
-simulation + rendering of the stored frames). Times are medians over interleaved rounds; CPU
+difference to the official image), and one scripted episode generated each way (state-only
+simulation + rendering of the stored frames; the median of ``rounds`` interleaved runs). Times are medians over interleaved rounds; CPU
 seconds are the process's (Mesa's render threads included), wall seconds beside them.
 """
 
@@ -180,31 +180,37 @@ def bench_libero_sim(task: str = "put_the_bowl_on_the_stove", suite: str = "libe
             # fast: the lean forward, the OSC update of _osc_update, lean frames with view culling.
             from dataclasses import replace
 
-            for path, quality, stepper, lean_fwd, fast_update, cull, show in (
-                    ("baseline", "official", env.robosuite_step, False, False, False, env.set_state),
-                    ("fast_before", "lean", None, False, False, False, env.set_state),
-                    ("lean_no_cull", "lean", None, True, False, False, env.show_state),
-                    ("fast", "lean", None, True, True, True, env.show_state)):
-                env.render_options = replace(_options(quality, size), cull=cull)
-                env.render()
-                env.lean_forward, env.fast_update = lean_fwd, fast_update
-                if stepper is not None:
-                    env.step = stepper  # the instance attribute shadows the method for this run
-                c0 = time.process_time()
-                ep = simulate_scripted(env, seed=0)
-                sim_s = time.process_time() - c0
-                if stepper is not None:
-                    del env.step
-                env.lean_forward, env.fast_update = True, True
-                c0 = time.process_time()
-                for s in ep.states[:-1]:
-                    show(s)
-                    env.render_raw()
-                render_s = time.process_time() - c0
-                result.episode[path] = {"steps": len(ep.actions), "success": bool(ep.success), "sim_s": sim_s,
-                                        "render_s": render_s, "total_s": sim_s + render_s}
-                say(f"scripted episode, {path} ({quality}): {len(ep.actions)} steps, success {ep.success}, "
-                    f"state-only {sim_s:.2f} s + rendering {render_s:.2f} s = {sim_s + render_s:.2f} s CPU")
+            paths = (("baseline", "official", env.robosuite_step, False, False, False, env.set_state),
+                     ("fast_before", "lean", None, False, False, False, env.set_state),
+                     ("lean_no_cull", "lean", None, True, False, False, env.show_state),
+                     ("fast", "lean", None, True, True, True, env.show_state))
+            runs: dict[str, list[dict]] = {p[0]: [] for p in paths}
+            for _ in range(rounds):  # interleaved rounds, the median episode of each path is reported
+                for path, quality, stepper, lean_fwd, fast_update, cull, show in paths:
+                    env.render_options = replace(_options(quality, size), cull=cull)
+                    env.render()
+                    env.lean_forward, env.fast_update = lean_fwd, fast_update
+                    if stepper is not None:
+                        env.step = stepper  # the instance attribute shadows the method for this run
+                    c0 = time.process_time()
+                    ep = simulate_scripted(env, seed=0)
+                    sim_s = time.process_time() - c0
+                    if stepper is not None:
+                        del env.step
+                    env.lean_forward, env.fast_update = True, True
+                    c0 = time.process_time()
+                    for s in ep.states[:-1]:
+                        show(s)
+                        env.render_raw()
+                    render_s = time.process_time() - c0
+                    runs[path].append({"steps": len(ep.actions), "success": bool(ep.success), "sim_s": sim_s,
+                                       "render_s": render_s, "total_s": sim_s + render_s})
+            for path, quality, *_ in paths:
+                med = sorted(runs[path], key=lambda r: r["total_s"])[(len(runs[path]) - 1) // 2]
+                result.episode[path] = {**med, "total_s_runs": [r["total_s"] for r in runs[path]]}
+                say(f"scripted episode, {path} ({quality}): {med['steps']} steps, success {med['success']}, "
+                    f"state-only {med['sim_s']:.2f} s + rendering {med['render_s']:.2f} s = {med['total_s']:.2f} s CPU "
+                    f"(median of {len(runs[path])})")
             env.render_options = _options("lean", size)
         return result
     finally:

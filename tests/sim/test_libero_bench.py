@@ -128,3 +128,16 @@ def test_fast_render_drops_only_the_reflections():
     assert src["official"].episode_fingerprint(TASK, False) != src["fast"].episode_fingerprint(TASK, False)
     with pytest.raises(ConfigError, match="render"):
         LiberoSimSource(hdf5_dir="x", render="ugly")
+
+
+@needs_libero
+@pytest.mark.slow
+def test_bench_libero_sim_json_through_cli(cli):
+    r = cli("bench", "libero-sim", "--size", "32", "--frames", "1", "--steps", "2", "--rounds", "1", "--no-episode",
+            "--json")
+    doc = json.loads(r.stdout if hasattr(r, "stdout") else r.output)  # LIBERO's task-order print is kept off stdout
+    assert doc["task"] == TASK and doc["size"] == 32
+    assert {"robosuite", "fast_robosuite_update", "fast", "physics_mj_step"} <= set(doc["step_ms"])
+    assert {"official", "lean", "lean-no-cull"} <= set(doc["render_ms"]) and doc["episode"] == {}
+    # culling changes no pixel: lean and lean-no-cull differ from the official image by the same amount
+    assert doc["pixel_diff_vs_official"]["lean"] == doc["pixel_diff_vs_official"]["lean-no-cull"] > 0
