@@ -59,6 +59,9 @@ CORRUPT_FRAME_POLICIES = ("fail", "skip")
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # markers that may follow a scan: another scan's tables (progressive / multi-scan), comments, EOI
 _BETWEEN_SCANS = {0xC4, 0xCC, 0xDA, 0xDB, 0xDD, 0xFE, *range(0xE0, 0xF0)}
+# the first 0xFF of a scan's entropy-coded data followed by neither 00 (stuffing), D0-D7 (restart) nor another
+# FF (fill): the marker that ends the scan
+_SCAN_END = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
 
 
 def jpeg_problem(buf: bytes) -> str | None:
@@ -93,16 +96,13 @@ def jpeg_problem(buf: bytes) -> str | None:
         if marker != 0xDA:
             continue
         scans += 1
-        j = i  # entropy-coded data: 0xFF only as FF00 (stuffing), FFD0-D7 (restart) or fill, until a marker
-        while True:
-            k = buf.find(b"\xff", j, end)
-            if k < 0 or k + 1 >= end:
-                return "truncated JPEG (scan data cut)"
-            nxt = buf[k + 1]
-            if nxt == 0x00 or 0xD0 <= nxt <= 0xD7 or nxt == 0xFF:
-                j = k + 1 if nxt == 0xFF else k + 2
-                continue
-            break
+        # entropy-coded data: 0xFF only as FF00 (stuffing), FFD0-D7 (restart) or fill (FF FF), until a marker;
+        # one regex search in C instead of a Python step per 0xFF (1 byte in ~300 of the data)
+        m = _SCAN_END.search(buf, i, end)
+        if m is None:  # no 0xFF followed by a marker byte: the data runs to the end (or ends on a lone 0xFF)
+            return "truncated JPEG (scan data cut)"
+        k = m.start()
+        nxt = buf[k + 1]
         if k == end - 2:
             return None
         if nxt not in _BETWEEN_SCANS:

@@ -72,3 +72,46 @@ def test_other_output_during_a_decode_is_passed_on(monkeypatch, capfd):
     img = decode_checked(good, cv2.IMREAD_COLOR, "probe")
     assert img.shape == (64, 64, 3)
     assert "progress 50%" in capfd.readouterr().err
+
+
+def _scan_end_stepwise(buf: bytes, j: int, end: int) -> int | None:
+    """Where a scan's entropy-coded data ends, found one 0xFF at a time (the reference for jpeg_problem's
+    search): the first 0xFF followed by a byte other than 00, D0-D7 or FF; None when the data runs out."""
+    while True:
+        k = buf.find(b"\xff", j, end)
+        if k < 0 or k + 1 >= end:
+            return None
+        nxt = buf[k + 1]
+        if nxt == 0x00 or 0xD0 <= nxt <= 0xD7 or nxt == 0xFF:
+            j = k + 1 if nxt == 0xFF else k + 2
+            continue
+        return k
+
+
+def test_scan_end_search_agrees_with_a_stepwise_scan():
+    """jpeg_problem finds the end of each scan with one regex search; on damaged JPEGs (cut, bytes set to
+    FF / 00 / D9 / D0 / random, FF sequences inserted, zeroed ranges) it finds what a byte-by-byte scan finds."""
+    rng = np.random.default_rng(11)
+    for q, flags in ((40, []), (95, []), (90, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]), (90, [cv2.IMWRITE_JPEG_RST_INTERVAL, 1])):
+        jpg = cv2.imencode(".jpg", rng.integers(0, 256, (40, 48, 3), dtype=np.uint8),
+                           [cv2.IMWRITE_JPEG_QUALITY, q, *flags])[1].tobytes()
+        assert jpeg_problem(jpg) is None
+        for _ in range(400):
+            x = bytearray(jpg)
+            how = rng.integers(4)
+            at = int(rng.integers(2, len(x) - 2))
+            if how == 0:
+                x = x[:at]
+            elif how == 1:
+                x[at] = int(rng.choice([0xFF, 0x00, 0xD9, 0xD0, 0xDA, int(rng.integers(256))]))
+            elif how == 2:
+                x[at:at] = [b"\xff", b"\xff\xff", b"\xff\xd9", b"\xff\x00"][int(rng.integers(4))]
+            else:
+                x[at : at + int(rng.integers(1, 40))] = bytes(min(40, len(x) - at))
+            x = bytes(x)
+            sos = x.find(b"\xff\xda")
+            if sos >= 0 and sos + 4 <= len(x):
+                start = sos + 2 + int.from_bytes(x[sos + 2 : sos + 4], "big")
+                m = images._SCAN_END.search(x, start, len(x))
+                assert (m.start() if m else None) == _scan_end_stepwise(x, start, len(x))
+            jpeg_problem(x)  # never raises
