@@ -115,8 +115,8 @@ class ScaleEpisodesResult:
     store_files: int = 0
     store_bytes: int = 0
     files_by_part: dict[str, int] = field(default_factory=dict)  # store files by top-level part
-    # ``compare_index``: the stages that only read, with the metadata index off and on (store/index.py),
-    # interleaved ``repeats`` times on the same store, best of each: stage -> off / on rows and off over on
+    # ``compare_index``: every stage with the episode index off, on and trusted (store/index.py), each mode on
+    # a fresh store, interleaved ``repeats`` times, best of each: stage -> off / on / trust rows, off over each
     index_ab: dict[str, dict[str, Any]] = field(default_factory=dict)
     # ``compare_layouts``: ingest and the stages that read frames or every file, with one file per frame
     # (SOFDATA_FRAME_LAYOUT=files, the layout before packing) and packed, each into a fresh store, interleaved
@@ -261,36 +261,72 @@ def bench_scale_episodes(
         if compare_layouts:
             _compare_layouts(res, raw, base, episodes, repeats, timed, say)
         if compare_index:
-            from sofdata.store.index import RACY_S
-
-            time.sleep(RACY_S)  # what the last stage wrote is old enough to be indexed
-            old = os.environ.get("SOFDATA_STORE_INDEX")
-            try:
-                for name, run, writes in plan:
-                    if writes or name == "verify" or (stages is not None and name not in stages):
-                        continue
-                    best: dict[str, StageRow] = {}
-                    for _ in range(repeats):
-                        for mode in ("0", "1"):
-                            os.environ["SOFDATA_STORE_INDEX"] = mode
-                            row = timed(name, run, False)
-                            if mode not in best or row.seconds < best[mode].seconds:
-                                best[mode] = row
-                    off, on = best["0"], best["1"]
-                    res.index_ab[name] = {"off": asdict(off), "on": asdict(on),
-                                          "off_over_on": off.seconds / max(on.seconds, 1e-9)}
-                    say(f"{name:13s} index off {off.ms_per_episode:7.3f} ms/episode {off.file_ops_per_episode:6.1f} "
-                        f"ops/episode; on {on.ms_per_episode:7.3f} ms/episode {on.file_ops_per_episode:6.1f} "
-                        f"ops/episode: {off.seconds / max(on.seconds, 1e-9):.2f}x")
-            finally:
-                if old is None:
-                    os.environ.pop("SOFDATA_STORE_INDEX", None)
-                else:
-                    os.environ["SOFDATA_STORE_INDEX"] = old
+            _compare_index(res, raw, base, episodes, repeats, timed, say, stages)
     finally:
         if not keep:
             shutil.rmtree(base, ignore_errors=True)
     return res
+
+
+def _compare_index(res: ScaleEpisodesResult, raw: Path, base: Path, episodes: int, repeats: int,
+                   timed: Callable[[str, Callable[[], Any], bool], StageRow], say: Callable[[str], None],
+                   stages: tuple[str, ...] | None) -> None:
+    """Fill ``res.index_ab``: every stage with the episode index off (``SOFDATA_STORE_INDEX=0``: the tree is
+    read, as before the index), on (``1``: checked, one stat per entry) and trusted (``trust``: no stat),
+    each mode on a fresh store of the same trajectories built by its own ingest, the modes' order
+    alternating over ``repeats``; best of each."""
+    from sofdata.flow.stage import FlowConfig, run_flow
+    from sofdata.ingest.stage import IngestOptions, ingest
+    from sofdata.skills.sampler import LoaderConfig, stream_segments
+    from sofdata.store import index, open_store
+    from sofdata.store.status import store_status
+
+    flow_cfg = FlowConfig("dis", {"preset": "ultrafast"})
+    best: dict[str, dict[str, StageRow]] = {}
+    saved = os.environ.get(index.ENV)
+    try:
+        for r in range(repeats):
+            for mode in ("0", "1", "trust")[:: 1 if r % 2 == 0 else -1]:
+                os.environ[index.ENV] = mode
+                store = base / f"index-{mode}.zarr"
+                shutil.rmtree(store, ignore_errors=True)
+
+                def loader(s: Path = store) -> Any:
+                    st = open_store(s)
+                    return stream_segments(st, st.resolve_product("flow", None), 8, res.size,
+                                           loader=LoaderConfig(mode="stream"))
+
+                plan = [("ingest", lambda s=store: ingest("bridge", [raw], s, options=IngestOptions())),
+                        ("ingest_rerun", lambda s=store: ingest("bridge", [raw], s, options=IngestOptions())),
+                        ("flow", lambda s=store: run_flow(s, flow_cfg)),
+                        ("flow_rerun", lambda s=store: run_flow(s, flow_cfg)),
+                        ("inspect", lambda s=store: (open_store(s).summary(), open_store(s).disk_bytes())),
+                        ("status", lambda s=store: store_status(s)),
+                        ("loader_start", loader)]
+                for name, run in plan:
+                    row = timed(name, run, False)
+                    if name in ("ingest", "flow"):
+                        row.files_per_episode = store_files(store)[0] / episodes
+                    slot = best.setdefault(name, {})
+                    if mode not in slot or row.seconds < slot[mode].seconds:
+                        slot[mode] = row
+                shutil.rmtree(store, ignore_errors=True)
+    finally:
+        if saved is None:
+            os.environ.pop(index.ENV, None)
+        else:
+            os.environ[index.ENV] = saved
+    for name, rows in best.items():
+        if stages is not None and name not in stages:
+            continue
+        off, on, trust = rows["0"], rows["1"], rows["trust"]
+        res.index_ab[name] = {"off": asdict(off), "on": asdict(on), "trust": asdict(trust),
+                              "off_over_on": off.seconds / max(on.seconds, 1e-9),
+                              "off_over_trust": off.seconds / max(trust.seconds, 1e-9)}
+        say(f"{name:13s} index off {off.ms_per_episode:7.3f} ms/ep {off.file_ops_per_episode:6.1f} ops/ep; "
+            f"on (checked) {on.ms_per_episode:7.3f} ms/ep {on.file_ops_per_episode:6.1f} ops/ep "
+            f"{off.seconds / max(on.seconds, 1e-9):.2f}x; trust {trust.ms_per_episode:7.3f} ms/ep "
+            f"{trust.file_ops_per_episode:6.1f} ops/ep {off.seconds / max(trust.seconds, 1e-9):.2f}x")
 
 
 def _compare_layouts(res: ScaleEpisodesResult, raw: Path, base: Path, episodes: int, repeats: int,

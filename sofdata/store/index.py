@@ -1,36 +1,46 @@
-"""The episode index: what a store holds, in a few files, so that listing it costs O(1) file operations.
+"""The episode index: what a store holds, in a few files, so that listing it costs a few file operations.
 
 Listing a store (``Store.episodes``, ``inspect``, ``status``, the stages' "what is missing" plans, an
 ingest rerun's source records) used to open and parse every episode's ``zarr.json``, every product's
 and every source record: a few file operations per episode and product. The index keeps all of them in
 ``.index/``::
 
-    .index/catalog-episodes.json    {episode id: [inode of its folder, its attrs]}
-    .index/catalog-<kind>.json      {episode id: [inode of its folder, {version: lineage}]} (flow, skills, proxies)
-    .index/catalog-sources.json     {source key: record}
+    .index/catalog-episodes.json    {episode id: [inode of its folder, its attrs, stamp of its zarr.json]}
+    .index/catalog-<kind>.json      {episode id: [inode of its folder, {version: [lineage, stamp]}]}
+                                    (kinds: flow, skills, proxies)
+    .index/catalog-sources.json     {source key: [record, stamp]}
     .index/pending/<token>.json     one intent record per commit (or removal) not folded in yet
     .index/lock                     held (O_EXCL create) by the one process folding records in
+
+(a stamp: mtime in ns, size and inode of the document; a rename keeps all three.)
 
 It is derived, never the truth; the commit stays the one rename of the episode or product folder:
 
 - **Before** each rename a writer writes an intent record (write-then-rename): the path it commits, the
-  attrs it commits and the inode of the staged ``zarr.json`` (a rename keeps inodes). A reader applies
-  every pending record: the target's ``zarr.json`` with that inode is the commit (no read); anything
-  else (the writer crashed before its rename, lost a race, is still writing) is read from the tree.
-  So a crash at any point leaves the index behind, never wrong.
+  attrs it commits and the stamp of the staged document. A reader applies every pending record: a
+  target document with that stamp is the commit (no read); anything else (the writer crashed before
+  its rename, lost a race, is still writing) is read from the tree. So a crash at any point leaves the
+  index behind, never wrong.
 - Every listing makes one ``scandir`` of ``episodes/``: episodes added or removed by anyone, and an
   episode folder replaced (re-ingested, or a store copied or restored: new inodes), are seen there and
-  read from the tree; their products are listed again.
-- A missing, damaged or foreign catalog file is rebuilt from the tree by the next listing.
+  read from the tree, their products listed again.
+- Checked mode (the default): an entry is taken after one ``stat`` of its document shows the same
+  stamp, so a ``zarr.json`` damaged or edited in place, or a product folder removed by hand, is seen
+  by the next listing as before; what it saves is the open, read and parse of every document. Trust
+  mode (``SOFDATA_STORE_INDEX=trust``): no ``stat``, a listing costs O(1) file operations; such edits
+  are then seen only after ``sofdata verify`` (which walks the tree and drops the index) -- meant for
+  stores only sofdata writes, on filesystems where a ``stat`` is a network round trip.
+- A missing, damaged or foreign catalog file is rebuilt from the tree by the next listing; a document
+  read from the tree is indexed only once it is older than ``RACY_S`` (git's "racy" rule).
 - Records are folded into the catalog (and deleted) by one process at a time (``lock``), at the end of
   each stage and of a listing that found the index behind; the catalog file is replaced by rename
   before its records are deleted, so a reader that lists records first and reads the catalog after
   sees every commit in one or the other.
 
-What the index cannot see: a ``zarr.json`` edited in place or a product folder removed by hand (not
-through sofdata), or products written by a sofdata without this index. ``sofdata verify`` walks the
-tree and drops the index (the next listing rebuilds it); ``SOFDATA_STORE_INDEX=0`` reads the tree on
-every listing, as before (and its writers drop the index so that it is rebuilt when it is on again).
+Not seen in trust mode: edits in place behind sofdata's back, products written by a sofdata without
+this index, an episode folder replaced by hand with one that got the same inode number.
+``SOFDATA_STORE_INDEX=0`` reads the tree on every listing, as before; its writers drop the catalog,
+so that it is rebuilt when the index is on again.
 """
 
 from __future__ import annotations
@@ -42,7 +52,7 @@ import socket
 import time
 import uuid
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +61,8 @@ log = logging.getLogger(__name__)
 INDEX_DIR = ".index"
 PENDING = "pending"
 LOCK = "lock"
-INDEX_VERSION = 2
+INDEX_VERSION = 4
+RACY_S = 1.0
 EPISODES_SECTION = "episodes"
 SOURCES_SECTION = "sources"
 PRODUCT_SECTIONS = ("flow", "skills", "proxies")  # layout.PRODUCT_KINDS
@@ -63,14 +74,24 @@ DEFAULT_ON = False
 _HOST = socket.gethostname().replace(".", "_")
 
 
-def enabled() -> bool:
-    """``SOFDATA_STORE_INDEX=1`` turns the index on, ``0`` off; unset: ``DEFAULT_ON``. Off by default for
-    now: with it on, a ``zarr.json`` damaged or edited in place after it was indexed is not seen by the
-    next listing (only by ``sofdata verify``), which tests of damage handling rely on (see the docs)."""
+CHECKED, TRUST, OFF = "checked", "trust", "off"
+
+
+def mode() -> str:
+    """``SOFDATA_STORE_INDEX``: ``1`` (checked: each entry is taken after one ``stat`` of its document shows
+    it unchanged), ``trust`` (no ``stat``: a listing costs O(1) file operations, edits made in place
+    behind sofdata's back are seen after ``sofdata verify``), ``0`` (off: the tree is read, as before)."""
     value = os.environ.get(ENV, "").strip().lower()
     if not value:
-        return DEFAULT_ON
-    return value in ("1", "on", "true", "yes")
+        return CHECKED if DEFAULT_ON else OFF
+    if value == TRUST:
+        return TRUST
+    return CHECKED if value in ("1", "on", "true", "yes", CHECKED) else OFF
+
+
+def enabled() -> bool:
+    """Is the index kept and read (``mode`` other than off)?"""
+    return mode() != OFF
 
 
 def section_file(root: Path, name: str) -> Path:
@@ -105,8 +126,8 @@ def _write_atomic(path: Path, payload: bytes) -> None:
 def note(root: Path, record: dict[str, Any] | None) -> None:
     """Write the intent record of a commit or removal (before its rename; see the module docstring).
 
-    ``record``: ``what`` (episode | product | source), ``episode``, ``kind``, ``version``, ``key``, ``ino``
-    (of the committed document in staging, None for a removal), ``value`` (the attrs or record committed)
+    ``record``: ``what`` (episode | product | source), ``episode``, ``kind``, ``version``, ``key``, ``stamp``
+    (``_file_stamp`` of the committed document in staging, None for a removal), ``value`` (the attrs or record committed)
     and ``busy`` (the path, relative to the store, of what exists until the commit's rename: its staging
     folder, a temp file; None). Off (``SOFDATA_STORE_INDEX=0``): the catalog is dropped instead.
     """
@@ -178,6 +199,7 @@ class Catalog:
         self.root = Path(root)
         self.dir = self.root / INDEX_DIR
         self._read_group, self._read_source = read_group, read_source
+        self.trust = mode() == TRUST  # no stat per entry: O(1) file operations per listing
         self._data: dict[str, dict[str, Any]] = {}  # section -> its entries
         self._stamps: dict[str, tuple[int, int, int] | None] = {}
         self._dirty: set[str] = set()
@@ -210,7 +232,7 @@ class Catalog:
         self._data[name], self._stamps[name] = entries, stamp
         if stamp is None:
             self._dirty.add(name)  # rebuilt from the tree: written at the next save
-        for token, rec in self._records.items():
+        for token, rec in sorted(self._records.items(), key=_when):
             self._apply(token, rec, only=name)
         return entries
 
@@ -261,7 +283,7 @@ class Catalog:
             if gone or self._stamp(name) != self._stamps.get(name):
                 self._load(name)  # another process folded records in: its file, then every record again
             else:
-                for token, rec in fresh.items():
+                for token, rec in sorted(fresh.items(), key=_when):
                     self._apply(token, rec, only=name)
         if any(r.get("what") == "unknown" for r in fresh.values()):
             for name in list(self._data):
@@ -272,44 +294,55 @@ class Catalog:
         """Fold one intent record into section ``only`` (if it concerns it)."""
         what = rec.get("what")
         section = {"episode": EPISODES_SECTION, "source": SOURCES_SECTION}.get(what, rec.get("kind"))
+        if what == "episode" and only in PRODUCT_SECTIONS:  # a new episode folder holds no products yet
+            self._new_episode(rec, only)
+            return
         if section != only:
             return
         entries = self._data[only]
         doc = _doc_path(self.root, rec)
-        try:
-            ino = os.stat(doc).st_ino if doc is not None else None
-        except OSError:
-            ino = None
-        confirmed = rec.get("ino") is not None and ino == rec.get("ino") and rec.get("value") is not None
+        stamp = _file_stamp(doc) if doc is not None else None
+        confirmed = stamp is not None and stamp == rec.get("stamp") and rec.get("value") is not None
         busy = rec.get("busy")  # what exists while the commit is in flight (its staging folder, a temp file)
         in_flight = bool(busy) and os.path.lexists(self.root / str(busy))
         if not in_flight:
             self._resolved.add(token)
+        self._dirty.add(only)
         if what == "source":
-            key = rec["key"]
+            entries.pop(rec["key"], None)  # read from the tree when asked, unless:
             if confirmed:
-                entries[key] = rec["value"]
-            else:
-                entries.pop(key, None)  # read from the tree when asked
-            self._dirty.add(only)
+                entries[rec["key"]] = [rec["value"], stamp]
             return
         eid = rec["episode"]
         if what == "episode":
-            entries.pop(eid, None)  # the listing reads it again (or takes the record's attrs below)
+            entries.pop(eid, None)  # the listing reads it again, unless:
             if confirmed and self._listing is not None and eid in self._listing:
-                entries[eid] = [self._listing[eid], rec["value"]]
-            self._dirty.add(only)
+                entries[eid] = [self._listing[eid], rec["value"], stamp, rec.get("bytes")]
             return
         entry = entries.get(eid)
-        self._dirty.add(only)
         if entry is None:
             return  # listed from the tree when asked
-        versions = entry[1]
         if confirmed:
-            versions[rec["version"]] = rec["value"]
+            entry[1][rec["version"]] = [rec["value"], stamp, rec.get("bytes")]
         else:
             entries.pop(eid, None)  # listed again from the tree
-        self._dirty.add(only)
+
+    def _new_episode(self, rec: dict[str, Any], kind: str) -> None:
+        eid, entries = rec["episode"], self._data[kind]
+        doc = _doc_path(self.root, rec)
+        stamp = _file_stamp(doc) if doc is not None else None
+        ino = self._listing.get(eid) if self._listing is not None else None
+        if stamp is not None and stamp == rec.get("stamp") and ino is not None:
+            if entries.get(eid, [None])[0] != ino:
+                entries[eid] = [ino, {}]
+        else:
+            entries.pop(eid, None)
+        self._dirty.add(kind)
+
+    def _fresh(self, path: Path, stamp: Any) -> bool:
+        """Does the entry of the document at ``path`` (recorded with ``stamp``) still hold? Checked mode:
+        one ``stat``; trust mode: yes."""
+        return self.trust or (stamp is not None and _file_stamp(path) == stamp)
 
     # -- lookups -------------------------------------------------------
     def listing(self) -> dict[str, int]:
@@ -323,7 +356,8 @@ class Catalog:
         listing = self.listing()
         ino = listing.get(eid)
         entry = entries.get(eid)
-        if ino is not None and entry is not None and entry[0] == ino:
+        doc = self.root / "episodes" / eid / "zarr.json"
+        if ino is not None and entry is not None and entry[0] == ino and self._fresh(doc, entry[2]):
             return entry[1]
         if ino is None:  # not in this process's listing: committed since? the tree says
             ino = _dir_inode(self.root / "episodes", eid)
@@ -332,13 +366,13 @@ class Catalog:
                     self._dirty.add(EPISODES_SECTION)
                 return None
             listing[eid] = ino
-        meta = self._read_group(self.root / "episodes" / eid)  # damage is raised and nothing is kept
-        if meta is None:
-            if entries.pop(eid, None) is not None:
-                self._dirty.add(EPISODES_SECTION)
-            return None
-        entries[eid] = [ino, meta]
-        self._dirty.add(EPISODES_SECTION)
+        stamp = _settled_stamp(doc)
+        if entries.pop(eid, None) is not None:
+            self._dirty.add(EPISODES_SECTION)
+        meta = self._read_group(doc.parent)  # damage is raised and nothing is kept
+        if meta is not None and stamp is not None:
+            entries[eid] = [ino, meta, stamp]
+            self._dirty.add(EPISODES_SECTION)
         return meta
 
     def forget_missing(self) -> None:
@@ -360,15 +394,17 @@ class Catalog:
         entries = self._section(kind)
         ino = self.listing().get(eid)
         entry = entries.get(eid)
-        if entry is not None and ino is not None and entry[0] == ino:
-            return entry[1]
+        base = self.root / "episodes" / eid / kind
+        if entry is not None and ino is not None and entry[0] == ino and (
+                self.trust or all(self._fresh(base / v / "zarr.json", e[1]) for v, e in entry[1].items())):
+            return {v: e[0] for v, e in entry[1].items()}
         if ino is None:
             ino = _dir_inode(self.root / "episodes", eid)
             if ino is None:
                 return {}
         versions: dict[str, Any] = {}
-        damaged = False
-        base = self.root / "episodes" / eid / kind
+        stamps: dict[str, Any] = {}
+        keep = True
         try:
             names = sorted(e.name for e in os.scandir(base) if e.is_dir(follow_symlinks=False))
         except (FileNotFoundError, NotADirectoryError):
@@ -376,27 +412,65 @@ class Catalog:
         from sofdata.errors import DamagedDataError
 
         for v in names:
+            doc = base / v / "zarr.json"
+            stamps[v] = _settled_stamp(doc)
             try:
-                lineage = self._read_group(base / v)
+                lineage = self._read_group(doc.parent)
             except DamagedDataError as err:
                 log.warning("%s: the %s product is treated as absent (run `sofdata verify`)", err, kind)
-                damaged = True
+                keep = False  # a damaged product is looked at again next time (as before)
                 continue
             if lineage is not None:
                 versions[v] = lineage
-        if not damaged:  # a damaged product is looked at again next time (as before)
-            entries[eid] = [ino, versions]
+                keep = keep and stamps[v] is not None
+        if entries.pop(eid, None) is not None or keep:
             self._dirty.add(kind)
+        if keep:
+            entries[eid] = [ino, {v: [lineage, stamps[v]] for v, lineage in versions.items()}]
         return versions
 
+    def disk_bytes(self) -> int:
+        """Bytes of the committed episodes and their products: from the index (each commit's intent record
+        carries the bytes it commits), walking only the folders it has no figure for."""
+        total = 0
+        base = self.root / "episodes"
+        for eid in sorted(self.listing()):
+            from sofdata.errors import DamagedDataError
+
+            try:
+                if self.episode(eid) is None:
+                    continue
+            except DamagedDataError as err:  # a damaged episode: its files are counted all the same
+                log.debug("%s", err)
+            entry = self._data[EPISODES_SECTION].get(eid)
+            size = entry[3] if entry is not None and len(entry) > 3 else None
+            total += size if isinstance(size, int) else tree_bytes(str(base / eid), skip=PRODUCT_SECTIONS)
+            for kind in PRODUCT_SECTIONS:
+                kdir = base / eid / kind
+                versions = self.products(eid, kind)
+                pentry = self._data[kind].get(eid)
+                known = pentry[1] if pentry is not None else {}
+                doc = _file_stamp(kdir / "zarr.json") if versions else None
+                total += doc[1] if doc else 0  # the kind's group document
+                for v in versions:
+                    e = known.get(v)
+                    size = e[2] if e is not None and len(e) > 2 else None
+                    total += size if isinstance(size, int) else tree_bytes(str(kdir / v))
+        return total
+
     def source(self, key: str) -> Any:
-        """The record of source ``key`` (None when absent); DamagedDataError when damaged."""
+        """The record of source ``key`` (None when absent); StoreError when damaged."""
         entries = self._section(SOURCES_SECTION)
-        if key in entries:
-            return entries[key]
-        rec = self._read_source(self.root / "sources" / f"{key}.json")  # not indexed: the tree says
-        if rec is not None:
-            entries[key] = rec
+        path = self.root / "sources" / f"{key}.json"
+        entry = entries.get(key)
+        if entry is not None and self._fresh(path, entry[1]):
+            return entry[0]
+        stamp = _settled_stamp(path)
+        if entries.pop(key, None) is not None:
+            self._dirty.add(SOURCES_SECTION)
+        rec = self._read_source(path)  # not indexed, or changed: the tree says
+        if rec is not None and stamp is not None:
+            entries[key] = [rec, stamp]
             self._dirty.add(SOURCES_SECTION)
         return rec
 
@@ -504,6 +578,51 @@ class Catalog:
             except (PermissionError, ValueError):
                 pass
         return age > STALE_LOCK_S
+
+
+def tree_bytes(top: str, skip: Collection[str] = ()) -> int:
+    """Bytes of every file under ``top`` (one scandir per folder, one lstat per file), leaving out the
+    folders named in ``skip`` directly under it."""
+    total, stack, first = 0, [top], True
+    while stack:
+        try:
+            with os.scandir(stack.pop()) as it:
+                for entry in it:
+                    try:
+                        if entry.is_dir(follow_symlinks=False):
+                            if not (first and entry.name in skip):
+                                stack.append(entry.path)
+                        elif entry.is_file(follow_symlinks=False):
+                            total += entry.stat(follow_symlinks=False).st_size
+                    except OSError:
+                        continue
+        except OSError:
+            pass
+        first = False
+    return total
+
+
+def _when(item: tuple[str, dict[str, Any]]) -> float:
+    at = item[1].get("at")
+    return float(at) if isinstance(at, (int, float)) else 0.0
+
+
+def _file_stamp(path: Path) -> list[int] | None:
+    """[mtime in ns, size, inode] of a file (a rename keeps all three), None when it is not there."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return [st.st_mtime_ns, st.st_size, st.st_ino]
+
+
+def _settled_stamp(path: Path) -> list[int] | None:
+    """The stamp of a file about to be read from the tree, None (do not index what is read) while it is
+    younger than ``RACY_S``: a file changed twice within one timestamp tick could keep its stamp."""
+    stamp = _file_stamp(path)
+    if stamp is None or time.time_ns() - stamp[0] < RACY_S * 1e9:
+        return None
+    return stamp
 
 
 def _dir_inode(base: Path, name: str) -> int | None:

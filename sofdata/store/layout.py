@@ -35,9 +35,11 @@ A store is a Zarr v3 hierarchy in a local directory ``NAME.zarr``::
         skills/<version>/zarr.json      version record: tokenizer checkpoint hash, flow version
       sources/<key>.json                 one record per fully ingested source file (fast rerun)
       .staging/                          work in progress; never read as data
-      .index/episodes-<k>.json           opt-in metadata index (SOFDATA_STORE_INDEX=1): a cache of the
-                                         episodes' and products' attrs, each with the stat of its
-                                         zarr.json (see index.py); never the truth, ignored when stale
+      .index/catalog-<section>.json      the episode index (index.py): every episode's attrs, product
+                                         lineage and source record in one file per section, with the
+                                         stamp of the document it came from; .index/pending/: the intent
+                                         records of commits not folded in yet. Derived, never the truth:
+                                         lost, behind or stale, it is rebuilt from the tree
 
 Crash safety: everything an episode or a product holds is written under
 ``.staging/<unique>/`` and becomes visible with ONE ``os.rename`` into its final

@@ -389,7 +389,7 @@ class Store:
     def delete_episode(self, episode_id: str) -> None:
         path = layout.episode_dir(self.root, episode_id)
         if path.is_dir():
-            record = {"what": "episode", "episode": episode_id, "ino": None, "value": None, "busy": None}
+            record = {"what": "episode", "episode": episode_id, "stamp": None, "value": None, "busy": None}
             store_index.note(self.root, record)  # the listing's scandir sees it gone in any case
             trash = self.root / layout.TRASH / f"{episode_id}.deleted.{os.getpid()}.{uuid.uuid4().hex[:8]}"
             trash.parent.mkdir(parents=True, exist_ok=True)
@@ -429,7 +429,7 @@ class Store:
             return
         busy = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:6]}.gone")
         busy.touch()  # exists until the record is gone: a reader meanwhile reads the tree again later
-        note = {"what": "source", "key": key, "ino": None, "value": None, "busy": str(busy.relative_to(self.root))}
+        note = {"what": "source", "key": key, "stamp": None, "value": None, "busy": str(busy.relative_to(self.root))}
         store_index.note(self.root, note)
         path.unlink(missing_ok=True)
         busy.unlink()
@@ -445,7 +445,7 @@ class Store:
         except FileNotFoundError:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(value, indent=2, sort_keys=True, default=str))
-        note = {"what": "source", "key": key, "ino": os.stat(tmp).st_ino,
+        note = {"what": "source", "key": key, "stamp": store_index._file_stamp(tmp),
                 "value": json.loads(json.dumps(value, default=str)), "busy": str(tmp.relative_to(self.root))}
         store_index.note(self.root, note)
         os.replace(tmp, path)
@@ -543,8 +543,22 @@ class Store:
 
     def disk_bytes(self) -> int:
         """Bytes of every file under the store (one scandir per folder and one lstat per file, no pathlib:
-        the walk with ``Path.rglob`` took 19 ms per episode of 25 files)."""
-        return _tree_bytes(str(self.root))
+        the walk with ``Path.rglob`` took 19 ms per episode of 25 files). With the episode index, the
+        episodes' and products' bytes are its figures (recorded at each commit), the rest is walked."""
+        if self._index is None:
+            return _tree_bytes(str(self.root))
+        self._index.refresh()
+        total = self._index.disk_bytes()
+        self._index.save()
+        with os.scandir(self.root) as it:
+            for entry in it:
+                if entry.name == layout.EPISODES and entry.is_dir(follow_symlinks=False):
+                    total += store_index.tree_bytes(entry.path, skip=frozenset(self._index.listing()))
+                elif entry.is_dir(follow_symlinks=False):
+                    total += _tree_bytes(entry.path)
+                elif entry.is_file(follow_symlinks=False):
+                    total += entry.stat(follow_symlinks=False).st_size
+        return total
 
 
 def _read_source(path: Path) -> dict[str, Any] | None:

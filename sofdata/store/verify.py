@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from sofdata.errors import DamagedDataError
+from sofdata.store import index as store_index
 from sofdata.store import layout
 from sofdata.store.integrity import ArrayCheck, check_array, read_json
 from sofdata.store.store import Store, open_store
@@ -170,9 +171,10 @@ def verify_store(path: str | Path, *, repair: bool = False,
     report.seconds = time.perf_counter() - t0
     if repair:
         _repair(store, report, records)
-    # the tree was read: what the episode index says of it is forgotten and rebuilt by the next listing
-    # (edits made behind sofdata's back, which the index cannot see, are seen from then on)
-    store.drop_index()
+    # the tree was read: in trust mode (no stat per entry) and after a repair, what the episode index says
+    # of it is forgotten and rebuilt by the next listing (edits made behind sofdata's back are seen then)
+    if repair or store_index.mode() == store_index.TRUST:
+        store.drop_index()
     return report
 
 

@@ -301,9 +301,10 @@ class _StagedGroup:
         # the episode index learns of the commit before the rename (store/index.py): behind, never wrong
         record = None
         if store_index.enabled():
-            record = {**self._index_record(), "ino": os.stat(self.path / "zarr.json").st_ino,
+            record = {**self._index_record(), "stamp": store_index._file_stamp(self.path / "zarr.json"),
                       "value": json.loads(json.dumps(attrs, allow_nan=True, default=str)),
-                      "busy": str(self.path.relative_to(self.root))}
+                      "busy": str(self.path.relative_to(self.root)),
+                      "bytes": store_index.tree_bytes(str(self.path))}
         store_index.note(self.root, record)
         moved = _move_into_place(self.path, final, self.root, overwrite)
         if record is not None:

@@ -2,6 +2,8 @@
 
 import json
 
+from sofdata.store import index
+
 
 def test_bench_scale_episodes_smoke_reports_every_stage(cli, tmp_path):
     n = 6
@@ -19,7 +21,8 @@ def test_bench_scale_episodes_smoke_reports_every_stage(cli, tmp_path):
     assert stages["ingest"]["files_per_episode"] >= 4
     assert stages["flow"]["files_per_episode"] > stages["ingest"]["files_per_episode"]
     assert "rename" not in stages["ingest_rerun"]["file_ops"] and "rename" not in stages["flow_rerun"]["file_ops"]
-    assert doc["store_files"] == round(stages["flow"]["files_per_episode"] * n)
+    after_flow = round(stages["flow"]["files_per_episode"] * n)  # reading adds no file but the index's sections
+    assert after_flow <= doc["store_files"] <= after_flow + len(index.SECTIONS)
     assert doc["files_by_part"]["episodes"] >= n * 4
     assert not (tmp_path / "w" / "tiny.zarr").exists()  # removed without --keep
 
@@ -37,3 +40,17 @@ def test_bench_scale_episodes_compares_the_frame_layouts(cli, tmp_path):
     files, packed = ab["ingest"]["files"]["files_per_episode"], ab["ingest"]["packed"]["files_per_episode"]
     assert files - packed == frames - 1
     assert ab["frames"]["packed"]["file_ops"]["open"] < ab["frames"]["files"]["file_ops"]["open"]
+
+
+def test_bench_scale_episodes_compares_the_index_modes(cli, tmp_path):
+    """--compare-index: every stage on fresh stores with the episode index off, on (checked) and trusted; a
+    flow rerun with the index reads a few files, not every episode's and product's zarr.json."""
+    n = 8
+    doc = json.loads(cli("bench", "scale-episodes", "--episodes", n, "--frames", 3, "--size", 16,
+                         "--compare-index", "--repeats", 1, "--workdir", tmp_path / "w", "--json").output)
+    ab = doc["index_ab"]
+    assert list(ab) == ["ingest", "ingest_rerun", "flow", "flow_rerun", "inspect", "status", "loader_start"]
+    for row in ab.values():
+        assert all(row[m]["seconds"] > 0 for m in ("off", "on", "trust"))
+    off, on, trust = (ab["flow_rerun"][m]["file_ops"] for m in ("off", "on", "trust"))
+    assert trust["open"] <= on["open"] <= off["open"] - n and trust.get("stat", 0) < on["stat"]

@@ -69,9 +69,12 @@ def _ops(fn):
     return dict(ops)
 
 
-def test_listing_costs_the_same_file_operations_for_3_and_30_episodes(tmp_path):
-    """A listing, status and the planning of a store of 30 episodes make as many file operations as one of 3:
-    O(1) per stage, not per episode (counted, not timed)."""
+@pytest.mark.parametrize("mode", ["trust", "1"])
+def test_listing_costs_the_same_file_operations_for_3_and_30_episodes(tmp_path, monkeypatch, mode):
+    """A listing, status and the planning of a store of 30 episodes make as many file operations as one of 3
+    (trust mode): O(1) per stage, not per episode (counted, not timed); checked mode (the default) adds one
+    ``stat`` per document looked up, and no more opens or listings."""
+    monkeypatch.setenv(index.ENV, mode)
     counts = {}
     for n in (3, 30):
         store = _store(tmp_path / f"s{n}.zarr", n)
@@ -88,17 +91,23 @@ def test_listing_costs_the_same_file_operations_for_3_and_30_episodes(tmp_path):
         sofdata.open_store(root).summary()  # the sections of kinds never computed (skills, proxies), once
         counts[n] = (_ops(plan), _ops(lambda root=root: store_status(root)),
                      _ops(lambda root=root: sofdata.open_store(root).summary()))
+    if mode == "1":
+        for small, big in zip(counts[3], counts[30], strict=True):
+            assert {k: v for k, v in small.items() if k != "stat"} == {k: v for k, v in big.items() if k != "stat"}
+            assert big["stat"] - small["stat"] <= 4 * 27  # an episode, its flow, skills and proxies documents
+        return
     assert counts[3] == counts[30], counts
     listing, status, summary = counts[30]
     assert listing.get("listdir", 0) <= 2 and listing.get("open", 0) <= 4  # pending + episodes/; 2 sections
     assert sum(status.values()) < 40 and sum(summary.values()) < 40
 
 
-def test_ingest_and_flow_reruns_with_nothing_to_do_make_o1_store_operations(cli, tmp_path):
+def test_ingest_and_flow_reruns_with_nothing_to_do_make_o1_store_operations(cli, tmp_path, monkeypatch):
     """Through the CLI: the store-side file operations of an ingest or flow rerun do not grow with episodes
     (the source side, fingerprinting every input file, does)."""
     from sofdata.bench.scale_episodes import write_tiny_trajectory
 
+    monkeypatch.setenv(index.ENV, "trust")
     ops = {}
     for n in (2, 8):
         raw = tmp_path / f"raw{n}"
@@ -234,15 +243,21 @@ def test_source_records_through_the_index(cli, tmp_path):
 
 
 def test_edits_in_place_are_seen_after_verify_and_the_index_off_drops_it(tmp_path, monkeypatch, cli):
-    """What the index cannot see (a zarr.json edited in place, a product folder removed by hand) is seen once
-    `sofdata verify` has read the tree; a writer with the index off drops it, so it is rebuilt when on."""
+    """Checked mode sees a product folder removed by hand at once; trust mode (no stat) once `sofdata verify`
+    has read the tree; a writer with the index off drops it, so it is rebuilt when on."""
     store = _store(tmp_path / "s.zarr", 3)
     root = store.root
     _view(root)
     shutil.rmtree(layout.product_dir(root, "e001", layout.FLOW, "v1"))
-    assert _view(root)["e001"][1] == ("v1",)  # the documented blind spot
+    assert _view(root)["e001"][1] == ()  # checked (the default): its stat fails
+    _flow(store, "e001")
+    _view(root)
+    monkeypatch.setenv(index.ENV, "trust")
+    shutil.rmtree(layout.product_dir(root, "e001", layout.FLOW, "v1"))
+    assert _view(root)["e001"][1] == ("v1",)  # trusted: the documented blind spot
     cli("verify", root)
     assert _view(root)["e001"][1] == ()
+    monkeypatch.setenv(index.ENV, "1")
     with monkeypatch.context() as m:
         m.setenv(index.ENV, "0")
         _flow(sofdata.open_store(root), "e001")
@@ -259,3 +274,20 @@ def test_read_only_store_lists_without_writing_the_index(tmp_path, monkeypatch):
         assert _view(store.root) == want
     finally:
         os.chmod(store.root, 0o755)
+
+
+@pytest.mark.parametrize("mode", ["0", "1", "trust"])
+def test_disk_bytes_from_the_index_equal_the_walk(tmp_path, monkeypatch, mode):
+    """`inspect`'s store size: with the index, the episodes' and products' bytes recorded at commit (or
+    walked where it has none) plus a walk of the rest: the same figure as walking every file."""
+    from sofdata.store.store import _tree_bytes
+
+    store = _store(tmp_path / "s.zarr", 5)
+    _flow(store, "e001", version="v2")
+    shutil.rmtree(store.root / index.INDEX_DIR)  # e000..: figures from the records; after a rebuild: walked
+    _write(store, "e010")
+    monkeypatch.setenv(index.ENV, mode)
+    for _ in range(2):
+        st = sofdata.open_store(store.root)
+        st.summary()
+        assert st.disk_bytes() == _tree_bytes(str(store.root))
