@@ -39,7 +39,7 @@ def test_training_stages_share_their_common_keys_and_reject_others():
     validate(doc, "x.yaml")
     doc["stages"]["train-bc"] = {"steps": 5, "lead_tokens": 2}  # a skill-policy option, not BC's
     with pytest.raises(ConfigError, match=r"stages\.train-bc: .*'lead_tokens' was unexpected.*"
-                                          r"allowed keys: device, dim, precision, preset, pseudo_label, seed, shift, steps, vision_width$"):
+                                          r"allowed keys: device, dim, embodiment, precision, preset, pseudo_label, seed, shift, steps, vision_width$"):
         validate(doc, "x.yaml")
     doc["stages"]["train-bc"] = {"steps": 0}  # the shared definition's bounds still apply
     with pytest.raises(ConfigError, match=r"stages\.train-bc\.steps: 0 is less than the minimum"):
