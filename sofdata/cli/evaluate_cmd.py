@@ -33,14 +33,19 @@ def print_table(results) -> None:
 
 @handle_errors
 def evaluate(
-    env: Annotated[str, typer.Option(help="Benchmark environment: metaworld | libero (extra sofdata[libero]).")] = "metaworld",
+    env: Annotated[str, typer.Option(help="Benchmark environment: metaworld | libero | robosuite (both: extra "
+                                     "sofdata[libero]).")] = "metaworld",
+    robot: Annotated[str, typer.Option(help="robosuite: the arm(s) to roll out on, comma-separated (Panda, Sawyer, "
+                                       "IIWA, UR5e, Jaco, Kinova3); a Flow2Action trained for another arm is "
+                                       "refused.")] = "Panda",
     policy: Annotated[list[str], typer.Option(help="scripted | random | sof | bc | s2a | pixels | oracle (MetaWorld: SOF fed the tokens of the "
                                                          "scripted expert's own future: what the chain after the skill policy does with "
                                                          "perfect skills); "
                                                          "repeat to compare rows.")] = ["scripted"],  # noqa: B006
-    tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9; libero: all of the suite, names as LIBERO spells them).")] = "",
+    tasks: Annotated[str, typer.Option(help="Comma-separated tasks (default: the paper's 9; libero: all of the suite, names as LIBERO spells them; robosuite: Lift, Stack, PickPlaceCan, NutAssemblyRound, NutAssemblySquare).")] = "",
     episodes: Annotated[int | None, typer.Option(
-        help="Seeded rollouts per task (metaworld default 25; libero: one per init state).", min=1, max=100000)] = None,
+        help="Seeded rollouts per task (metaworld default 25; libero: one per init state; robosuite: 10 per arm and task).",
+        min=1, max=100000)] = None,
     tokenizer: Annotated[Path | None, typer.Option(help="sof: train-tokenizer run dir.")] = None,
     policy_run: Annotated[Path | None, typer.Option(help="sof: train-policy run dir.")] = None,
     flow2action: Annotated[Path | None, typer.Option(help="sof: train-flow2action run dir.")] = None,
@@ -57,9 +62,11 @@ def evaluate(
         min=1, max=1024)] = 1,
     camera: Annotated[str | None, typer.Option(
         help="Camera (must match training data; default corner, libero agentview).")] = None,
-    size: Annotated[int, typer.Option(help="Image size (must match training data).", min=16, max=1024)] = 128,
+    size: Annotated[int | None, typer.Option(help="Image size (must match training data; default 128, robosuite 64 "
+                                             "as ingest robosuite-sim stores).", min=16, max=1024)] = None,
     max_steps: Annotated[int | None, typer.Option(
-        help="Step limit per rollout (default 500; libero: the suite's limit).", min=1, max=1000000)] = None,
+        help="Step limit per rollout (default 500; libero: the suite's limit; robosuite: the task's).",
+        min=1, max=1000000)] = None,
     videos: Annotated[int, typer.Option(help="Rollout videos saved per task.", min=0, max=1000)] = 1,
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for results.json, results.md, videos.")] = Path("eval"),
     device: DeviceOpt = "auto",
@@ -90,7 +97,8 @@ def evaluate(
 ) -> None:
     """Closed-loop rollouts with fixed evaluation seeds (disjoint from training); paper-style table.
 
-    MetaWorld (`--env metaworld`) or LIBERO (`--env libero --suite`). Each `--policy` is rolled out from
+    MetaWorld (`--env metaworld`), LIBERO (`--env libero --suite`) or robosuite on one or several arms
+    (`--env robosuite --robot Panda,Sawyer`; each result column is ARM/TASK). Each `--policy` is rolled out from
     the same seeded init states: `sof` needs `--tokenizer`, `--policy-run` and `--flow2action`, `bc`
     needs `--bc-run`. Results go to `--out` as a table (terminal, JSON, markdown) with rollout videos.
     `--offline --store S` instead scores each link of the SOF chain on held-out labeled episodes.
@@ -104,11 +112,14 @@ def evaluate(
     from sofdata.eval.evaluate import evaluate as run_evaluation
     from sofdata.eval.evaluate import task_line
 
-    if env not in ("metaworld", "libero"):
-        raise ConfigError(f"--env {env!r}: expected metaworld or libero")
-    libero = env == "libero"
-    if not libero:
+    if env not in ("metaworld", "libero", "robosuite"):
+        raise ConfigError(f"--env {env!r}: expected metaworld, libero or robosuite")
+    libero, robosuite = env == "libero", env == "robosuite"
+    robots = [r for r in robot.split(",") if r]
+    if env == "metaworld":
         episodes, max_steps = episodes or 25, max_steps or 500
+    if robosuite:
+        episodes = episodes or 10
     n_label = episodes or f"{init_states} init-state"
 
     def on_policy(kind: str, task_list: list[str]) -> None:
@@ -117,7 +128,8 @@ def evaluate(
     ev = run_evaluation(policy, out_dir, tasks=[t for t in tasks.split(",") if t], episodes=episodes,
                         tokenizer=tokenizer, policy_run=policy_run, flow2action=flow2action, bc_run=bc_run,
                         device=device, execute_steps=execute_steps, decoding=decoding,
-                        camera=camera or ("agentview" if libero else "corner"), size=size,
+                        camera=camera or ("agentview" if libero or robosuite else "corner"),
+                        size=size or (64 if robosuite else 128), robots=robots,
                         max_steps=max_steps, videos=videos, on_policy=on_policy,
                         on_task=lambda res: console.print(task_line(res), highlight=False), env=env, suite=suite,
                         init_states=init_states, libero_assets=libero_assets,

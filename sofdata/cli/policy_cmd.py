@@ -38,6 +38,10 @@ DimOpt = Annotated[int | None, typer.Option(help="Width of the model after its v
 VisionWidthOpt = Annotated[int | None, typer.Option(help="Channels of the vision encoder's first stage, doubling at "
                                                     "each stage after (default: the preset's; paper 32, tiny 16).",
                                                     min=4)]
+EmbodimentOpt = Annotated[str | None, typer.Option(
+    help="Train on the episodes of this arm only (the robot an episode records, e.g. Panda); comma-separated "
+         "for several. Flow2Action and BC learn actions: where the labeled episodes come from several arms this "
+         "choice is required.")]
 
 
 def _sizes(**sizes: int | None) -> dict[str, int]:
@@ -68,6 +72,7 @@ def train_policy_cmd(
              "`evaluate --decoding expected`.", min=0)] = 0.0,
     plan_steps: Annotated[int, typer.Option(help="--plan-weight: the plan steps compared (0: the whole horizon).",
                                             min=0)] = 0,
+    embodiment: EmbodimentOpt = None,
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
@@ -86,6 +91,7 @@ def train_policy_cmd(
                         tail_weight=tail_weight, plan_weight=plan_weight, plan_steps=plan_steps, **_sizes(dim=dim, layers=layers, vision_width=vision_width))
     skills = choose_product(store, "skills", skills)
     run = train_policy(store, out, cfg, skills=skills, steps=steps, seed=seed, device=device, resume=resume,
+                       embodiment=embodiment,
                        precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_nll", "val_nll", "train_token_acc", "val_token_acc"]))
     r = run.report
     console.print(f"policy trained: {r['steps']} steps in {r['seconds']:.0f} s; val NLL {r.get('val_nll', 0):.3f}, "
@@ -127,6 +133,7 @@ def train_flow2action_cmd(
     decoding: Annotated[str, typer.Option(help="--inputs policy: how the policy's tokens become the plan, as "
                                           "`sofdata evaluate --decoding` does: greedy (the arg-max codes) or "
                                           "expected (each token's probability-weighted code).")] = "greedy",
+    embodiment: EmbodimentOpt = None,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
     """Train Flow2Action (paper stage 3) on the action-labeled episodes: flow plan -> action chunk.
@@ -149,6 +156,7 @@ def train_flow2action_cmd(
                                                 decoding=decoding),
                             flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
                             device=device, resume=resume, precision=precision, policy_run=policy_run,
+                            embodiment=embodiment,
                             checkpoint=cadence(checkpoint_every, checkpoint_minutes),
                             on_log=log_printer(["train_mse", "val_mse", "val_zero_mse"]))
     r = run.report
@@ -166,6 +174,7 @@ def train_bc_cmd(
         help="A Flow2Action run trained on the store's flow (such as a --pseudo-label run's OUT/labeler): BC "
              "also learns from the action-free episodes, their actions inferred by it (VPT's recipe; no longer "
              "BC on the labeled episodes alone).")] = None,
+    embodiment: EmbodimentOpt = None,
     device: DeviceOpt = "auto", precision: PrecisionOpt = "fp32", resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None, checkpoint_minutes: CkptMinutesOpt = 10.0,
 ) -> None:
@@ -183,7 +192,7 @@ def train_bc_cmd(
     run = train_bc(store, out, bc_preset(preset, shift=shift, **_sizes(dim=dim, vision_width=vision_width)),
                    steps=steps, seed=seed, device=device, resume=resume, precision=precision,
                    checkpoint=cadence(checkpoint_every, checkpoint_minutes), on_log=log_printer(["train_mse", "val_mse"]),
-                   pseudo_labeler=pseudo_labeler)
+                   pseudo_labeler=pseudo_labeler, embodiment=embodiment)
     pseudo = run.report.get("pseudo_labeled_episodes")
     console.print(f"bc trained{f' (with {pseudo} pseudo-labeled episodes)' if pseudo is not None else ''}: "
                   f"val MSE {run.report.get('val_mse', 0):.4f} -> {out}")

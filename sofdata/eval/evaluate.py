@@ -81,7 +81,7 @@ class Evaluation:
 
 def evaluate(
     policies: Sequence[str], out_dir: Path, *, tasks: Sequence[str] | None = None, episodes: int | None = 25,
-    tokenizer: Path | None = None, policy_run: Path | None = None, flow2action: Path | None = None,
+    tokenizer: Path | None = None, policy_run: Path | None = None, flow2action: Path | dict[str, Path] | None = None,
     bc_run: Path | None = None, device: str = "auto", execute_steps: int | None = None, decoding: str = "topk",
     camera: str = "corner", size: int = 128, max_steps: int | None = 500, videos: int = 1,
     on_policy: Callable[[str, list[str]], None] | None = None,
@@ -89,7 +89,7 @@ def evaluate(
     skill2action: Path | None = None, idm: Path | None = None,
     env: str = "metaworld", suite: str = "libero_goal", init_states: int = 50, libero_assets: Path | None = None,
     workers: int = 1, libero_render: str = "official", samples: int = 1, visited: int = 0,
-    temporal_ensemble: bool = False,
+    temporal_ensemble: bool = False, robots: Sequence[str] | None = None,
 ) -> Evaluation:
     """Seeded closed-loop rollouts of each policy on ``tasks`` (default: the paper's 9); writes
     ``results.json`` and ``results.md`` (and up to ``videos`` rollout videos per task) to ``out_dir``.
@@ -108,6 +108,11 @@ def evaluate(
     ``temporal_ensemble``: every policy replans every ``execute_steps`` steps and executes the mean of its
     overlapping plans (``closed_loop.TemporalEnsemble``).
 
+    ``env="robosuite"``: rollouts on each of ``robots`` (default Panda), ``episodes`` per (arm, task) (default
+    10), each result task named ``<robot>/<task>`` (``eval.robosuite_bench``); ``flow2action`` may map each
+    robot to its own run. A Flow2Action trained for another arm is refused with one line (its recorded
+    embodiment), as is a BC of another action space.
+
     ``visited`` k > 0 (MetaWorld): the decomposition on the states the rollouts visit, from the
     scripted expert's future at every k-th replanning point (``eval.visited``): ``visited.md``.
 
@@ -115,6 +120,8 @@ def evaluate(
     in order of completion with several): progress for long runs, in a terminal or a log.
     """
     out_dir = Path(out_dir)
+    if isinstance(flow2action, dict) and env != "robosuite":
+        raise ConfigError("one Flow2Action per robot needs --env robosuite")
     runs = {"tokenizer": tokenizer, "policy_run": policy_run, "flow2action": flow2action, "bc_run": bc_run,
             "device": device, "execute_steps": execute_steps, "decoding": decoding, "skill2action": skill2action,
             "idm": idm, "samples": samples, "temporal_ensemble": temporal_ensemble}
@@ -131,8 +138,17 @@ def evaluate(
         task_list = list(tasks) if tasks else list(PAPER_TASKS)
         rollout = {"episodes": episodes or 25, "camera": camera, "size": size, "max_steps": max_steps or 500,
                    "video_dir": out_dir / "videos", "videos_per_task": videos}
+    elif env == "robosuite":
+        from sofdata.sim.robosuite_env import check_robot, check_task
+        from sofdata.sim.robosuite_scripted import DEFAULT_TASKS
+
+        arms = [check_robot(r) for r in (robots or ["Panda"])]
+        task_list = [f"{r}/{check_task(t)}" for r in arms for t in (tasks or DEFAULT_TASKS)]
+        rollout = {"episodes": episodes or 10, "camera": camera, "size": size, "max_steps": max_steps or None,
+                   "video_dir": out_dir / "videos", "videos_per_task": videos}
     else:
-        raise ConfigError(f"--env {env!r}: expected metaworld or libero")
+        raise ConfigError(f"--env {env!r}: expected metaworld, libero or robosuite")
+    runs_of = _runs_per_task(env, task_list, runs)
     spec = None
     if visited:
         from sofdata.eval.visited import prepare
@@ -145,15 +161,21 @@ def evaluate(
     if workers < 1:
         raise ConfigError(f"--workers {workers}: expected at least 1")
     if workers > 1:
-        results = _evaluate_in_processes(env, policies, task_list, runs, rollout, workers, on_policy, on_task)
+        results = _evaluate_in_processes(env, policies, task_list, runs_of, rollout, workers, on_policy, on_task)
     else:
         results = []
         for kind in policies:
-            policy = _build(env, kind, runs)
+            built: dict[tuple, object] = {}  # one policy per set of runs (robosuite: per arm's Flow2Action)
+            for task in task_list:  # every run is checked against its arm before any rollout
+                _check(env, kind, runs_of[task], task)
+                key = _runs_key(runs_of[task])
+                if key not in built:
+                    built[key] = _build(env, kind, runs_of[task])
             if on_policy:
                 on_policy(kind, task_list)
             parts = []
             for task in task_list:
+                policy = built[_runs_key(runs_of[task])]
                 parts.append(_rollout(env, policy, kind, task, rollout))
                 if on_task:
                     on_task(parts[-1])
@@ -173,9 +195,41 @@ def task_line(res: EvalResult) -> str:
                      f"in {res.seconds:.0f} s" for t in res.tasks)
 
 
+def _runs_per_task(env: str, task_list: list[str], runs: dict) -> dict[str, dict]:
+    """The runs each task's policy is built from: the same for all, except robosuite's Flow2Action per arm."""
+    f2a = runs["flow2action"]
+    if not isinstance(f2a, dict):
+        return {t: runs for t in task_list}
+    from sofdata.eval.robosuite_bench import arm_task
+
+    out = {}
+    for task in task_list:
+        robot = arm_task(task)[0]
+        if robot not in f2a:
+            raise ConfigError(f"no Flow2Action run for robot {robot} (given for {', '.join(f2a) or 'none'})")
+        out[task] = {**runs, "flow2action": f2a[robot]}
+    return out
+
+
+def _runs_key(runs: dict) -> tuple:
+    return tuple(sorted((k, str(v)) for k, v in runs.items()))
+
+
+def _check(env: str, kind: str, runs: dict, task: str) -> None:
+    """robosuite: refuse a run that cannot drive the task's arm (``policy.embodiment``), before any rollout."""
+    if env == "robosuite":
+        from sofdata.eval.robosuite_bench import arm_task, check_policy_runs
+
+        check_policy_runs(kind, arm_task(task)[0], flow2action=runs["flow2action"], bc_run=runs["bc_run"])
+
+
 def _build(env: str, kind: str, runs: dict):
     if env != "metaworld" and kind == "oracle":
         raise ConfigError("--policy oracle needs --env metaworld (a scripted expert and a simulator state to copy)")
+    if env == "robosuite" and kind in ("scripted", "random"):
+        from sofdata.eval.robosuite_bench import RobosuiteRandomPolicy, RobosuiteScriptedPolicy
+
+        return {"scripted": RobosuiteScriptedPolicy, "random": RobosuiteRandomPolicy}[kind]()
     if env == "libero" and kind in ("scripted", "random"):
         from sofdata.eval.libero_bench import LiberoRandomPolicy, LiberoScriptedPolicy
 
@@ -190,6 +244,11 @@ def _rollout(env: str, policy, kind: str, task: str, rollout: dict) -> EvalResul
 
         opts = dict(rollout)
         return evaluate_libero(policy, opts.pop("suite"), [task], method=kind, **opts)
+    if env == "robosuite":
+        from sofdata.eval.robosuite_bench import arm_task, evaluate_robosuite
+
+        robot, name = arm_task(task)
+        return evaluate_robosuite(policy, robot, [name], method=kind, **rollout)
     return evaluate_policy(policy, [task], method=kind, **rollout)
 
 
@@ -208,14 +267,14 @@ def _init_worker() -> None:
 
 
 def _worker_rollout(env: str, kind: str, task: str, runs: dict, rollout: dict) -> EvalResult:
-    key = (env, kind, *sorted((k, str(v)) for k, v in runs.items()))
+    key = (env, kind, *_runs_key(runs))
     policy = _WORKER_POLICIES.get(key)
     if policy is None:
         policy = _WORKER_POLICIES[key] = _build(env, kind, runs)
     return _rollout(env, policy, kind, task, rollout)
 
 
-def _evaluate_in_processes(env: str, policies: Sequence[str], tasks: list[str], runs: dict, rollout: dict,
+def _evaluate_in_processes(env: str, policies: Sequence[str], tasks: list[str], runs_of: dict[str, dict], rollout: dict,
                            workers: int, on_policy: Callable[[str, list[str]], None] | None,
                            on_task: Callable[[EvalResult], None] | None = None) -> list[EvalResult]:
     """Every (policy, task) as one job over ``workers`` spawned processes, merged in the sequential order."""
@@ -224,7 +283,10 @@ def _evaluate_in_processes(env: str, policies: Sequence[str], tasks: list[str], 
     from concurrent.futures.process import BrokenProcessPool
 
     for kind in policies:  # a missing or damaged run fails here, with its one-line error, before any process starts
-        _build(env, kind, runs)
+        for task in tasks:
+            _check(env, kind, runs_of[task], task)
+        for runs in {_runs_key(r): r for r in runs_of.values()}.values():
+            _build(env, kind, runs)
     with ProcessPoolExecutor(max_workers=min(workers, len(policies) * len(tasks)) or 1,
                              mp_context=mp.get_context("spawn"), initializer=_init_worker) as pool:
         jobs = {}
@@ -232,7 +294,7 @@ def _evaluate_in_processes(env: str, policies: Sequence[str], tasks: list[str], 
             if on_policy:
                 on_policy(kind, tasks)
             for task in tasks:
-                jobs[kind, task] = pool.submit(_worker_rollout, env, kind, task, runs, rollout)
+                jobs[kind, task] = pool.submit(_worker_rollout, env, kind, task, runs_of[task], rollout)
                 if on_task:
                     jobs[kind, task].add_done_callback(lambda job: job.exception() or on_task(job.result()))
         try:

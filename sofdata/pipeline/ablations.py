@@ -279,8 +279,10 @@ def run_ablations(base: PipelineRun) -> AblationTable:
     """Run every variant of ``base.spec['ablations']`` (``base`` has run), then write the table."""
     base_state, base_prints = base.load_state(), base.fingerprints()
     rows = []
+    env = (base.spec["stages"].get("evaluate") or {}).get("env", "metaworld")
+    paper = PAPER if env == "metaworld" else {}  # the paper's figures are MetaWorld's
     for method, result in _results(base.run_dir("eval")).items():
-        rows.append(_fill(AblationRow("pipeline", method, description="the pipeline itself", paper=PAPER.get(method, ""),
+        rows.append(_fill(AblationRow("pipeline", method, description="the pipeline itself", paper=paper.get(method, ""),
                                       seconds=sum((base_state.get(s) or {}).get("seconds", 0) for s in base.stages())),
                           result))
     failures = []

@@ -113,6 +113,10 @@ class PipelineRun:
         """The stages whose products ``stage`` reads (default: the one before it)."""
         if stage == "train-bc" and self.options(stage).get("pseudo_label"):
             return ("train-flow2action",)  # BC with pseudo-labels reads Flow2Action's labeler
+        if stage == "train-flow2action" and self.options(stage).get("inputs", "recon") != "policy":
+            # on the store's flow or the tokenizer's reconstruction of it, Flow2Action reads no skill policy: a new
+            # policy (another arm's, issue 44's topline) leaves its runs valid
+            return ("tokenize",)
         return PARENTS.get(stage, ())
 
     # fingerprints ----------------------------------------------------------
@@ -365,6 +369,24 @@ def _tokenize(run: PipelineRun, opts: dict[str, Any], _state: dict[str, Any]) ->
     return {"version": report.version, "encoded": len(report.computed), "segments": report.segments}
 
 
+def _embodiment(opts: dict[str, Any]) -> dict[str, Any]:
+    """A training stage's arm selection (``embodiment``: a robot, or a list of robots trained on as one mix)."""
+    return {"embodiment": opts["embodiment"]} if opts.get("embodiment") else {}
+
+
+def f2a_arms(spec: dict[str, Any]) -> list[str] | None:
+    """The arms train-flow2action trains one run each for (its ``arms``), else None (one run)."""
+    arms = ((spec.get("stages") or {}).get("train-flow2action") or {}).get("arms")
+    return list(arms) if arms else None
+
+
+def flow2action_runs(run: PipelineRun, seed: int | None) -> Path | dict[str, Path]:
+    """The Flow2Action run(s) of a seed: ``runs/flow2action[/seed-k]``, or with ``arms`` one folder per arm in it."""
+    base = run.run_dir("flow2action", seed)
+    arms = f2a_arms(run.spec)
+    return {a: base / a.lower() for a in arms} if arms else base
+
+
 def _train_policy(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
     from sofdata.policy.skill_gpt import policy_preset
     from sofdata.policy.train import train_policy
@@ -374,7 +396,7 @@ def _train_policy(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any])
                                                      "plan_weight", "plan_steps")}
         res = train_policy(run.store, _fresh_dir(out), policy_preset(opts.get("preset", "paper"), **overrides),
                            skills=state.get("tokenize", {}).get("summary", {}).get("version"),
-                           **_training_common(opts, seed))
+                           **_training_common(opts, seed), **_embodiment(opts))
         return {k: res.report[k] for k in ("steps", "val_nll", "val_token_acc", "val_lead_token_acc", "val_plan_l1",
                                            "seconds")
                 if k in res.report}
@@ -392,14 +414,31 @@ def _train_flow2action(run: PipelineRun, opts: dict[str, Any], state: dict[str, 
                  "pseudo_label": opts.get("pseudo_label", False),
                  "task_embedding": opts.get("task_embedding", "none"), **_shift(opts), **_given(opts, "decoding")}
 
-    def work(out: Path, seed: int | None) -> dict[str, Any]:
+    arms = f2a_arms(run.spec)
+    if arms and opts.get("embodiment"):
+        raise ConfigError("train-flow2action: set arms (one run per arm) or embodiment (one run), not both")
+
+    def train(out: Path, seed: int | None, embodiment: Any) -> dict[str, Any]:
         res = train_flow2action(run.store, _fresh_dir(out), f2a_preset(opts.get("preset", "paper"), **overrides),
                                 tokenizer=run.run_dir("tokenizer"), **_training_common(opts, seed),
-                                policy_run=run.run_dir("policy", seed) if overrides["inputs"] == "policy" else None)
+                                policy_run=run.run_dir("policy", seed) if overrides["inputs"] == "policy" else None,
+                                embodiment=embodiment)
         return {k: res.report.get(k) for k in ("steps", "val_mse", "val_zero_mse", "val_mae", "labeled_episodes",
                                                "seconds")}
 
-    return run.per_seed("train-flow2action", "flow2action", state, work)
+    if not arms:
+        return run.per_seed("train-flow2action", "flow2action", state,
+                            lambda out, seed: train(out, seed, opts.get("embodiment")))
+
+    def per_arm(out: Path, seed: int | None) -> dict[str, Any]:
+        summary = {}
+        for arm in arms:
+            run.say(f"[train-flow2action] {arm}")
+            summary[arm] = train(out / arm.lower(), seed, arm)
+        return summary
+
+    return run.per_seed("train-flow2action", "flow2action", state, per_arm,
+                        done=lambda out: all(has_checkpoint(out / a.lower()) for a in arms))
 
 
 def _train_bc(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> dict[str, Any]:
@@ -409,12 +448,15 @@ def _train_bc(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         overrides = {**_shift(opts), **_given(opts, "dim", "vision_width")}
         # pseudo_label (VPT's recipe): the labeler that train-flow2action's pseudo_label trained for this seed
+        if opts.get("pseudo_label") and f2a_arms(run.spec):
+            raise ConfigError("train-bc pseudo_label reads one Flow2Action labeler; train-flow2action has arms "
+                              "(one per arm): set train-flow2action.embodiment instead")
         labeler = run.run_dir("flow2action", seed) / "labeler" if opts.get("pseudo_label") else None
         if labeler is not None and not (labeler / "report.json").is_file():
             raise ConfigError(f"train-bc pseudo_label: no finished labeler in {labeler} (train-flow2action with "
                               "pseudo_label: true trains it)")
         res = train_bc(run.store, _fresh_dir(out), bc_preset(opts.get("preset", "paper"), **overrides),
-                       pseudo_labeler=labeler, **_training_common(opts, seed))
+                       pseudo_labeler=labeler, **_training_common(opts, seed), **_embodiment(opts))
         return {k: res.report[k] for k in ("steps", "val_mse", "pseudo_labeled_episodes", "seconds") if k in res.report}
 
     return run.per_seed("train-bc", "bc", state, work)
@@ -456,12 +498,23 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
     from sofdata.sim.metaworld_env import PAPER_TASKS
 
     env = opts.get("env", "metaworld")
-    libero = env == "libero"
-    # Default: the tasks the pipeline's MetaWorld (or LIBERO-sim) sources were generated for.
-    source_tasks = [t for src in run.spec["sources"] if src["kind"] == ("libero-sim" if libero else "metaworld")
-                    for t in src.get("options", {}).get("tasks", [] if libero else PAPER_TASKS) or []]
-    tasks = opts.get("tasks") or list(dict.fromkeys(source_tasks)) or (None if libero else list(PAPER_TASKS))
-    episodes = opts.get("episodes", None if libero else 25)
+    libero, robosuite = env == "libero", env == "robosuite"
+    # Default: the tasks the pipeline's MetaWorld (or LIBERO-sim, robosuite-sim) sources were generated for.
+    kind = {"libero": "libero-sim", "robosuite": "robosuite-sim"}.get(env, "metaworld")
+    sim_sources = [src.get("options", {}) for src in run.spec["sources"] if src["kind"] == kind]
+    source_tasks = [t for o in sim_sources for t in o.get("tasks", [] if libero or robosuite else PAPER_TASKS) or []]
+    tasks = opts.get("tasks") or list(dict.fromkeys(source_tasks)) or (None if libero or robosuite
+                                                                        else list(PAPER_TASKS))
+    episodes = opts.get("episodes", None if libero else 10 if robosuite else 25)
+    robots = None
+    if robosuite:  # default: every arm of the sources, at their frame size and camera
+        def listed(value: Any) -> list[str]:
+            return [r for r in (value.split(",") if isinstance(value, str) else value or []) if r]
+
+        robots = opts.get("robots") or list(dict.fromkeys(r for o in sim_sources for r in listed(o.get("robots"))
+                                                          or ["Panda"]))
+        opts = {"size": next((o["size"] for o in sim_sources if "size" in o), 64),
+                "camera": next((o["camera"] for o in sim_sources if "camera" in o), "agentview"), **opts}
     assets = opts.get("assets") or next((src.get("options", {}).get("assets") for src in run.spec["sources"]
                                          if src["kind"] == "libero-sim" and src.get("options", {}).get("assets")), None)
     libero_assets = Path(assets) if assets else None
@@ -473,10 +526,11 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
     def work(out: Path, seed: int | None) -> dict[str, Any]:
         ev = evaluate(opts.get("policies", ["sof", "bc"]), out if seed is None else _fresh_dir(out), tasks=tasks,
                       episodes=episodes, tokenizer=run.run_dir("tokenizer"), policy_run=run.run_dir("policy", seed),
-                      flow2action=run.run_dir("flow2action", seed), bc_run=run.run_dir("bc", seed), device="auto",
+                      flow2action=flow2action_runs(run, seed), bc_run=run.run_dir("bc", seed), device="auto",
                       execute_steps=opts.get("execute_steps"), decoding=opts.get("decoding", "greedy"),
                       camera=opts.get("camera", "agentview" if libero else "corner"), size=opts.get("size", 128),
-                      max_steps=opts.get("max_steps", None if libero else 500), videos=opts.get("videos", 1),
+                      max_steps=opts.get("max_steps", None if libero or robosuite else 500),
+                      videos=opts.get("videos", 1), robots=robots,
                       skill2action=run.run_dir("skill2action", seed), idm=run.run_dir("idm", seed),
                       env=env, suite=opts.get("suite", "libero_goal"), init_states=opts.get("init_states", 50),
                       libero_assets=libero_assets, workers=workers, libero_render=render,

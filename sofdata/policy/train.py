@@ -16,6 +16,8 @@ import torch.nn.functional as F
 from sofdata.errors import ConfigError, ProductError
 from sofdata.policy.augment import random_shift
 from sofdata.policy.bc import BCConfig, BCPolicyNet
+from sofdata.policy.embodiment import record as embodiment_record
+from sofdata.policy.embodiment import robot_of, select_embodiment
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig, check_config
 from sofdata.policy.pseudo_labels import join, label_episodes
 from sofdata.policy.recon_plans import (
@@ -82,7 +84,9 @@ def load_tokens(eps: list[Episode], version: str, flow: str, image_size: int, ta
 def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: str | None = None, steps: int = 1000,
                  seed: int = 0, device: str = "auto", resume: bool = False, precision: str = "fp32",
                  on_log: LogFn | None = None, stop_after: int | None = None,
-                 checkpoint: Cadence | None = None) -> RunResult:
+                 checkpoint: Cadence | None = None, embodiment: str | list[str] | None = None) -> RunResult:
+    """The skill policy on the episodes with skill version ``skills`` (``embodiment``: those of these arms only;
+    it reads no actions, so several arms mix freely)."""
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume)
     store = open_store(store_path)
@@ -92,6 +96,7 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
     eps = [ep for ep in store.episodes() if ep.has_product("skills", version)]
     if not eps:
         raise ProductError(f"no episode has skill version {version!r}; run `sofdata tokenize`")
+    eps = select_embodiment(eps, embodiment, what="the skill policy", actions=False, where=str(store.root))
     tasks, languages = task_names(eps)
     train_ids, val_ids = split_episodes(eps, 0.1, seed)
     by_id = {e.id: e for e in eps}
@@ -134,7 +139,7 @@ def train_policy(store_path: Any, out_dir: Path, cfg: PolicyConfig, *, skills: s
         return out
 
     lineage = {"store": str(store.root), "skills": version, "flow": record["flow"], "tokenizer": record["tokenizer"],
-               "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
+               "embodiment": embodiment_record(eps), "tasks": tasks, "languages": languages, "train_episodes": train_ids, "val_episodes": val_ids}
     return run_training_stage(
         "policy", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,
         seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, checkpoint=checkpoint, stop_after=stop_after,
@@ -291,7 +296,10 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> 
 def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *, flow: str | None = None,
                       tokenizer: Path | None = None, steps: int = 1000, seed: int = 0, device: str = "auto",
                       resume: bool = False, precision: str = "fp32", on_log: LogFn | None = None,
-                      checkpoint: Cadence | None = None, policy_run: Path | None = None) -> RunResult:
+                      checkpoint: Cadence | None = None, policy_run: Path | None = None,
+                      embodiment: str | list[str] | None = None) -> RunResult:
+    """Flow2Action on the labeled episodes with flow (``embodiment``: of these arms; needed where they come from
+    several, see ``policy.embodiment``)."""
     out_dir = Path(out_dir)
     check_config(cfg)  # before any data is read
     check_fresh(out_dir, resume)
@@ -302,7 +310,8 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         cfg = replace(cfg, horizon=tc["horizon"], resolution=tc["resolution"], flow_scale=tc["flow_scale"])
         flow = flow or tok["data"]["flow"]
     version = store.resolve_product("flow", flow)
-    eps = labeled_episodes(store, version)
+    eps = select_embodiment(labeled_episodes(store, version), embodiment, what="Flow2Action", actions=True,
+                            where=str(store.root))
     # the task ids of the samples, BC's way of naming them: only a task_embedding reads them (the paper's
     # Flow2Action is task-agnostic: it may pseudo-label tasks no labeled episode shows)
     tasks, languages = task_names(eps) if cfg.task_embedding != "none" else ([], [])
@@ -315,8 +324,8 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
     unlabeled: list[Episode] = []
     if cfg.pseudo_label:
         labeler, extra = _pseudo_labeler(store_path, out_dir / "labeler", cfg, version, tokenizer, steps, seed,
-                                         device, precision, val_ids)
-        unlabeled = action_free(store, version)
+                                         device, precision, val_ids, embodiment)
+        unlabeled = same_arms(action_free(store, version), eps)
         if tasks:
             check_tasks_known(unlabeled, tasks)
         train = with_pseudo_labeled(train, unlabeled, labeler, version, version, cfg.resolution,
@@ -371,6 +380,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
         return {"mse": masked_mse(pred, act, mask).item(), "mae": mae.item(), "zero_mse": zero.item()}
 
     lineage = {"store": str(store.root), "flow": version, "tokenizer": str(tokenizer) if tokenizer else None,
+               "embodiment": embodiment_record(eps),
                **({"policy": str(policy_run)} if cfg.inputs == "policy" else {}),
                **({"pseudo_labeler": str(out_dir / "labeler"), "pseudo_labeled_episodes": [e.id for e in unlabeled]}
                   if cfg.pseudo_label else {}),
@@ -385,6 +395,12 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
 def action_free(store, flow: str) -> list[Episode]:
     """The episodes without actions that have ``flow``: what a pseudo-labeler can label."""
     return [ep for ep in store.episodes() if not ep.has_actions and ep.has_product("flow", flow)]
+
+
+def same_arms(unlabeled: list[Episode], labeled: list[Episode]) -> list[Episode]:
+    """The action-free episodes of the arms the labeled ones come from (a pseudo-labeler labels its own arm)."""
+    arms = {robot_of(e) for e in labeled}
+    return [e for e in unlabeled if robot_of(e) in arms]
 
 
 def check_tasks_known(unlabeled: list[Episode], tasks: list[str]) -> None:
@@ -404,14 +420,14 @@ def with_pseudo_labeled(train: ActionData, unlabeled: list[Episode], labeler: Fl
 
 
 def _pseudo_labeler(store_path: Any, out: Path, cfg: Flow2ActionConfig, flow: str, tokenizer: Path | None,
-                    steps: int, seed: int, device: str, precision: str,
-                    val_ids: list[str]) -> tuple[Flow2Action, dict[str, Any]]:
+                    steps: int, seed: int, device: str, precision: str, val_ids: list[str],
+                    embodiment: str | list[str] | None = None) -> tuple[Flow2Action, dict[str, Any]]:
     """The labeler of ``pseudo_label``: Flow2Action on the store's flow, same sizes, steps, seed and split (its
     validation episodes are Flow2Action's). A finished one in ``out`` is reused; an interrupted one resumed."""
     want = replace(cfg, inputs="flow", pseudo_label=False, task_embedding="none", decoding="greedy")
     if not (out / "report.json").is_file():
         train_flow2action(store_path, out, want, flow=flow, tokenizer=tokenizer, steps=steps, seed=seed,
-                          device=device, precision=precision, resume=has_checkpoint(out))
+                          device=device, precision=precision, resume=has_checkpoint(out), embodiment=embodiment)
     labeler, ckpt = load_flow2action(out, device)
     report = json.loads((out / "report.json").read_text())
     # a labeler left by an earlier run of other settings is not reused (flow_scale: set from the data without a
@@ -456,14 +472,14 @@ def bc_batch(data: ActionData, rows: np.ndarray, chunk: int, device: torch.devic
 def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000, seed: int = 0,
              device: str = "auto", resume: bool = False, precision: str = "fp32",
              on_log: LogFn | None = None, checkpoint: Cadence | None = None,
-             pseudo_labeler: Path | None = None) -> RunResult:
+             pseudo_labeler: Path | None = None, embodiment: str | list[str] | None = None) -> RunResult:
     """BC on the action-labeled episodes; with ``pseudo_labeler`` (a Flow2Action run trained on the store's
     flow, such as a ``pseudo_label`` run's ``labeler``) also on the action-free episodes with that flow, their
     actions inferred by it (VPT's recipe; validation stays on held-out labeled episodes)."""
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume)
     store = open_store(store_path)
-    eps = labeled_episodes(store, None)
+    eps = select_embodiment(labeled_episodes(store, None), embodiment, what="BC", actions=True, where=str(store.root))
     tasks, languages = task_names(eps)
     train, val, train_ids, val_ids = split_actions(eps, None, 0, cfg.image_size, tasks, seed)
     cfg = replace(cfg, action_dim=int(train.actions[0].shape[1]))
@@ -476,7 +492,7 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
         if set(ckpt["data"]["train_episodes"]) & set(val_ids):
             raise ConfigError(f"{pseudo_labeler} was trained on BC's validation episodes (another seed's split)")
         flow = ckpt["data"]["flow"]
-        unlabeled = action_free(store, flow)
+        unlabeled = same_arms(action_free(store, flow), eps)
         check_tasks_known(unlabeled, tasks)
         train = with_pseudo_labeled(train, unlabeled, labeler, flow, None, 0, cfg.image_size, tasks)
         extra = {"pseudo_labeled_episodes": len(unlabeled), "pseudo_labeler": str(pseudo_labeler)}
@@ -498,7 +514,7 @@ def train_bc(store_path: Any, out_dir: Path, cfg: BCConfig, *, steps: int = 1000
         img, tid, act, mask = bc_batch(val, vrows, cfg.chunk, dev)
         return {"mse": masked_mse(m(img, tid), act, mask).item()}
 
-    lineage = {"store": str(store.root), "tasks": tasks, "languages": languages,
+    lineage = {"store": str(store.root), "embodiment": embodiment_record(eps), "tasks": tasks, "languages": languages,
                "train_episodes": train_ids, "val_episodes": val_ids, **extra}
     return run_training_stage(
         "bc", out_dir, cfg, model, loss, evaluate, len(train.samples), lineage, steps=steps,

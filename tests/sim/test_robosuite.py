@@ -18,21 +18,6 @@ def sawyer():
     env.close()
 
 
-@pytest.fixture(scope="module")
-def arms_store(tmp_path_factory):
-    """One scripted Lift episode per arm (Panda, Sawyer), through the CLI, 32x32."""
-    from typer.testing import CliRunner
-
-    from sofdata.cli.app import app
-
-    store = tmp_path_factory.mktemp("rs") / "rs.zarr"
-    r = CliRunner().invoke(app, ["ingest", "robosuite-sim", "--store", str(store), "--robot", "Panda,Sawyer",
-                                 "--tasks", "Lift", "--episodes", "1", "--labeled", "1", "--size", "32"])
-    assert r.exit_code == 0, r.output
-    assert "2 episode(s) written" in r.output
-    return store
-
-
 def test_sawyer_compiles_with_its_head_meshes_as_shells_and_keeps_its_inertia(sawyer):
     """MuJoCo 3.3 refuses the Sawyer's open head meshes as volumes; as shells they compile, and being
     visual-only (inertiagrouprange 0 0, the head's own <inertial>), the head's mass and inertia are the file's."""
