@@ -386,8 +386,9 @@ def bench_scale_episodes_cmd(
     size: Annotated[int, typer.Option(help="Frame size (square).", min=16, max=512)] = 32,
     profile: Annotated[bool, typer.Option("--profile", help="Add each stage's top functions (cProfile).")] = False,
     top: Annotated[int, typer.Option(help="Functions listed per stage with --profile.", min=1, max=200)] = 12,
-    compare_index: Annotated[bool, typer.Option("--compare-index", help="Then time the reading stages with the "
-                                                "metadata index off and on, interleaved (best of --repeats).")] = False,
+    compare_index: Annotated[bool, typer.Option("--compare-index", help="Then time every stage on fresh stores "
+                                                "with the episode index off, on (checked) and trusted, interleaved "
+                                                "(best of --repeats).")] = False,
     repeats: Annotated[int, typer.Option(help="Interleaved repeats of --compare-index / --compare-layouts.",
                                          min=1, max=20)] = 2,
     compare_layouts: Annotated[bool, typer.Option("--compare-layouts", help="Then time ingest, its rerun, inspect, "
@@ -425,10 +426,12 @@ def bench_scale_episodes_cmd(
         out.print(f"{name:14s} {row.seconds:9.2f} {row.ms_per_episode:11.2f} {row.file_ops_per_episode:12.1f} "
                   f"{files:>9s}  {ops}", markup=False, highlight=False)
     for name, ab in r.index_ab.items():
-        off, on = ab["off"], ab["on"]
-        out.print(f"{name:14s} metadata index off {off['ms_per_episode']:8.3f} ms/ep {off['file_ops_per_episode']:6.1f} "
-                  f"ops/ep; on {on['ms_per_episode']:8.3f} ms/ep {on['file_ops_per_episode']:6.1f} ops/ep; "
-                  f"off/on {ab['off_over_on']:.2f}x", markup=False, highlight=False)
+        off, on, trust = ab["off"], ab["on"], ab["trust"]
+        out.print(f"{name:14s} episode index off {off['ms_per_episode']:8.3f} ms/ep {off['file_ops_per_episode']:6.1f} "
+                  f"ops/ep; on {on['ms_per_episode']:8.3f} ms/ep {on['file_ops_per_episode']:6.1f} ops/ep "
+                  f"({ab['off_over_on']:.2f}x); trust {trust['ms_per_episode']:8.3f} ms/ep "
+                  f"{trust['file_ops_per_episode']:6.1f} ops/ep ({ab['off_over_trust']:.2f}x)",
+                  markup=False, highlight=False)
     for name, row in r.stages.items():
         if row.profile:
             out.print(f"profile of {name}:", markup=False, highlight=False)
