@@ -1,13 +1,9 @@
-# The paper's cross-embodiment setting (a) on robosuite (issue 44): one skill space from the videos of two arms
-# (Franka Panda and Sawyer, scripted, same tasks, same OSC_POSE controller at 20 Hz), the skill policy trained on
-# the Panda's episodes only, evaluated on both arms, each driven by its own Flow2Action (trained on that arm's
-# labeled episodes). Beside it: the topline (the ablation `topline`: the skill policy trained on both arms' videos,
-# the same tokenizer and Flow2Actions) and BC trained on the Panda's labeled episodes (on the Sawyer it runs the
-# Panda's actions: the baseline the transfer is compared with). 20 episodes per (arm, task), 5 of them
-# action-labeled, 64x64 agentview frames, tiny presets, 3 training seeds, 10 seeded rollouts per (arm, task).
+# Cross-embodiment setting (a) on robosuite (issue 44): one skill space from the videos of two arms (Panda, Sawyer;
+# scripted Lift and Stack, 20 episodes per arm and task, 5 labeled, 64x64), the skill policy trained on the Panda's
+# episodes only, evaluated on both arms, each driven by its own Flow2Action; beside it the `topline` ablation (skill
+# policy on both arms) and BC on the Panda's labeled episodes. Tiny presets, 3 seeds, 10 rollouts per (arm, task).
 #   sofdata run cross-embodiment-a        (extra sofdata[libero] brings robosuite 1.4)
-# Results: runs/cross-embodiment-a/ablations.md (rows sof, bc and topline; a column per arm/task) and
-# eval/results.md; docs/results/robosuite.md says what was measured.
+# Table: runs/cross-embodiment-a/ablations.md; what was measured: docs/results/robosuite.md.
 name: cross-embodiment-a
 description: skill policy on the Panda's videos, evaluated on Panda and Sawyer with each arm's Flow2Action
 store: data/cross-embodiment-a.zarr

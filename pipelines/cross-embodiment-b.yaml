@@ -1,12 +1,9 @@
-# The paper's cross-embodiment setting (b) on robosuite (issue 44): the tasks split between the arms, the paper's
-# split (set A on the Sawyer, set B on the Panda) mapped to robosuite's scripted tasks so that each arm has one
-# pick-and-lift task and one pick-and-place-in-a-bin task: Sawyer {Lift, PickPlaceCan}, Panda {Stack,
-# PickPlaceMilk}. One skill space and one skill policy from every video of both arms; each arm's Flow2Action
-# learns from its own labeled episodes (its own tasks only); every (arm, task) is evaluated, so each arm is also
-# rolled out on the two tasks only the other arm showed. BC is trained on both arms' labeled episodes (chosen
-# explicitly: embodiment Panda,Sawyer), the only BC that knows every task. 20 episodes per (arm, task), 5
-# labeled, 64x64, tiny presets, 10 seeded rollouts per (arm, task).
+# Cross-embodiment setting (b) on robosuite (issue 44): the tasks split between the arms, the paper's split mapped to
+# scripted tasks (Sawyer: Lift, PickPlaceCan; Panda: Stack, PickPlaceMilk); one skill policy on every video, each
+# arm's Flow2Action on its own tasks' labeled episodes, BC on both arms' (chosen explicitly); every (arm, task) is
+# evaluated. 20 episodes per (arm, task), 5 labeled, 64x64, tiny presets, 10 rollouts per (arm, task).
 #   sofdata run cross-embodiment-b        (more seeds: --set 'seeds=[0,1,2]')
+# Why these tasks, what was measured: docs/results/robosuite.md.
 name: cross-embodiment-b
 description: disjoint task sets per arm (Sawyer Lift + PickPlaceCan, Panda Stack + PickPlaceMilk), every (arm, task)
 store: data/cross-embodiment-b.zarr
