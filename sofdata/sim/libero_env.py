@@ -469,7 +469,8 @@ class LiberoTask:
             ctx.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
             ctx.cam.fixedcamid = sim.model.camera_name2id(camera)
             key = (ctx, camera, side)
-            if self._cull is None or self._cull[0] != key:
+            if self._cull is None or self._cull[0] != key or not self._cull[1].same_fixed_poses():
+                # a reset places the fixtures anew (the model's body poses): what they hide is found again
                 cull = ViewCull(sim.model._model, ctx.vopt)
                 cull.find_static_hidden(ctx, sim.data._data, ctx.cam.fixedcamid, viewport)
                 self._cull = (key, cull)

@@ -169,6 +169,7 @@ class ViewCull:
         self.usable = self.off_group is not None and len(self.geoms) > 0 and not (
             model.nlight and np.any(model.light_castshadow))
         self.static_hidden = np.zeros(0, dtype=np.int64)  # set by find_static_hidden
+        self._poses: tuple[np.ndarray, ...] | None = None  # the model poses it was found for
         corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
         if len(self.geoms):
             aabb = model.geom_aabb[self.geoms]  # centre (3) and half sizes (3) in the geom's frame
@@ -204,6 +205,7 @@ class ViewCull:
 
         m = self.model
         self.static_hidden = np.zeros(0, dtype=np.int64)
+        self._poses = self._fixed_poses()
         if not self.usable:
             return self.static_hidden
         fixed = m.body_weldid[m.geom_bodyid] == 0
@@ -239,6 +241,17 @@ class ViewCull:
         hidden = np.array(sorted(candidates - shown), dtype=np.int64)
         self.static_hidden = hidden[np.isin(hidden, self.geoms)]  # meshes only (the rest costs little)
         return self.static_hidden
+
+    def _fixed_poses(self) -> tuple[np.ndarray, ...]:
+        m = self.model
+        return (m.body_pos.copy(), m.body_quat.copy(), m.geom_pos.copy(), m.geom_quat.copy(), m.cam_pos.copy(),
+                m.cam_quat.copy())
+
+    def same_fixed_poses(self) -> bool:
+        """Whether the model's body, geom and camera poses are those ``static_hidden`` was found for (LIBERO's
+        reset moves the fixtures by changing them)."""
+        now = self._fixed_poses()
+        return self._poses is not None and all(np.array_equal(a, b) for a, b in zip(self._poses, now))
 
     def update_scene(self, ctx, data, camera_id: int, aspect: float) -> int:
         """``mjv_updateScene`` of robosuite's render context without the hidden geoms; -> how many."""

@@ -201,6 +201,16 @@ def test_view_culling_leaves_every_stored_frame_bit_identical(lean_env):
         env.render_options = culled
     assert min(left_out) > 0  # it did leave geoms out: the Panda's links above the image, its hidden base
     assert len(env._cull[1].static_hidden) > 0
+    # another placement moves the fixtures (the model's body poses): what they hide is found again
+    before = env._cull[1]
+    env.reset(seed=1)
+    a = env.render_raw()
+    assert env._cull[1] is not before
+    env.render_options = plain
+    try:
+        np.testing.assert_array_equal(a, env.render_raw())
+    finally:
+        env.render_options = culled
 
 
 CHILD = """
