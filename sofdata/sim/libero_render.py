@@ -208,7 +208,8 @@ class ViewCull:
         self._poses = self._fixed_poses()
         if not self.usable:
             return self.static_hidden
-        fixed = m.body_weldid[m.geom_bodyid] == 0
+        body = m.geom_bodyid
+        fixed = (m.body_weldid[body] == 0) & (m.body_mocapid[m.body_rootid[body]] < 0)  # mocap bodies move too
         drawn = np.array([0 <= gr < len(ctx.vopt.geomgroup) and bool(ctx.vopt.geomgroup[gr]) for gr in m.geom_group])
         scn = ctx.scn
 
