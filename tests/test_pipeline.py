@@ -172,6 +172,11 @@ def test_seed_aggregate_mean_and_standard_error(tmp_path):
     md = to_markdown([res])
     assert "| sof (3 seeds) | 0.80 ± 0.12 | 0.80 ± 0.12 | **0.80 ± 0.00** |" in md
     assert "| sof (paper) | 0.98 ± 0.03 | 0.69 ± 0.06 | — (other tasks) |" in md
+    assert "Paper rows:" in md
+    other = tmp_path / "robosuite.json"  # tasks the paper does not report: no paper rows, no line about them
+    other.write_text(json.dumps([{"method": "sof", "overall": 0.5, "tasks": {"Panda/Lift": {"success_rate": 0.5}}}]))
+    md_other = to_markdown(aggregate([other], [0]))
+    assert "(paper)" not in md_other and "Paper rows" not in md_other
     files[2].write_text(json.dumps([{"method": "sof", "overall": 1.0, "tasks": {"door-open": {"success_rate": 1}}}]))
     with pytest.raises(SofdataError, match="handle-press missing"):
         aggregate(files, [0, 1, 2])

@@ -107,6 +107,7 @@ def to_markdown(results: Sequence[SeededResult], *, paper: bool = True) -> str:
         cells = [f"{r.task(t)[0]:.2f} ± {r.task(t)[1]:.2f}" for t in tasks]
         mean, se = r.overall
         lines.append(f"| {r.method} ({len(r.seeds)} seeds) | " + " | ".join(cells) + f" | **{mean:.2f} ± {se:.2f}** |")
+    paper_rows = 0
     if paper:
         for method in (r.method for r in results):
             ref = PAPER_MT9.get(method)
@@ -116,6 +117,7 @@ def to_markdown(results: Sequence[SeededResult], *, paper: bool = True) -> str:
             overall = (f"{PAPER_MT9_OVERALL[method][0]:.2f} ± {PAPER_MT9_OVERALL[method][1]:.2f}"
                        if set(tasks) == set(ref) else "— (other tasks)")
             lines.append(f"| {method} (paper) | " + " | ".join(cells) + f" | {overall} |")
+            paper_rows += 1
     lines += ["", f"± is the standard error over training seeds ({', '.join(map(str, results[0].seeds))}); "
               "per seed the overall was " + "; ".join(
                   f"{r.method} " + " / ".join(f"{v:.2f}" for v in r.per_seed_overall) for r in results) + "."]
@@ -124,7 +126,7 @@ def to_markdown(results: Sequence[SeededResult], *, paper: bool = True) -> str:
         from sofdata.eval.bench import stuck_rule
 
         lines.append(f"Failed rollouts that ended stuck, all seeds ({stuck_rule()}): " + ", ".join(stuck) + ".")
-    if paper:
+    if paper_rows:
         lines.append("Paper rows: the paper's MetaWorld table (50 videos + 10 labeled demos per task, "
                      "its own seeds and image size).")
     return "\n".join(lines) + "\n"
