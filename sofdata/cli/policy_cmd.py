@@ -18,6 +18,7 @@ from sofdata.cli.common import (
 from sofdata.cli.skills_cmd import (
     CkptEveryOpt,
     CkptMinutesOpt,
+    EmbodimentOpt,
     PrecisionOpt,
     PresetOpt,
     ResumeOpt,
@@ -38,10 +39,6 @@ DimOpt = Annotated[int | None, typer.Option(help="Width of the model after its v
 VisionWidthOpt = Annotated[int | None, typer.Option(help="Channels of the vision encoder's first stage, doubling at "
                                                     "each stage after (default: the preset's; paper 32, tiny 16).",
                                                     min=4)]
-EmbodimentOpt = Annotated[str | None, typer.Option(
-    help="Train on the episodes of this arm only (the robot an episode records, e.g. Panda); comma-separated "
-         "for several. Flow2Action and BC learn actions: where the labeled episodes come from several arms this "
-         "choice is required.")]
 
 
 def _sizes(**sizes: int | None) -> dict[str, int]:

@@ -25,6 +25,10 @@ TokenizerPresetOpt = Annotated[str, typer.Option(help="paper | cpu | tiny (minut
 PresetOpt = Annotated[str, typer.Option(help="paper | tiny (minutes on 2 CPU cores).")]
 StepsOpt = Annotated[int, typer.Option(help="Optimizer steps.", min=1, max=100_000_000)]
 EpochsOpt = Annotated[float | None, typer.Option(help="Train for E passes over the samples instead of --steps.", min=0.001)]
+EmbodimentOpt = Annotated[str | None, typer.Option(
+    help="Train on the episodes of this arm only (the robot an episode records, e.g. Panda); comma-separated "
+         "for several. The tokenizer and the skill policy read no actions and default to every arm; Flow2Action "
+         "and BC learn actions: where the labeled episodes come from several arms this choice is required.")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")]
 CkptEveryOpt = Annotated[int | None, typer.Option(
     "--checkpoint-every", help="Checkpoint every N steps (default: about 10 per run).", min=1)]
@@ -77,6 +81,7 @@ def train_tokenizer_cmd(
     resume: ResumeOpt = False,
     checkpoint_every: CkptEveryOpt = None,
     checkpoint_minutes: CkptMinutesOpt = 10.0,
+    embodiment: EmbodimentOpt = None,
 ) -> None:
     """Train the FSQ skill autoencoder (paper stage 1) on flow segments of a store.
 
@@ -100,6 +105,7 @@ def train_tokenizer_cmd(
     flow = choose_product(store, "flow", flow)
     run = train_tokenizer(store, out, cfg, flow=flow, steps=steps, epochs=epochs, seed=seed, device=device,
                           resume=resume, precision=precision, checkpoint=cadence(checkpoint_every, checkpoint_minutes),
+                          embodiment=embodiment,
                           on_log=log_printer(["train_l1_px", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px",
                                               "val_code_usage", "val_perplexity"]))
     r = run.report

@@ -334,7 +334,8 @@ def _train_tokenizer(run: PipelineRun, opts: dict[str, Any], state: dict[str, An
     if "codebook" in opts:
         overrides["fsq_levels"] = codebook_levels(opts["codebook"])
     res = train_tokenizer(run.store, _fresh_dir(run.run_dir("tokenizer")), preset(opts.get("preset", "paper"), **overrides),
-                          flow=state.get("flow", {}).get("summary", {}).get("version"), **_training_common(opts))
+                          flow=state.get("flow", {}).get("summary", {}).get("version"), **_training_common(opts),
+                          **_embodiment(opts))
     return _tokenizer_summary(run, res.report, ("steps", "val_l1_px", "val_zero_l1_px", "val_mean_l1_px",
                                                 "val_code_usage", "val_perplexity", "seconds"))
 

@@ -107,8 +107,13 @@ def train_tokenizer(
     epochs: float | None = None, seed: int = 0, device: str = "auto", resume: bool = False,
     val_fraction: float = 0.1, precision: str = "fp32", eval_every: int | None = None,
     on_log: Callable[[dict[str, Any]], None] | None = None, stop_after: int | None = None,
-    checkpoint: Cadence | None = None,
+    checkpoint: Cadence | None = None, embodiment: str | list[str] | None = None,
 ) -> TokenizerRun:
+    """The FSQ skill autoencoder on the store's flow segments (``embodiment``: of these arms' episodes only; by
+    default every arm's, the one skill space of several embodiments, see ``policy.embodiment``)."""
+    from sofdata.policy.embodiment import record as embodiment_record
+    from sofdata.policy.embodiment import select_embodiment
+
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume, "a tokenizer run")
     store = open_store(store_path)
@@ -117,6 +122,9 @@ def train_tokenizer(
     check_horizon(store, flow_version, cfg.horizon)
     data = training_segments(store, flow_version, cfg.resolution, cfg.image_size)  # streamed unless SOFDATA_LOADER=memory
     eps = store.episodes(data.episode_ids)
+    if embodiment is not None:
+        eps = select_embodiment(eps, embodiment, what="the tokenizer", actions=False, where=str(store.root))
+        data = data.subset({ep.id for ep in eps})
     train_ids, val_ids = split_episodes(eps, val_fraction, seed)
     train, val = data.subset(set(train_ids)), data.subset(set(val_ids or train_ids))
     if cfg.flow_scale == 1.0:
@@ -145,7 +153,7 @@ def train_tokenizer(
 
     lineage = {"store": str(store.root), "flow": flow_version,
                "flow_record": store.product_version("flow", flow_version).record,
-               "train_episodes": train_ids, "val_episodes": val_ids}
+               "embodiment": embodiment_record(eps), "train_episodes": train_ids, "val_episodes": val_ids}
     run = run_training_stage(
         "tokenizer", out_dir, cfg, model, loss, lambda m: evaluate_tokenizer(m, val, vrows, dev), len(train), lineage,
         steps=steps, seed=seed, precision=precision, device=dev, resume=resume, on_log=on_log, stop_after=stop_after,

@@ -50,6 +50,7 @@ def test_the_tokenizer_and_the_skill_policy_train_on_both_arms(chain):
     store = sofdata.open_store(chain / "rs.zarr")
     tok = data_of(chain / "tok")
     assert {e.split("-")[1] for e in tok["train_episodes"] + tok["val_episodes"]} == {"panda", "sawyer"}
+    assert tok["embodiment"]["robots"] == ["Panda", "Sawyer"]
     report = json.loads((chain / "tok" / "report.json").read_text())
     assert report["steps"] == 2 and np.isfinite(report["val_l1_px"])
     version = store.resolve_product("skills", None)
@@ -88,6 +89,15 @@ def test_embodiment_selects_the_arms_episodes(chain, cli):
         "--embodiment", "panda,Sawyer")
     assert data_of(both)["embodiment"]["robots"] == ["Panda", "Sawyer"]
     assert len(set(data_of(both)["train_episodes"] + data_of(both)["val_episodes"])) == 2
+
+
+def test_the_tokenizer_of_one_arm_reads_only_its_episodes(chain, cli):
+    out = chain / "tok-sawyer"
+    cli("train-tokenizer", "--store", chain / "rs.zarr", "--out", out, "--preset", "tiny", "--steps", "1",
+        "--horizon", "8", "--embodiment", "Sawyer")
+    data = data_of(out)
+    assert data["embodiment"]["robots"] == ["Sawyer"]
+    assert set(data["train_episodes"] + data["val_episodes"]) == {"rs-sawyer-lift-s0.000"}
 
 
 def test_a_flow2action_for_one_arm_refuses_the_others_action_space(chain, cli):
