@@ -164,21 +164,37 @@ skills_app = typer.Typer(help="Look at learned skills.", no_args_is_help=True)
 @handle_errors
 def report_cmd(
     store: StoreOpt,
-    out: Annotated[Path, typer.Option(help="Folder for codebook_usage.png, gallery.png, skills_report.json.")],
+    out: Annotated[Path, typer.Option(help="Folder for codebook_usage.png, gallery.png, token_progress.png, "
+                                           "skills_report.json.")],
     skills: SkillsVersionOpt = None,
     groups: Annotated[int, typer.Option(help="K-means groups.", min=1, max=4096)] = 16,
+    bins: Annotated[int, typer.Option(help="Normalised-time bins of the cross-arm token agreement.",
+                                      min=1, max=10000)] = 20,
 ) -> None:
-    """Codebook usage histogram, K-means over code embeddings, and a gallery of decoded flow plans.
+    """Codebook usage histogram, K-means over code embeddings, a gallery of decoded flow plans and, for a
+    store of several arms, the skill-token progress of each task across the arms.
 
     Writes codebook_usage.png, gallery.png and skills_report.json into `--out`: how often each code is
     used, K-means groups of the code embeddings (`--groups`) and the flow plans the tokenizer decodes
-    for them.
+    for them. Where the episodes come from two or more embodiments, token_progress.png plots, for each
+    task two arms share, every episode's skill tokens (code index) over normalised time, one colour per
+    arm; the JSON's token_progress holds the sequences and the fraction of `--bins` time bins whose
+    token is the same across arms, beside that fraction expected by chance (otherwise it says why there
+    is no figure).
 
     Example:
         sofdata skills report --store data/ros.zarr --out report/
     """
     from sofdata.skills.report import skills_report
 
-    summary = skills_report(store, out, skills=choose_product(store, "skills", skills), groups=groups)
+    summary = skills_report(store, out, skills=choose_product(store, "skills", skills), groups=groups,
+                            progress_bins=bins)
     console.print(f"{summary['skills']}: {summary['codes_used']}/{summary['vocab']} codes used over "
                   f"{summary['segments']} segments, {summary['groups']} groups -> {out}")
+    tp = summary["token_progress"]
+    if tp["figure"]:
+        console.print("token progress: " + "; ".join(
+            f"{task} on {', '.join(t['arms'])}: agreement {t['agreement']:.2f} (chance {t['chance']:.2f})"
+            for task, t in tp["tasks"].items()) + f" -> {out / tp['figure']}")
+    else:
+        console.print(f"token progress: no figure: {tp['reason']}")
