@@ -8,7 +8,8 @@ and every source record: a few file operations per episode and product. The inde
     .index/catalog-episodes.json    {episode id: [inode of its folder, its attrs, stamp of its zarr.json]}
     .index/catalog-<kind>.json      {episode id: [inode of its folder, {version: [lineage, stamp]}]}
                                     (kinds: flow, skills, proxies)
-    .index/catalog-sources.json     {source key: [record, stamp]}
+    .index/catalog-sources.json     {source key: [record, stamp]} (source records: no intent record, see
+                                    ``Store.write_source_record``)
     .index/pending/<token>.json     one intent record per commit (or removal) not folded in yet
     .index/lock                     held (O_EXCL create) by the one process folding records in
 
@@ -136,13 +137,29 @@ def note(root: Path, record: dict[str, Any] | None) -> None:
             drop(root)
         return
     pdir = Path(root) / INDEX_DIR / PENDING
-    payload = json.dumps({**record, "at": time.time()}, separators=(",", ":"), default=str).encode()
+    record["at"] = time.time()
+    payload = json.dumps(record, separators=(",", ":"), allow_nan=True, default=str).encode()
+    record["value"] = json.loads(payload)["value"]  # as a reader of the record gets it (lists, not tuples)
     path = pdir / f"{uuid.uuid4().hex}.json"
     try:
         _write_atomic(path, payload)
     except FileNotFoundError:
         pdir.mkdir(parents=True, exist_ok=True)
         _write_atomic(path, payload)
+    if len(_OWN) < _OWN_MAX:  # this process's own records: folded in without reading them back
+        _OWN[path.name] = record
+
+
+def prepare(record: dict[str, Any]) -> None:
+    """An episode commit's record for this process's catalogs only (``committed``), no intent record: an
+    episode folder is seen by the listing's ``scandir`` whoever committed it, and read from the tree when
+    the catalog has not got it (a writer killed before its stage's end)."""
+    record["at"] = time.time()
+    record["value"] = json.loads(json.dumps(record["value"], allow_nan=True, default=str))
+
+
+_OWN: dict[str, dict[str, Any]] = {}
+_OWN_MAX = 50_000
 
 
 _LIVE: dict[str, weakref.WeakSet] = {}  # store root -> the catalogs of this process (see ``committed``)
@@ -256,6 +273,10 @@ class Catalog:
         for n in names:
             if n in self._records:
                 continue
+            own = _OWN.get(n)
+            if own is not None:
+                fresh[n] = own
+                continue
             try:
                 rec = json.loads((pdir / n).read_bytes())
             except FileNotFoundError:  # folded in meanwhile: the catalog file was replaced first
@@ -317,13 +338,13 @@ class Catalog:
         if what == "episode":
             entries.pop(eid, None)  # the listing reads it again, unless:
             if confirmed and self._listing is not None and eid in self._listing:
-                entries[eid] = [self._listing[eid], rec["value"], stamp, rec.get("bytes")]
+                entries[eid] = [self._listing[eid], rec["value"], stamp]
             return
         entry = entries.get(eid)
         if entry is None:
             return  # listed from the tree when asked
         if confirmed:
-            entry[1][rec["version"]] = [rec["value"], stamp, rec.get("bytes")]
+            entry[1][rec["version"]] = [rec["value"], stamp]
         else:
             entries.pop(eid, None)  # listed again from the tree
 
@@ -430,8 +451,8 @@ class Catalog:
         return versions
 
     def disk_bytes(self) -> int:
-        """Bytes of the committed episodes and their products: from the index (each commit's intent record
-        carries the bytes it commits), walking only the folders it has no figure for."""
+        """Bytes of the committed episodes and their products: from the index, walking only the folders it
+        has no figure for yet (once: the figure is kept in the entry)."""
         total = 0
         base = self.root / "episodes"
         for eid in sorted(self.listing()):
@@ -443,8 +464,7 @@ class Catalog:
             except DamagedDataError as err:  # a damaged episode: its files are counted all the same
                 log.debug("%s", err)
             entry = self._data[EPISODES_SECTION].get(eid)
-            size = entry[3] if entry is not None and len(entry) > 3 else None
-            total += size if isinstance(size, int) else tree_bytes(str(base / eid), skip=PRODUCT_SECTIONS)
+            total += self._size(entry, 3, str(base / eid), EPISODES_SECTION, skip=PRODUCT_SECTIONS)
             for kind in PRODUCT_SECTIONS:
                 kdir = base / eid / kind
                 versions = self.products(eid, kind)
@@ -453,10 +473,22 @@ class Catalog:
                 doc = _file_stamp(kdir / "zarr.json") if versions else None
                 total += doc[1] if doc else 0  # the kind's group document
                 for v in versions:
-                    e = known.get(v)
-                    size = e[2] if e is not None and len(e) > 2 else None
-                    total += size if isinstance(size, int) else tree_bytes(str(kdir / v))
+                    total += self._size(known.get(v), 2, str(kdir / v), kind)
         return total
+
+    def _size(self, entry: list[Any] | None, at: int, folder: str, section: str, skip: tuple[str, ...] = ()) -> int:
+        """The bytes of an indexed folder: the entry's figure, else walked once and kept in the entry (a
+        committed folder does not change; checked mode drops the entry when its document's stamp does)."""
+        size = entry[at] if entry is not None and len(entry) > at else None
+        if isinstance(size, int):
+            return size
+        size = tree_bytes(folder, skip=skip)
+        if entry is not None:
+            del entry[at:]
+            entry.extend([None] * (at - len(entry)))
+            entry.append(size)
+            self._dirty.add(section)
+        return size
 
     def source(self, key: str) -> Any:
         """The record of source ``key`` (None when absent); StoreError when damaged."""
@@ -484,10 +516,12 @@ class Catalog:
         if not self._lock():
             return
         try:
-            for rec in list(self._records.values()):  # the sections the records go to, to fold them in
-                section = {"episode": EPISODES_SECTION, "source": SOURCES_SECTION}.get(rec.get("what"), rec.get("kind"))
-                if section in SECTIONS and section not in self._data:
-                    self._load(section)
+            for rec in list(self._records.values()):  # the sections the records go to, to fold them in (a
+                what = rec.get("what")                   # new episode: it has no products, in every kind)
+                section = {"episode": EPISODES_SECTION, "source": SOURCES_SECTION}.get(what, rec.get("kind"))
+                for name in ((section, *PRODUCT_SECTIONS) if what == "episode" else (section,)):
+                    if name in SECTIONS and name not in self._data:
+                        self._load(name)
             for name in list(self._data):  # another process folded records in since: theirs, ours again
                 if self._stamp(name) != self._stamps.get(name):
                     self._load(name)
@@ -510,6 +544,7 @@ class Catalog:
                     os.unlink(self.dir / PENDING / token)
                 except FileNotFoundError:
                     pass
+                _OWN.pop(token, None)
                 self._records.pop(token, None)
                 self._resolved.discard(token)
         except OSError as err:
@@ -518,18 +553,21 @@ class Catalog:
             self._unlock()
 
     def noted(self, rec: dict[str, Any]) -> None:
-        """This process committed (or removed) what ``rec`` says, after writing its intent record: the
-        loaded sections and the listing take it at once (the record itself is folded in by ``save``)."""
-        if rec.get("what") in ("episode", "product") and self._listing is not None:
+        """This process committed (or removed) what ``rec`` says: the loaded sections and the listing take it
+        at once; the record is kept for the sections loaded later (``save`` folds it in)."""
+        what = rec.get("what")
+        if what == "episode" and self._listing is not None:
             ino = _dir_inode(self.root / "episodes", str(rec["episode"]))
             if ino is None:
                 self._listing.pop(str(rec["episode"]), None)
-            elif rec.get("what") == "episode":
+            else:
                 self._listing[str(rec["episode"])] = ino
-        token = f"noted-{uuid.uuid4().hex}"
-        for name in list(self._data):
-            self._apply(token, rec, only=name)
-        self._resolved.discard(token)
+        token = f"noted-{uuid.uuid4().hex}"  # no file behind it
+        self._records[token] = rec
+        section = {"episode": EPISODES_SECTION, "source": SOURCES_SECTION}.get(what, rec.get("kind"))
+        for name in ((section, *PRODUCT_SECTIONS) if what == "episode" else (section,)):
+            if name in self._data:
+                self._apply(token, rec, only=name)
 
     def _lock(self) -> bool:
         path = self.dir / LOCK

@@ -390,7 +390,6 @@ class Store:
         path = layout.episode_dir(self.root, episode_id)
         if path.is_dir():
             record = {"what": "episode", "episode": episode_id, "stamp": None, "value": None, "busy": None}
-            store_index.note(self.root, record)  # the listing's scandir sees it gone in any case
             trash = self.root / layout.TRASH / f"{episode_id}.deleted.{os.getpid()}.{uuid.uuid4().hex[:8]}"
             trash.parent.mkdir(parents=True, exist_ok=True)
             os.rename(path, trash)  # gone at once, for every reader
@@ -424,19 +423,14 @@ class Store:
 
     def forget_source(self, key: str) -> None:
         """Drop a source record: the next ingest reads that source again."""
-        path = self._source_file(key)
-        if not path.exists():
-            return
-        busy = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:6]}.gone")
-        busy.touch()  # exists until the record is gone: a reader meanwhile reads the tree again later
-        note = {"what": "source", "key": key, "stamp": None, "value": None, "busy": str(busy.relative_to(self.root))}
-        store_index.note(self.root, note)
-        path.unlink(missing_ok=True)
-        busy.unlink()
-        store_index.committed(self.root, note)
+        self._source_file(key).unlink(missing_ok=True)
+        # source records have no intent record: the index's copy is checked against the file's stamp, and
+        # in trust mode a stale copy only makes ingest check the unit's episodes, which are gone here
+        store_index.committed(self.root, {"what": "source", "key": key, "stamp": None, "value": None, "busy": None})
 
     def write_source_record(self, key: str, record: dict[str, Any]) -> None:
-        """Write-then-rename, the episode index told first (its intent record, see ``store/index.py``)."""
+        """Write-then-rename; the episode index of this process takes it (a cache of a cache: a source
+        record only lets ingest skip a unit whose fingerprint and episodes match)."""
         path = self._source_file(key)
         value = {**record, "written_at": time.time()}
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:6]}.tmp")
@@ -445,11 +439,10 @@ class Store:
         except FileNotFoundError:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(value, indent=2, sort_keys=True, default=str))
-        note = {"what": "source", "key": key, "stamp": store_index._file_stamp(tmp),
-                "value": json.loads(json.dumps(value, default=str)), "busy": str(tmp.relative_to(self.root))}
-        store_index.note(self.root, note)
         os.replace(tmp, path)
-        store_index.committed(self.root, note)
+        if self._index is not None or store_index._LIVE:  # this process's catalogs take it (saved at the end)
+            store_index.committed(self.root, {"what": "source", "key": key, "stamp": store_index._file_stamp(path),
+                                              "value": json.loads(json.dumps(value, default=str)), "busy": None})
 
     # products ---------------------------------------------------------
     def product_versions(self, kind: str) -> list[ProductVersion]:

@@ -302,10 +302,12 @@ class _StagedGroup:
         record = None
         if store_index.enabled():
             record = {**self._index_record(), "stamp": store_index._file_stamp(self.path / "zarr.json"),
-                      "value": json.loads(json.dumps(attrs, allow_nan=True, default=str)),
-                      "busy": str(self.path.relative_to(self.root)),
-                      "bytes": store_index.tree_bytes(str(self.path))}
-        store_index.note(self.root, record)
+                      "value": attrs,  # made JSON (as readers of the record see it) by note
+                      "busy": str(self.path.relative_to(self.root))}
+        if record is None or record["what"] != "episode":  # episodes: the listing's scandir sees them anyway
+            store_index.note(self.root, record)
+        elif record is not None:
+            store_index.prepare(record)
         moved = _move_into_place(self.path, final, self.root, overwrite)
         if record is not None:
             store_index.committed(self.root, record)

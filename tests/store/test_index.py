@@ -161,7 +161,8 @@ def test_index_lost_behind_or_stale_gives_the_tree_s_answer(tmp_path, monkeypatc
     _write(other, "e100")
     _flow(other, "e100")
     _flow(other, "e000", version="v2")
-    assert (root / index.INDEX_DIR / "catalog-flow.json").read_bytes() == before and len(_pending(root)) == 3
+    # products have an intent record each; an episode has none (the listing's scandir sees it)
+    assert (root / index.INDEX_DIR / "catalog-flow.json").read_bytes() == before and len(_pending(root)) == 2
     want = _tree_view(root, monkeypatch)
     assert want["e100"] == ("say e100", ("v1",)) and want["e000"][1] == ("v1", "v2")
     assert _view(root) == want and not _pending(root)  # and the listing folded them in
@@ -185,8 +186,8 @@ def test_index_lost_behind_or_stale_gives_the_tree_s_answer(tmp_path, monkeypatc
 
 
 def test_a_commit_killed_around_its_rename_is_never_listed_wrongly(tmp_path, monkeypatch):
-    """The intent record is written before the rename: killed between them (staging left, or gone), the
-    episode or product is not listed; renamed but not folded in, it is."""
+    """A product's intent record is written before its rename: killed between them (staging left, or gone),
+    the product is not listed; nor is an episode killed before its rename; renamed but not folded in, both are."""
     from sofdata.store import writer
 
     store = _store(tmp_path / "s.zarr", 2)
@@ -202,10 +203,10 @@ def test_a_commit_killed_around_its_rename_is_never_listed_wrongly(tmp_path, mon
     with pytest.raises(KeyboardInterrupt):
         _write(store, "e050")
     monkeypatch.setattr(writer, "_move_into_place", real)
-    assert len(_pending(root)) == 2
+    assert len(_pending(root)) == 1  # the product's (an episode has none: the listing's scandir sees it)
     view = _view(root)
     assert "e050" not in view and view["e000"][1] == ("v1",)
-    assert len(_pending(root)) == 2  # their staging folders are there: in flight for all the index knows
+    assert len(_pending(root)) == 1  # its staging folder is there: in flight for all the index knows
     shutil.rmtree(root / layout.STAGING)  # what the next writer does with a dead writer's staging
     view = _view(root)
     assert "e050" not in view and view["e000"][1] == ("v1",)
