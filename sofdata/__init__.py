@@ -21,7 +21,7 @@ that nothing imports ``cli`` and that no two rooms import each other, directly o
     sim/        the simulated MetaWorld environment (used by the metaworld source and eval)
     media/      video writer (mp4 / gif)
     parallel/   the generic Dask runner: maps a stage's per-unit task over units, commits results
-    train/      training machinery: the loop, run folders and checkpoints, presets, DDP, stage tail
+    train/      training machinery: the loop, run folders and checkpoints, presets, DDP, stage tail, embodiments
     store/      the Zarr layout, readers and writers, staleness (is_current), status, frames, schemas
     errors.py   the error root SofdataError and its kinds
 """

@@ -216,7 +216,7 @@ def _runs_key(runs: dict) -> tuple:
 
 
 def _check(env: str, kind: str, runs: dict, task: str) -> None:
-    """robosuite: refuse a run that cannot drive the task's arm (``policy.embodiment``), before any rollout."""
+    """robosuite: refuse a run that cannot drive the task's arm (``train.embodiment``), before any rollout."""
     if env == "robosuite":
         from sofdata.eval.robosuite_bench import arm_task, check_policy_runs
 

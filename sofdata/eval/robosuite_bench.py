@@ -145,7 +145,7 @@ def evaluate_robosuite(
 
 def check_policy_runs(kind: str, robot: str, *, flow2action: Path | None, bc_run: Path | None) -> None:
     """Refuse (one line) a Flow2Action trained for another arm, or a BC of another action space, on ``robot``."""
-    from sofdata.policy.embodiment import check_runs_for
+    from sofdata.train.embodiment import check_runs_for
     from sofdata.sim.robosuite_env import embodiment
 
     if kind in ("sof", "oracle") and flow2action is not None:

@@ -16,8 +16,6 @@ import torch.nn.functional as F
 from sofdata.errors import ConfigError, ProductError
 from sofdata.policy.augment import random_shift
 from sofdata.policy.bc import BCConfig, BCPolicyNet
-from sofdata.policy.embodiment import record as embodiment_record
-from sofdata.policy.embodiment import robot_of, select_embodiment
 from sofdata.policy.flow2action import Flow2Action, Flow2ActionConfig, check_config
 from sofdata.policy.pseudo_labels import join, label_episodes
 from sofdata.policy.recon_plans import (
@@ -39,6 +37,8 @@ from sofdata.skills.sampler import LoaderConfig, is_streamed, prefetching
 from sofdata.skills.segments import resize_flow, split_episodes
 from sofdata.store import Episode, open_store
 from sofdata.store.frames import take_padded
+from sofdata.train.embodiment import record as embodiment_record
+from sofdata.train.embodiment import robot_of, select_embodiment
 from sofdata.train.runs import has_checkpoint, load_checkpoint, load_trained, resolve_device
 from sofdata.train.stage import LogFn, RunResult, check_fresh, run_training_stage
 from sofdata.train.trainer import Cadence
@@ -299,7 +299,7 @@ def train_flow2action(store_path: Any, out_dir: Path, cfg: Flow2ActionConfig, *,
                       checkpoint: Cadence | None = None, policy_run: Path | None = None,
                       embodiment: str | list[str] | None = None) -> RunResult:
     """Flow2Action on the labeled episodes with flow (``embodiment``: of these arms; needed where they come from
-    several, see ``policy.embodiment``)."""
+    several, see ``train.embodiment``)."""
     out_dir = Path(out_dir)
     check_config(cfg)  # before any data is read
     check_fresh(out_dir, resume)

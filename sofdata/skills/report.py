@@ -24,10 +24,10 @@ import numpy as np
 import torch
 
 from sofdata.flow.viz import flow_plan
-from sofdata.policy.embodiment import UNNAMED, robot_of
 from sofdata.skills.tokenize import decode_plan
 from sofdata.skills.train import load_tokenizer
 from sofdata.store import open_store
+from sofdata.train.embodiment import UNNAMED, robot_of
 
 
 def kmeans(x: np.ndarray, k: int, seed: int = 0) -> np.ndarray:

@@ -14,6 +14,8 @@ from sofdata.skills.model import SkillTokenizer, TokenizerConfig
 from sofdata.skills.sampler import prefetching, training_segments
 from sofdata.skills.segments import SegmentData, split_episodes
 from sofdata.store import open_store
+from sofdata.train.embodiment import record as embodiment_record
+from sofdata.train.embodiment import select_embodiment
 from sofdata.train.runs import has_checkpoint, load_checkpoint, load_trained, resolve_device
 from sofdata.train.stage import check_fresh, loop_config, run_training_stage
 from sofdata.train.trainer import Cadence, codebook_warnings, perplexity
@@ -110,10 +112,7 @@ def train_tokenizer(
     checkpoint: Cadence | None = None, embodiment: str | list[str] | None = None,
 ) -> TokenizerRun:
     """The FSQ skill autoencoder on the store's flow segments (``embodiment``: of these arms' episodes only; by
-    default every arm's, the one skill space of several embodiments, see ``policy.embodiment``)."""
-    from sofdata.policy.embodiment import record as embodiment_record
-    from sofdata.policy.embodiment import select_embodiment
-
+    default every arm's, the one skill space of several embodiments, see ``train.embodiment``)."""
     out_dir = Path(out_dir)
     check_fresh(out_dir, resume, "a tokenizer run")
     store = open_store(store_path)
