@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 import os
 import shutil
 import socket
@@ -40,7 +41,7 @@ from sofdata.store.frame_codec import (
     parse_frame_codec,
     source_bytes,
 )
-from sofdata.store.integrity import chunk_record
+from sofdata.store.integrity import RECORD_VERSION, chunk_record
 
 log = logging.getLogger(__name__)
 
@@ -241,21 +242,60 @@ class _StagedGroup:
     def __init__(self, root: Path, name: str) -> None:
         self.root = Path(root)  # the store's root folder
         self.path = self.root / layout.STAGING / _staging_name(name)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._group: zarr.Group | None = None
-        if self.direct:
-            self.path.mkdir()
-            (self.path / "zarr.json").write_bytes(_group_doc({}))
+        # the chunk record's entries of the arrays written here as files (``_note_array``); None once zarr
+        # has written into the group (then ``chunk_record`` reads the staged tree back at commit)
+        self._written: dict[str, dict[str, Any]] | None = {}
+        if self.direct:  # the group's zarr.json is written at commit (or when zarr opens the group)
+            try:
+                os.mkdir(self.path)
+            except FileNotFoundError:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                os.mkdir(self.path)
         else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             self._group = zarr.open_group(str(self.path), mode="w")
+            self._written = None
         self._buffers: dict[str, _ArrayBuffer] = {}
+        self._rows: dict[str, int] = {}  # rows of the arrays ``_write_whole`` wrote as files
         self._done = False
 
     @property
     def group(self) -> zarr.Group:
         if self._group is None:
+            if not (self.path / "zarr.json").exists():
+                (self.path / "zarr.json").write_bytes(_group_doc({}))
             self._group = zarr.open_group(str(self.path), mode="r+")
+            self._written = None  # zarr may write any array of the group: the record is read back at commit
         return self._group
+
+    def _note_array(self, name: str, shape: tuple[int, ...], chunks: tuple[int, ...],
+                    written: set[int] | None = None) -> None:
+        """Enter an array written here, chunked along axis 0 only, in the chunk record: ``num_chunks``
+        chunks in its grid, those of ``written`` stored (None: all of them), the others absent. Its keys
+        are ``c/<i>/0/..``, as ``integrity.chunk_record`` spells them."""
+        if self._written is None:
+            return
+        grid = [math.ceil(s / c) if c else 0 for s, c in zip(shape, chunks, strict=True)]  # as ArrayMeta.grid
+        self._written[name] = {"ndim": len(shape), "num_chunks": math.prod(grid), "written": written}
+
+    def _chunk_record(self) -> dict[str, Any]:
+        """``integrity.chunk_record`` of the staged group, made from what this writer wrote without reading
+        the tree back (it re-read every zarr.json and stat'ed every chunk: ~2 ms of a tiny episode's commit)
+        where every array was written as files here (each array entered by the call that wrote its chunk
+        files, from the chunk indices it wrote); read back from the files where zarr wrote any.
+        tests/store/test_chunk_record.py holds the two equal."""
+        if self._written is None:
+            return chunk_record(self.path)
+        arrays = {}
+        for name in sorted(self._written, key=lambda n: n.split("/")):  # os.walk's sorted depth-first order
+            entry = self._written[name]
+            ndim, n, written = entry["ndim"], entry["num_chunks"], entry["written"]
+            tail = (0,) * (ndim - 1)
+            absent = [] if written is None else \
+                [layout.chunk_key((i, *tail)) for i in range(n) if i not in written]
+            arrays[name] = {"chunks": n, "absent": absent}
+        return {"version": RECORD_VERSION, "arrays": arrays}
 
     def _buffer(self, name: str, chunk_t: int, codec: Any) -> _ArrayBuffer:
         if name not in self._buffers:
@@ -268,9 +308,12 @@ class _StagedGroup:
         if data.ndim and data.size and data.dtype.kind in "iuf" and data.dtype.byteorder in "=<|":
             metadata, doc = _array_metadata(data.shape, data.dtype.str, chunks[0], "numeric")
             array_dir = self.path / name
-            array_dir.mkdir(parents=True, exist_ok=True)
-            (array_dir / "zarr.json").write_bytes(doc)
+            make_dirs(array_dir, self.path)  # top down, once each
+            with open(array_dir / "zarr.json", "wb") as f:
+                f.write(doc)
             if _DirectChunks(array_dir, metadata).write(0, data):
+                self._note_array(name, data.shape, chunks)
+                self._rows[name] = len(data)
                 return
             shutil.rmtree(array_dir)
         arr = self.group.create_array(
@@ -292,7 +335,7 @@ class _StagedGroup:
         for buf in self._buffers.values():
             buf.flush()
         # which chunks were written, so that a reader can tell a lost chunk from a fill-value one
-        attrs = {**attrs, layout.INTEGRITY_KEY: chunk_record(self.path)}
+        attrs = {**attrs, layout.INTEGRITY_KEY: self._chunk_record()}
         if self.direct:
             (self.path / "zarr.json").write_bytes(_group_doc({layout.META_KEY: attrs}))
         else:
@@ -342,6 +385,8 @@ class ImageFrameWriter:
         self.rows = 0
         self.formats: dict[str, int] = {}
         self.applied = str(codec)
+        self.shard_t: int | None = None  # frames per shard once finished (packed)
+        self.chunks_written: int | None = None  # set by finish
 
     def _decide(self, frames: np.ndarray, encoded: list[bytes] | None) -> None:
         if self.codec.is_image:
@@ -385,6 +430,9 @@ class ImageFrameWriter:
         t, h, w = shape
         main = max(self.formats, key=self.formats.get) if self.formats else "png"
         shard_t = self._shards.finish() if self._shards is not None else None
+        self.shard_t = shard_t
+        # chunks written, from chunk 0 on: the shards closed (packed), the frame files (one file per frame)
+        self.chunks_written = self._shards.shards if self._shards is not None else self.rows
         doc = _image_array_doc((t, h, w), main, self.encode_with.quality, self.applied,
                                tuple(sorted(self.formats.items())), shard_t)
         with open(self.dir / "zarr.json", "wb") as f:
@@ -493,6 +541,8 @@ class EpisodeWriter(_StagedGroup):
 
     def _rows_of(self, name: str) -> int | None:
         """Rows of a staged array (None when it was not written), from its zarr.json."""
+        if name in self._rows:
+            return self._rows[name]
         try:
             doc = json.loads((self.path / name / "zarr.json").read_bytes())
         except FileNotFoundError:
@@ -538,6 +588,10 @@ class EpisodeWriter(_StagedGroup):
         self._write_whole(layout.TIMESTAMPS, timestamps, 4096)
         h, w = self._shape  # type: ignore[misc]
         frame_meta = self._images.finish((t, int(h), int(w)))
+        if self._images.mode == "image":
+            shard_t = self._images.shard_t or 1
+            self._note_array(layout.FRAMES, (t, int(h), int(w), 3), (shard_t, int(h), int(w), 3),
+                             None if self._images.chunks_written is None else set(range(self._images.chunks_written)))
         if frame_meta.get("frame_codec", RAW) != RAW:
             require_schema(self.root, layout.SCHEMA_VERSION if frame_meta.get("frame_layout") == layout.PACKED
                            else layout.FILES_SCHEMA_VERSION)
@@ -589,30 +643,48 @@ def _array_metadata(shape: tuple[int, ...], dtype: str, chunk_t: int, compressor
     return array.metadata, array.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
 
 
+_PLANS: dict[int, tuple[Any, tuple]] = {}  # id(metadata) -> (metadata, _DirectChunks._plan(metadata))
+
+
 class _DirectChunks:
     """Writes whole chunks of a zarr v3 array (regular grid, chunked along the first axis only, bytes
     serializer then bytes-to-bytes codecs) into its folder, each encoded by the array's own codec objects
     in this thread: the same files zarr writes, byte for byte, without its asynchronous pipeline (an event
     loop thread and a thread hop per codec and per file: about 1.5 ms of a 2 ms write of 4 flow chunks).
+
+    Each chunk's crc32c (the pipeline's last codec) is computed over the encoded bytes that, with it
+    appended, are the one buffer handed to the file's ``write`` call: the checksum stored is of the bytes
+    on disk. ``written`` holds the chunks written, for the commit's chunk record (``_note_array``).
     """
 
     def __init__(self, array_dir: Path, metadata: Any) -> None:
+        self.dir, self.metadata = array_dir, metadata
+        plan = _PLANS.get(id(metadata))
+        if plan is None or plan[0] is not metadata:
+            if len(_PLANS) > 256:
+                _PLANS.clear()
+            plan = _PLANS[id(metadata)] = (metadata, self._plan(metadata))
+        self.supported, self.codecs, self.chunk_t, self.shape, self.dtype, self.spec, self.tail = plan[1]
+        self.written: set[int] = set()  # indices (along axis 0) of the chunks written
+
+    @staticmethod
+    def _plan(metadata: Any) -> tuple:
+        """What writing chunks of an array of ``metadata`` needs (made once per metadata object: the
+        objects of ``_array_metadata`` are shared by every array of that shape)."""
         from zarr.abc.codec import BytesBytesCodec
         from zarr.codecs import BytesCodec
         from zarr.core.array_spec import ArrayConfig
         from zarr.core.buffer import default_buffer_prototype
 
-        self.dir, self.metadata = array_dir, metadata
         codecs = tuple(metadata.codecs)
         chunks = tuple(metadata.chunk_grid.chunk_shape)
-        self.supported = (bool(codecs) and isinstance(codecs[0], BytesCodec)
-                          and all(isinstance(c, BytesBytesCodec) for c in codecs[1:])
-                          and chunks[1:] == tuple(metadata.shape[1:]))
-        self.codecs, self.chunk_t, self.shape = codecs, chunks[0], tuple(metadata.shape)
-        self.dtype = metadata.dtype.to_native_dtype()
-        self.spec = metadata.get_chunk_spec((0,) * len(chunks), ArrayConfig(order="C", write_empty_chunks=True),
-                                            default_buffer_prototype())
-        self.tail = (0,) * (len(chunks) - 1)
+        supported = (bool(codecs) and isinstance(codecs[0], BytesCodec)
+                     and all(isinstance(c, BytesBytesCodec) for c in codecs[1:])
+                     and chunks[1:] == tuple(metadata.shape[1:]))
+        spec = metadata.get_chunk_spec((0,) * len(chunks), ArrayConfig(order="C", write_empty_chunks=True),
+                                       default_buffer_prototype())
+        return (supported, codecs, chunks[0], tuple(metadata.shape), metadata.dtype.to_native_dtype(), spec,
+                (0,) * (len(chunks) - 1))
 
     def write(self, start: int, rows: np.ndarray) -> bool:
         """Rows ``start:start+len(rows)`` when they are whole chunks (or end the array); False otherwise."""
@@ -632,8 +704,10 @@ class _DirectChunks:
             for codec in self.codecs[1:]:
                 data = codec._encode_sync(data, self.spec)
             path = self.dir / self.metadata.encode_chunk_key(((start + lo) // self.chunk_t, *self.tail))
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(data.to_bytes())
+            make_dirs(path.parent, self.dir)
+            with open(path, "wb") as f:
+                f.write(data.to_bytes())
+            self.written.add((start + lo) // self.chunk_t)
         return True
 
 
@@ -684,6 +758,7 @@ class ProductWriter(_StagedGroup):
     def _zarr_array(self, name: str) -> zarr.Array:
         """The array opened through zarr (writes that are not whole chunks), storing every chunk."""
         if name not in self._created:
+            self._written = None  # zarr writes chunks of it: the record is read back from the files
             self._created[name] = zarr.open_array(str(self.path / name), mode="r+",
                                                   config={"write_empty_chunks": True})
         return self._created[name]
@@ -711,6 +786,9 @@ class ProductWriter(_StagedGroup):
             zarr.open_group(str(kind_dir), mode="a")
         for name, meta in self._final_meta.items():  # fixed-point arrays: their float32 metadata
             (self.path / name / "zarr.json").write_bytes(meta)
+        for name, direct in self._direct.items():
+            self._note_array(name, direct.shape, (direct.chunk_t, *direct.shape[1:]),
+                             direct.written)
         final = layout.product_dir(self.root, self.episode_id, self.kind, self.version)
         return self._commit(final, {**lineage, "committed_at": time.time()}, overwrite)
 
