@@ -302,6 +302,16 @@ class _StagedGroup:
             self._buffers[name] = _ArrayBuffer(self.group, name, chunk_t, codec)
         return self._buffers[name]
 
+    def _parent_groups(self, name: str) -> None:
+        """The zarr.json of each group between this group and the array ``name`` (``states`` of ``states/joint``),
+        as ``create_array`` writes them: zarr 3 has no implicit groups, so without it plain zarr does not see
+        ``states`` as a group (made once per group and writer)."""
+        parts = name.split("/")[:-1]
+        for i in range(1, len(parts) + 1):
+            doc = self.path.joinpath(*parts[:i], "zarr.json")
+            if not doc.exists():
+                doc.write_bytes(_group_doc({}))
+
     def _write_whole(self, name: str, data: np.ndarray, chunk_t: int) -> None:
         data = np.ascontiguousarray(data)
         chunks = (max(1, min(chunk_t, len(data))), *data.shape[1:]) if data.ndim else ()
@@ -309,6 +319,7 @@ class _StagedGroup:
             metadata, doc = _array_metadata(data.shape, data.dtype.str, chunks[0], "numeric")
             array_dir = self.path / name
             make_dirs(array_dir, self.path)  # top down, once each
+            self._parent_groups(name)
             with open(array_dir / "zarr.json", "wb") as f:
                 f.write(doc)
             if _DirectChunks(array_dir, metadata).write(0, data):
@@ -752,6 +763,7 @@ class ProductWriter(_StagedGroup):
         metadata, doc = _array_metadata(tuple(shape), dtype, chunk_t, compressor)
         array_dir = self.path / name
         array_dir.mkdir(parents=True, exist_ok=True)
+        self._parent_groups(name)
         (array_dir / "zarr.json").write_bytes(doc)
         self._direct[name] = _DirectChunks(array_dir, metadata)
 

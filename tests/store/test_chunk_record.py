@@ -83,6 +83,8 @@ def test_episode_record_equals_files(tmp_path, monkeypatch, read_back, codec, fr
         plain = zarr.open_group(str(ep.path), mode="r")  # readable with plain zarr
         np.testing.assert_array_equal(plain["timestamps"][:], np.arange(10) / 10)
         assert plain["states/joint"].shape == (10, 8)
+        assert isinstance(plain["states"], zarr.Group)  # a group of its own (zarr 3 has no implicit groups)
+        assert sorted(plain["states"].array_keys()) == ["gripper", "joint"]
 
 
 def test_product_record_equals_files(tmp_path, read_back):
