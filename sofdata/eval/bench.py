@@ -244,17 +244,19 @@ class ScriptedPolicy:
 
 
 class RandomPolicy:
-    """Uniform random actions (the floor, near 0)."""
+    """Uniform random ``dim``-D actions (the floor, near 0), reseeded per task."""
 
-    def __init__(self, seed: int = 0) -> None:
-        self.seed = seed
+    needs_image = False
+
+    def __init__(self, seed: int = 0, dim: int = 4) -> None:
+        self.seed, self.dim = seed, dim
         self.rng = np.random.default_rng(seed)
 
     def seed_task(self, task: str) -> None:
         self.rng = np.random.default_rng([self.seed, task_seed(task)])
 
     def __call__(self, obs: Observation) -> np.ndarray:
-        return self.rng.uniform(-1, 1, (1, 4)).astype(np.float32)
+        return self.rng.uniform(-1, 1, (1, self.dim)).astype(np.float32)
 
 
 def results_table(results: list[EvalResult]) -> tuple[list[str], list[list[str]]]:

@@ -227,9 +227,10 @@ def _build(env: str, kind: str, runs: dict):
     if env != "metaworld" and kind == "oracle":
         raise ConfigError("--policy oracle needs --env metaworld (a scripted expert and a simulator state to copy)")
     if env == "robosuite" and kind in ("scripted", "random"):
-        from sofdata.eval.robosuite_bench import RobosuiteRandomPolicy, RobosuiteScriptedPolicy
+        from sofdata.eval.bench import RandomPolicy
+        from sofdata.eval.robosuite_bench import RobosuiteScriptedPolicy
 
-        return {"scripted": RobosuiteScriptedPolicy, "random": RobosuiteRandomPolicy}[kind]()
+        return RobosuiteScriptedPolicy() if kind == "scripted" else RandomPolicy(dim=7)  # OSC_POSE deltas + gripper
     if env == "libero" and kind in ("scripted", "random"):
         from sofdata.eval.libero_bench import LiberoRandomPolicy, LiberoScriptedPolicy
 

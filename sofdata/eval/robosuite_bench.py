@@ -31,7 +31,6 @@ from sofdata.eval.bench import (
     TaskResult,
     run_episode,
     tail_span,
-    task_seed,
 )
 
 
@@ -66,22 +65,6 @@ class RobosuiteScriptedPolicy:
             return np.asarray(next(self._plan), dtype=np.float32)[None]
         except (StopIteration, PlanFailed):
             return np.zeros((1, 7), np.float32)
-
-
-class RobosuiteRandomPolicy:
-    """Uniform random 7-D actions (the floor), reseeded per (arm, task)."""
-
-    needs_image = False
-
-    def __init__(self, seed: int = 0) -> None:
-        self.seed = seed
-        self.rng = np.random.default_rng(seed)
-
-    def seed_task(self, task: str) -> None:
-        self.rng = np.random.default_rng([self.seed, task_seed(task)])
-
-    def __call__(self, obs: Observation) -> np.ndarray:
-        return self.rng.uniform(-1, 1, (1, 7)).astype(np.float32)
 
 
 def evaluate_robosuite(
@@ -145,8 +128,8 @@ def evaluate_robosuite(
 
 def check_policy_runs(kind: str, robot: str, *, flow2action: Path | None, bc_run: Path | None) -> None:
     """Refuse (one line) a Flow2Action trained for another arm, or a BC of another action space, on ``robot``."""
-    from sofdata.train.embodiment import check_runs_for
     from sofdata.sim.robosuite_env import embodiment
+    from sofdata.train.embodiment import check_runs_for
 
     if kind in ("sof", "oracle") and flow2action is not None:
         check_runs_for(robot, embodiment(robot), flow2action=flow2action)
@@ -154,5 +137,5 @@ def check_policy_runs(kind: str, robot: str, *, flow2action: Path | None, bc_run
         check_runs_for(robot, embodiment(robot), bc_run=bc_run)
 
 
-__all__ = ["RobosuiteObservation", "RobosuiteRandomPolicy", "RobosuiteScriptedPolicy", "arm_task",
+__all__ = ["RobosuiteObservation", "RobosuiteScriptedPolicy", "arm_task",
            "check_policy_runs", "evaluate_robosuite"]

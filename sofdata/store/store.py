@@ -539,7 +539,7 @@ class Store:
         the walk with ``Path.rglob`` took 19 ms per episode of 25 files). With the episode index, the
         episodes' and products' bytes are its figures (recorded at each commit), the rest is walked."""
         if self._index is None:
-            return _tree_bytes(str(self.root))
+            return store_index.tree_bytes(str(self.root))
         self._index.refresh()
         total = self._index.disk_bytes()
         self._index.save()
@@ -548,7 +548,7 @@ class Store:
                 if entry.name == layout.EPISODES and entry.is_dir(follow_symlinks=False):
                     total += store_index.tree_bytes(entry.path, skip=frozenset(self._index.listing()))
                 elif entry.is_dir(follow_symlinks=False):
-                    total += _tree_bytes(entry.path)
+                    total += store_index.tree_bytes(entry.path)
                 elif entry.is_file(follow_symlinks=False):
                     total += entry.stat(follow_symlinks=False).st_size
         return total
@@ -565,24 +565,6 @@ def _read_source(path: Path) -> dict[str, Any] | None:
     if not isinstance(record, dict):
         raise StoreError(f"{path}: corrupt source record (not a JSON object)")
     return record
-
-
-def _tree_bytes(top: str) -> int:
-    total, stack = 0, [top]
-    while stack:
-        try:
-            with os.scandir(stack.pop()) as it:
-                for entry in it:
-                    try:
-                        if entry.is_dir(follow_symlinks=False):
-                            stack.append(entry.path)
-                        elif entry.is_file(follow_symlinks=False):
-                            total += entry.stat(follow_symlinks=False).st_size
-                    except OSError:
-                        continue
-        except OSError:
-            continue
-    return total
 
 
 def _check_meta(root: Path, meta: dict[str, Any] | None) -> dict[str, Any]:

@@ -281,7 +281,7 @@ def test_read_only_store_lists_without_writing_the_index(tmp_path, monkeypatch):
 def test_disk_bytes_from_the_index_equal_the_walk(tmp_path, monkeypatch, mode):
     """`inspect`'s store size: with the index, the episodes' and products' bytes recorded at commit (or
     walked where it has none) plus a walk of the rest: the same figure as walking every file."""
-    from sofdata.store.store import _tree_bytes
+    from sofdata.store.index import tree_bytes as walk_bytes
 
     store = _store(tmp_path / "s.zarr", 5)
     _flow(store, "e001", version="v2")
@@ -291,4 +291,4 @@ def test_disk_bytes_from_the_index_equal_the_walk(tmp_path, monkeypatch, mode):
     for _ in range(2):
         st = sofdata.open_store(store.root)
         st.summary()
-        assert st.disk_bytes() == _tree_bytes(str(store.root))
+        assert st.disk_bytes() == walk_bytes(str(store.root))
