@@ -268,6 +268,40 @@ def bench_scale_episodes(
     return res
 
 
+Stages = list[tuple[str, Callable[[], Any], bool]]  # (stage, run, writes)
+Timed = Callable[[str, Callable[[], Any], bool], StageRow]
+
+
+def best_of_modes(env: str, modes: tuple[str, ...], plan: Callable[[str], tuple[Path, Stages]], repeats: int,
+                  timed: Timed, episodes: int) -> dict[str, dict[str, StageRow]]:
+    """Every stage of ``plan`` under each of ``modes`` of the environment variable ``env``, on a fresh store
+    per mode and repeat, the modes' order alternating over ``repeats`` (a shared machine drifts); the
+    variable is restored after. ``plan(mode)``: (the store folder, [(stage, run, writes)]); a writing
+    stage's row gets the files in the store per episode. Returns stage -> mode -> its fastest row."""
+    best: dict[str, dict[str, StageRow]] = {}
+    saved = os.environ.get(env)
+    try:
+        for r in range(repeats):
+            for mode in modes[:: 1 if r % 2 == 0 else -1]:
+                os.environ[env] = mode
+                store, stages = plan(mode)
+                shutil.rmtree(store, ignore_errors=True)
+                for name, run, writes in stages:
+                    row = timed(name, run, False)
+                    if writes:
+                        row.files_per_episode = store_files(store)[0] / episodes
+                    slot = best.setdefault(name, {})
+                    if mode not in slot or row.seconds < slot[mode].seconds:
+                        slot[mode] = row
+                shutil.rmtree(store, ignore_errors=True)
+    finally:
+        if saved is None:
+            os.environ.pop(env, None)
+        else:
+            os.environ[env] = saved
+    return best
+
+
 def _compare_index(res: ScaleEpisodesResult, raw: Path, base: Path, episodes: int, repeats: int,
                    timed: Callable[[str, Callable[[], Any], bool], StageRow], say: Callable[[str], None],
                    stages: tuple[str, ...] | None) -> None:
@@ -282,40 +316,24 @@ def _compare_index(res: ScaleEpisodesResult, raw: Path, base: Path, episodes: in
     from sofdata.store.status import store_status
 
     flow_cfg = FlowConfig("dis", {"preset": "ultrafast"})
-    best: dict[str, dict[str, StageRow]] = {}
-    saved = os.environ.get(index.ENV)
-    try:
-        for r in range(repeats):
-            for mode in ("0", "1", "trust")[:: 1 if r % 2 == 0 else -1]:
-                os.environ[index.ENV] = mode
-                store = base / f"index-{mode}.zarr"
-                shutil.rmtree(store, ignore_errors=True)
 
-                def loader(s: Path = store) -> Any:
-                    st = open_store(s)
-                    return stream_segments(st, st.resolve_product("flow", None), 8, res.size,
-                                           loader=LoaderConfig(mode="stream"))
+    def plan(mode: str) -> tuple[Path, Stages]:
+        s = base / f"index-{mode}.zarr"
 
-                plan = [("ingest", lambda s=store: ingest("bridge", [raw], s, options=IngestOptions())),
-                        ("ingest_rerun", lambda s=store: ingest("bridge", [raw], s, options=IngestOptions())),
-                        ("flow", lambda s=store: run_flow(s, flow_cfg)),
-                        ("flow_rerun", lambda s=store: run_flow(s, flow_cfg)),
-                        ("inspect", lambda s=store: (open_store(s).summary(), open_store(s).disk_bytes())),
-                        ("status", lambda s=store: store_status(s)),
-                        ("loader_start", loader)]
-                for name, run in plan:
-                    row = timed(name, run, False)
-                    if name in ("ingest", "flow"):
-                        row.files_per_episode = store_files(store)[0] / episodes
-                    slot = best.setdefault(name, {})
-                    if mode not in slot or row.seconds < slot[mode].seconds:
-                        slot[mode] = row
-                shutil.rmtree(store, ignore_errors=True)
-    finally:
-        if saved is None:
-            os.environ.pop(index.ENV, None)
-        else:
-            os.environ[index.ENV] = saved
+        def loader() -> Any:
+            st = open_store(s)
+            return stream_segments(st, st.resolve_product("flow", None), 8, res.size,
+                                   loader=LoaderConfig(mode="stream"))
+
+        return s, [("ingest", lambda: ingest("bridge", [raw], s, options=IngestOptions()), True),
+                   ("ingest_rerun", lambda: ingest("bridge", [raw], s, options=IngestOptions()), False),
+                   ("flow", lambda: run_flow(s, flow_cfg), True),
+                   ("flow_rerun", lambda: run_flow(s, flow_cfg), False),
+                   ("inspect", lambda: (open_store(s).summary(), open_store(s).disk_bytes()), False),
+                   ("status", lambda: store_status(s), False),
+                   ("loader_start", loader, False)]
+
+    best = best_of_modes(index.ENV, ("0", "1", "trust"), plan, repeats, timed, episodes)
     for name, rows in best.items():
         if stages is not None and name not in stages:
             continue
@@ -340,32 +358,15 @@ def _compare_layouts(res: ScaleEpisodesResult, raw: Path, base: Path, episodes: 
         st = open_store(store)
         return sum(len(ep.frames()) for ep in st.episodes())
 
-    best: dict[str, dict[str, StageRow]] = {}
-    saved = os.environ.get(layout.FRAME_LAYOUT_ENV)
-    try:
-        for r in range(repeats):
-            for lay in (layout.FILES, layout.PACKED)[:: 1 if r % 2 == 0 else -1]:
-                os.environ[layout.FRAME_LAYOUT_ENV] = lay
-                store = base / f"layout-{lay}.zarr"
-                shutil.rmtree(store, ignore_errors=True)
-                plan = [("ingest", lambda s=store: ingest("bridge", [raw], s, options=IngestOptions())),
-                        ("ingest_rerun", lambda s=store: ingest("bridge", [raw], s, options=IngestOptions())),
-                        ("inspect", lambda s=store: (open_store(s).summary(), open_store(s).disk_bytes())),
-                        ("verify", lambda s=store: verify_store(s)),
-                        ("frames", lambda s=store: frames_read(s))]
-                for name, run in plan:
-                    row = timed(name, run, False)
-                    if name == "ingest":
-                        row.files_per_episode = store_files(store)[0] / episodes
-                    slot = best.setdefault(name, {})
-                    if lay not in slot or row.seconds < slot[lay].seconds:
-                        slot[lay] = row
-                shutil.rmtree(store, ignore_errors=True)
-    finally:
-        if saved is None:
-            os.environ.pop(layout.FRAME_LAYOUT_ENV, None)
-        else:
-            os.environ[layout.FRAME_LAYOUT_ENV] = saved
+    def plan(lay: str) -> tuple[Path, Stages]:
+        s = base / f"layout-{lay}.zarr"
+        return s, [("ingest", lambda: ingest("bridge", [raw], s, options=IngestOptions()), True),
+                   ("ingest_rerun", lambda: ingest("bridge", [raw], s, options=IngestOptions()), False),
+                   ("inspect", lambda: (open_store(s).summary(), open_store(s).disk_bytes()), False),
+                   ("verify", lambda: verify_store(s), False),
+                   ("frames", lambda: frames_read(s), False)]
+
+    best = best_of_modes(layout.FRAME_LAYOUT_ENV, (layout.FILES, layout.PACKED), plan, repeats, timed, episodes)
     for name, rows in best.items():
         files, packed = rows[layout.FILES], rows[layout.PACKED]
         res.layout_ab[name] = {"files": asdict(files), "packed": asdict(packed),
