@@ -10,6 +10,10 @@ and every source record: a few file operations per episode and product. The inde
                                     (kinds: flow, skills, proxies)
     .index/catalog-sources.json     {source key: [record, stamp]} (source records: no intent record, see
                                     ``Store.write_source_record``)
+    .index/catalog-<section>.<gen>.log   the entries changed since that snapshot (its ``gen``), one
+                                    ``[key, entry]`` JSON line each (``[key, null]``: removed), appended;
+                                    created (empty) before its snapshot: a snapshot without its log is
+                                    taken as lost and rebuilt
     .index/pending/<token>.json     one intent record per commit (or removal) not folded in yet
     .index/lock                     held (O_EXCL create) by the one process folding records in
 
@@ -33,10 +37,17 @@ It is derived, never the truth; the commit stays the one rename of the episode o
   stores only sofdata writes, on filesystems where a ``stat`` is a network round trip.
 - A missing, damaged or foreign catalog file is rebuilt from the tree by the next listing; a document
   read from the tree is indexed only once it is older than ``RACY_S`` (git's "racy" rule).
-- Records are folded into the catalog (and deleted) by one process at a time (``lock``), at the end of
-  each stage and of a listing that found the index behind; the catalog file is replaced by rename
-  before its records are deleted, so a reader that lists records first and reads the catalog after
-  sees every commit in one or the other.
+- Records are folded into the catalog (and deleted) by one process at a time (``lock``), at the end
+  of each stage and of a listing that found the index behind: the entries they changed are appended to
+  the section's log (one ``write``; a torn last line, from a writer killed in it, is skipped by readers
+  and cut off by the next writer) before its records are deleted, so a reader that lists records first
+  and reads the catalog after sees every commit in one or the other. So a save writes what changed, not
+  the whole section: committing episode N costs the same at N = 100 and N = 100,000. Once a log holds
+  more bytes than its snapshot (at least ``COMPACT_MIN``), the section is compacted: a new snapshot of
+  a new ``gen`` by write-then-rename, then the old log removed (a reader that finds its log gone reads
+  the new snapshot); the bytes written stay O(1) per change, amortised. A reader that has a section
+  reads only the log's new lines.
+- Version 4 catalogs (one JSON per section, no log) are read, and written as version 5 at the next save.
 
 Not seen in trust mode: edits in place behind sofdata's back, products written by a sofdata without
 this index, an episode folder replaced by hand with one that got the same inode number.
@@ -62,7 +73,9 @@ log = logging.getLogger(__name__)
 INDEX_DIR = ".index"
 PENDING = "pending"
 LOCK = "lock"
-INDEX_VERSION = 4
+INDEX_VERSION = 5
+READ_VERSIONS = (4, 5)  # 4: a snapshot without a log (no gen), rewritten as 5 at the next save
+COMPACT_MIN = 256 * 1024  # a log is folded into a new snapshot once larger than both this and the snapshot
 RACY_S = 1.0
 EPISODES_SECTION = "episodes"
 SOURCES_SECTION = "sources"
@@ -96,18 +109,31 @@ def enabled() -> bool:
 
 
 def section_file(root: Path, name: str) -> Path:
+    """The snapshot of a section."""
     return Path(root) / INDEX_DIR / f"catalog-{name}.json"
 
 
+def log_file(root: Path, name: str, gen: str) -> str:
+    """The log of the entries of section ``name`` changed since its snapshot ``gen``."""
+    return os.path.join(str(root), INDEX_DIR, f"catalog-{name}.{gen}.log")
+
+
 def drop(root: Path) -> None:
-    """Remove the catalog files (the next listing rebuilds them from the tree); pending records stay."""
-    for name in SECTIONS:
+    """Remove the catalog files, snapshots and logs (the next listing rebuilds them from the tree); pending
+    records stay."""
+    folder = os.path.join(str(root), INDEX_DIR)
+    try:
+        names = [n for n in os.listdir(folder) if n.startswith("catalog-")]
+    except OSError:
+        return
+    for n in sorted(names, key=lambda n: not n.endswith(".json")):  # snapshots first: their logs are not read
         try:
-            os.unlink(section_file(root, name))
+            os.unlink(os.path.join(folder, n))
         except FileNotFoundError:
             pass
         except OSError as err:  # a store that cannot be written has no index written either
             log.debug("%s: index not dropped (%s)", root, err)
+            return
 
 
 def _write_atomic(path: Path, payload: bytes) -> None:
@@ -181,14 +207,14 @@ def committed(root: Path, record: dict[str, Any]) -> None:
         catalog.noted(record)
 
 
-def _doc_path(root: Path, rec: dict[str, Any]) -> Path | None:
+def _doc_path(root: Path, rec: dict[str, Any]) -> str | None:
     what = rec.get("what")
     if what == "episode":
-        return Path(root) / "episodes" / str(rec["episode"]) / "zarr.json"
+        return f"{root}/episodes/{rec['episode']}/zarr.json"
     if what == "product":
-        return Path(root) / "episodes" / str(rec["episode"]) / str(rec["kind"]) / str(rec["version"]) / "zarr.json"
+        return f"{root}/episodes/{rec['episode']}/{rec['kind']}/{rec['version']}/zarr.json"
     if what == "source":
-        return Path(root) / "sources" / f"{rec['key']}.json"
+        return f"{root}/sources/{rec['key']}.json"
     return None
 
 
@@ -215,15 +241,22 @@ class Catalog:
     def __init__(self, root: Path, read_group: Reader, read_source: Reader) -> None:
         self.root = Path(root)
         self.dir = self.root / INDEX_DIR
+        self._eps = os.path.join(str(self.root), "episodes")  # paths as strings: pathlib cost 0.4 ms an episode
         self._read_group, self._read_source = read_group, read_source
         self.trust = mode() == TRUST  # no stat per entry: O(1) file operations per listing
         self._data: dict[str, dict[str, Any]] = {}  # section -> its entries
-        self._stamps: dict[str, tuple[int, int, int] | None] = {}
-        self._dirty: set[str] = set()
+        self._stamps: dict[str, tuple[int, int, int] | None] = {}  # section -> stamp of the snapshot read
+        self._gen: dict[str, str | None] = {}  # section -> gen of that snapshot (None: none, or version 4)
+        self._log_at: dict[str, int] = {}  # section -> bytes of its log read (up to the last whole line)
+        self._dirty: set[str] = set()  # sections to write as a new snapshot
+        self._changed: dict[str, set[str]] = {}  # section -> keys changed since read: appended to its log
         self._records: dict[str, dict[str, Any]] = {}  # pending record file name -> record
         self._resolved: set[str] = set()  # records whose commit (or failure) is known: deleted when folded in
         self._listing: dict[str, int] | None = None  # episode id -> inode of its folder (this refresh)
         _LIVE.setdefault(_key(self.root), weakref.WeakSet()).add(self)
+
+    def _touch(self, name: str, key: str) -> None:
+        self._changed.setdefault(name, set()).add(key)
 
     # -- files ---------------------------------------------------------
     def _stamp(self, name: str) -> tuple[int, int, int] | None:
@@ -234,24 +267,84 @@ class Catalog:
         return (st.st_mtime_ns, st.st_size, st.st_ino)
 
     def _load(self, name: str) -> dict[str, Any]:
-        """A section from its file (empty when missing, damaged or of another version); records applied."""
-        stamp = self._stamp(name)
-        entries: dict[str, Any] = {}
-        if stamp is not None:
-            try:
-                doc = json.loads(section_file(self.root, name).read_bytes())
-                if isinstance(doc, dict) and doc.get("version") == INDEX_VERSION and isinstance(doc.get("entries"), dict):
-                    entries = doc["entries"]
-                else:
+        """A section from its snapshot and log (empty when missing, damaged or of another version); records
+        applied."""
+        for _ in range(3):
+            stamp = self._stamp(name)
+            entries: dict[str, Any] = {}
+            gen = None
+            if stamp is not None:
+                try:
+                    doc = json.loads(section_file(self.root, name).read_bytes())
+                    if (isinstance(doc, dict) and doc.get("version") in READ_VERSIONS
+                            and isinstance(doc.get("entries"), dict)):
+                        entries = doc["entries"]
+                        gen = doc.get("gen") if doc.get("version") == INDEX_VERSION else None
+                        gen = gen if isinstance(gen, str) and gen.isalnum() else None
+                    else:
+                        stamp = None
+                except (OSError, ValueError):
                     stamp = None
-            except (OSError, ValueError):
-                stamp = None
-        self._data[name], self._stamps[name] = entries, stamp
-        if stamp is None:
-            self._dirty.add(name)  # rebuilt from the tree: written at the next save
+            self._data[name], self._stamps[name], self._gen[name], self._log_at[name] = entries, stamp, gen, 0
+            if gen is None or self._read_log(name) is not None:
+                break
+            # the log of this snapshot is gone: compacted since it was read (the new snapshot holds it all),
+            # else lost: rebuilt from the tree
+            self._data[name], self._stamps[name], self._gen[name] = {}, None, None
+        if self._gen[name] is None:
+            self._dirty.add(name)  # rebuilt from the tree (or a version 4 snapshot): a snapshot at the next save
         for token, rec in sorted(self._records.items(), key=_when):
             self._apply(token, rec, only=name)
-        return entries
+        return self._data[name]
+
+    def _read_log(self, name: str) -> bool | None:
+        """Apply the log lines of section ``name`` not read yet: True if there were any, False if none,
+        None when the log is gone (compacted meanwhile; a snapshot is written with its empty log)."""
+        gen = self._gen.get(name)
+        if gen is None:
+            return False
+        at = self._log_at.get(name, 0)
+        try:
+            with open(log_file(self.root, name, gen), "rb") as f:
+                if at:
+                    f.seek(at)
+                data = f.read()
+        except FileNotFoundError:
+            return None
+        except OSError:
+            return False
+        end = data.rfind(b"\n")
+        if end < 0:
+            return False
+        entries = self._data[name]
+        for line in data[:end].split(b"\n"):
+            try:
+                key, value = json.loads(line)
+            except (ValueError, TypeError):
+                continue  # a torn line (its writer killed in its write), cut off by the next writer
+            if not isinstance(key, str):
+                continue
+            if value is None:
+                entries.pop(key, None)
+            else:
+                entries[key] = value
+        self._log_at[name] = at + end + 1
+        return True
+
+    def _sync(self, name: str, force: bool = False) -> bool:
+        """Take what other processes folded into section ``name`` since it was read: its log's new lines, or
+        the whole section again when its snapshot changed; then every record again. False if unchanged."""
+        if force or self._stamp(name) != self._stamps.get(name):
+            self._load(name)
+            return True
+        got = self._read_log(name)
+        if got is None:
+            self._load(name)
+            return True
+        if got:
+            for token, rec in sorted(self._records.items(), key=_when):
+                self._apply(token, rec, only=name)
+        return got
 
     def _section(self, name: str) -> dict[str, Any]:
         if name not in self._data:
@@ -261,8 +354,8 @@ class Catalog:
         return self._data[name]
 
     def refresh(self) -> None:
-        """See new commits: list the pending records (before any catalog file is read), reload the sections
-        whose file changed, list ``episodes/``."""
+        """See new commits: list the pending records (before any catalog file is read), read what was
+        folded into the sections since, list ``episodes/``."""
         pdir = self.dir / PENDING
         gone = False
         try:
@@ -279,7 +372,7 @@ class Catalog:
                 continue
             try:
                 rec = json.loads((pdir / n).read_bytes())
-            except FileNotFoundError:  # folded in meanwhile: the catalog file was replaced first
+            except FileNotFoundError:  # folded in meanwhile: the catalog was written first
                 gone = True
                 continue
             except (OSError, ValueError):
@@ -293,7 +386,7 @@ class Catalog:
         self._records.update(fresh)
         listing: dict[str, int] = {}
         try:
-            with os.scandir(self.root / "episodes") as it:
+            with os.scandir(self._eps) as it:
                 for entry in it:
                     if entry.is_dir(follow_symlinks=False) and not entry.name.startswith("."):
                         listing[entry.name] = entry.inode()
@@ -301,9 +394,7 @@ class Catalog:
             pass
         self._listing = listing
         for name in list(self._data):
-            if gone or self._stamp(name) != self._stamps.get(name):
-                self._load(name)  # another process folded records in: its file, then every record again
-            else:
+            if not self._sync(name, force=gone):  # unchanged: only the new records
                 for token, rec in sorted(fresh.items(), key=_when):
                     self._apply(token, rec, only=name)
         if any(r.get("what") == "unknown" for r in fresh.values()):
@@ -325,16 +416,18 @@ class Catalog:
         stamp = _file_stamp(doc) if doc is not None else None
         confirmed = stamp is not None and stamp == rec.get("stamp") and rec.get("value") is not None
         busy = rec.get("busy")  # what exists while the commit is in flight (its staging folder, a temp file)
-        in_flight = bool(busy) and os.path.lexists(self.root / str(busy))
+        in_flight = bool(busy) and os.path.lexists(f"{self.root}/{busy}")
         if not in_flight:
             self._resolved.add(token)
-        self._dirty.add(only)
         if what == "source":
-            entries.pop(rec["key"], None)  # read from the tree when asked, unless:
+            key = rec["key"]
+            self._touch(only, key)
+            entries.pop(key, None)  # read from the tree when asked, unless:
             if confirmed:
-                entries[rec["key"]] = [rec["value"], stamp]
+                entries[key] = [rec["value"], stamp]
             return
         eid = rec["episode"]
+        self._touch(only, eid)
         if what == "episode":
             entries.pop(eid, None)  # the listing reads it again, unless:
             if confirmed and self._listing is not None and eid in self._listing:
@@ -356,11 +449,11 @@ class Catalog:
         if stamp is not None and stamp == rec.get("stamp") and ino is not None:
             if entries.get(eid, [None])[0] != ino:
                 entries[eid] = [ino, {}]
-        else:
-            entries.pop(eid, None)
-        self._dirty.add(kind)
+                self._touch(kind, eid)
+        elif entries.pop(eid, None) is not None:
+            self._touch(kind, eid)
 
-    def _fresh(self, path: Path, stamp: Any) -> bool:
+    def _fresh(self, path: str, stamp: Any) -> bool:
         """Does the entry of the document at ``path`` (recorded with ``stamp``) still hold? Checked mode:
         one ``stat``; trust mode: yes."""
         return self.trust or (stamp is not None and _file_stamp(path) == stamp)
@@ -377,23 +470,23 @@ class Catalog:
         listing = self.listing()
         ino = listing.get(eid)
         entry = entries.get(eid)
-        doc = self.root / "episodes" / eid / "zarr.json"
+        doc = f"{self._eps}/{eid}/zarr.json"
         if ino is not None and entry is not None and entry[0] == ino and self._fresh(doc, entry[2]):
             return entry[1]
         if ino is None:  # not in this process's listing: committed since? the tree says
-            ino = _dir_inode(self.root / "episodes", eid)
+            ino = _dir_inode(self._eps, eid)
             if ino is None:
                 if entries.pop(eid, None) is not None:
-                    self._dirty.add(EPISODES_SECTION)
+                    self._touch(EPISODES_SECTION, eid)
                 return None
             listing[eid] = ino
         stamp = _settled_stamp(doc)
         if entries.pop(eid, None) is not None:
-            self._dirty.add(EPISODES_SECTION)
-        meta = self._read_group(doc.parent)  # damage is raised and nothing is kept
+            self._touch(EPISODES_SECTION, eid)
+        meta = self._read_group(Path(self._eps, eid))  # damage is raised and nothing is kept
         if meta is not None and stamp is not None:
             entries[eid] = [ino, meta, stamp]
-            self._dirty.add(EPISODES_SECTION)
+            self._touch(EPISODES_SECTION, eid)
         return meta
 
     def forget_missing(self) -> None:
@@ -406,8 +499,7 @@ class Catalog:
             gone = [k for k in entries if k not in listing]
             for k in gone:
                 del entries[k]
-            if gone:
-                self._dirty.add(name)
+                self._touch(name, k)
 
     def products(self, eid: str, kind: str) -> dict[str, Any]:
         """{version: lineage} of the committed ``kind`` products of ``eid`` (damaged ones left out, with a
@@ -415,14 +507,17 @@ class Catalog:
         entries = self._section(kind)
         ino = self.listing().get(eid)
         entry = entries.get(eid)
-        base = self.root / "episodes" / eid / kind
-        if entry is not None and ino is not None and entry[0] == ino and (
-                self.trust or all(self._fresh(base / v / "zarr.json", e[1]) for v, e in entry[1].items())):
-            return {v: e[0] for v, e in entry[1].items()}
+        if entry is not None and ino is not None and entry[0] == ino:
+            if not entry[1]:
+                return {}
+            if self.trust or all(self._fresh(f"{self._eps}/{eid}/{kind}/{v}/zarr.json", e[1])
+                                 for v, e in entry[1].items()):
+                return {v: e[0] for v, e in entry[1].items()}
         if ino is None:
-            ino = _dir_inode(self.root / "episodes", eid)
+            ino = _dir_inode(self._eps, eid)
             if ino is None:
                 return {}
+        base = f"{self._eps}/{eid}/{kind}"
         versions: dict[str, Any] = {}
         stamps: dict[str, Any] = {}
         keep = True
@@ -433,10 +528,10 @@ class Catalog:
         from sofdata.errors import DamagedDataError
 
         for v in names:
-            doc = base / v / "zarr.json"
+            doc = f"{base}/{v}/zarr.json"
             stamps[v] = _settled_stamp(doc)
             try:
-                lineage = self._read_group(doc.parent)
+                lineage = self._read_group(Path(base, v))
             except DamagedDataError as err:
                 log.warning("%s: the %s product is treated as absent (run `sofdata verify`)", err, kind)
                 keep = False  # a damaged product is looked at again next time (as before)
@@ -445,7 +540,7 @@ class Catalog:
                 versions[v] = lineage
                 keep = keep and stamps[v] is not None
         if entries.pop(eid, None) is not None or keep:
-            self._dirty.add(kind)
+            self._touch(kind, eid)
         if keep:
             entries[eid] = [ino, {v: [lineage, stamps[v]] for v, lineage in versions.items()}]
         return versions
@@ -453,30 +548,33 @@ class Catalog:
     def disk_bytes(self) -> int:
         """Bytes of the committed episodes and their products: from the index, walking only the folders it
         has no figure for yet (once: the figure is kept in the entry)."""
-        total = 0
-        base = self.root / "episodes"
-        for eid in sorted(self.listing()):
-            from sofdata.errors import DamagedDataError
+        from sofdata.errors import DamagedDataError
 
+        total = 0
+        for eid in sorted(self.listing()):
             try:
                 if self.episode(eid) is None:
                     continue
             except DamagedDataError as err:  # a damaged episode: its files are counted all the same
                 log.debug("%s", err)
+            folder = f"{self._eps}/{eid}"
             entry = self._data[EPISODES_SECTION].get(eid)
-            total += self._size(entry, 3, str(base / eid), EPISODES_SECTION, skip=PRODUCT_SECTIONS)
+            total += self._size(entry, 3, folder, EPISODES_SECTION, eid, skip=PRODUCT_SECTIONS)
             for kind in PRODUCT_SECTIONS:
-                kdir = base / eid / kind
                 versions = self.products(eid, kind)
+                if not versions:
+                    continue
+                kdir = f"{folder}/{kind}"
                 pentry = self._data[kind].get(eid)
                 known = pentry[1] if pentry is not None else {}
-                doc = _file_stamp(kdir / "zarr.json") if versions else None
+                doc = _file_stamp(f"{kdir}/zarr.json")
                 total += doc[1] if doc else 0  # the kind's group document
                 for v in versions:
-                    total += self._size(known.get(v), 2, str(kdir / v), kind)
+                    total += self._size(known.get(v), 2, f"{kdir}/{v}", kind, eid)
         return total
 
-    def _size(self, entry: list[Any] | None, at: int, folder: str, section: str, skip: tuple[str, ...] = ()) -> int:
+    def _size(self, entry: list[Any] | None, at: int, folder: str, section: str, key: str,
+              skip: tuple[str, ...] = ()) -> int:
         """The bytes of an indexed folder: the entry's figure, else walked once and kept in the entry (a
         committed folder does not change; checked mode drops the entry when its document's stamp does)."""
         size = entry[at] if entry is not None and len(entry) > at else None
@@ -487,31 +585,31 @@ class Catalog:
             del entry[at:]
             entry.extend([None] * (at - len(entry)))
             entry.append(size)
-            self._dirty.add(section)
+            self._touch(section, key)
         return size
 
     def source(self, key: str) -> Any:
         """The record of source ``key`` (None when absent); StoreError when damaged."""
         entries = self._section(SOURCES_SECTION)
-        path = self.root / "sources" / f"{key}.json"
+        path = f"{self.root}/sources/{key}.json"
         entry = entries.get(key)
         if entry is not None and self._fresh(path, entry[1]):
             return entry[0]
         stamp = _settled_stamp(path)
         if entries.pop(key, None) is not None:
-            self._dirty.add(SOURCES_SECTION)
-        rec = self._read_source(path)  # not indexed, or changed: the tree says
+            self._touch(SOURCES_SECTION, key)
+        rec = self._read_source(Path(path))  # not indexed, or changed: the tree says
         if rec is not None and stamp is not None:
             entries[key] = [rec, stamp]
-            self._dirty.add(SOURCES_SECTION)
+            self._touch(SOURCES_SECTION, key)
         return rec
 
     # -- writing -------------------------------------------------------
     def save(self) -> None:
-        """Fold the records in: write the changed sections (each by write-then-rename), then delete the
-        records resolved whose section was written. Skipped when another process holds the lock or the
-        store cannot be written."""
-        if not self._dirty and not self._resolved:
+        """Fold the records in: append the entries changed to each section's log (or write a new snapshot
+        where the section was rebuilt, or its log outgrew it), then delete the records resolved whose
+        section was written. Skipped when another process holds the lock or the store cannot be written."""
+        if not self._dirty and not self._resolved and not any(self._changed.values()):
             return
         if not self._lock():
             return
@@ -523,17 +621,16 @@ class Catalog:
                     if name in SECTIONS and name not in self._data:
                         self._load(name)
             for name in list(self._data):  # another process folded records in since: theirs, ours again
-                if self._stamp(name) != self._stamps.get(name):
-                    self._load(name)
+                self._sync(name)
             self.dir.mkdir(exist_ok=True)
             written = set()
-            for name in sorted(self._dirty & set(self._data)):
-                payload = json.dumps({"version": INDEX_VERSION, "entries": self._data[name]},
-                                     separators=(",", ":"), default=str).encode()
-                _write_atomic(section_file(self.root, name), payload)
-                self._stamps[name] = self._stamp(name)
+            todo = self._dirty | {n for n, keys in self._changed.items() if keys}
+            for name in sorted(todo & set(self._data)):
+                if name in self._dirty or self._gen.get(name) is None:
+                    self._write_snapshot(name)
+                else:
+                    self._append(name)
                 written.add(name)
-            self._dirty -= written
             for token in sorted(self._resolved):
                 rec = self._records.get(token, {})
                 what = rec.get("what")
@@ -552,12 +649,57 @@ class Catalog:
         finally:
             self._unlock()
 
+    def _write_snapshot(self, name: str) -> None:
+        """The whole section as a new snapshot (a new gen, by write-then-rename), then the logs of the
+        snapshots before it removed."""
+        gen = uuid.uuid4().hex[:12]
+        payload = json.dumps({"version": INDEX_VERSION, "gen": gen, "entries": self._data[name]},
+                             separators=(",", ":"), default=str).encode()
+        with open(log_file(self.root, name, gen), "wb"):  # its log first: a snapshot without one is lost
+            pass
+        _write_atomic(section_file(self.root, name), payload)
+        self._stamps[name], self._gen[name], self._log_at[name] = self._stamp(name), gen, 0
+        self._dirty.discard(name)
+        self._changed.pop(name, None)
+        prefix, keep = f"catalog-{name}.", f"catalog-{name}.{gen}.log"
+        try:
+            stale = [n for n in os.listdir(self.dir) if n.startswith(prefix) and n.endswith(".log") and n != keep]
+        except OSError:
+            stale = []
+        for n in stale:
+            try:
+                os.unlink(self.dir / n)
+            except OSError:
+                pass
+
+    def _append(self, name: str) -> None:
+        """The changed entries of section ``name`` appended to its log in one write (the lock is held);
+        compacted into a new snapshot once the log outgrows the snapshot."""
+        entries = self._data[name]
+        keys = sorted(self._changed.pop(name, ()))
+        payload = b"".join(json.dumps([k, entries.get(k)], separators=(",", ":"), default=str).encode() + b"\n"
+                           for k in keys)
+        path = log_file(self.root, name, self._gen[name])  # type: ignore[arg-type]
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            size = os.fstat(fd).st_size
+            if size != self._log_at.get(name, 0):  # a torn line (a writer killed in its write): ended here
+                payload = b"\n" + payload
+            os.write(fd, payload)
+        finally:
+            os.close(fd)
+        end = size + len(payload)
+        self._log_at[name] = end
+        snap = self._stamps.get(name)
+        if end > max(COMPACT_MIN, snap[1] if snap else 0):
+            self._write_snapshot(name)
+
     def noted(self, rec: dict[str, Any]) -> None:
         """This process committed (or removed) what ``rec`` says: the loaded sections and the listing take it
         at once; the record is kept for the sections loaded later (``save`` folds it in)."""
         what = rec.get("what")
         if what == "episode" and self._listing is not None:
-            ino = _dir_inode(self.root / "episodes", str(rec["episode"]))
+            ino = _dir_inode(self._eps, str(rec["episode"]))
             if ino is None:
                 self._listing.pop(str(rec["episode"]), None)
             else:
@@ -645,7 +787,7 @@ def _when(item: tuple[str, dict[str, Any]]) -> float:
     return float(at) if isinstance(at, (int, float)) else 0.0
 
 
-def _file_stamp(path: Path) -> list[int] | None:
+def _file_stamp(path: str | Path) -> list[int] | None:
     """[mtime in ns, size, inode] of a file (a rename keeps all three), None when it is not there."""
     try:
         st = os.stat(path)
@@ -654,7 +796,7 @@ def _file_stamp(path: Path) -> list[int] | None:
     return [st.st_mtime_ns, st.st_size, st.st_ino]
 
 
-def _settled_stamp(path: Path) -> list[int] | None:
+def _settled_stamp(path: str | Path) -> list[int] | None:
     """The stamp of a file about to be read from the tree, None (do not index what is read) while it is
     younger than ``RACY_S``: a file changed twice within one timestamp tick could keep its stamp."""
     stamp = _file_stamp(path)
@@ -663,12 +805,12 @@ def _settled_stamp(path: Path) -> list[int] | None:
     return stamp
 
 
-def _dir_inode(base: Path, name: str) -> int | None:
+def _dir_inode(base: str, name: str) -> int | None:
     """The inode of the committed episode folder ``base/name`` (None when it is not one), for an episode
     committed after this process listed the store. ``stat``'s inode; where a filesystem's ``scandir``
     reports another (overlay filesystems), the next listing reads that episode again: slower, not wrong."""
     try:
-        os.stat(base / name / "zarr.json")
-        return os.stat(base / name).st_ino
+        os.stat(f"{base}/{name}/zarr.json")
+        return os.stat(f"{base}/{name}").st_ino
     except OSError:
         return None

@@ -22,7 +22,7 @@ def test_bench_scale_episodes_smoke_reports_every_stage(cli, tmp_path):
     assert stages["flow"]["files_per_episode"] > stages["ingest"]["files_per_episode"]
     assert "rename" not in stages["ingest_rerun"]["file_ops"] and "rename" not in stages["flow_rerun"]["file_ops"]
     after_flow = round(stages["flow"]["files_per_episode"] * n)  # reading adds no file but the index's sections
-    assert after_flow <= doc["store_files"] <= after_flow + len(index.SECTIONS)
+    assert after_flow <= doc["store_files"] <= after_flow + 2 * len(index.SECTIONS)  # a snapshot and a log each
     assert doc["files_by_part"]["episodes"] >= n * 4
     assert not (tmp_path / "w" / "tiny.zarr").exists()  # removed without --keep
 

@@ -98,7 +98,8 @@ def test_listing_costs_the_same_file_operations_for_3_and_30_episodes(tmp_path, 
         return
     assert counts[3] == counts[30], counts
     listing, status, summary = counts[30]
-    assert listing.get("listdir", 0) <= 2 and listing.get("open", 0) <= 4  # pending + episodes/; 2 sections
+    # pending + episodes/; the store's zarr.json and 2 sections, each a snapshot and its log
+    assert listing.get("listdir", 0) <= 2 and listing.get("open", 0) <= 5
     assert sum(status.values()) < 40 and sum(summary.values()) < 40
 
 
@@ -292,3 +293,81 @@ def test_disk_bytes_from_the_index_equal_the_walk(tmp_path, monkeypatch, mode):
         st = sofdata.open_store(store.root)
         st.summary()
         assert st.disk_bytes() == walk_bytes(str(store.root))
+
+
+def _snapshot(root, name):
+    return json.loads((root / index.INDEX_DIR / f"catalog-{name}.json").read_bytes())
+
+
+def _log(root, name):
+    return root / index.INDEX_DIR / f"catalog-{name}.{_snapshot(root, name)['gen']}.log"
+
+
+def test_a_save_appends_what_changed_whatever_the_store_s_size(tmp_path):
+    """Folding one new product into the index writes one log line: about the same bytes for 3 episodes and
+    for 30 (the digits of stamps and inodes aside), the snapshot untouched."""
+    grew, snap = {}, {}
+    for n in (3, 30):
+        store = _store(tmp_path / f"s{n}.zarr", n)
+        _view(store.root)
+        before, size = _snapshot(store.root, "flow"), _log(store.root, "flow").stat().st_size
+        _flow(store, "e001", version="v2")
+        _view(store.root)
+        assert _snapshot(store.root, "flow") == before
+        grew[n] = _log(store.root, "flow").stat().st_size - size
+        snap[n] = len(json.dumps(before))
+        assert _view(store.root)["e001"][1] == ("v1", "v2")
+    assert 0 < grew[30] < grew[3] + 64 and grew[30] < snap[30] / 10, (grew, snap)
+
+
+def test_the_log_is_compacted_into_a_new_snapshot(tmp_path, monkeypatch):
+    monkeypatch.setattr(index, "COMPACT_MIN", 1)  # every log longer than its snapshot
+    store = _store(tmp_path / "s.zarr", 3)
+    _view(store.root)
+    gen = _snapshot(store.root, "flow")["gen"]
+    for i in range(3):
+        _flow(store, f"e00{i}", version="v2")
+        _view(store.root)
+    want = _tree_view(store.root, monkeypatch)
+    assert _snapshot(store.root, "flow")["gen"] != gen  # compacted
+    logs = sorted(p.name for p in (store.root / index.INDEX_DIR).glob("catalog-flow.*.log"))
+    assert logs == [_log(store.root, "flow").name]  # the old log removed
+    assert _view(store.root) == want and all(v == ("v1", "v2") for _, v in want.values())
+
+
+def test_a_torn_log_line_is_skipped_and_a_lost_log_rebuilt(tmp_path, monkeypatch):
+    store = _store(tmp_path / "s.zarr", 3)
+    root = store.root
+    _view(root)
+    with open(_log(root, "flow"), "ab") as f:  # a writer killed in its write
+        f.write(b'["e000",[123,{"v7"')
+    assert _view(root) == _tree_view(root, monkeypatch)
+    _flow(store, "e002", version="v3")  # the next writer ends the torn line and appends after it
+    assert _view(root) == _tree_view(root, monkeypatch)
+    lines = _log(root, "flow").read_bytes().split(b"\n")
+    assert lines[-2].startswith(b'["e002"') and any(line.startswith(b'["e000",[123') for line in lines)
+    assert sofdata.open_store(root).episode("e002").product_names(layout.FLOW) == ["v1", "v3"]
+    _log(root, "flow").unlink()  # lost: the snapshot alone would be behind, so the section is rebuilt
+    want = _tree_view(root, monkeypatch)
+    assert _view(root) == want and want["e002"][1] == ("v1", "v3")
+
+
+def test_a_version_4_catalog_is_read_then_written_as_version_5(tmp_path, monkeypatch):
+    """An index written before the log (one JSON per section): read as it is (no episode's zarr.json opened,
+    trust mode), then replaced by a snapshot and its log at the next save."""
+    store = _store(tmp_path / "s.zarr", 4)
+    root = store.root
+    want = _view(root)
+    for name in ("episodes", "flow"):
+        doc = _snapshot(root, name)
+        doc.pop("gen")
+        doc["version"] = 4
+        _log(root, name).unlink()
+        (root / index.INDEX_DIR / f"catalog-{name}.json").write_text(json.dumps(doc))
+    monkeypatch.setenv(index.ENV, "trust")
+    st = sofdata.open_store(root)
+    ops = _ops(lambda: [(e.id, e.product_names(layout.FLOW)) for e in st.episodes()])
+    assert ops.get("open", 0) <= 5, ops  # the store's zarr.json, two snapshots (no log to open), no episode
+    assert _view(root) == want
+    for name in ("episodes", "flow"):
+        assert _snapshot(root, name)["version"] == index.INDEX_VERSION and _log(root, name).exists()
