@@ -122,13 +122,20 @@ class EncodedFrames(np.ndarray):
     """
 
     encoded: list[bytes]
+    # True: each frame is what ``decode_image`` makes of its bytes, because the reader decoded them with that
+    # very call (``DECODE_FLAGS``, then BGR->RGB where ``DECODE_BGR``), so the store need not decode one
+    # again to check that its decoder agrees with the reader's (``writer._same_as_decoded``). A view or
+    # slice of these frames is False (a class default, not copied to views): only the array wrapped is.
+    store_decoded: bool = False
 
     @classmethod
-    def wrap(cls, frames: np.ndarray, encoded: list[bytes]) -> "EncodedFrames":
+    def wrap(cls, frames: np.ndarray, encoded: list[bytes], *, store_decoded: bool = False) -> "EncodedFrames":
         if len(encoded) != len(frames):
             raise ValueError(f"{len(frames)} frames but {len(encoded)} encoded images")
         out = np.asarray(frames).view(cls)
         out.encoded = list(encoded)
+        if store_decoded:
+            out.store_decoded = True
         return out
 
 
@@ -154,6 +161,10 @@ def encode_image(frame: np.ndarray, codec: FrameCodec) -> bytes:
 
 # OpenCV >= 4.10 decodes JPEG/PNG straight to RGB (no BGR->RGB pass over the frame afterwards).
 _IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
+# The store's full-size decode (``decode_image``): ``cv2.imdecode(buf, DECODE_FLAGS)``, then BGR->RGB where
+# ``DECODE_BGR``. A reader that decodes with exactly this may wrap its frames ``store_decoded``.
+DECODE_FLAGS = _IMREAD_RGB if _IMREAD_RGB is not None else cv2.IMREAD_COLOR
+DECODE_BGR = _IMREAD_RGB is None
 
 
 _REDUCED_FLAG = {1: 0, 2: 16, 4: 32, 8: 64}  # the IMREAD_REDUCED_* bits without their IMREAD_COLOR (BGR) bit
@@ -163,11 +174,9 @@ def decode_image(data: bytes | np.ndarray, reduce: int = 1) -> np.ndarray:
     """JPEG/PNG bytes -> (H,W,3) uint8 RGB; ``reduce`` 2, 4 or 8: decoded at that fraction of its size
     (JPEG inside libjpeg's inverse DCT, ceil(H/k) x ceil(W/k))."""
     buf = np.frombuffer(data, np.uint8) if not isinstance(data, np.ndarray) else data
-    if _IMREAD_RGB is not None:
-        img = cv2.imdecode(buf, _IMREAD_RGB | _REDUCED_FLAG[reduce])
-    else:
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR | _REDUCED_FLAG[reduce])
-        img = None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    img = cv2.imdecode(buf, DECODE_FLAGS | _REDUCED_FLAG[reduce])
+    if DECODE_BGR and img is not None:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if img is None:
         raise DamagedDataError(f"corrupt stored frame ({len(buf)} bytes)")
     return img
@@ -278,17 +287,20 @@ def decode_frames(stored: Iterator[tuple[int, np.ndarray]], n: int, shape: tuple
     return out if out is not None else np.empty((0, oh, ow, 3), np.uint8)
 
 
-def make_dirs(folder: Path, array_dir: Path) -> None:
+def make_dirs(folder: Path, array_dir: Path, *, fresh: bool = False) -> None:
     """``folder`` (under ``array_dir``) and the folders above it: made top down, once each (``mkdir(parents=True)``
     first fails on the deepest and climbs: a one-frame chunk's frames/c/<t>/0/0 took about 8 mkdir calls
-    instead of 3, a shard's frames/c/0/0/0 from its episode's staging folder 10 instead of 6)."""
-    try:
-        os.mkdir(folder)
-        return
-    except FileExistsError:
-        return
-    except FileNotFoundError:
-        pass
+    instead of 3, a shard's frames/c/0/0/0 from its episode's staging folder 10 instead of 6). ``fresh``: the
+    folders below ``array_dir`` are likely not there yet (a new array's first chunk), so the deepest is not
+    tried first (one failed mkdir less)."""
+    if not fresh:
+        try:
+            os.mkdir(folder)
+            return
+        except FileExistsError:
+            return
+        except FileNotFoundError:
+            pass
     rel = folder.relative_to(array_dir).parts
     here = str(array_dir)
     for part in rel:
@@ -299,6 +311,22 @@ def make_dirs(folder: Path, array_dir: Path) -> None:
             pass
         except FileNotFoundError:
             os.makedirs(here, exist_ok=True)
+
+
+_CREATE = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0)
+
+
+def write_file(path: Path | str, data: bytes) -> None:
+    """``data`` as the whole of the file ``path`` (created or truncated): one open, write and close, without
+    Python's buffered file object (half the CPU of ``open(path, "wb")`` for a small file here: 30 vs 60 us,
+    and a staged episode writes about ten)."""
+    fd = os.open(path, _CREATE, 0o666)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
 
 
 # -- packed frames (sharding_indexed) ------------------------------------------------------------------
@@ -347,54 +375,84 @@ def frame_layout(array_dir: Path | str) -> int | None:
 class ShardWriter:
     """Streams image chunks into the shard files of a packed frames array (see the module docstring).
 
-    Each frame is written as it comes (bytes + crc32c), so memory holds only the index (16 bytes a
-    frame); a shard's index is written when it holds ``shard_max`` frames, the last one's at ``finish``.
-    An episode of up to ``shard_max`` frames is one shard of exactly its length.
+    Each frame's bytes and crc32c are queued and written with one ``os.writev`` per ``WRITE_BYTES`` (or
+    ``WRITE_PARTS`` buffers, under the kernel's IOV_MAX): a buffered write per frame and its checksum cost
+    two system calls a frame (an 8.7 kB JPEG passes the 8 kB buffer), 600 us for a 40-frame shard against
+    130 us for one writev (measured on this machine's ext4). The queue holds references to the caller's
+    bytes (the source's JPEGs, held by the reader anyway) and at most ``WRITE_BYTES`` of them; memory
+    holds the index (16 bytes a frame). A shard's index is written when it holds ``shard_max`` frames,
+    the last one's at ``finish``. An episode of up to ``shard_max`` frames is one shard of exactly its length.
     """
+
+    WRITE_BYTES = 4 << 20
+    WRITE_PARTS = 1000  # buffers per writev: IOV_MAX is 1024 on Linux
 
     def __init__(self, array_dir: Path, shard_max: int) -> None:
         self.dir, self.shard_max = Path(array_dir), int(shard_max)
         self.rows = 0
         self.shards = 0  # shards closed
-        self._f: Any = None
+        self._fd: int | None = None
         self._entries: list[tuple[int, int]] = []
         self._pos = 0
+        self._parts: list[Any] = []  # queued buffers, written in order by _flush
+        self._queued = 0  # their bytes
 
     def add(self, data: bytes) -> None:
-        if self._f is None:
+        if self._fd is None:
             path = shard_path(self.dir, self.shards)
-            make_dirs(path.parent, self.dir.parent)
-            self._f = open(path, "wb")  # noqa: SIM115 - closed by _close
+            make_dirs(path.parent, self.dir.parent, fresh=self.shards == 0)
+            self._fd = os.open(path, _CREATE, 0o666)
             self._entries, self._pos = [], 0
         n = len(data) + 4
-        self._f.write(data)
-        self._f.write(_crc32c(data))
+        self._parts.append(data)
+        self._parts.append(_crc32c(data))
+        self._queued += n
         self._entries.append((self._pos, n))
         self._pos += n
         self.rows += 1
         if len(self._entries) == self.shard_max:
             self._close(self.shard_max)
+        elif self._queued >= self.WRITE_BYTES or len(self._parts) >= self.WRITE_PARTS:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Write the queued buffers (a short writev is finished with plain writes)."""
+        if not self._parts:
+            return
+        assert self._fd is not None
+        parts, total = self._parts, self._queued
+        self._parts, self._queued = [], 0
+        done = os.writev(self._fd, parts)
+        if done < total:
+            rest = memoryview(b"".join(parts))[done:]
+            while rest:
+                rest = rest[os.write(self._fd, rest):]
 
     def _close(self, slots: int) -> None:
         index = np.full((slots, 2), _NO_CHUNK, "<u8")
         index[: len(self._entries)] = self._entries
         raw = index.tobytes()
-        self._f.write(raw + _crc32c(raw))
-        self._f.close()
-        self._f = None
+        self._parts += (raw, _crc32c(raw))
+        self._queued += len(raw) + 4
+        try:
+            self._flush()
+        finally:
+            os.close(self._fd)  # type: ignore[arg-type]
+            self._fd = None
         self.shards += 1
 
     def finish(self) -> int:
         """Write the last shard's index; returns the frames per shard (the array's shard shape along time)."""
         shard_t = self.rows if self.shards == 0 else self.shard_max
-        if self._f is not None:
+        if self._fd is not None:
             self._close(shard_t)
         return max(1, shard_t)
 
     def abort(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
+        self._parts, self._queued = [], 0
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def _read_into(fd: int, offset: int, n: int) -> np.ndarray:

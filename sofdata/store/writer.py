@@ -40,6 +40,7 @@ from sofdata.store.frame_codec import (
     make_dirs,
     parse_frame_codec,
     source_bytes,
+    write_file,
 )
 from sofdata.store.integrity import RECORD_VERSION, chunk_record
 
@@ -218,14 +219,14 @@ class _ArrayBuffer:
 
 
 def _group_doc(attributes: dict[str, Any]) -> bytes:
-    """A zarr v3 group's zarr.json with ``attributes``, the bytes zarr writes (``GroupMetadata.to_buffer_dict``:
-    ``json.dumps`` of attributes, zarr_format, node_type with zarr's ``json_indent``), made here: zarr's own
-    path deep-copies the attributes through ``dataclasses.asdict`` first (1.6 ms a document, two per
-    episode commit, profiled). ``test_group_doc_is_zarrs`` holds the two equal."""
-    from zarr.core.config import config
-
+    """A zarr v3 group's zarr.json with ``attributes``: the document zarr writes (``GroupMetadata.to_buffer_dict``:
+    attributes, zarr_format, node_type), as compact JSON. Made here, not by zarr: zarr's own path deep-copies
+    the attributes through ``dataclasses.asdict`` first (1.6 ms a document, two per episode commit,
+    profiled); compact, not with zarr's ``json_indent``: the indented form goes through json's pure-Python
+    encoder (100 us for an RLDS episode's 2 kB document, 18 us compact). Any JSON reader, zarr's included,
+    reads the same document; ``test_group_doc_is_zarrs`` holds it equal to zarr's once parsed."""
     return json.dumps({"attributes": attributes, "zarr_format": 3, "node_type": "group"},
-                      indent=config.get("json_indent"), allow_nan=True).encode()
+                      separators=(",", ":"), allow_nan=True).encode()
 
 
 class _StagedGroup:
@@ -264,7 +265,7 @@ class _StagedGroup:
     def group(self) -> zarr.Group:
         if self._group is None:
             if not (self.path / "zarr.json").exists():
-                (self.path / "zarr.json").write_bytes(_group_doc({}))
+                write_file(self.path / "zarr.json", _group_doc({}))
             self._group = zarr.open_group(str(self.path), mode="r+")
             self._written = None  # zarr may write any array of the group: the record is read back at commit
         return self._group
@@ -310,7 +311,7 @@ class _StagedGroup:
         for i in range(1, len(parts) + 1):
             doc = self.path.joinpath(*parts[:i], "zarr.json")
             if not doc.exists():
-                doc.write_bytes(_group_doc({}))
+                write_file(doc, _group_doc({}))
 
     def _write_whole(self, name: str, data: np.ndarray, chunk_t: int) -> None:
         data = np.ascontiguousarray(data)
@@ -320,8 +321,7 @@ class _StagedGroup:
             array_dir = self.path / name
             make_dirs(array_dir, self.path)  # top down, once each
             self._parent_groups(name)
-            with open(array_dir / "zarr.json", "wb") as f:
-                f.write(doc)
+            write_file(array_dir / "zarr.json", doc)
             if _DirectChunks(array_dir, metadata).write(0, data):
                 self._note_array(name, data.shape, chunks)
                 self._rows[name] = len(data)
@@ -348,7 +348,7 @@ class _StagedGroup:
         # which chunks were written, so that a reader can tell a lost chunk from a fill-value one
         attrs = {**attrs, layout.INTEGRITY_KEY: self._chunk_record()}
         if self.direct:
-            (self.path / "zarr.json").write_bytes(_group_doc({layout.META_KEY: attrs}))
+            write_file(self.path / "zarr.json", _group_doc({layout.META_KEY: attrs}))
         else:
             self.group.attrs[layout.META_KEY] = attrs
         self._done = True
@@ -402,7 +402,8 @@ class ImageFrameWriter:
     def _decide(self, frames: np.ndarray, encoded: list[bytes] | None) -> None:
         if self.codec.is_image:
             self.mode = "image"
-        elif self.codec.name == SOURCE and encoded is not None and _same_as_decoded(encoded[0], frames[0]):
+        elif self.codec.name == SOURCE and encoded is not None and _same_as_decoded(
+                encoded[0], frames[0], store_decoded=getattr(frames, "store_decoded", False)):
             self.mode, self.encode_with = "image", FrameCodec("png")
         elif self.codec.name == SOURCE and self.fallback is not None:
             self.mode, self.encode_with, self.applied = "image", self.fallback, str(self.fallback)
@@ -428,8 +429,7 @@ class ImageFrameWriter:
             else:
                 path = chunk_path(self.dir, self.rows)
                 make_dirs(path.parent, self.dir)
-                with open(path, "wb") as f:
-                    f.write(data)
+                write_file(path, data)
             self.formats[fmt] = self.formats.get(fmt, 0) + 1
             self.rows += 1
         return True
@@ -446,8 +446,7 @@ class ImageFrameWriter:
         self.chunks_written = self._shards.shards if self._shards is not None else self.rows
         doc = _image_array_doc((t, h, w), main, self.encode_with.quality, self.applied,
                                tuple(sorted(self.formats.items())), shard_t)
-        with open(self.dir / "zarr.json", "wb") as f:
-            f.write(doc)
+        write_file(self.dir / "zarr.json", doc)
         return {"frame_codec": self.applied, "frame_formats": dict(self.formats), "frame_layout": self.layout}
 
     def abort(self) -> None:
@@ -478,14 +477,18 @@ def _image_array_doc(shape: tuple[int, int, int], main: str, quality: int | None
     return array.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
 
 
-def _same_as_decoded(data: bytes, frame: np.ndarray) -> bool:
+def _same_as_decoded(data: bytes, frame: np.ndarray, *, store_decoded: bool = False) -> bool:
     """Do the source bytes decode, as the store decodes them, to exactly the frame the reader produced?
 
     Checked on an episode's first frame: it catches decoders that disagree (EXIF rotation, grey or
-    16-bit images), in which case the episode is stored re-encoded instead.
+    16-bit images), in which case the episode is stored re-encoded instead. ``store_decoded``: the reader
+    made ``frame`` with the store's own decode call (``EncodedFrames.store_decoded``), so the two agree by
+    construction and the frame is not decoded a second time (0.3-0.45 ms an episode of 256x256 JPEGs).
     """
     if image_format(data) is None:
         return False
+    if store_decoded:
+        return True
     try:
         return bool(np.array_equal(decode_image(data), frame))
     except StoreError:
@@ -715,9 +718,8 @@ class _DirectChunks:
             for codec in self.codecs[1:]:
                 data = codec._encode_sync(data, self.spec)
             path = self.dir / self.metadata.encode_chunk_key(((start + lo) // self.chunk_t, *self.tail))
-            make_dirs(path.parent, self.dir)
-            with open(path, "wb") as f:
-                f.write(data.to_bytes())
+            make_dirs(path.parent, self.dir, fresh=not self.written)
+            write_file(path, data.to_bytes())
             self.written.add((start + lo) // self.chunk_t)
         return True
 
@@ -764,7 +766,7 @@ class ProductWriter(_StagedGroup):
         array_dir = self.path / name
         array_dir.mkdir(parents=True, exist_ok=True)
         self._parent_groups(name)
-        (array_dir / "zarr.json").write_bytes(doc)
+        write_file(array_dir / "zarr.json", doc)
         self._direct[name] = _DirectChunks(array_dir, metadata)
 
     def _zarr_array(self, name: str) -> zarr.Array:
@@ -797,12 +799,17 @@ class ProductWriter(_StagedGroup):
         if not layout.is_group(kind_dir):
             zarr.open_group(str(kind_dir), mode="a")
         for name, meta in self._final_meta.items():  # fixed-point arrays: their float32 metadata
-            (self.path / name / "zarr.json").write_bytes(meta)
+            write_file(self.path / name / "zarr.json", meta)
         for name, direct in self._direct.items():
             self._note_array(name, direct.shape, (direct.chunk_t, *direct.shape[1:]),
                              direct.written)
         final = layout.product_dir(self.root, self.episode_id, self.kind, self.version)
         return self._commit(final, {**lineage, "committed_at": time.time()}, overwrite)
+
+
+# root -> ((inode, mtime_ns, size) of its zarr.json, the schema_version read from it): a commit asks once per
+# episode; the document is read again only when it is another file or was rewritten
+_SCHEMA_SEEN: dict[str, tuple[tuple[int, int, int], int]] = {}
 
 
 def require_schema(root: Path, version: int) -> dict[str, Any] | None:
@@ -811,11 +818,21 @@ def require_schema(root: Path, version: int) -> dict[str, Any] | None:
 
     Episodes written under an older version stay valid (they lack ``frame_codec``: raw frames).
     """
+    doc = Path(root) / layout.GROUP_META
     try:  # the common case, once per episode commit: already there (zarr's open of the root cost ~4 ms)
-        current = (json.loads((Path(root) / layout.GROUP_META).read_bytes()).get("attributes", {})
-                   .get(layout.META_KEY, {}).get("schema_version"))
-        if isinstance(current, int) and current >= version:
+        st = os.stat(doc)
+        stamp = (st.st_ino, st.st_mtime_ns, st.st_size)
+        seen = _SCHEMA_SEEN.get(str(root))
+        if seen is not None and seen[0] == stamp and seen[1] >= version:  # the same file as last read: one stat
             return None
+        current = (json.loads(doc.read_bytes()).get("attributes", {}).get(layout.META_KEY, {})
+                   .get("schema_version"))
+        if isinstance(current, int):
+            if len(_SCHEMA_SEEN) > 64:
+                _SCHEMA_SEEN.clear()
+            _SCHEMA_SEEN[str(root)] = (stamp, current)
+            if current >= version:
+                return None
     except (OSError, ValueError, AttributeError):
         pass  # zarr reads it below and says what is wrong
     group = zarr.open_group(str(root), mode="a")

@@ -480,6 +480,42 @@ def test_one_decode_per_frame_is_checked_and_yielded(tmp_path):
             assert source_bytes(frames) == [images[t]]
             np.testing.assert_array_equal(frames[0], decoded(images[t]))
             assert stamps.tolist() == [t / rec.fps]
+            assert frames.store_decoded and not frames[0:1].store_decoded  # only the array wrapped
+
+
+def test_ingest_decodes_each_frame_once(tmp_path, monkeypatch):
+    """The store keeps the JPEGs and does not decode an episode's first frame a second time: the reader
+    decoded it with the store's own call (frame_codec.DECODE_FLAGS), so one cv2.imdecode per frame in all;
+    frames not marked so are still checked against a decode of their bytes (a mismatch is stored raw)."""
+    from sofdata.ingest.stage import IngestOptions, ingest
+    from sofdata.sources.rlds import _DECODE_FLAGS
+    from sofdata.store import frame_codec
+
+    assert _DECODE_FLAGS == frame_codec.DECODE_FLAGS
+    version, written = write_dataset(tmp_path / "tfds", "openx", shards=(2, 1))
+    calls = []
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda buf, flags: calls.append(flags) or real(buf, flags))
+    report = ingest("rlds", [version], tmp_path / "s.zarr", options=IngestOptions(frame_codec="source"))
+    monkeypatch.setattr(cv2, "imdecode", real)
+    n = sum(len(v["steps/observation/image"][0]) for v in written)
+    assert report.ok and report.frames == n and len(calls) == n
+    for ep in sofdata.open_store(tmp_path / "s.zarr").episodes():
+        assert ep.frame_codec == "source" and ep.meta["frame_formats"] == {"jpeg": ep.num_frames}
+        images = written[ep.meta["extra"]["record"] + (2 if ep.meta["extra"]["shard"].endswith("00001-of-00002")
+                                                       else 0)]["steps/observation/image"][0]
+        assert [ep.frame_bytes(t) for t in range(ep.num_frames)] == images
+        np.testing.assert_array_equal(ep.frames(), np.stack([decoded(j) for j in images]))
+    # the same bytes wrapped with frames that are not their decode (and not marked): the frames are stored, raw
+    jpeg = written[0]["steps/observation/image"][0][0]
+    other = np.ascontiguousarray(255 - decoded(jpeg))[None]
+    st = sofdata.open_store(tmp_path / "s.zarr")
+    with st.episode_writer("mismatch", {}) as w:
+        w.append_frames(frame_codec.EncodedFrames.wrap(other, [jpeg]), np.zeros(1))
+        w.commit()
+    ep = sofdata.open_store(tmp_path / "s.zarr").episode("mismatch")
+    assert ep.frame_codec == "raw"
+    np.testing.assert_array_equal(ep.frames(), other)
 
 
 def test_scan_damage_only_the_decoder_sees_is_one_line(tmp_path, cli):
@@ -583,11 +619,31 @@ def test_other_split_and_missing_shard(tmp_path, cli):
 
 
 def test_parallel_ingest_spreads_records(tmp_path, cli):
-    version, _written = write_dataset(tmp_path / "tfds", "droid", shards=(2, 2))
+    """On 2 workers a shard's records run in batches (one Dask task for several records), each record still
+    its own unit: the store equals a one-process ingest's, every record has its source record, and a rerun
+    skips every record unopened; a record removed from the store is the only one read again."""
+    from sofdata.ingest.stage import ingest
+
+    version, _written = write_dataset(tmp_path / "tfds", "droid", shards=(5, 4), steps=(3, 4))
     store = tmp_path / "s.zarr"
     cli("ingest", "rlds", version, "--store", store, "--workers", "2")
     eps = sofdata.open_store(store).episodes()
-    assert len(eps) == 4 and sorted(e.language for e in eps) == [f"task {e}" for e in range(4)]
+    assert len(eps) == 9 and sorted(e.language for e in eps) == sorted(f"task {e}" for e in range(9))
+    local = tmp_path / "local.zarr"
+    cli("ingest", "rlds", version, "--store", local)
+    a, b = sofdata.open_store(local), sofdata.open_store(store)
+    assert a.episode_ids() == b.episode_ids()
+    for ea, eb in zip(a.episodes(), b.episodes(), strict=True):
+        np.testing.assert_array_equal(ea.frames(), eb.frames())
+        np.testing.assert_array_equal(ea.actions(), eb.actions())
+        assert ea.meta["extra"] == eb.meta["extra"]
+    assert len(b.source_records()) == 9 and all(r and len(r["episodes"]) == 1 for r in b.source_records().values())
+    again = ingest("rlds", [version], store, workers=2)
+    assert again.ok and len(again.units) == 9 and all(u.unit_skipped for u in again.units)
+    victim = sorted(b.episode_ids())[3]
+    b.delete_episode(victim)
+    third = ingest("rlds", [version], store, workers=2)
+    assert third.written == [victim] and sum(u.unit_skipped for u in third.units) == 8
 
 
 # --- the tutorial page, run as written ---------------------------------------------------------------------

@@ -174,11 +174,50 @@ def test_a_damaged_shard_is_one_line_naming_the_episode(tmp_path, damage, cli):
     assert [e.id for e in st.episodes()] == ["good"] and verify_store(tmp_path / "s.zarr").ok
 
 
+@pytest.mark.parametrize("write_bytes, write_parts, short", [(1, 1000, False), (10_000, 3, False),
+                                                             (1 << 30, 1000, True)])
+def test_shard_bytes_do_not_depend_on_how_the_writes_are_batched(tmp_path, monkeypatch, write_bytes, write_parts,
+                                                                 short):
+    """The queued writev of a shard (every frame flushed at once, every few frames, or a writev the kernel
+    cut short and plain writes finished) writes the same file as one frame at a time would: frames and
+    their crc32c in order, the index and its crc32c at the end; verify and plain zarr read it."""
+    from sofdata.store import frame_codec
+
+    jpegs = _jpegs(gradient_frames(9, h=24, w=40, seed=7))
+    ref = sofdata.create_store(tmp_path / "ref.zarr")
+    _write(ref, "e", jpegs, chunk=2)
+    monkeypatch.setattr(frame_codec.ShardWriter, "WRITE_BYTES", write_bytes)
+    monkeypatch.setattr(frame_codec.ShardWriter, "WRITE_PARTS", write_parts)
+    calls = []
+    if short:
+        real = os.writev
+
+        def short_writev(fd, parts):  # writes only part of its first buffer: the rest goes by os.write
+            calls.append(len(parts))
+            return os.write(fd, bytes(parts[0])[: max(1, len(parts[0]) // 2)])
+
+        monkeypatch.setattr(frame_codec.os, "writev", short_writev)
+    store = sofdata.create_store(tmp_path / "s.zarr")
+    dec = _write(store, "e", jpegs, chunk=2)
+    if short:
+        monkeypatch.setattr(frame_codec.os, "writev", real)
+        assert calls == [2 * len(jpegs) + 2]  # one writev for the whole shard, index included
+    a = shard_path(ref.episode("e").path / "frames", 0).read_bytes()
+    b = shard_path(sofdata.open_store(store.root).episode("e").path / "frames", 0).read_bytes()
+    assert a == b
+    ep = sofdata.open_store(store.root).episode("e")
+    np.testing.assert_array_equal(ep.frames(), dec)
+    assert [ep.frame_bytes(t) for t in range(len(jpegs))] == jpegs
+    assert verify_store(store.root).ok
+    np.testing.assert_array_equal(zarr.open_array(str(ep.path / "frames"), mode="r")[:], dec)
+
+
 _SLOW_WRITER = textwrap.dedent('''
     import sys, time
     import numpy as np
     import sofdata
-    from sofdata.store.frame_codec import EncodedFrames, decode_image
+    from sofdata.store.frame_codec import EncodedFrames, ShardWriter, decode_image
+    ShardWriter.WRITE_BYTES = 1  # each frame written as it comes (not queued): the kill lands in a half-written shard
     jpegs = [open(p, "rb").read() for p in sys.argv[2:]]
     dec = np.stack([decode_image(j) for j in jpegs])
     store = sofdata.open_store(sys.argv[1])
@@ -210,7 +249,7 @@ def test_a_kill_during_the_shard_write_leaves_no_episode_that_looks_complete(tmp
         assert proc.stdout.readline().strip() == "writing", proc.stderr.read()
         staged = [p for p in (root / ".staging").iterdir() if p.name.startswith("second.")]
         deadline = time.time() + 30
-        while time.time() < deadline and not list(staged[0].rglob("c/0/0/0/0")):
+        while time.time() < deadline and not any(p.stat().st_size for p in staged[0].rglob("c/0/0/0/0")):
             time.sleep(0.01)
         os.kill(proc.pid, signal.SIGKILL)
     finally:

@@ -4,6 +4,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pytest
+import zarr
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -155,8 +156,8 @@ def test_product_chunks_written_directly_equal_zarrs_own(tmp_path, fixed, rows):
 
 @pytest.mark.parametrize("rows", [63, 1, 5000])
 def test_whole_arrays_and_group_metadata_written_directly_equal_zarrs_own(tmp_path, rows):
-    """Arrays written whole (flow index, timestamps, actions) and the committed group's zarr.json with its
-    attributes: the files equal what zarr writes itself."""
+    """Arrays written whole (flow index, timestamps, actions): the files equal what zarr writes itself; the
+    committed group's zarr.json (compact JSON, see ``writer._group_doc``) is zarr's document once parsed."""
     import zarr
 
     store = sofdata.create_store(tmp_path / "s.zarr")
@@ -183,7 +184,7 @@ def test_whole_arrays_and_group_metadata_written_directly_equal_zarrs_own(tmp_pa
     assert files(final) == files(tmp_path / "ref")
     doc = json.loads((final / "zarr.json").read_text())
     ref.attrs[layout.META_KEY] = doc["attributes"][layout.META_KEY]
-    assert (final / "zarr.json").read_bytes() == (tmp_path / "ref" / "zarr.json").read_bytes()
+    assert doc == json.loads((tmp_path / "ref" / "zarr.json").read_text())
     assert doc["attributes"][layout.META_KEY]["x"] == attrs["x"]
     store.register_product("flow", "v", {})
     ep = sofdata.open_store(store.root).episode("e0")
@@ -269,17 +270,25 @@ def test_fixed_scale_decode_equals_numcodecs(scale, offset):
     np.testing.assert_array_equal(got, codec.decode(x).reshape(x.shape))
 
 
-def test_group_doc_is_zarrs():
-    """The episode and product group documents the writer makes itself are byte for byte what zarr writes."""
+def test_group_doc_is_zarrs(tmp_path):
+    """The episode and product group documents the writer makes itself (compact JSON) are the document zarr
+    writes once parsed, and plain zarr opens a group from one with the same attributes."""
     from zarr.core.buffer import default_buffer_prototype
     from zarr.core.group import GroupMetadata
 
     from sofdata.store.writer import _group_doc
 
-    for attrs in ({}, {"sofdata": {"id": "e", "fps": 5.0, "nan": float("nan"), "keys": ["a", "b"], "n": None,
-                                   "nested": {"x": [1, 2.5, {"y": True}]}, "text": "caf\u00e9 \u2713"}}):
+    for i, attrs in enumerate(({}, {"sofdata": {"id": "e", "fps": 5.0, "nan": float("nan"), "keys": ["a", "b"],
+                                                "n": None, "nested": {"x": [1, 2.5, {"y": True}]},
+                                                "text": "caf\u00e9 \u2713"}})):
         zarrs = GroupMetadata(attributes=attrs).to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
-        assert _group_doc(attrs) == zarrs
+        ours = _group_doc(attrs)
+        assert json.dumps(json.loads(ours), sort_keys=True) == json.dumps(json.loads(zarrs), sort_keys=True)
+        assert b"\n" not in ours  # compact
+        (tmp_path / f"g{i}").mkdir()
+        (tmp_path / f"g{i}" / "zarr.json").write_bytes(ours)
+        got = dict(zarr.open_group(str(tmp_path / f"g{i}"), mode="r").attrs)
+        assert json.dumps(got, sort_keys=True) == json.dumps(attrs, sort_keys=True)
 
 
 def _old_fingerprint(path):

@@ -64,7 +64,7 @@ from sofdata.sources.rlds.tfrecord import (
     record_stamp,
     scan,
 )
-from sofdata.store.frame_codec import EncodedFrames
+from sofdata.store.frame_codec import DECODE_BGR, DECODE_FLAGS, EncodedFrames
 from sofdata.store.layout import is_valid_id, sanitize_id
 
 ACTION_ORDER = ("world_vector", "rotation_delta", "gripper_closedness_action")
@@ -72,8 +72,10 @@ FLAGS = ("is_first", "is_last", "is_terminal")
 _SHARD_RE = re.compile(r"^(?P<name>.+)-(?P<split>[^-]+)\.(?P<fmt>tfrecord|array_record|riegeli)-(?P<i>\d+)-of-(?P<n>\d+)$")
 _MAX_METADATA_VALUES = 4096
 MAX_STATE_VALUES = 4096  # a step tensor with more values is not a low-dimensional state (depth maps as tensors)
-# OpenCV >= 4.10 decodes JPEG/PNG straight to RGB: the frame the decoder returns is the frame yielded
-_DECODE_FLAGS = getattr(cv2, "IMREAD_COLOR_RGB", cv2.IMREAD_COLOR)
+# OpenCV >= 4.10 decodes JPEG/PNG straight to RGB: the frame the decoder returns is the frame yielded. The
+# store's own decode call (frame_codec.decode_image), so the frames are marked ``store_decoded``: the writer
+# does not decode an episode's first frame again to check that its decoder agrees with this one
+_DECODE_FLAGS = DECODE_FLAGS
 
 
 @dataclass(frozen=True)
@@ -516,10 +518,10 @@ class RLDSSource:
                                          frame_warnings)
                 if img is None:
                     continue
-                if _DECODE_FLAGS == cv2.IMREAD_COLOR:  # an OpenCV without IMREAD_COLOR_RGB decodes to BGR
+                if DECODE_BGR:  # an OpenCV without IMREAD_COLOR_RGB decodes to BGR (as decode_image does)
                     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
                 shape = img.shape
-                yield EncodedFrames.wrap(img[None], [data]), stamps[t : t + 1]
+                yield EncodedFrames.wrap(img[None], [data], store_decoded=True), stamps[t : t + 1]
             if n and len(skipped) == n:
                 raise SourceError(f"{where}: no decodable image ({n} damaged)")
 
