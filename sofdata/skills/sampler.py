@@ -262,6 +262,23 @@ def _reader(store: Store, flow_version: str | None, cache: ChunkCache | None, lo
     return StoreReader(store, flow_version, cache if cache is not None else shared_cache(store, loader))
 
 
+def flow_pairs(ep: Episode, flow_version: str) -> np.ndarray:
+    """(T',2) the frame pair behind each flow step of ``ep``'s flow version, as ``ep.flow_index`` reads it
+    from the product's index array, but made from its lineage where that says how the flow stage chose
+    the pairs (``frame_pairs`` of the episode's frames, the stride and gap it records) and the episode
+    is the one the flow was computed on: a loader's start then opens no array of any episode (with the
+    episode index, the lineage is read from it: 1.1 of the 1.45 ms per episode of the start went to
+    opening the index array)."""
+    lineage = ep.product_lineage("flow", flow_version) or {}
+    stride, gap = lineage.get("stride"), lineage.get("gap")
+    if (type(stride) is int and type(gap) is int and stride >= 1 and gap >= 1 and lineage.get("kind") == "flow"
+            and lineage.get("episode_committed_at") == ep.meta.get("committed_at") is not None):
+        from sofdata.flow.stage import frame_pairs
+
+        return frame_pairs(ep.num_frames, stride, gap)
+    return ep.flow_index(flow_version)
+
+
 def stream_segments(store: Store, flow_version: str, resolution: int, image_size: int, *,
                     episodes: list[str] | None = None, cache: ChunkCache | None = None,
                     loader: LoaderConfig | None = None) -> SegmentData:
@@ -274,7 +291,7 @@ def stream_segments(store: Store, flow_version: str, resolution: int, image_size
     ids, tasks, langs, flows, images, samples = [], [], [], [], [], []
     for pos, ep in enumerate(eps):
         reader._episodes[ep.id] = ep
-        index = ep.flow_index(flow_version)
+        index = flow_pairs(ep, flow_version)
         ids.append(ep.id)
         tasks.append(ep.task or ep.language)
         langs.append(ep.language)
