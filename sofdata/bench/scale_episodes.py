@@ -103,6 +103,8 @@ class StageRow:
     file_ops: dict[str, int] = field(default_factory=dict)
     file_ops_per_episode: float = 0.0
     files_per_episode: float | None = None  # files in the store after the stage, over the episodes
+    cpu_seconds: float = 0.0  # CPU time of this process (all threads) during the stage: less drift on a shared machine
+    load: float | None = None  # the machine's 1-minute load average at the stage's end
     profile: list[str] = field(default_factory=list)  # top functions by own time, then store/ ones by cumulative
 
 
@@ -231,7 +233,7 @@ def bench_scale_episodes(
         def timed(name: str, run: Callable[[], Any], with_profile: bool) -> StageRow:
             prof = cProfile.Profile() if with_profile else None
             with count_file_ops() as ops:
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 if prof is not None:
                     prof.enable()
                 try:
@@ -239,11 +241,12 @@ def bench_scale_episodes(
                 finally:
                     if prof is not None:
                         prof.disable()
-                seconds = time.perf_counter() - t0
+                seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
             if name == "verify" and not out.ok:
                 raise RuntimeError(f"bench scale-episodes: verify found damage: {out.damaged[:3]}")
             row = StageRow(seconds=seconds, ms_per_episode=1e3 * seconds / episodes, file_ops=dict(ops),
-                           file_ops_per_episode=sum(ops.values()) / episodes)
+                           file_ops_per_episode=sum(ops.values()) / episodes, cpu_seconds=cpu,
+                           load=os.getloadavg()[0] if hasattr(os, "getloadavg") else None)
             if prof is not None:
                 row.profile = _top(prof, top)
             return row
@@ -256,7 +259,7 @@ def bench_scale_episodes(
                 row.files_per_episode = store_files(store)[0] / episodes
             res.stages[name] = row
             say(f"{name:13s} {row.seconds:8.2f} s  {row.ms_per_episode:7.2f} ms/episode  "
-                f"{row.file_ops_per_episode:7.1f} file ops/episode")
+                f"{row.file_ops_per_episode:7.1f} file ops/episode  CPU {row.cpu_seconds:7.2f} s  load {row.load}")
         res.store_files, res.store_bytes, res.files_by_part = store_files(store)
         if compare_layouts:
             _compare_layouts(res, raw, base, episodes, repeats, timed, say)

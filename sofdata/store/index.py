@@ -172,6 +172,7 @@ def note(root: Path, record: dict[str, Any] | None) -> None:
     except FileNotFoundError:
         pdir.mkdir(parents=True, exist_ok=True)
         _write_atomic(path, payload)
+    record[_TOKEN] = path.name  # in memory only: ``committed`` applies it under the name of its file
     if len(_OWN) < _OWN_MAX:  # this process's own records: folded in without reading them back
         _OWN[path.name] = record
 
@@ -185,6 +186,7 @@ def prepare(record: dict[str, Any]) -> None:
 
 
 _OWN: dict[str, dict[str, Any]] = {}
+_TOKEN = "_token"
 _OWN_MAX = 50_000
 
 
@@ -637,10 +639,11 @@ class Catalog:
                 section = {"episode": EPISODES_SECTION, "source": SOURCES_SECTION}.get(what, rec.get("kind"))
                 if section not in written and what != "unknown":
                     continue  # its section was not written here: still to be folded into it
-                try:
-                    os.unlink(self.dir / PENDING / token)
-                except FileNotFoundError:
-                    pass
+                if not token.startswith("noted-"):  # no file behind a noted token
+                    try:
+                        os.unlink(self.dir / PENDING / token)
+                    except FileNotFoundError:
+                        pass
                 _OWN.pop(token, None)
                 self._records.pop(token, None)
                 self._resolved.discard(token)
@@ -704,7 +707,11 @@ class Catalog:
                 self._listing.pop(str(rec["episode"]), None)
             else:
                 self._listing[str(rec["episode"])] = ino
-        token = f"noted-{uuid.uuid4().hex}"  # no file behind it
+        # the name of its intent record (``note``), so that a refresh listing that file takes it as known;
+        # none (an episode, a source record): a token with no file behind it
+        token = rec.get(_TOKEN) or f"noted-{uuid.uuid4().hex}"
+        if token in self._records:
+            return
         self._records[token] = rec
         section = {"episode": EPISODES_SECTION, "source": SOURCES_SECTION}.get(what, rec.get("kind"))
         for name in ((section, *PRODUCT_SECTIONS) if what == "episode" else (section,)):
