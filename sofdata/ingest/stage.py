@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from functools import partial
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any
 
@@ -226,16 +226,52 @@ def record_unit(store: Store, result: UnitResult, options: IngestOptions) -> Non
             "path": result.unit.path,
             "fingerprint": result.fingerprint,
             "episodes": sorted(result.written + result.skipped),
-            "options": config_hash({"resize": options.resize_hw}
-                                   | ({"frame_codec": options.frame_codec} if options.frame_codec != "source" else {})),
+            "options": _options_hash(None if options.resize_hw is None else tuple(options.resize_hw),
+                                     options.frame_codec),
         },
     )
+
+
+@lru_cache(maxsize=16)
+def _options_hash(resize_hw: tuple[int, int] | None, frame_codec: str) -> str:
+    """The options a source record names (made once per options, not per unit)."""
+    return config_hash({"resize": resize_hw} | ({"frame_codec": frame_codec} if frame_codec != "source" else {}))
 
 
 def ingest_task(store_root: str, source_name: str, source_options: dict, options: IngestOptions,
                 unit: Unit) -> UnitResult:
     """One unit, on a Dask worker."""
     return ingest_unit(open_store(store_root), get_source(source_name, **source_options), unit, options)
+
+
+def ingest_batch_task(store_root: str, source_name: str, source_options: dict, options: IngestOptions,
+                      units: list[Unit]) -> list[UnitResult | Exception]:
+    """Units of one group (an RLDS shard's records), on a Dask worker: the store and the source opened once,
+    then each unit as ``ingest_task`` does; one outcome per unit (the exception of one that raised)."""
+    store = open_store(store_root)
+    source = get_source(source_name, **source_options)
+    out: list[UnitResult | Exception] = []
+    for unit in units:
+        try:
+            out.append(ingest_unit(store, source, unit, options))
+        except Exception as err:  # noqa: BLE001 - that unit's failure, reported for it by the coordinator
+            out.append(_picklable(err))
+    return out
+
+
+def _picklable(err: Exception) -> Exception:
+    import pickle
+
+    try:
+        pickle.loads(pickle.dumps(err))
+        return err
+    except Exception:  # noqa: BLE001 - an exception that does not travel: its type and message do
+        return SofdataError(f"{type(err).__name__}: {err}")
+
+
+def unit_group(unit: Unit) -> str:
+    """The batch of a unit on a cluster: the file it reads (an RLDS record's shard; other sources: itself)."""
+    return str(getattr(unit, "shard_file", unit.path))
 
 
 def _ingest_parallel(store: Store, source_name: str, source_options: dict[str, Any], units: list[Unit],
@@ -257,9 +293,11 @@ def _ingest_parallel(store: Store, source_name: str, source_options: dict[str, A
         if on_unit:
             on_unit(res)
 
-    run_units(store, units, partial(ingest_task, str(store.root), source_name, source_options, options),
-              key=lambda u: f"ingest-{u.key}", commit=commit, on_error=failed, workers=workers, scheduler=scheduler)
-    report.units.sort(key=lambda r: units.index(r.unit))
+    run_units(store, units, partial(ingest_batch_task, str(store.root), source_name, source_options, options),
+              key=lambda u: f"ingest-{u.key}", commit=commit, on_error=failed, workers=workers, scheduler=scheduler,
+              batch=unit_group)
+    order = {u.key: i for i, u in enumerate(units)}  # results carry the workers' copies of the units
+    report.units.sort(key=lambda r: order[r.unit.key])
     return report
 
 

@@ -152,33 +152,84 @@ def registered_run(root: Path) -> Iterator[str]:
         marker.unlink(missing_ok=True)
 
 
+def run_batch_owned(run: str, task_key: str, root: str, task: Callable[[list[Any]], list[Any]],
+                    units: list[Any]) -> list[Any]:
+    """``run_owned`` for a batch of units (``run_units(batch=...)``): one outcome per unit, in order."""
+    outcomes = run_owned(run, task_key, root, task, units)
+    if not isinstance(outcomes, list) or len(outcomes) != len(units):
+        raise SofdataError(f"task {task_key}: {len(units)} units but {type(outcomes).__name__} outcomes")
+    return outcomes
+
+
+def batches(units: Sequence[Any], group: Callable[[Any], Any], most: int) -> list[list[Any]]:
+    """``units`` cut into runs of consecutive units of the same ``group``, each of at most ``most``."""
+    out: list[list[Any]] = []
+    last: Any = object()
+    for unit in units:
+        g = group(unit)
+        if not out or g != last or len(out[-1]) >= most:
+            out.append([])
+        out[-1].append(unit)
+        last = g
+    return out
+
+
+def batch_size(units: int, threads: int, per_thread: int = 4) -> int:
+    """Units per task: an even share of ``per_thread`` tasks for each worker thread (at least 1)."""
+    return max(1, -(-units // (max(1, threads) * per_thread)))
+
+
 def run_units(store, units: Sequence[Any], task: Callable[[Any], Any], *, key: Callable[[Any], str],
               commit: Callable[[Any, Any], None], workers: int | None, scheduler: str | None,
               resources: dict[str, float] | None = None,
-              on_error: Callable[[Any, Exception], None] | None = None) -> None:
+              on_error: Callable[[Any, Exception], None] | None = None,
+              batch: Callable[[Any], Any] | None = None) -> None:
     """Run ``task(unit)`` for every unit on Dask workers and ``commit(unit, result)`` each result here.
 
     The stage supplies ``task`` (a picklable callable that writes the unit's own products under
     ``.staging`` and commits them) and ``commit`` (the coordinator's store-level bookkeeping). A task
     that raises goes to ``on_error(unit, err)``; without one it stops the run as a SofdataError.
     ``resources`` (e.g. ``{"GPU": 1}``) are asked per task and given to the workers of a local cluster.
+
+    ``batch``: a unit's group (an RLDS record's shard, say). Consecutive units of one group then run as one
+    Dask task of up to ``batch_size`` units (4 tasks per worker thread), and ``task`` takes that list and
+    returns one outcome per unit, in order: its result, or the Exception it raised (that unit's
+    ``on_error``). Each unit stays the item of the stage: committed (``commit``) and resumed on its own; a
+    task rerun after a worker died redoes its batch, skipping what was committed. Measured with one task
+    per 40-frame RLDS record on 2 workers, the tasks' own cost (scheduling, the store opened per task)
+    was a quarter of the coordinator's and workers' CPU beyond one process's ingest.
     """
     from distributed import as_completed
 
     with dask_client(workers, scheduler, resources if not scheduler else None) as client, \
             registered_run(store.root) as run:
         check_store_visible(client, store.root)
-        futures = {client.submit(partial(run_owned, run, key(unit), str(store.root), task), unit, key=key(unit),
-                                 pure=False, retries=2, resources=resources): unit
-                   for unit in units}
+        if batch is None:
+            futures = {client.submit(partial(run_owned, run, key(unit), str(store.root), task), unit,
+                                     key=key(unit), pure=False, retries=2, resources=resources): [unit]
+                       for unit in units}
+        else:
+            most = batch_size(len(units), sum(client.nthreads().values()))
+            futures = {}
+            for group in batches(units, batch, most):
+                k = key(group[0]) if len(group) == 1 else f"{key(group[0])}+{len(group) - 1}"
+                futures[client.submit(partial(run_batch_owned, run, k, str(store.root), task), group, key=k,
+                                      pure=False, retries=2, resources=resources)] = group
         for fut in as_completed(futures):
-            unit = futures[fut]
+            group = futures[fut]
             try:
-                result = fut.result()
-            except Exception as err:  # a worker-side failure of the task itself
+                outcomes = fut.result() if batch is not None else [fut.result()]
+            except Exception as err:  # a worker-side failure of the task itself: each of its units fails
                 if on_error is None:
-                    raise SofdataError(f"task {key(unit)} failed on the cluster: {err}") from err
-                on_error(unit, err)
+                    raise SofdataError(f"task {fut.key} failed on the cluster: {err}") from err
+                for unit in group:
+                    on_error(unit, err)
                 continue
-            commit(unit, result)
+            for unit, result in zip(group, outcomes, strict=True):
+                if batch is not None and isinstance(result, Exception):
+                    if on_error is None:
+                        raise SofdataError(f"task {key(unit)} failed on the cluster: {result}") from result
+                    on_error(unit, result)
+                else:
+                    commit(unit, result)
     store.clean_staging()

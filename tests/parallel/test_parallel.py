@@ -135,6 +135,37 @@ def test_dead_worker_twenty_runs_in_a_row(tmp_path, reference):
     print(f"\ndead-worker rounds: 20 of 20 passed, {killed_mid_run} with the kill before the last episode's flow")
 
 
+def test_batches_keep_groups_and_order():
+    from sofdata.parallel.dask_runner import batch_size, batches
+
+    units = [("a", 0), ("a", 1), ("a", 2), ("b", 3), ("a", 4), ("c", 5), ("c", 6)]
+    got = batches(units, lambda u: u[0], 2)
+    assert got == [[("a", 0), ("a", 1)], [("a", 2)], [("b", 3)], [("a", 4)], [("c", 5), ("c", 6)]]
+    assert [u for b in got for u in b] == units
+    assert batch_size(24, 2) == 3 and batch_size(5, 2) == 1 and batch_size(1000, 0) == 250
+
+
+def test_run_units_batches_commit_each_unit_and_report_each_failure(tmp_path):
+    """run_units(batch=...): consecutive units of one group share a task (3 of 18 units a task on 2 workers);
+    each is committed, or fails, on its own: the unit that raised fails, the others of its task commit."""
+    from sofdata.parallel.dask_runner import run_units
+
+    def task(units):  # on a worker: one outcome per unit, the exception of the unit that raised
+        return [ValueError(f"unit {u} is bad") if u.endswith("bad") else (u.upper(), len(units)) for u in units]
+
+    store = sofdata.create_store(tmp_path / "s.zarr")
+    units = [f"a{i}" for i in range(7)] + ["abad"] + [f"b{i}" for i in range(10)]
+    done, failed = {}, {}
+    run_units(store, units, task, key=lambda u: f"t-{u}", commit=lambda u, r: done.__setitem__(u, r),
+              on_error=lambda u, e: failed.__setitem__(u, str(e)), workers=2, scheduler=None,
+              batch=lambda u: u[0])
+    assert {u: r[0] for u, r in done.items()} == {u: u.upper() for u in units if u != "abad"}
+    assert failed == {"abad": "unit abad is bad"}
+    assert done["a6"][1] == 2 and max(n for _, n in done.values()) == 3  # a6 shared its task with abad
+    staging = store.root / ".staging"
+    assert not staging.is_dir() or not list(staging.iterdir())
+
+
 def test_store_must_be_visible_to_workers(tmp_path, dask_cluster):
     from distributed import Client
 
