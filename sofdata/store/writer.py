@@ -259,6 +259,7 @@ class _StagedGroup:
             self._written = None
         self._buffers: dict[str, _ArrayBuffer] = {}
         self._rows: dict[str, int] = {}  # rows of the arrays ``_write_whole`` wrote as files
+        self._groups: set[str] = set()  # the sub-groups whose zarr.json is there (``_parent_groups``)
         self._done = False
 
     @property
@@ -309,9 +310,16 @@ class _StagedGroup:
         ``states`` as a group (made once per group and writer)."""
         parts = name.split("/")[:-1]
         for i in range(1, len(parts) + 1):
+            rel = "/".join(parts[:i])
+            if rel in self._groups:
+                continue
             doc = self.path.joinpath(*parts[:i], "zarr.json")
-            if not doc.exists():
-                write_file(doc, _group_doc({}))
+            # a group only this writer wrote into has no document it did not write itself (zarr's writes may)
+            if self._written is None and doc.exists():
+                self._groups.add(rel)
+                continue
+            write_file(doc, _group_doc({}))
+            self._groups.add(rel)
 
     def _write_whole(self, name: str, data: np.ndarray, chunk_t: int) -> None:
         data = np.ascontiguousarray(data)
@@ -319,7 +327,7 @@ class _StagedGroup:
         if data.ndim and data.size and data.dtype.kind in "iuf" and data.dtype.byteorder in "=<|":
             metadata, doc = _array_metadata(data.shape, data.dtype.str, chunks[0], "numeric")
             array_dir = self.path / name
-            make_dirs(array_dir, self.path)  # top down, once each
+            make_dirs(array_dir, self.path, fresh="/" in name)  # top down, once each (states/<key>: states first)
             self._parent_groups(name)
             write_file(array_dir / "zarr.json", doc)
             if _DirectChunks(array_dir, metadata).write(0, data):
@@ -557,6 +565,8 @@ class EpisodeWriter(_StagedGroup):
         """Rows of a staged array (None when it was not written), from its zarr.json."""
         if name in self._rows:
             return self._rows[name]
+        if self._written is not None and name not in self._written:
+            return None  # every array of the group was written here as files, and this one was not
         try:
             doc = json.loads((self.path / name / "zarr.json").read_bytes())
         except FileNotFoundError:
