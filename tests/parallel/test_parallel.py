@@ -135,6 +135,40 @@ def test_dead_worker_twenty_runs_in_a_row(tmp_path, reference):
     print(f"\ndead-worker rounds: 20 of 20 passed, {killed_mid_run} with the kill before the last episode's flow")
 
 
+def test_rlds_ingest_in_batches_survives_a_dead_worker(tmp_path, dask_cluster):
+    """RLDS records run in batches of a shard's records (2 a task here); worker 0 is SIGKILLed once the first
+    episode is committed: the run ends well and the store equals a one-process ingest's, every record with
+    its source record, no staging folder or run marker left."""
+    from sofdata.bench.rlds_bench import write_bench_dataset
+    from sofdata.ingest.stage import ingest
+
+    address, workers = dask_cluster
+    version = write_bench_dataset(tmp_path / "tfds", episodes=16, steps=6, size=32, shards=2)
+    local = tmp_path / "local.zarr"
+    assert ingest("rlds", [version], local).ok
+    remote = tmp_path / "remote.zarr"
+    run = subprocess.Popen([str(BIN / "sofdata"), "ingest", "rlds", str(version), "--store", str(remote),
+                            "--scheduler", address], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and run.poll() is None:
+        if (remote / "episodes").is_dir() and any((remote / "episodes").iterdir()):
+            break
+        time.sleep(0.01)
+    mid_run = run.poll() is None
+    _kill(workers[0])
+    output, _ = run.communicate(timeout=300)
+    assert run.returncode == 0, output
+    print(f"\nrlds dead worker: killed {'mid-run' if mid_run else 'after the run'}")
+    a, b = sofdata.open_store(local), sofdata.open_store(remote)
+    assert a.episode_ids() == b.episode_ids() and len(b.episode_ids()) == 16
+    for ea, eb in zip(a.episodes(), b.episodes(), strict=True):
+        np.testing.assert_array_equal(ea.frames(), eb.frames())
+        np.testing.assert_array_equal(ea.actions(), eb.actions())
+    assert sorted(b.source_records()) == sorted(a.source_records()) and len(b.source_records()) == 16
+    assert not list((remote / ".staging").iterdir())
+    assert not list((remote / ".writers").glob("run.*"))
+
+
 def test_batches_keep_groups_and_order():
     from sofdata.parallel.dask_runner import batch_size, batches
 
