@@ -1,5 +1,5 @@
 # Cross-embodiment setting (a) on robosuite (issue 44): one skill space from the videos of two arms (Panda, Sawyer;
-# scripted Lift and Stack, 20 episodes per arm and task, 5 labeled, 64x64), the skill policy trained on the Panda's
+# scripted Lift and Stack, 20 episodes per arm and task, 10 labeled, 64x64), the skill policy trained on the Panda's
 # episodes only, evaluated on both arms, each driven by its own Flow2Action; beside it the `topline` ablation (skill
 # policy on both arms) and BC on the Panda's labeled episodes. Tiny presets, 3 seeds, 10 rollouts per (arm, task).
 #   sofdata run cross-embodiment-a        (extra sofdata[libero] brings robosuite 1.4)
@@ -13,7 +13,7 @@ threads: 1  # one intra-op thread per training run: ~10x faster than 2 on a load
 seeds: [0, 1, 2]
 sources:
   - kind: robosuite-sim
-    options: {robots: [Panda, Sawyer], tasks: [Lift, Stack], episodes: 20, labeled: 5, size: 64}
+    options: {robots: [Panda, Sawyer], tasks: [Lift, Stack], episodes: 20, labeled: 10, size: 64}  # 10 (was 5): robosuite.md
 stages:
   flow: {estimator: dis, preset: medium}
   train-tokenizer: {preset: tiny, steps: 1500}
