@@ -63,9 +63,14 @@ def test_libero_10_pipeline_and_its_bc30_run_validate():
     src = spec["sources"][0]["options"]
     assert spec["stages"]["evaluate"]["suite"] == "libero_10" and set(src["tasks"]) == set(LIBERO_10)
     assert src["labeled"] == 10 and spec["stages"]["evaluate"]["policies"] == ["sof", "bc"]
-    bc30 = load_pipeline("libero-10-cpu", ["sources.0.options.episodes=30", "sources.0.options.labeled=30",
-                                           "store=data/x.zarr", "runs=runs/x", "evaluate.policies=[bc]"])
-    assert bc30["sources"][0]["options"]["labeled"] == 30
+    bc30 = load_pipeline("libero-10-cpu-bc30")
+    assert list(bc30["stages"]) == ["train-bc", "evaluate"] and bc30["stages"]["evaluate"]["policies"] == ["bc"]
+    assert bc30["store"] != spec["store"] and bc30["runs"] != spec["runs"]
+    # the same generated files (hdf5_dir, episodes, seed, size, render), only the labels differ
+    assert {**bc30["sources"][0]["options"], "labeled": 10} == src and bc30["sources"][0]["options"]["labeled"] == 30
+    ev = {k: v for k, v in spec["stages"]["evaluate"].items() if k != "policies"}
+    assert {k: v for k, v in bc30["stages"]["evaluate"].items() if k != "policies"} == ev  # paired rollouts
+    assert bc30["stages"]["train-bc"] == spec["stages"]["train-bc"]
 
 
 @needs_libero
@@ -110,3 +115,28 @@ def test_new_plan_round_trips_through_libero_hdf5(tmp_path, suite, task):
             np.testing.assert_array_equal(env.render_raw(), raw[i])  # the bench sees what was stored
         env.set_state(states[-1])
         assert env.step(actions[-1])[1], "the demo's last action completes the task"
+
+
+@needs_libero
+@pytest.mark.slow  # about 3 minutes at load 8 (2 scripted episodes of ~300 steps, 2 rollouts of 10 steps)
+def test_libero_10_pipeline_runs_at_its_smallest_through_the_cli(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from sofdata.cli.app import app
+
+    sets = ["workers=1", f"store={tmp_path / 'l10.zarr'}", f"runs={tmp_path / 'runs'}",
+            f"sources.0.options.hdf5_dir={tmp_path / 'hdf5'}", f"sources.0.options.tasks=[{LIBERO_10[1]}]",
+            "sources.0.options.episodes=2", "sources.0.options.labeled=1", "sources.0.options.size=32",
+            "train-tokenizer.steps=2", "train-policy.steps=2", "train-flow2action.steps=2", "train-bc.steps=2",
+            "evaluate.init_states=1", "evaluate.max_steps=10", "evaluate.videos=0", "evaluate.size=32"]
+    r = CliRunner().invoke(app, ["run", "libero-10-cpu", *[a for s in sets for a in ("--set", s)]])
+    assert r.exit_code == 0, r.output
+    table = {row["method"]: row for row in json.loads((tmp_path / "runs" / "eval" / "results.json").read_text())}
+    assert sorted(table) == ["bc", "sof"]
+    for row in table.values():
+        (task,) = row["tasks"].values()
+        assert task["episodes"] == 1 and 1 <= task["steps"][0] <= 10
+    with h5py.File(tmp_path / "hdf5" / "libero_10" / f"{LIBERO_10[1]}_demo.hdf5", "r") as f:
+        assert len(f["data"]) == 2 and f["data/demo_0/obs/agentview_rgb"].shape[1:] == (32, 32, 3)
