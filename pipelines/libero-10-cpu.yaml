@@ -1,10 +1,10 @@
 # LIBERO-10, the paper's long-horizon setting, at CPU scale (extra sofdata[libero]): its 4 two-stage tasks,
-# scripted demonstrations written as LIBERO-layout HDF5 files, 64x64 agentview rendered lean, tiny presets,
-# the suite's first 10 init states per task. Rows: SOF and BC with 10 labeled demos per task; BC with 30
-# labeled demos is a second run on its own store (its command, and the scripted success of each task's
-# plan, are on the results page). Not yet run here.
-#   sofdata run libero-10-cpu
-# Results and notes: docs/results/libero.md.
+# 30 scripted demos each (10 labeled) written as LIBERO-layout HDF5, 64x64 lean agentview, tiny presets, init
+# states 0-9. Rows SOF and BC-10; BC-30 is pipelines/libero-10-cpu-bc30.yaml (same files and init states).
+# Not run at this size yet (~1.4 h of CPU). A reduced copy ran on 2026-12-22 (2 of the 4 tasks, SOF's chain at
+# 500 steps, BC at 1500): SOF, BC-10 and BC-30 0/20 each, its 500-step tokenizer no better than zero flow.
+#   sofdata run libero-10-cpu && sofdata run libero-10-cpu-bc30
+# Results, sizes, wall times: docs/results/libero.md ("LIBERO-10, first run").
 name: libero-10-cpu
 description: SOF vs BC (10 and 30 labeled demos) on the paper's 4 LIBERO-10 tasks at CPU scale
 store: data/libero-10-cpu.zarr
