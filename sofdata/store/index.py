@@ -57,6 +57,7 @@ so that it is rebuilt when the index is on again.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import os
@@ -277,7 +278,7 @@ class Catalog:
             gen = None
             if stamp is not None:
                 try:
-                    doc = json.loads(section_file(self.root, name).read_bytes())
+                    doc = _parse(section_file(self.root, name).read_bytes())
                     if (isinstance(doc, dict) and doc.get("version") in READ_VERSIONS
                             and isinstance(doc.get("entries"), dict)):
                         entries = doc["entries"]
@@ -787,6 +788,20 @@ def tree_bytes(top: str, skip: Collection[str] = ()) -> int:
             pass
         first = False
     return total
+
+
+def _parse(payload: bytes) -> Any:
+    """``json.loads`` with the cyclic garbage collector paused: a snapshot is a million small objects at
+    10,000 episodes, and the collections its parse triggers walk every object made so far, so parsing
+    cost 5.5, 10.5 and 15 us an entry at 1k, 10k and 30k entries with it on, 4.7, 6.2 and 7.0 off (JSON
+    makes no reference cycles)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        return json.loads(payload)
+    finally:
+        if was:
+            gc.enable()
 
 
 def _when(item: tuple[str, dict[str, Any]]) -> float:
