@@ -486,10 +486,26 @@ class LiberoTask:
         return np.ascontiguousarray(self.render_raw(camera)[::-1])
 
     def close(self) -> None:
+        self._free_render_context()
         try:
             self.env.close()
         except Exception as err:  # noqa: BLE001  (robosuite's renderer may be gone at interpreter exit)
             log.debug("closing LIBERO env: %s", err)
+
+    def _free_render_context(self) -> None:
+        """Free the offscreen MuJoCo and EGL contexts now. robosuite frees them only in ``__del__``, which for
+        a context still referenced runs at interpreter exit, after EGL's module is torn down: a TypeError
+        traceback ("Exception ignored in MjRenderContext.__del__") at the end of every process that rendered.
+        Freed here, the later ``__del__`` finds nothing left to free."""
+        ctx = getattr(getattr(self.raw, "sim", None), "_render_context_offscreen", None)
+        if ctx is None or getattr(ctx.gl_ctx, "_context", None) is None:
+            return
+        try:
+            ctx.gl_ctx.make_current()
+            ctx.con.free()
+            ctx.gl_ctx.free()
+        except Exception as err:  # noqa: BLE001  (a context robosuite already released)
+            log.debug("freeing LIBERO's render context: %s", err)
 
     def __enter__(self) -> Self:
         return self

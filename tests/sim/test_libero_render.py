@@ -236,3 +236,19 @@ def test_llvmpipe_thread_count_changes_no_pixel(tmp_path):
                        env={**os.environ, "LP_NUM_THREADS": threads})
         images.append(np.load(out))
     np.testing.assert_array_equal(images[0], images[1])
+
+
+@needs_libero
+def test_closing_a_task_frees_its_render_context_so_exit_prints_no_traceback():
+    import subprocess
+    import sys
+
+    child = ("from sofdata.sim.libero_env import LiberoTask\n"
+             f"with LiberoTask('libero_goal', {TASK!r}, size=32, quality='lean') as env:\n"
+             "    env.reset(init_index=0)\n"
+             "    image = env.render()\n"
+             "    ctx = env.raw.sim._render_context_offscreen\n"
+             "print(image.shape, ctx.gl_ctx._context is None)\n")
+    r = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, check=True)
+    assert r.stdout.split()[-1] == "True"  # freed at close, not left to robosuite's __del__ at interpreter exit
+    assert "Exception ignored" not in r.stderr and "TypeError" not in r.stderr, r.stderr
