@@ -226,8 +226,7 @@ class Episode:
     def product_lineage(self, kind: str, version: str) -> dict[str, Any] | None:
         """The product's lineage; None when absent or damaged (a damaged product is then computed again)."""
         try:
-            return self.store._attrs(self.id, f"{kind}/{version}",
-                                     layout.product_dir(self.store.root, self.id, kind, version))
+            return self.store._attrs(self.id, kind, version)
         except DamagedDataError as err:
             log.warning("%s: the %s product is treated as absent (run `sofdata verify`)", err, kind)
             return None
@@ -281,14 +280,17 @@ class Store:
         self.meta = meta
         self._index = Catalog(root, _read_attrs, _read_source) if store_index.enabled() else None
 
-    def _attrs(self, episode_id: str, rel: str, group_dir: Path) -> dict[str, Any] | None:
-        """``attrs['sofdata']`` of an episode (``rel`` "") or of one of its products (``rel`` "kind/version"),
-        from the episode index (``store/index.py``) when it is on, else from its zarr.json."""
+    def _attrs(self, episode_id: str, kind: str | None = None, version: str = "") -> dict[str, Any] | None:
+        """``attrs['sofdata']`` of an episode (``kind`` None) or of its ``kind`` product ``version``, from the
+        episode index (``store/index.py``) when it is on, else from its zarr.json. The group's Path is built
+        only for the tree: where the index answers, pathlib cost about 30 us per call (half of `status`'s
+        CPU at 2,000 episodes)."""
         if self._index is None:
-            return _read_attrs(group_dir)
-        if not rel:
+            if kind is None:
+                return _read_attrs(layout.episode_dir(self.root, episode_id))
+            return _read_attrs(layout.product_dir(self.root, episode_id, kind, version))
+        if kind is None:
             return self._index.episode(episode_id)
-        kind, version = rel.split("/", 1)
         return self._index.products(episode_id, kind).get(version)
 
 
@@ -321,7 +323,7 @@ class Store:
             listed = self.episode_ids() if ids is None else None
         for eid in ids if ids is not None else listed:
             try:
-                meta = self._attrs(eid, "", layout.episode_dir(self.root, eid))
+                meta = self._attrs(eid)
             except StoreError as err:
                 if errors is not None:
                     errors.append(item_line(f"episode {eid}", str(err)))
