@@ -554,21 +554,57 @@ def _evaluate(run: PipelineRun, opts: dict[str, Any], state: dict[str, Any]) -> 
             mean, se = res.overall
             summary[res.method] = {"overall": mean, "overall_se": se, "per_seed": res.per_seed_overall}
     first = run.seeds[0] if run.seeds else None  # the decomposition is of the first seed's runs
-    if opts.get("offline", True) and has_checkpoint(run.run_dir("flow2action", first)):
-        from sofdata.policy.offline_eval import decompose, offline_decodings, write_decomposition
+    if opts.get("offline", True):
+        summary.update(_offline(run, opts, first))
+    return summary
 
-        policy_run, bc_run = run.run_dir("policy", first), run.run_dir("bc", first)
-        dec = decompose(run.store, tokenizer=run.run_dir("tokenizer"), flow2action=run.run_dir("flow2action", first),
-                        policy_run=policy_run if has_checkpoint(policy_run) else None,
-                        bc_run=bc_run if has_checkpoint(bc_run) else None,
-                        execute_steps=opts.get("execute_steps") or 8, samples=opts.get("samples", 1),
-                        decodings=offline_decodings(opts.get("decoding", "greedy")))
+
+def _offline(run: PipelineRun, opts: dict[str, Any], first: int | None) -> dict[str, Any]:
+    """The offline decomposition of the first seed's runs in ``runs/eval``: ``offline.md/json`` for one
+    Flow2Action; with train-flow2action's ``arms``, one per arm (``offline-<arm>.md/json``, each on its
+    Flow2Action's held-out episodes, which are that arm's) and the summary's ``offline`` keyed by arm."""
+    f2a = flow2action_runs(run, first)
+    per_arm = f2a if isinstance(f2a, dict) else None
+    if per_arm is None and not has_checkpoint(f2a):
+        return {}
+    if per_arm is not None:
+        per_arm = {arm: path for arm, path in per_arm.items() if has_checkpoint(path)}
+        if not per_arm:
+            return {}
+    from sofdata.policy.offline_eval import decompose, offline_decodings, write_decomposition
+
+    policy_run, bc_run = run.run_dir("policy", first), run.run_dir("bc", first)
+
+    def one(flow2action: Path, bc: Path | None):
+        return decompose(run.store, tokenizer=run.run_dir("tokenizer"), flow2action=flow2action,
+                         policy_run=policy_run if has_checkpoint(policy_run) else None,
+                         bc_run=bc if bc is not None and has_checkpoint(bc) else None,
+                         execute_steps=opts.get("execute_steps") or 8, samples=opts.get("samples", 1),
+                         decodings=offline_decodings(opts.get("decoding", "greedy")))
+
+    out: dict[str, Any] = {}
+    if per_arm is None:
+        dec = one(f2a, bc_run)
         write_decomposition(dec, run.run_dir("eval"))
         run.say(dec.to_markdown())
-        summary["offline"] = {r.link: r.exec_mse for r in dec.rows}
-        if first is not None:
-            summary["offline_seed"] = first
-    return summary
+        out["offline"] = {r.link: r.exec_mse for r in dec.rows}
+    else:
+        from sofdata.train.embodiment import run_embodiment
+
+        out["offline"] = {}
+        for arm, path in per_arm.items():
+            # BC (of one arm) is scored on another arm's episodes only where its actions are the same size
+            same_dim = not has_checkpoint(bc_run) or (run_embodiment(bc_run)[1].get("action_dim")
+                                                       == run_embodiment(path)[1].get("action_dim"))
+            dec = one(path, bc_run if same_dim else None)
+            _js, md = write_decomposition(dec, run.run_dir("eval"), name=f"offline-{arm.lower()}")
+            run.say(f"[evaluate] offline decomposition, {arm} (Flow2Action {path}, {len(dec.episodes)} held-out "
+                    f"episodes{'' if same_dim else '; BC left out: its actions are of another size'}): {md}")
+            run.say(dec.to_markdown())
+            out["offline"][arm] = {r.link: r.exec_mse for r in dec.rows}
+    if first is not None:
+        out["offline_seed"] = first
+    return out
 
 
 STAGE_FUNCS: dict[str, Callable[[PipelineRun, dict[str, Any], dict[str, Any]], dict[str, Any]]] = {

@@ -409,10 +409,11 @@ def decompose(
     return Decomposition([ep.id for ep in eps], execute_steps, h, rows, notes, sig)
 
 
-def write_decomposition(result: Decomposition, out_dir: Path) -> tuple[Path, Path]:
+def write_decomposition(result: Decomposition, out_dir: Path, name: str = "offline") -> tuple[Path, Path]:
+    """``<name>.json`` and ``<name>.md`` in ``out_dir`` (``offline-<arm>`` for one Flow2Action per arm)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    js, md = out_dir / "offline.json", out_dir / "offline.md"
+    js, md = out_dir / f"{name}.json", out_dir / f"{name}.md"
     js.write_text(json.dumps(result.to_dict(), indent=2))
     md.write_text(result.to_markdown())
     return js, md
