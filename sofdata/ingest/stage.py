@@ -238,16 +238,10 @@ def _options_hash(resize_hw: tuple[int, int] | None, frame_codec: str) -> str:
     return config_hash({"resize": resize_hw} | ({"frame_codec": frame_codec} if frame_codec != "source" else {}))
 
 
-def ingest_task(store_root: str, source_name: str, source_options: dict, options: IngestOptions,
-                unit: Unit) -> UnitResult:
-    """One unit, on a Dask worker."""
-    return ingest_unit(open_store(store_root), get_source(source_name, **source_options), unit, options)
-
-
 def ingest_batch_task(store_root: str, source_name: str, source_options: dict, options: IngestOptions,
                       units: list[Unit]) -> list[UnitResult | Exception]:
     """Units of one group (an RLDS shard's records), on a Dask worker: the store and the source opened once,
-    then each unit as ``ingest_task`` does; one outcome per unit (the exception of one that raised)."""
+    then ``ingest_unit`` of each; one outcome per unit (the exception of one that raised)."""
     store = open_store(store_root)
     source = get_source(source_name, **source_options)
     out: list[UnitResult | Exception] = []
